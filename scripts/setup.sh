@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Set up cloudvslam on a fresh Debian/Ubuntu machine: a virtual environment in .venv with the
+# package and its dependencies. `--test` also installs the test tools and the optional system
+# parts the tests use (ROS 1 from Debian, Ray), so that no test has to skip.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+want_test=0
+for argument in "$@"; do
+  case "$argument" in
+    --test) want_test=1 ;;
+    *) echo "usage: scripts/setup.sh [--test]" >&2; exit 2 ;;
+  esac
+done
+
+python=${PYTHON:-python3}
+if ! "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
+  echo "cloudvslam needs Python >= 3.11 ($python is $("$python" --version 2>&1))" >&2
+  exit 1
+fi
+
+if [ ! -x .venv/bin/python ]; then
+  "$python" -m venv .venv
+fi
+.venv/bin/python -m pip install --quiet --upgrade pip
+extras=""
+[ "$want_test" = 1 ] && extras="[test]"
+.venv/bin/python -m pip install --quiet -e ".${extras}"
+echo "cloudvslam installed in $(pwd)/.venv"

@@ -1,0 +1,413 @@
+"""The ``cloudvslam`` command line: one typer app; heavy imports happen inside the commands.
+
+Library code raises ``CloudVslamError`` subclasses; this module turns them into one red line
+and exit code 1 (evo's ``launch()`` pattern).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from cloudvslam.errors import CloudVslamError, ConfigError
+
+if TYPE_CHECKING:
+    from cloudvslam.evaluation import Evaluation
+
+app = typer.Typer(
+    name="cloudvslam",
+    help="Realtime visual localization against a landmark database, with the search offloaded to workers.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+db_app = typer.Typer(help="Inspect landmark databases.", no_args_is_help=True)
+app.add_typer(db_app, name="db")
+
+console = Console()
+error_console = Console(stderr=True)
+
+FramesOption = Annotated[
+    str | None, typer.Option("--frames", help="Frame range START:STOP[:STEP] (indices, STOP exclusive).")
+]
+IntrinsicsOption = Annotated[
+    str | None, typer.Option("--intrinsics", help="Camera fx,fy,cx,cy (overrides the dataset's).")
+]
+ConfigOption = Annotated[
+    Path | None, typer.Option("--config", help="TOML or JSON settings file (sections as in config.json).")
+]
+
+
+@app.callback()
+def _configure(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress details.")] = False) -> None:
+    from rich.logging import RichHandler
+
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="%(message)s",
+        handlers=[RichHandler(console=error_console, show_path=False)],
+    )
+
+
+def _selection(text: str | None):
+    from cloudvslam.datasets import FrameSelection
+
+    try:
+        return FrameSelection.parse(text)
+    except ValueError as error:
+        raise ConfigError(f"--frames: {error}") from None
+
+
+def _intrinsics(text: str | None):
+    from cloudvslam.datasets import Intrinsics
+
+    if text is None:
+        return None
+    try:
+        return Intrinsics.parse(text)
+    except ValueError as error:
+        raise ConfigError(f"--intrinsics: {error}") from None
+
+
+@contextmanager
+def _progress(description: str, total: int | None = None):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[status]}"),
+        console=error_console,
+        transient=False,
+    ) as progress:
+        task = progress.add_task(description, total=total, status="")
+
+        def update(done: int, total: int, *extra: Any) -> None:
+            status = ""
+            if extra and hasattr(extra[0], "status"):
+                result = extra[0]
+                status = f"{result.status.value} {result.stage.value} {result.inliers} inliers"
+            progress.update(task, completed=done, total=total, status=status)
+
+        yield update
+
+
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Argument(help="Folder to write the sequence to (TUM layout).")],
+    scene: Annotated[str, typer.Option(help="room, corridor or building.")] = "room",
+    seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same files.")] = 0,
+    laps: Annotated[int, typer.Option(help="Times the path passes the same places.")] = 2,
+    width: Annotated[int, typer.Option(help="Image width in pixels.")] = 640,
+    height: Annotated[int, typer.Option(help="Image height in pixels.")] = 480,
+    fps: Annotated[float, typer.Option(help="Frames per second.")] = 30.0,
+    lap_seconds: Annotated[float | None, typer.Option(help="Duration of one lap (scene default if unset).")] = None,
+    size: Annotated[int, typer.Option(help="Scale of the building scene (segments).")] = 1,
+    force: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
+) -> None:
+    """Render a synthetic indoor RGB-D sequence with ground truth (TUM layout)."""
+    from cloudvslam.synth import SynthSettings, synthesize
+
+    _prepare_output_folder(out, force)
+    settings = SynthSettings(
+        scene=scene, seed=seed, laps=laps, width=width, height=height, fps=fps, lap_seconds=lap_seconds, size=size
+    )
+    with _progress("rendering") as update:
+        summary = synthesize(out, settings, progress=update)
+    console.print(
+        f"wrote {summary.frames} frames ({summary.duration_s:.1f} s, {summary.path_length_m:.1f} m path, "
+        f"laps start at frames {list(summary.lap_start_indices)}) to {summary.folder}"
+    )
+
+
+def _prepare_output_folder(out: Path, force: bool) -> None:
+    occupied = out.is_file() or (out.is_dir() and any(out.iterdir()))
+    if not occupied:
+        return
+    if not force:
+        raise ConfigError(f"{out}: exists and is not empty; pass --force to replace it")
+    if out.is_dir():
+        shutil.rmtree(out)
+    else:
+        out.unlink()
+
+
+@app.command("build-db")
+def build_db(
+    dataset: Annotated[Path, typer.Argument(help="Dataset folder (TUM RGB-D or 7-Scenes layout).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Database file to write.")],
+    frames: FramesOption = None,
+    rate: Annotated[float | None, typer.Option(help="Keyframes per second (default 2, the paper's).")] = None,
+    features: Annotated[int | None, typer.Option(help="ORB features per image.")] = None,
+    scale_factor: Annotated[float | None, typer.Option(help="ORB pyramid scale factor.")] = None,
+    levels: Annotated[int | None, typer.Option(help="ORB pyramid levels.")] = None,
+    downscale: Annotated[float | None, typer.Option(help="Resize images by this factor first.")] = None,
+    preset: Annotated[str, typer.Option(help="Named settings preset: default, fast, accurate.")] = "default",
+    config: ConfigOption = None,
+    intrinsics: IntrinsicsOption = None,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing database.")] = False,
+) -> None:
+    """Phase 1: build the landmark database from keyframes of the first pass."""
+    from cloudvslam import config as settings_module
+    from cloudvslam.database import build_database
+    from cloudvslam.datasets import open_dataset
+
+    flags: dict = {"features": {}, "keyframes": {}}
+    for section, key, value in (
+        ("features", "n_features", features),
+        ("features", "scale_factor", scale_factor),
+        ("features", "n_levels", levels),
+        ("features", "downscale", downscale),
+        ("keyframes", "rate_hz", rate),
+    ):
+        if value is not None:
+            flags[section][key] = value
+    build_config = settings_module.make_settings(
+        settings_module.BuildConfig,
+        settings_module.preset(preset),
+        settings_module.load_config_file(config) if config else {},
+        flags,
+    )
+    source = open_dataset(dataset, _intrinsics(intrinsics))
+    with _progress("keyframes") as update:
+        summary = build_database(source, out, build_config, _selection(frames), force, progress=update)
+    console.print(
+        f"wrote {summary.landmarks} landmarks from {summary.keyframes} keyframes "
+        f"({summary.frames_considered} frames considered) to {summary.path} in {summary.seconds:.1f} s"
+    )
+    for reason in summary.skipped:
+        error_console.print(f"[yellow]skipped[/] {reason}")
+
+
+@db_app.command("info")
+def db_info(
+    database: Annotated[Path, typer.Argument(help="Database file.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+) -> None:
+    """Counts, spatial extent and settings of a database."""
+    from dataclasses import asdict
+
+    from cloudvslam.database import describe_database
+
+    info = describe_database(database)
+    if as_json:
+        console.print_json(json.dumps(asdict(info), default=str))
+        return
+    table = Table(title=str(info.path), show_header=False)
+    rows = [
+        ("schema version", info.schema_version),
+        ("landmarks", str(info.landmarks)),
+        ("keypoints", f"{info.keypoints_total} ({info.keypoints_mean:.0f} per landmark)"),
+        ("landmarks with depth", f"{info.with_depth_share:.0%}"),
+        ("keypoints with a 3D point", f"{info.points_share:.0%}"),
+        ("extent min x y z (m)", " ".join(f"{v:.3f}" for v in info.extent_min_xyz)),
+        ("extent max x y z (m)", " ".join(f"{v:.3f}" for v in info.extent_max_xyz)),
+        ("time span (s)", f"{info.time_span_s:.1f}"),
+        ("cameras", "; ".join(f"{c['width']}x{c['height']} f={c['fx']:.1f},{c['fy']:.1f} c={c['cx']:.1f},{c['cy']:.1f}" for c in info.cameras)),
+        ("features", ", ".join(f"{k}={v}" for k, v in info.features.items())),
+        ("keyframes", ", ".join(f"{k}={v}" for k, v in info.keyframes.items())),
+        ("source", ", ".join(f"{k}={v}" for k, v in info.source.items())),
+        ("file size", f"{info.file_bytes / 1e6:.1f} MB"),
+    ]
+    for name, value in rows:
+        table.add_row(name, value)
+    console.print(table)
+
+
+def localization_config(
+    config_file: Path | None,
+    backend: str | None = None,
+    workers: int | None = None,
+    realtime: bool | None = None,
+    rate: float | None = None,
+    pose: str | None = None,
+    radius: float | None = None,
+    max_failures: int | None = None,
+    min_inliers: int | None = None,
+    deadline_ms: float | None = None,
+    address: str | None = None,
+):
+    """Defaults < config file < flags, as one validated ``LocalizationConfig``."""
+    from cloudvslam import config as settings_module
+
+    flags: dict = {"backend": {}, "playback": {}, "pose": {}, "search": {}}
+    for section, key, value in (
+        ("backend", "name", backend),
+        ("backend", "workers", workers),
+        ("backend", "deadline_ms", deadline_ms),
+        ("backend", "address", address),
+        ("playback", "realtime", realtime),
+        ("playback", "rate", rate),
+        ("pose", "mode", pose),
+        ("search", "radius_m", radius),
+        ("search", "max_failures", max_failures),
+        ("search", "min_inliers", min_inliers),
+    ):
+        if value is not None:
+            flags[section][key] = value
+    file_layer = settings_module.load_config_file(config_file) if config_file else {}
+    return settings_module.make_settings(settings_module.LocalizationConfig, file_layer, flags)
+
+
+@app.command()
+def localize(
+    dataset: Annotated[Path, typer.Argument(help="Dataset folder with the query frames.")],
+    db: Annotated[Path, typer.Option("--db", help="Landmark database.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Results folder.")],
+    backend: Annotated[str | None, typer.Option(help="inline, process (ray, ros where installed).")] = None,
+    workers: Annotated[int | None, typer.Option(help="Parallel workers of the backend (default 9).")] = None,
+    frames: FramesOption = None,
+    realtime: Annotated[bool | None, typer.Option("--realtime/--no-realtime", help="Play frames at their recorded times; drop frames that arrive while busy.")] = None,
+    rate: Annotated[float | None, typer.Option(help="Playback speed factor for --realtime.")] = None,
+    pose: Annotated[str | None, typer.Option(help="auto, pnp (6-DoF) or landmark (the paper's).")] = None,
+    radius: Annotated[float | None, typer.Option(help="Half-size of the first neighbourhood, metres.")] = None,
+    max_failures: Annotated[int | None, typer.Option(help="Neighbourhood rounds before the full search.")] = None,
+    min_inliers: Annotated[int | None, typer.Option(help="Inliers the best candidate needs.")] = None,
+    deadline_ms: Annotated[float | None, typer.Option(help="Per-frame search deadline.")] = None,
+    address: Annotated[str | None, typer.Option(help="Cluster address (ray backend).")] = None,
+    no_prior: Annotated[bool, typer.Option("--no-prior", help="Search every frame as if just switched on.")] = False,
+    config: ConfigOption = None,
+    intrinsics: IntrinsicsOption = None,
+) -> None:
+    """Phase 2: localize each frame against the database; write trajectory, log, metrics, plot."""
+    from cloudvslam.pipeline import localize_dataset
+
+    settings = localization_config(
+        config, backend, workers, realtime, rate, pose, radius, max_failures, min_inliers, deadline_ms, address
+    )
+    with _progress("localizing") as update:
+        run = localize_dataset(
+            dataset, db, out, settings, _selection(frames), _intrinsics(intrinsics), not no_prior, update
+        )
+    print_evaluation(run.evaluation, title=f"{dataset} against {db}")
+    console.print(f"results in {run.out}; plot {run.plot}")
+
+
+@app.command()
+def evaluate(
+    run: Annotated[Path, typer.Argument(help="Results folder of `localize`, or a TUM trajectory file.")],
+    gt: Annotated[Path, typer.Option("--gt", help="Dataset folder or TUM ground-truth file.")],
+    json_out: Annotated[Path | None, typer.Option("--json", help="Also write the metrics as JSON here.")] = None,
+    intrinsics: IntrinsicsOption = None,
+) -> None:
+    """Compare a run with ground truth: errors, success rates, latency, throughput, drops."""
+    from cloudvslam.pipeline import evaluate_path
+    from cloudvslam.results import write_json
+
+    evaluation = evaluate_path(run, gt, _intrinsics(intrinsics))
+    print_evaluation(evaluation, title=f"{run} against {gt}")
+    if json_out:
+        write_json(json_out, evaluation.to_dict())
+        console.print(f"metrics written to {json_out}")
+
+
+def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
+    """The evaluation as one table on stdout."""
+    table = Table(title=title or "evaluation", show_header=True)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+
+    def add(name: str, value: str) -> None:
+        table.add_row(name, value)
+
+    add("query frames", str(evaluation.queries))
+    add("localized", f"{evaluation.localized} ({evaluation.localized_share:.1%})")
+    add("translation error median / mean / RMSE (m)", _triple(evaluation.translation_m, "{:.3f}"))
+    add("rotation error median / mean / RMSE (deg)", _triple(evaluation.rotation_deg, "{:.2f}"))
+    add("ATE RMSE, no alignment (m)", f"{evaluation.ate_rmse_m:.3f}")
+    add("ATE RMSE, SE(3)-aligned (m)", f"{evaluation.ate_aligned_rmse_m:.3f}")
+    for name, share in evaluation.success_of_queries.items():
+        add(f"within {name.replace('_', ', ')} (of queries)", f"{share:.1%}")
+    add("localized frames with error > 1 m", str(evaluation.frames_over_1m))
+    if evaluation.statuses:
+        add("statuses", ", ".join(f"{k} {v}" for k, v in sorted(evaluation.statuses.items())))
+        add("resolved in neighbourhood / expanded / full", " / ".join(f"{v:.1%}" for v in evaluation.stages_of_localized.values()))
+        add("pose source", ", ".join(f"{k} {v}" for k, v in evaluation.pose_sources.items()))
+        add("latency p50 / p95 / max (ms)", _percentile_text(evaluation.latency_ms))
+        add("end-to-end p50 / p95 / max (ms)", _percentile_text(evaluation.end_to_end_ms))
+        add("median ms: features / planning / search", " / ".join(f"{evaluation.stage_ms[k]:.1f}" for k in ("features", "planning", "search")))
+        add("median ms: matching / verification / pose (worker sums)", " / ".join(f"{evaluation.stage_ms[k]:.1f}" for k in ("matching", "verification", "pose")))
+        add("landmarks searched per frame (mean)", f"{evaluation.landmarks_searched_mean:.1f}")
+        add("throughput (frames/s)", f"{evaluation.throughput_hz:.1f}")
+        add("dropped", f"{evaluation.dropped} ({evaluation.dropped_share:.1%})")
+        add("partial answers", str(evaluation.partial))
+    console.print(table)
+
+
+def _triple(stats: Any, fmt: str) -> str:
+    return " / ".join(fmt.format(value) for value in (stats.median, stats.mean, stats.rmse))
+
+
+def _percentile_text(values: dict[str, float]) -> str:
+    return " / ".join(f"{values.get(key, float('nan')):.1f}" for key in ("p50", "p95", "max"))
+
+
+@app.command()
+def demo(
+    dataset: Annotated[Path | None, typer.Option(help="Use this real dataset instead of a synthetic scene.")] = None,
+    split: Annotated[float, typer.Option(help="With --dataset: share of frames that builds the database.")] = 0.5,
+    out: Annotated[Path, typer.Option(help="Working folder (replaced).")] = Path("cloudvslam-demo"),
+    workers: Annotated[int, typer.Option(help="Worker processes (the paper's 9 parts).")] = 9,
+    backend: Annotated[str, typer.Option(help="Backend for the search tasks.")] = "process",
+    realtime: Annotated[bool, typer.Option("--realtime/--no-realtime", help="Real-time playback of the queries.")] = True,
+    seed: Annotated[int, typer.Option(help="Seed of the synthetic scene.")] = 0,
+) -> None:
+    """Synthesize a scene (or take --dataset), build the database from the first pass at 2 Hz,
+    localize the second pass with 9 workers in real-time playback, print the evaluation."""
+    from cloudvslam.database import build_database
+    from cloudvslam.datasets import FrameSelection, open_dataset
+    from cloudvslam.pipeline import localize_dataset
+
+    if not 0.0 < split < 1.0:
+        raise ConfigError(f"--split must be between 0 and 1, got {split}")
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    if dataset is None:
+        from cloudvslam.synth import SynthSettings, synthesize
+
+        scene = out / "scene"
+        with _progress("rendering the synthetic scene") as update:
+            summary = synthesize(scene, SynthSettings(scene="room", seed=seed), progress=update)
+        boundary = summary.lap_start_indices[1]
+        dataset = scene
+    else:
+        boundary = round(len(open_dataset(dataset)) * split)
+    source = open_dataset(dataset)
+    database_path = out / "map.db"
+    with _progress("building the database (2 Hz keyframes)") as update:
+        built = build_database(source, database_path, selection=FrameSelection(0, boundary), progress=update)
+    console.print(f"database: {built.landmarks} landmarks from frames 0:{boundary}")
+    settings = localization_config(None, backend=backend, workers=workers, realtime=realtime)
+    with _progress(f"localizing frames {boundary}:{len(source)}") as update:
+        run = localize_dataset(dataset, database_path, out / "run", settings, FrameSelection(boundary, None), progress=update)
+    print_evaluation(run.evaluation, title=f"demo: {dataset}")
+    console.print(f"plot: {run.plot}")
+    console.print(f"results: {run.out}")
+
+
+def main() -> None:
+    """Console entry point."""
+    try:
+        app()
+    except CloudVslamError as error:
+        error_console.print(f"[bold red]error:[/] {error}")
+        sys.exit(1)
+    except KeyboardInterrupt:
+        error_console.print("[yellow]interrupted[/]")
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

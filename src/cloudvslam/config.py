@@ -1,0 +1,207 @@
+"""Typed settings for every stage, with named presets; the effective config is saved per run.
+
+Each stage's settings are a small pydantic model so that a config file or a flag with a bad
+value fails with a message naming the field. Classes in the core take plain values; the
+``from_config`` / ``make_*`` functions unpack these models.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from cloudvslam.errors import ConfigError
+
+
+SettingsT = TypeVar("SettingsT", bound=BaseModel)
+
+
+class _Settings(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+class FeatureSettings(_Settings):
+    """ORB extraction (OpenCV's ORB; E. Rublee et al., ICCV 2011)."""
+
+    n_features: int = Field(2000, gt=0, description="keypoints kept per image")
+    scale_factor: float = Field(1.2, gt=1.0, description="pyramid scale between levels")
+    n_levels: int = Field(8, gt=0, le=16, description="pyramid levels")
+    fast_threshold: int = Field(20, gt=0, lt=255, description="FAST corner threshold")
+    edge_threshold: int = Field(31, gt=0, description="border without features, pixels")
+    downscale: float = Field(
+        1.0, gt=0.0, le=1.0, description="resize images by this factor before extraction"
+    )
+
+
+class KeyframeSettings(_Settings):
+    """Which frames of the first pass become landmarks, and their 3D points."""
+
+    rate_hz: float = Field(2.0, gt=0.0, description="keyframes per second (the paper's 2 Hz)")
+    min_depth_m: float = Field(0.1, ge=0.0, description="nearer depth is treated as invalid")
+    max_depth_m: float = Field(10.0, gt=0.0, description="farther depth is treated as invalid")
+
+
+class MatchSettings(_Settings):
+    """Brute-force Hamming matching of the query against one landmark."""
+
+    ratio: float = Field(0.8, gt=0.0, le=1.0, description="Lowe's ratio test threshold")
+    max_distance: int = Field(64, gt=0, le=256, description="largest Hamming distance accepted")
+    mutual: bool = Field(False, description="also require the landmark's best match back")
+    kernel: str = Field("auto", description="Hamming kernel: auto, native, faiss, opencv, numpy")
+
+
+class VerifySettings(_Settings):
+    """Geometric verification of a landmark's matches."""
+
+    method: Literal["auto", "pnp", "fundamental"] = Field(
+        "auto", description="auto: PnP where the landmark has 3D points, else fundamental matrix"
+    )
+    min_matches: int = Field(12, ge=6, description="fewer matches: the landmark scores 0")
+    reprojection_px: float = Field(4.0, gt=0.0, description="RANSAC inlier threshold, pixels")
+    iterations: int = Field(100, gt=0, description="RANSAC iterations (at most)")
+    pnp_solver: Literal["ap3p", "p3p", "epnp", "sqpnp"] = Field(
+        "ap3p", description="minimal solver inside RANSAC PnP"
+    )
+    confidence: float = Field(0.99, gt=0.0, lt=1.0, description="RANSAC confidence")
+    verify_top: int = Field(
+        1, gt=0, description="per task, only the landmarks with most matches are verified"
+    )
+
+
+class SearchSettings(_Settings):
+    """The paper's 9-part neighbourhood search with expansion and full-database fallback."""
+
+    radius_m: float = Field(0.5, gt=0.0, description="half-size r of the first neighbourhood")
+    growth: float = Field(2.0, gt=1.0, description="r is multiplied by this on each failure")
+    max_failures: int = Field(
+        2, ge=1, description="neighbourhood rounds before the whole database is searched"
+    )
+    min_inliers: int = Field(20, ge=6, description="the best candidate needs this many inliers")
+    top_k: int = Field(3, gt=0, description="candidates each task returns")
+    grid: int = Field(3, ge=1, description="the neighbourhood is split into grid x grid parts")
+    plane: Literal["pca", "xy", "xz", "yz"] = Field(
+        "pca", description="ground plane: principal axes of landmark positions, or two world axes"
+    )
+
+
+class PoseSettings(_Settings):
+    """How the pose is produced from the best candidate."""
+
+    mode: Literal["auto", "pnp", "landmark"] = Field(
+        "auto", description="pnp: 6-DoF PnP pose; landmark: the best landmark's pose (the paper)"
+    )
+    refine_landmarks: int = Field(
+        3, ge=1, description="landmarks whose 3D points refine the PnP pose (guided matching)"
+    )
+    guided_radius_px: float = Field(8.0, gt=0.0, description="search radius of guided matching")
+    guided_max_distance: int = Field(50, gt=0, le=256, description="Hamming limit, guided matching")
+    refine_iterations: int = Field(2, ge=0, description="rounds of guided matching + refinement")
+
+
+class BackendSettings(_Settings):
+    """Where the search tasks run."""
+
+    name: str = Field("inline", description="inline, process (and ray, ros where installed)")
+    workers: int = Field(9, gt=0, description="worker processes / actors / nodes")
+    address: str | None = Field(None, description="cluster address for cluster backends")
+    deadline_ms: float | None = Field(
+        None, gt=0.0, description="per-frame search deadline; None derives it from the frame rate"
+    )
+
+
+class PlaybackSettings(_Settings):
+    """Real-time playback of a recorded sequence (the paper's ROS playback node)."""
+
+    realtime: bool = Field(False, description="frames arrive at their recorded times")
+    rate: float = Field(1.0, gt=0.0, description="playback speed factor")
+
+
+class LocalizationConfig(_Settings):
+    """Everything ``localize`` uses besides the database (whose feature settings are fixed)."""
+
+    match: MatchSettings = Field(default_factory=MatchSettings)
+    verify: VerifySettings = Field(default_factory=VerifySettings)
+    search: SearchSettings = Field(default_factory=SearchSettings)
+    pose: PoseSettings = Field(default_factory=PoseSettings)
+    backend: BackendSettings = Field(default_factory=BackendSettings)
+    playback: PlaybackSettings = Field(default_factory=PlaybackSettings)
+
+
+class BuildConfig(_Settings):
+    """Everything ``build-db`` uses."""
+
+    features: FeatureSettings = Field(default_factory=FeatureSettings)
+    keyframes: KeyframeSettings = Field(default_factory=KeyframeSettings)
+
+
+# Named presets: partial overrides applied on top of the defaults.
+PRESETS: dict[str, dict] = {
+    "default": {},
+    # The knob the paper's authors used to stay real-time on the robot: fewer, coarser features.
+    "fast": {"features": {"n_features": 1000, "downscale": 0.75}},
+    "accurate": {"features": {"n_features": 3000}, "verify": {"iterations": 500}},
+}
+
+
+def load_config_file(path: Path) -> dict:
+    """Read a TOML or JSON settings file into a plain dict.
+
+    Raises:
+        ConfigError: If the file cannot be read or parsed.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise ConfigError(f"{path}: cannot read config ({error.strerror})") from None
+    try:
+        return json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as error:
+        raise ConfigError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {error}") from None
+
+
+def merge(base: dict, override: dict) -> dict:
+    """Recursive dict update (override wins), without changing either input."""
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def make_settings(model: type[SettingsT], *layers: dict) -> SettingsT:
+    """Build a settings model from layered dicts (defaults < preset < file < flags).
+
+    Unknown top-level sections are ignored so that one file can configure several commands.
+
+    Raises:
+        ConfigError: Naming the field, if a value is invalid.
+    """
+    merged: dict = {}
+    for layer in layers:
+        merged = merge(merged, layer)
+    known = {key: value for key, value in merged.items() if key in model.model_fields}
+    try:
+        return model.model_validate(known)
+    except ValidationError as error:
+        problems = "; ".join(
+            f"{'.'.join(str(part) for part in item['loc'])}: {item['msg']}" for item in error.errors()
+        )
+        raise ConfigError(f"invalid settings: {problems}") from None
+
+
+def preset(name: str) -> dict:
+    """The overrides of a named preset.
+
+    Raises:
+        ConfigError: If no preset has that name.
+    """
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    return PRESETS[name]

@@ -1,0 +1,176 @@
+"""Phase 1 of the paper: keyframes of the first pass become the landmark database."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cloudvslam.config import BuildConfig
+from cloudvslam.database.store import DatabaseWriter, LandmarkDatabase
+from cloudvslam.datasets import Dataset, FrameSelection
+from cloudvslam.errors import FrameError
+from cloudvslam.features import FeatureExtractor, points_from_depth
+from cloudvslam.types import Landmark
+
+logger = logging.getLogger(__name__)
+
+# A keyframe is due when this close to its period, so that 30 Hz data gives every 15th frame
+# at 2 Hz despite timestamps rounded to the nanosecond.
+_PERIOD_TOLERANCE_NS = 1_000_000
+
+
+def select_keyframes(timestamps_ns: Sequence[int], rate_hz: float) -> list[int]:
+    """Positions in ``timestamps_ns`` of keyframes taken at ``rate_hz``: the first frame, then
+    each first frame at least one period after the previous keyframe."""
+    period = round(1e9 / rate_hz)
+    chosen: list[int] = []
+    last = None
+    for position, stamp in enumerate(timestamps_ns):
+        if last is None or stamp - last >= period - _PERIOD_TOLERANCE_NS:
+            chosen.append(position)
+            last = stamp
+    return chosen
+
+
+@dataclass
+class BuildSummary:
+    path: Path
+    landmarks: int
+    frames_considered: int
+    keyframes: int
+    skipped: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def build_database(
+    dataset: Dataset,
+    out: Path,
+    config: BuildConfig | None = None,
+    selection: FrameSelection | None = None,
+    overwrite: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> BuildSummary:
+    """Build a landmark database from the selected frames of a dataset.
+
+    Keyframes are chosen by timestamp at ``config.keyframes.rate_hz``. Each keyframe needs a
+    ground-truth (or recorded) pose; frames without one, with an unreadable image, or without
+    features are skipped and listed in the summary.
+
+    Raises:
+        DatabaseError: If ``out`` exists and ``overwrite`` is false.
+    """
+    config = config or BuildConfig()
+    started = time.perf_counter()
+    indices = list((selection or FrameSelection()).indices(len(dataset)))
+    stamps = [dataset.timestamp_ns(index) for index in indices]
+    keyframes = [indices[position] for position in select_keyframes(stamps, config.keyframes.rate_hz)]
+    extractor = FeatureExtractor.from_settings(config.features)
+    metadata = {
+        "source": json.dumps(
+            {"dataset": str(dataset.path), "format": dataset.format_name, "frames": str(selection or FrameSelection())}
+        ),
+        "created_unix": str(int(time.time())),
+    }
+    summary = BuildSummary(Path(out), 0, len(indices), len(keyframes))
+    with DatabaseWriter(out, config.features, config.keyframes, metadata, overwrite) as writer:
+        for done, index in enumerate(keyframes, start=1):
+            landmark = _make_landmark(dataset, index, summary.landmarks, extractor, config, summary.skipped)
+            if landmark is not None:
+                writer.add(landmark, source=f"frame {index}")
+                summary.landmarks += 1
+            if progress:
+                progress(done, len(keyframes))
+    summary.seconds = time.perf_counter() - started
+    return summary
+
+
+def _make_landmark(
+    dataset: Dataset,
+    index: int,
+    landmark_id: int,
+    extractor: FeatureExtractor,
+    config: BuildConfig,
+    skipped: list[str],
+) -> Landmark | None:
+    pose = dataset.ground_truth(index)
+    if pose is None:
+        skipped.append(f"frame {index}: no pose")
+        return None
+    try:
+        frame = dataset.load_frame(index, with_depth=True)
+        features = extractor.extract(frame.color_bgr, source=frame.source)
+    except FrameError as error:
+        skipped.append(f"frame {index}: {error}")
+        logger.warning("skipping frame %d: %s", index, error)
+        return None
+    if len(features) == 0:
+        skipped.append(f"frame {index}: no features")
+        return None
+    points = None
+    if frame.depth_m is not None:
+        points = points_from_depth(
+            features.keypoints_uv,
+            frame.depth_m,
+            frame.camera,
+            pose,
+            config.keyframes.min_depth_m,
+            config.keyframes.max_depth_m,
+        )
+    return Landmark(landmark_id, frame.timestamp_ns, pose, frame.camera, features, points)
+
+
+@dataclass
+class DatabaseInfo:
+    path: Path
+    schema_version: str
+    landmarks: int
+    keypoints_total: int
+    keypoints_mean: float
+    with_depth_share: float
+    points_share: float
+    extent_min_xyz: list[float]
+    extent_max_xyz: list[float]
+    time_span_s: float
+    cameras: list[dict]
+    features: dict
+    keyframes: dict
+    source: dict
+    file_bytes: int
+
+
+def describe_database(path: Path) -> DatabaseInfo:
+    """Counts, spatial extent and settings of a database (``cloudvslam db info``)."""
+    with LandmarkDatabase(path) as database:
+        ids, poses = database.poses()
+        counts, with_points, valid_points, stamps = [], 0, 0, []
+        for landmark in database.iter_landmarks():
+            counts.append(len(landmark.features))
+            stamps.append(landmark.timestamp_ns)
+            if landmark.points_world is not None:
+                with_points += 1
+                valid_points += int(np.isfinite(landmark.points_world[:, 0]).sum())
+        positions = poses[:, :3, 3] if len(ids) else np.zeros((1, 3))
+        total = int(sum(counts))
+        return DatabaseInfo(
+            path=Path(path),
+            schema_version=database.metadata["schema_version"],
+            landmarks=len(ids),
+            keypoints_total=total,
+            keypoints_mean=total / max(len(ids), 1),
+            with_depth_share=with_points / max(len(ids), 1),
+            points_share=valid_points / max(total, 1),
+            extent_min_xyz=positions.min(axis=0).round(4).tolist(),
+            extent_max_xyz=positions.max(axis=0).round(4).tolist(),
+            time_span_s=(max(stamps) - min(stamps)) / 1e9 if stamps else 0.0,
+            cameras=[vars(camera) for camera in database.cameras.values()],
+            features=database.feature_settings.model_dump(),
+            keyframes=database.keyframe_settings.model_dump(),
+            source=json.loads(database.metadata.get("source", "{}")),
+            file_bytes=Path(path).stat().st_size,
+        )

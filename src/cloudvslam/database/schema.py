@@ -1,0 +1,38 @@
+"""The SQLite layout of a landmark database (version 1). See docs/formats.md.
+
+Arrays are stored as little-endian BLOBs of known dtype and shape (never pickle), so that
+another language can read them: keypoints ``<f4`` (N, 2), descriptors ``u1`` (N, 32),
+points ``<f4`` (N, 3) with NaN rows where a keypoint had no depth.
+"""
+
+SCHEMA_VERSION = 1
+APPLICATION_ID = 0x43565331  # "CVS1": lets `file` and our reader tell our databases apart
+
+KEYPOINT_DTYPE = "<f4"
+DESCRIPTOR_DTYPE = "u1"
+POINT_DTYPE = "<f4"
+
+CREATE_STATEMENTS = (
+    """CREATE TABLE metadata (
+        key   TEXT PRIMARY KEY,
+        value TEXT NOT NULL
+    )""",
+    """CREATE TABLE cameras (
+        id     INTEGER PRIMARY KEY,
+        width  INTEGER NOT NULL,
+        height INTEGER NOT NULL,
+        fx REAL NOT NULL, fy REAL NOT NULL, cx REAL NOT NULL, cy REAL NOT NULL
+    )""",
+    """CREATE TABLE landmarks (
+        id            INTEGER PRIMARY KEY,
+        timestamp_ns  INTEGER NOT NULL,
+        camera_id     INTEGER NOT NULL REFERENCES cameras(id),
+        tx REAL NOT NULL, ty REAL NOT NULL, tz REAL NOT NULL,
+        qx REAL NOT NULL, qy REAL NOT NULL, qz REAL NOT NULL, qw REAL NOT NULL,
+        num_keypoints INTEGER NOT NULL,
+        keypoints     BLOB NOT NULL,
+        descriptors   BLOB NOT NULL,
+        points        BLOB,
+        source        TEXT NOT NULL DEFAULT ''
+    )""",
+)

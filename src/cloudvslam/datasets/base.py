@@ -1,0 +1,159 @@
+"""The interface every dataset reader implements, and frame-range selection."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from decimal import Decimal, InvalidOperation
+from pathlib import Path
+from typing import ClassVar, Protocol
+
+import cv2
+import numpy as np
+
+from cloudvslam.errors import DatasetError, FrameError
+from cloudvslam.types import Camera, Frame
+
+
+class Dataset(Protocol):
+    """A sequence of frames in time order, read lazily from disk.
+
+    Readers open their index files eagerly (so that malformed files fail at once, naming the
+    file and line) and decode images only in ``load_frame``.
+    """
+
+    format_name: ClassVar[str]
+    layout_hint: ClassVar[str]
+    path: Path
+    camera: Camera
+    has_depth: bool
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        """Whether ``path`` looks like this format (cheap: file names only)."""
+        ...
+
+    def __len__(self) -> int: ...
+
+    def timestamp_ns(self, index: int) -> int: ...
+
+    def ground_truth(self, index: int) -> np.ndarray | None:
+        """The ``world_from_cam`` pose of frame ``index``, or None where there is none."""
+        ...
+
+    def load_frame(self, index: int, *, with_depth: bool = True) -> Frame:
+        """Decode frame ``index``.
+
+        Raises:
+            FrameError: If an image of that frame cannot be read.
+        """
+        ...
+
+
+@dataclass(frozen=True)
+class FrameSelection:
+    """Indices ``START:STOP[:STEP]`` into a sequence, STOP exclusive, like a Python slice."""
+
+    start: int | None = None
+    stop: int | None = None
+    step: int | None = None
+
+    @classmethod
+    def parse(cls, text: str | None) -> FrameSelection:
+        """Parse ``"START:STOP[:STEP]"`` (each part optional); None or "" selects everything.
+
+        Raises:
+            ValueError: If the text is not of that form or the step is not positive.
+        """
+        if not text:
+            return cls()
+        parts = text.split(":")
+        if len(parts) not in (2, 3):
+            raise ValueError(f"frame range {text!r} is not START:STOP[:STEP]")
+        try:
+            values = [int(part) if part.strip() else None for part in parts]
+        except ValueError:
+            raise ValueError(f"frame range {text!r} has a part that is not an integer") from None
+        step = values[2] if len(values) == 3 else None
+        if step is not None and step <= 0:
+            raise ValueError(f"frame range {text!r}: STEP must be positive")
+        return cls(values[0], values[1], step)
+
+    def indices(self, length: int) -> range:
+        return range(length)[slice(self.start, self.stop, self.step)]
+
+    def __str__(self) -> str:
+        text = f"{'' if self.start is None else self.start}:{'' if self.stop is None else self.stop}"
+        return text + (f":{self.step}" if self.step is not None else "")
+
+
+def iter_frames(
+    dataset: Dataset, selection: FrameSelection | None = None, *, with_depth: bool = True
+) -> Iterator[Frame]:
+    """Frames of ``dataset`` selected by ``selection``, in time order."""
+    for index in (selection or FrameSelection()).indices(len(dataset)):
+        yield dataset.load_frame(index, with_depth=with_depth)
+
+
+def parse_timestamp_ns(text: str) -> int:
+    """Seconds as written in dataset files (``1305031102.175304``) to integer nanoseconds.
+
+    Decimal arithmetic keeps all digits, so that timestamps survive a round trip exactly.
+
+    Raises:
+        ValueError: If the text is not a finite number.
+    """
+    try:
+        seconds = Decimal(text)
+    except InvalidOperation:
+        raise ValueError(f"{text!r} is not a timestamp") from None
+    if not seconds.is_finite():
+        raise ValueError(f"{text!r} is not a finite timestamp")
+    return int((seconds * 1_000_000_000).to_integral_value())
+
+
+def format_timestamp(timestamp_ns: int) -> str:
+    """Integer nanoseconds to seconds with 9 decimals, the inverse of ``parse_timestamp_ns``."""
+    sign = "-" if timestamp_ns < 0 else ""
+    whole, fraction = divmod(abs(timestamp_ns), 1_000_000_000)
+    return f"{sign}{whole}.{fraction:09d}"
+
+
+def read_color(path: Path) -> np.ndarray:
+    """A colour image as (H, W, 3) uint8 BGR.
+
+    Raises:
+        FrameError: If the file is missing or cannot be decoded.
+    """
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FrameError(f"{path}: cannot read colour image (missing or not an image)")
+    return image
+
+
+def read_depth(path: Path, units_per_metre: float, invalid: tuple[int, ...] = (0,)) -> np.ndarray:
+    """A 16-bit depth PNG as (H, W) float32 metres, NaN where the value is in ``invalid``.
+
+    Raises:
+        FrameError: If the file is missing, cannot be decoded or is not single-channel 16-bit.
+    """
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise FrameError(f"{path}: cannot read depth image (missing or not an image)")
+    if raw.ndim != 2 or raw.dtype != np.uint16:
+        raise FrameError(f"{path}: depth must be single-channel 16-bit, got {raw.dtype} {raw.shape}")
+    depth = raw.astype(np.float32) / np.float32(units_per_metre)
+    depth[np.isin(raw, invalid)] = np.nan
+    return depth
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file.
+
+    Raises:
+        DatasetError: If it cannot be read.
+    """
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise DatasetError(f"{path}: cannot read image to learn the image size")
+    return int(image.shape[1]), int(image.shape[0])

@@ -1,0 +1,201 @@
+"""Phase 2 of the paper: localize one frame by the 9-part neighbourhood search.
+
+For each frame: extract ORB, plan a round of tasks around the previous location, let the
+backend run them, rank the candidates; on failure grow the neighbourhood, and after
+``max_failures`` failed rounds search the whole database. The pose is the best landmark's
+(the paper) or a 6-DoF PnP pose refined by guided matching.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from cloudvslam.backends.base import SearchBackend
+from cloudvslam.config import LocalizationConfig
+from cloudvslam.database.landmark_map import LandmarkMap
+from cloudvslam.errors import ConfigError, FrameError
+from cloudvslam.features import FeatureExtractor
+from cloudvslam.matching import refine_pose
+from cloudvslam.search.plane import GroundPlane
+from cloudvslam.search.planner import SearchPlanner
+from cloudvslam.types import (
+    Candidate,
+    Frame,
+    LocalizationResult,
+    PoseSource,
+    QueryFeatures,
+    SearchTask,
+    Stage,
+    Status,
+)
+
+logger = logging.getLogger(__name__)
+
+
+def resolve_pose_mode(mode: str, landmark_map: LandmarkMap) -> PoseSource:
+    """``auto`` is PnP where the landmarks have 3D points, else the landmark pose.
+
+    Raises:
+        ConfigError: If PnP is asked for but no landmark has 3D points.
+    """
+    has_points = bool(np.any(landmark_map.has_points))
+    if mode == "auto":
+        return PoseSource.PNP if has_points else PoseSource.LANDMARK
+    if mode == "pnp" and not has_points:
+        raise ConfigError("--pose pnp needs landmarks with 3D points; this database has no depth")
+    return PoseSource(mode)
+
+
+class Localizer:
+    """Localizes frames one after another, keeping the last good location as the prior.
+
+    Args:
+        landmark_map: The map (the master needs poses, and points for pose refinement).
+        backend: Where the search tasks run.
+        extractor: ORB with the database's settings.
+        config: Search, pose and matching settings.
+    """
+
+    def __init__(
+        self,
+        landmark_map: LandmarkMap,
+        backend: SearchBackend,
+        extractor: FeatureExtractor,
+        config: LocalizationConfig,
+    ) -> None:
+        self.map = landmark_map
+        self.backend = backend
+        self.extractor = extractor
+        self.config = config
+        self.pose_mode = resolve_pose_mode(config.pose.mode, landmark_map)
+        plane = GroundPlane.from_positions(landmark_map.positions_xyz, config.search.plane)
+        self.planner = SearchPlanner(landmark_map.ids, landmark_map.positions_xyz, plane, config.search.grid)
+        self.prior_xyz: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the previous location (the next frame searches the whole database)."""
+        self.prior_xyz = None
+
+    def localize(self, frame: Frame, deadline_s: float | None = None, use_prior: bool = True) -> LocalizationResult:
+        """Localize one frame; never raises for a bad frame (the result says what went wrong)."""
+        started = time.perf_counter()
+        try:
+            features = self.extractor.extract(frame.color_bgr, source=frame.source or f"frame {frame.index}")
+        except FrameError as error:
+            return LocalizationResult(frame.index, frame.timestamp_ns, Status.ERROR, message=str(error))
+        query = QueryFeatures(frame.index, frame.timestamp_ns, frame.camera, features)
+        features_ms = (time.perf_counter() - started) * 1e3
+        remaining = None if deadline_s is None else deadline_s - features_ms / 1e3
+        result = self.localize_features(query, remaining, use_prior)
+        result.timings_ms["features"] = features_ms
+        result.timings_ms["total"] = (time.perf_counter() - started) * 1e3
+        return result
+
+    def localize_features(
+        self, query: QueryFeatures, deadline_s: float | None = None, use_prior: bool = True
+    ) -> LocalizationResult:
+        """Localize from features extracted elsewhere (e.g. on the robot)."""
+        started = time.perf_counter()
+        result = LocalizationResult(query.frame_index, query.timestamp_ns, Status.LOST, num_features=len(query.features))
+        timings = {"planning": 0.0, "search": 0.0, "matching": 0.0, "verification": 0.0, "pose": 0.0}
+        result.timings_ms = timings
+        if len(query.features) < self.config.verify.min_matches:
+            result.status = Status.NO_FEATURES
+            result.message = f"{len(query.features)} features, fewer than {self.config.verify.min_matches}"
+            return result
+
+        searched: set[int] = set()
+        candidates: list[Candidate] = []
+        assignments: list[str] = []
+        search = self.config.search
+        prior = self.prior_xyz if use_prior else None
+        deadline = None if deadline_s is None else started + deadline_s
+
+        def run_round(tasks: list[SearchTask], stage: Stage) -> Candidate | None:
+            result.rounds += 1
+            result.stage = stage
+            remaining = None if deadline is None else max(0.0, deadline - time.perf_counter())
+            round_result = self.backend.search(query, tasks, remaining)
+            timings["search"] += round_result.elapsed_ms
+            result.partial |= round_result.partial
+            result.retries += round_result.retries
+            for task in tasks:
+                searched.update(task.landmark_ids)
+            for task_result in sorted(round_result.results, key=lambda item: item.part):
+                timings["matching"] += task_result.matching_ms
+                timings["verification"] += task_result.verification_ms
+                result.landmarks_searched += task_result.landmarks_searched
+                candidates.extend(task_result.candidates)
+                assignments.append(f"{stage.value[0]}{task_result.part}:{task_result.worker}@{task_result.node}")
+                if task_result.error:
+                    logger.warning("frame %d part %d: %s", query.frame_index, task_result.part, task_result.error)
+            best = min(candidates, key=Candidate.rank_key) if candidates else None
+            return best if best is not None and best.inliers >= search.min_inliers else None
+
+        best = None
+        covered_all = False
+        if prior is not None:
+            radius = search.radius_m
+            for attempt in range(search.max_failures):
+                plan_started = time.perf_counter()
+                tasks = self.planner.neighbourhood(prior, radius, exclude=searched)
+                covered_all = self.planner.covers_all(prior, radius)
+                timings["planning"] += (time.perf_counter() - plan_started) * 1e3
+                stage = Stage.NEIGHBOURHOOD if attempt == 0 else Stage.EXPANDED
+                best = run_round(tasks, stage) if tasks else None
+                if best is not None or covered_all or self._past(deadline):
+                    break
+                radius *= search.growth
+        if best is None and not covered_all and not self._past(deadline):
+            plan_started = time.perf_counter()
+            tasks = self.planner.whole(self.backend.parallelism, exclude=searched)
+            timings["planning"] += (time.perf_counter() - plan_started) * 1e3
+            best = run_round(tasks, Stage.FULL) if tasks else None
+        elif best is None and covered_all:
+            result.stage = Stage.FULL  # the neighbourhood already held the whole database
+        result.workers = " ".join(assignments)
+
+        if candidates:
+            top = min(candidates, key=Candidate.rank_key)
+            result.best_landmark_id, result.inliers, result.matches = top.landmark_id, top.inliers, top.matches
+        if best is None:
+            result.status = Status.LOST
+            result.message = "partial answer" if result.partial else f"best candidate below {search.min_inliers} inliers"
+            return result
+
+        pose_started = time.perf_counter()
+        ranked = sorted(candidates, key=Candidate.rank_key)
+        result.world_from_cam, result.pose_source = self._pose(query, ranked)
+        timings["pose"] = (time.perf_counter() - pose_started) * 1e3
+        result.status = Status.OK
+        self.prior_xyz = result.world_from_cam[:3, 3].copy()
+        return result
+
+    def _pose(self, query: QueryFeatures, ranked: Sequence[Candidate]) -> tuple[np.ndarray, PoseSource]:
+        best = ranked[0]
+        landmark = self.map.landmark(best.landmark_id)
+        if self.pose_mode is PoseSource.LANDMARK or best.cam_from_world is None or landmark.points_world is None:
+            return landmark.world_from_cam.copy(), PoseSource.LANDMARK
+        pose = self.config.pose
+        helpers = [self.map.landmark(candidate.landmark_id) for candidate in ranked[: pose.refine_landmarks]]
+        estimate = refine_pose(
+            query.features,
+            query.camera,
+            best.cam_from_world,
+            landmark.points_world[best.landmark_indices].astype(np.float64),
+            query.features.keypoints_uv[best.query_indices].astype(np.float64),
+            [candidate for candidate in helpers if candidate.points_world is not None],
+            self.config.verify.reprojection_px,
+            pose.guided_radius_px,
+            pose.guided_max_distance,
+            pose.refine_iterations,
+        )
+        return estimate.world_from_cam, PoseSource.PNP
+
+    @staticmethod
+    def _past(deadline: float | None) -> bool:
+        return deadline is not None and time.perf_counter() >= deadline

@@ -1,0 +1,168 @@
+"""The library functions behind the CLI commands: localize a dataset, evaluate a run."""
+
+from __future__ import annotations
+
+import logging
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cloudvslam import __version__
+from cloudvslam.backends import make_backend
+from cloudvslam.config import LocalizationConfig
+from cloudvslam.database import LandmarkDatabase, LandmarkMap
+from cloudvslam.datasets import Dataset, FrameSelection, Intrinsics, open_dataset
+from cloudvslam.datasets.tum import read_trajectory
+from cloudvslam.errors import DatasetError
+from cloudvslam.evaluation import Evaluation, evaluate
+from cloudvslam.features import FeatureExtractor
+from cloudvslam.geometry import pose_errors
+from cloudvslam.localization import Localizer
+from cloudvslam.playback import ProgressCallback, RunRecord, run_sequence
+from cloudvslam.plots import plot_trajectories
+from cloudvslam.results import PLOT_FILE, localized_trajectory, read_run, write_run
+from cloudvslam.search.task import TaskSettings
+from cloudvslam.types import Status
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class LocalizationRun:
+    record: RunRecord
+    evaluation: Evaluation
+    out: Path
+    plot: Path | None
+    config: dict
+
+
+def ground_truth_of(dataset: Dataset, selection: FrameSelection | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Timestamps and ``world_from_cam`` of the selected frames that have ground truth."""
+    stamps, poses = [], []
+    for index in (selection or FrameSelection()).indices(len(dataset)):
+        pose = dataset.ground_truth(index)
+        if pose is not None:
+            stamps.append(dataset.timestamp_ns(index))
+            poses.append(pose)
+    return np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4)
+
+
+def task_settings_of(config: LocalizationConfig) -> TaskSettings:
+    return TaskSettings(match=config.match, verify=config.verify, top_k=config.search.top_k)
+
+
+def localize_dataset(
+    dataset_path: Path,
+    database_path: Path,
+    out: Path,
+    config: LocalizationConfig,
+    selection: FrameSelection | None = None,
+    intrinsics: Intrinsics | None = None,
+    use_prior: bool = True,
+    progress: ProgressCallback | None = None,
+) -> LocalizationRun:
+    """Localize the selected frames of a dataset against a database and write the results folder.
+
+    Raises:
+        DatasetError, DatabaseError, ConfigError, BackendError: On bad input or a backend that
+            cannot start. Bad single frames do not raise; they get a status in the log.
+    """
+    dataset = open_dataset(dataset_path, intrinsics)
+    with LandmarkDatabase(database_path) as database:
+        feature_settings = database.feature_settings
+    landmark_map = LandmarkMap.load(database_path)
+    extractor = FeatureExtractor.from_settings(feature_settings)
+    backend = make_backend(config.backend, database_path, task_settings_of(config), landmark_map)
+    try:
+        localizer = Localizer(landmark_map, backend, extractor, config)
+        deadline_s = None if config.backend.deadline_ms is None else config.backend.deadline_ms / 1e3
+        record = run_sequence(
+            dataset,
+            localizer,
+            selection,
+            realtime=config.playback.realtime,
+            rate=config.playback.rate,
+            deadline_s=deadline_s,
+            use_prior=use_prior,
+            progress=progress,
+        )
+        backend_description = backend.describe()
+    finally:
+        backend.close()
+
+    truth_ns, truth_poses = ground_truth_of(dataset, selection)
+    stamps, poses = localized_trajectory(record.results)
+    evaluation = evaluate(stamps, poses, truth_ns, truth_poses, record.results, record.wall_s)
+    effective = {
+        "cloudvslam": __version__,
+        "python": platform.python_version(),
+        "dataset": str(dataset_path),
+        "dataset_format": dataset.format_name,
+        "frames": str(selection or FrameSelection()),
+        "database": str(database_path),
+        "features": feature_settings.model_dump(),
+        "pose_mode": localizer.pose_mode.value,
+        "use_prior": use_prior,
+        "localization": config.model_dump(),
+        "backend": backend_description,
+    }
+    metrics = {
+        "evaluation": evaluation.to_dict(),
+        "run": {"wall_s": record.wall_s, "throughput_hz": record.throughput_hz, "processed": record.processed},
+    }
+    write_run(out, record.results, effective, metrics)
+    plot = plot_run(out / PLOT_FILE, landmark_map, record, truth_ns, truth_poses, title=f"{dataset_path} ({localizer.pose_mode.value})")
+    return LocalizationRun(record, evaluation, out, plot, effective)
+
+
+def plot_run(
+    path: Path,
+    landmark_map: LandmarkMap,
+    record: RunRecord,
+    truth_ns: np.ndarray,
+    truth_poses: np.ndarray,
+    title: str = "",
+) -> Path:
+    from cloudvslam.search.plane import GroundPlane
+
+    plane = GroundPlane.from_positions(landmark_map.positions_xyz)
+    truth_of = {int(stamp): pose for stamp, pose in zip(truth_ns, truth_poses, strict=True)}
+    estimates, errors, lost = [], [], []
+    for result in record.results:
+        truth = truth_of.get(result.timestamp_ns)
+        if result.status is Status.OK and result.world_from_cam is not None:
+            estimates.append(result.world_from_cam[:3, 3])
+            errors.append(pose_errors(result.world_from_cam, truth)[0] if truth is not None else np.nan)
+        elif result.status is Status.LOST and truth is not None:
+            lost.append(truth[:3, 3])
+    error_array = np.array(errors)
+    return plot_trajectories(
+        path,
+        plane,
+        landmark_map.positions_xyz,
+        truth_poses[:, :3, 3] if len(truth_poses) else None,
+        np.array(estimates).reshape(-1, 3),
+        error_array if np.all(np.isfinite(error_array)) else None,
+        np.array(lost).reshape(-1, 3),
+        title=title,
+    )
+
+
+def evaluate_path(run_path: Path, truth_path: Path, intrinsics: Intrinsics | None = None) -> Evaluation:
+    """Evaluate a results folder or TUM trajectory against a dataset or a ground-truth file.
+
+    Raises:
+        DatasetError: If either path is missing or malformed.
+    """
+    stamps, poses, log, metrics = read_run(run_path)
+    truth_path = Path(truth_path)
+    if truth_path.is_dir():
+        truth_ns, truth_poses = ground_truth_of(open_dataset(truth_path, intrinsics))
+    elif truth_path.is_file():
+        truth_ns, truth_poses = read_trajectory(truth_path)
+    else:
+        raise DatasetError(f"{truth_path}: no such dataset or ground-truth file")
+    wall_s = metrics.get("run", {}).get("wall_s")
+    return evaluate(stamps, poses, truth_ns, truth_poses, log, wall_s)

@@ -1,0 +1,192 @@
+"""The results folder of a run: trajectory, per-frame log, metrics, effective config, plot.
+
+Files:
+    trajectory.txt  TUM trajectory of the localized frames (``timestamp tx ty tz qx qy qz qw``).
+    frames.csv      One row per query frame (dropped and lost frames included).
+    metrics.json    The evaluation (when ground truth exists) and run statistics.
+    config.json     The effective settings, database and dataset of the run.
+    trajectory.png  Top-down plot of ground truth and estimate.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from cloudvslam.datasets.base import format_timestamp, parse_timestamp_ns
+from cloudvslam.datasets.tum import read_trajectory, write_trajectory
+from cloudvslam.errors import DatasetError
+from cloudvslam.geometry import pose_from_tum, tum_from_pose
+from cloudvslam.types import LocalizationResult, PoseSource, Stage, Status
+
+TRAJECTORY_FILE = "trajectory.txt"
+FRAME_LOG_FILE = "frames.csv"
+METRICS_FILE = "metrics.json"
+CONFIG_FILE = "config.json"
+PLOT_FILE = "trajectory.png"
+
+TIMING_COLUMNS = ("features", "planning", "search", "matching", "verification", "pose", "total", "end_to_end")
+POSE_COLUMNS = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
+FRAME_LOG_COLUMNS = (
+    "frame_index",
+    "timestamp",
+    "status",
+    "stage",
+    "rounds",
+    "landmarks_searched",
+    "best_landmark",
+    "inliers",
+    "matches",
+    "features",
+    "pose_source",
+    *(f"{name}_ms" for name in TIMING_COLUMNS),
+    "dropped",
+    "partial",
+    "retries",
+    *POSE_COLUMNS,
+    "workers",
+    "message",
+)
+
+
+def write_frame_log(path: Path, results: Sequence[LocalizationResult]) -> None:
+    """Write the per-frame log as CSV with a header row."""
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(FRAME_LOG_COLUMNS)
+        for result in results:
+            pose = tum_from_pose(result.world_from_cam) if result.world_from_cam is not None else [""] * 7
+            writer.writerow(
+                [
+                    result.frame_index,
+                    format_timestamp(result.timestamp_ns),
+                    result.status.value,
+                    result.stage.value,
+                    result.rounds,
+                    result.landmarks_searched,
+                    "" if result.best_landmark_id is None else result.best_landmark_id,
+                    result.inliers,
+                    result.matches,
+                    result.num_features,
+                    result.pose_source.value,
+                    *(_format_ms(result.timings_ms.get(name)) for name in TIMING_COLUMNS),
+                    int(result.status is Status.DROPPED),
+                    int(result.partial),
+                    result.retries,
+                    *(value if value == "" else f"{value:.9f}" for value in pose),
+                    result.workers,
+                    result.message,
+                ]
+            )
+
+
+def read_frame_log(path: Path) -> list[LocalizationResult]:
+    """Read a per-frame log written by ``write_frame_log``.
+
+    Raises:
+        DatasetError: If the file is missing, lacks columns, or a row is malformed.
+    """
+    try:
+        handle = open(path, newline="")
+    except OSError as error:
+        raise DatasetError(f"{path}: cannot read frame log ({error.strerror})") from None
+    results = []
+    with handle:
+        reader = csv.DictReader(handle)
+        missing = set(FRAME_LOG_COLUMNS) - set(reader.fieldnames or ())
+        if missing:
+            raise DatasetError(f"{path}: not a cloudvslam frame log (missing {', '.join(sorted(missing))})")
+        for number, row in enumerate(reader, start=2):
+            try:
+                results.append(_parse_row(row))
+            except (ValueError, KeyError) as error:
+                raise DatasetError(f"{path}:{number}: malformed row ({error})") from None
+    return results
+
+
+def _parse_row(row: dict[str, str]) -> LocalizationResult:
+    pose = None
+    if row["tx"]:
+        pose = pose_from_tum(np.array([float(row[name]) for name in POSE_COLUMNS]))
+    return LocalizationResult(
+        frame_index=int(row["frame_index"]),
+        timestamp_ns=parse_timestamp_ns(row["timestamp"]),
+        status=Status(row["status"]),
+        stage=Stage(row["stage"]),
+        rounds=int(row["rounds"]),
+        landmarks_searched=int(row["landmarks_searched"]),
+        best_landmark_id=int(row["best_landmark"]) if row["best_landmark"] else None,
+        inliers=int(row["inliers"]),
+        matches=int(row["matches"]),
+        num_features=int(row["features"]),
+        world_from_cam=pose,
+        pose_source=PoseSource(row["pose_source"]),
+        timings_ms={name: float(row[f"{name}_ms"]) for name in TIMING_COLUMNS if row[f"{name}_ms"]},
+        partial=row["partial"] == "1",
+        retries=int(row["retries"]),
+        workers=row["workers"],
+        message=row["message"],
+    )
+
+
+def _format_ms(value: float | None) -> str:
+    return "" if value is None else f"{value:.3f}"
+
+
+def localized_trajectory(results: Sequence[LocalizationResult]) -> tuple[np.ndarray, np.ndarray]:
+    """Timestamps (N,) and poses (N, 4, 4) of the localized frames."""
+    localized = [result for result in results if result.status is Status.OK and result.world_from_cam is not None]
+    stamps = np.array([result.timestamp_ns for result in localized], dtype=np.int64)
+    poses = np.array([result.world_from_cam for result in localized]).reshape(-1, 4, 4)
+    return stamps, poses
+
+
+def write_run(
+    folder: Path,
+    results: Sequence[LocalizationResult],
+    config: dict,
+    metrics: dict,
+) -> None:
+    """Write trajectory, frame log, metrics and config into ``folder`` (created if needed)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    stamps, poses = localized_trajectory(results)
+    write_trajectory(folder / TRAJECTORY_FILE, stamps, poses)
+    write_frame_log(folder / FRAME_LOG_FILE, results)
+    write_json(folder / METRICS_FILE, metrics)
+    write_json(folder / CONFIG_FILE, config)
+
+
+def write_json(path: Path, data: dict) -> None:
+    path.write_text(json.dumps(data, indent=2, default=_json_default, allow_nan=True) + "\n")
+
+
+def _json_default(value: object) -> object:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+def read_run(path: Path) -> tuple[np.ndarray, np.ndarray, list[LocalizationResult] | None, dict]:
+    """Read a results folder, or a bare TUM trajectory file.
+
+    Returns:
+        Timestamps, poses, the frame log (None for a bare trajectory) and the saved metrics.
+    """
+    path = Path(path)
+    if path.is_dir():
+        stamps, poses = read_trajectory(path / TRAJECTORY_FILE)
+        log = read_frame_log(path / FRAME_LOG_FILE) if (path / FRAME_LOG_FILE).is_file() else None
+        metrics = json.loads((path / METRICS_FILE).read_text()) if (path / METRICS_FILE).is_file() else {}
+        return stamps, poses, log, metrics
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such results folder or trajectory file")
+    stamps, poses = read_trajectory(path)
+    return stamps, poses, None, {}

@@ -1,0 +1,1 @@
+"""The paper's search: ground plane, 9-part neighbourhood planning, tasks, ranking."""

@@ -1,0 +1,147 @@
+"""One search task, as a worker runs it: match the query against each landmark of the task,
+verify the best-matched ones geometrically, return the top-k candidates."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cloudvslam.config import MatchSettings, VerifySettings
+from cloudvslam.database.landmark_map import LandmarkMap
+from cloudvslam.errors import CloudVslamError
+from cloudvslam.kernels import HammingKernel, make_kernel
+from cloudvslam.matching import Matches, mutual_filter, ratio_test, verify_fundamental, verify_pnp
+from cloudvslam.types import Candidate, QueryFeatures, SearchTask, TaskResult
+
+
+@dataclass(frozen=True)
+class TaskSettings:
+    """What a worker needs to know to run tasks; sent to every worker once."""
+
+    match: MatchSettings = field(default_factory=MatchSettings)
+    verify: VerifySettings = field(default_factory=VerifySettings)
+    top_k: int = 3
+
+
+class TaskRunner:
+    """Runs search tasks against an in-memory landmark map.
+
+    Args:
+        landmark_map: The landmarks this worker holds.
+        settings: Matching and verification settings.
+        kernel: Hamming kernel; by default the fastest exact one available.
+        worker: Label recorded in every result.
+        node: Host or node recorded in every result.
+    """
+
+    def __init__(
+        self,
+        landmark_map: LandmarkMap,
+        settings: TaskSettings,
+        kernel: HammingKernel | None = None,
+        worker: str = "inline",
+        node: str = "",
+    ) -> None:
+        self.map = landmark_map
+        self.settings = settings
+        self.kernel = kernel or make_kernel(settings.match.kernel)
+        self.worker = worker
+        self.node = node
+
+    def run(self, query: QueryFeatures, task: SearchTask) -> TaskResult:
+        """Search one task. Known errors (an id this worker lacks) become ``TaskResult.error``."""
+        try:
+            return self._run(query, task)
+        except CloudVslamError as error:
+            return TaskResult(task.part, [], self.worker, self.node, error=str(error))
+
+    def _run(self, query: QueryFeatures, task: SearchTask) -> TaskResult:
+        match, verify = self.settings.match, self.settings.verify
+        started = time.perf_counter()
+        rows = self.map.rows(task.landmark_ids)
+        descriptors, offsets = self.map.gather(rows)
+        knn = self.kernel.knn2(query.features.descriptors, descriptors, offsets)
+        per_landmark: list[tuple[int, Matches]] = []
+        for segment, row in enumerate(rows):
+            matches = ratio_test(
+                knn.best_index[segment],
+                knn.best_distance[segment],
+                knn.second_distance[segment],
+                int(offsets[segment]),
+                match.ratio,
+                match.max_distance,
+            )
+            if match.mutual and len(matches):
+                matches = self._mutual(query, row, matches)
+            per_landmark.append((int(row), matches))
+        matched = time.perf_counter()
+
+        # Verification is the expensive part: only the best-matched landmarks get it.
+        order = sorted(
+            range(len(per_landmark)), key=lambda i: (-len(per_landmark[i][1]), int(self.map.ids[per_landmark[i][0]]))
+        )
+        candidates = []
+        for i in order[: verify.verify_top]:
+            row, matches = per_landmark[i]
+            if len(matches) < verify.min_matches:
+                continue
+            candidates.append(self._verify(query, row, matches))
+        candidates = [candidate for candidate in candidates if candidate.inliers > 0]
+        candidates.sort(key=Candidate.rank_key)
+        finished = time.perf_counter()
+        return TaskResult(
+            part=task.part,
+            candidates=candidates[: self.settings.top_k],
+            worker=self.worker,
+            node=self.node,
+            matching_ms=(matched - started) * 1e3,
+            verification_ms=(finished - matched) * 1e3,
+            landmarks_searched=len(rows),
+        )
+
+    def _mutual(self, query: QueryFeatures, row: int, matches: Matches) -> Matches:
+        start, stop = self.map.offsets[row], self.map.offsets[row + 1]
+        reverse = self.kernel.knn2(
+            self.map.descriptors[start:stop],
+            query.features.descriptors,
+            np.array([0, len(query.features)], dtype=np.int64),
+        )
+        return mutual_filter(matches, reverse.best_index[0])
+
+    def _verify(self, query: QueryFeatures, row: int, matches: Matches) -> Candidate:
+        verify = self.settings.verify
+        start, stop = self.map.offsets[row], self.map.offsets[row + 1]
+        use_pnp = verify.method == "pnp" or (verify.method == "auto" and bool(self.map.has_points[row]))
+        if use_pnp and self.map.has_points[row]:
+            result = verify_pnp(
+                query.features.keypoints_uv,
+                self.map.points_world[start:stop],
+                matches,
+                query.camera,
+                verify.reprojection_px,
+                verify.iterations,
+                verify.confidence,
+                verify.min_matches,
+                verify.pnp_solver,
+            )
+        else:
+            result = verify_fundamental(
+                query.features.keypoints_uv,
+                self.map.keypoints_uv[start:stop],
+                matches,
+                verify.reprojection_px,
+                verify.iterations,
+                verify.confidence,
+                verify.min_matches,
+            )
+        inliers = result.inliers
+        return Candidate(
+            landmark_id=int(self.map.ids[row]),
+            inliers=result.count,
+            matches=len(matches),
+            query_indices=matches.query_indices[inliers],
+            landmark_indices=matches.landmark_indices[inliers],
+            cam_from_world=result.cam_from_world,
+        )

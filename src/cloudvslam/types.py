@@ -1,0 +1,238 @@
+"""The records that flow through the system, from a camera frame to a localization result.
+
+Conventions: transforms name their direction (``world_from_cam`` maps camera coordinates to
+world coordinates, OpenCV camera axes: x right, y down, z forward); timestamps are integer
+nanoseconds; descriptors are ORB's 256 bits as ``uint8`` rows of 32 bytes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+DESCRIPTOR_BYTES = 32
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera without distortion.
+
+    Attributes:
+        width: Image width in pixels.
+        height: Image height in pixels.
+        fx, fy: Focal lengths in pixels.
+        cx, cy: Principal point in pixels.
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def matrix(self) -> np.ndarray:
+        """The 3x3 intrinsic matrix K as float64."""
+        return np.array(
+            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
+        )
+
+    def scaled(self, factor: float) -> Camera:
+        """The same camera for an image resized by ``factor`` (pixel centres kept)."""
+        return Camera(
+            width=round(self.width * factor),
+            height=round(self.height * factor),
+            fx=self.fx * factor,
+            fy=self.fy * factor,
+            cx=(self.cx + 0.5) * factor - 0.5,
+            cy=(self.cy + 0.5) * factor - 0.5,
+        )
+
+
+@dataclass
+class Frame:
+    """One camera frame of a sequence.
+
+    Attributes:
+        index: Position of the frame in its sequence (0-based, before any selection).
+        timestamp_ns: Capture time in integer nanoseconds.
+        color_bgr: Colour image, (H, W, 3) uint8 in OpenCV's BGR order.
+        camera: Intrinsics of the colour image.
+        depth_m: Depth registered to the colour image, (H, W) float32 metres; NaN where
+            invalid. None when the sequence has no depth (or it was not requested).
+        world_from_cam: Ground-truth pose (4, 4) float64, or None.
+        source: Where the frame came from (file name), for error messages.
+    """
+
+    index: int
+    timestamp_ns: int
+    color_bgr: np.ndarray
+    camera: Camera
+    depth_m: np.ndarray | None = None
+    world_from_cam: np.ndarray | None = None
+    source: str = ""
+
+
+@dataclass
+class Features:
+    """ORB features of one image.
+
+    Attributes:
+        keypoints_uv: (N, 2) float32 pixel coordinates in the full-resolution image.
+        descriptors: (N, 32) uint8 ORB descriptors.
+    """
+
+    keypoints_uv: np.ndarray
+    descriptors: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.descriptors.shape[0])
+
+
+@dataclass
+class Landmark:
+    """A keyframe of the first pass: its pose, camera and features.
+
+    Attributes:
+        id: Landmark id in the database.
+        timestamp_ns: Capture time of the keyframe.
+        world_from_cam: (4, 4) float64 pose of the keyframe camera.
+        camera: Intrinsics of the keyframe.
+        features: Keypoints and descriptors.
+        points_world: (N, 3) float32 world coordinates of each keypoint from depth; rows of
+            NaN where the depth was invalid. None when the sequence had no depth.
+    """
+
+    id: int
+    timestamp_ns: int
+    world_from_cam: np.ndarray
+    camera: Camera
+    features: Features
+    points_world: np.ndarray | None = None
+
+    @property
+    def position_xyz(self) -> np.ndarray:
+        return self.world_from_cam[:3, 3]
+
+
+@dataclass
+class QueryFeatures:
+    """What the master sends to the workers for one frame: features, not the image."""
+
+    frame_index: int
+    timestamp_ns: int
+    camera: Camera
+    features: Features
+
+
+@dataclass
+class Candidate:
+    """A verified match of the query against one landmark, as returned by a search task.
+
+    Attributes:
+        landmark_id: The landmark matched.
+        inliers: Matches consistent with the geometric model (0 when verification failed).
+        matches: Descriptor matches that passed the ratio test.
+        query_indices: (K,) int32 query keypoint index of each inlier.
+        landmark_indices: (K,) int32 landmark keypoint index of each inlier.
+        cam_from_world: (4, 4) pose from PnP when verification used 3D points, else None.
+    """
+
+    landmark_id: int
+    inliers: int
+    matches: int
+    query_indices: np.ndarray = field(repr=False)
+    landmark_indices: np.ndarray = field(repr=False)
+    cam_from_world: np.ndarray | None = field(default=None, repr=False)
+
+    def rank_key(self) -> tuple[int, int, int]:
+        """Sort key: most inliers first, then most matches, then the lowest id (deterministic)."""
+        return (-self.inliers, -self.matches, self.landmark_id)
+
+
+@dataclass(frozen=True)
+class SearchTask:
+    """One part of a search round: the landmarks one worker matches the query against."""
+
+    part: int
+    landmark_ids: tuple[int, ...]
+
+
+@dataclass
+class TaskResult:
+    """What a worker returns for one task.
+
+    Attributes:
+        part: The task's part number.
+        candidates: The task's top-k candidates, best first.
+        worker: Label of the worker that ran it (e.g. ``process-3``).
+        node: Host or node id of that worker.
+        matching_ms, verification_ms: Time spent in each step on the worker.
+        landmarks_searched: Landmarks actually matched.
+        error: Why the task failed, or None.
+        retries: How many times it was re-sent to another worker.
+    """
+
+    part: int
+    candidates: list[Candidate]
+    worker: str = ""
+    node: str = ""
+    matching_ms: float = 0.0
+    verification_ms: float = 0.0
+    landmarks_searched: int = 0
+    error: str | None = None
+    retries: int = 0
+
+
+class Stage(StrEnum):
+    """How far the search went for a frame."""
+
+    NEIGHBOURHOOD = "neighbourhood"
+    EXPANDED = "expanded"
+    FULL = "full"
+    NONE = "none"
+
+
+class Status(StrEnum):
+    """The outcome of one frame."""
+
+    OK = "ok"
+    LOST = "lost"
+    NO_FEATURES = "no_features"
+    ERROR = "error"
+    DROPPED = "dropped"
+
+
+class PoseSource(StrEnum):
+    PNP = "pnp"
+    LANDMARK = "landmark"
+    NONE = "none"
+
+
+@dataclass
+class LocalizationResult:
+    """The outcome of one frame, as written to the per-frame log."""
+
+    frame_index: int
+    timestamp_ns: int
+    status: Status
+    stage: Stage = Stage.NONE
+    rounds: int = 0
+    landmarks_searched: int = 0
+    best_landmark_id: int | None = None
+    inliers: int = 0
+    matches: int = 0
+    num_features: int = 0
+    world_from_cam: np.ndarray | None = field(default=None, repr=False)
+    pose_source: PoseSource = PoseSource.NONE
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    partial: bool = False
+    retries: int = 0
+    workers: str = ""
+    message: str = ""
+
+    @property
+    def localized(self) -> bool:
+        return self.status is Status.OK
