@@ -26,4 +26,8 @@ fi
 extras=""
 [ "$want_test" = 1 ] && extras="[test]"
 .venv/bin/python -m pip install --quiet -e ".${extras}"
+if [ "$want_test" = 1 ] && [ -x scripts/setup_ros.sh ]; then
+  # ROS 1 from Debian's packages, made importable from the venv (tests against a real roscore).
+  scripts/setup_ros.sh
+fi
 echo "cloudvslam installed in $(pwd)/.venv"

@@ -1,4 +1,4 @@
-"""Shared fixtures: where the real data lives, and the CI rule that turns its absence into a failure."""
+"""Shared fixtures: where the real data lives; under CI its absence is a failure, not a skip."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ import pytest
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 SEVEN_SCENES = Path(
-    os.environ.get("CLOUDVSLAM_7SCENES", REPOSITORY.parent / "shared" / "datasets" / "7scenes_redkitchen")
+    os.environ.get(
+        "CLOUDVSLAM_7SCENES", REPOSITORY.parent / "shared" / "datasets" / "7scenes_redkitchen"
+    )
 )
 
 

@@ -18,9 +18,21 @@ def test_errors_and_ate_against_hand_computed_values():
     half = np.radians([0, 0, 7, 30]) / 2
     rotations = [rotation_from_quat_xyzw(np.array([0, 0, np.sin(h), np.cos(h)])) for h in half]
     stamps = np.array([0, 1, 2, 3]) * 1_000_000_000
-    log = [LocalizationResult(i, int(s), Status.OK, Stage.NEIGHBOURHOOD) for i, s in enumerate(stamps)]
-    log += [LocalizationResult(4, 4_000_000_000, Status.LOST), LocalizationResult(5, 5_000_000_000, Status.DROPPED)]
-    evaluation = evaluate(stamps, poses_at(estimate_positions, rotations), stamps + 5_000_000, poses_at(truth_positions), log, wall_s=2.0)
+    log = [
+        LocalizationResult(i, int(s), Status.OK, Stage.NEIGHBOURHOOD) for i, s in enumerate(stamps)
+    ]
+    log += [
+        LocalizationResult(4, 4_000_000_000, Status.LOST),
+        LocalizationResult(5, 5_000_000_000, Status.DROPPED),
+    ]
+    evaluation = evaluate(
+        stamps,
+        poses_at(estimate_positions, rotations),
+        stamps + 5_000_000,
+        poses_at(truth_positions),
+        log,
+        wall_s=2.0,
+    )
     errors = np.array([0.03, 0.04, 0.12, 2.0])
     assert evaluation.translation_m.median == pytest.approx(0.08)
     assert evaluation.translation_m.mean == pytest.approx(errors.mean())
@@ -28,11 +40,15 @@ def test_errors_and_ate_against_hand_computed_values():
     assert evaluation.rotation_deg.max == pytest.approx(30.0)
     assert evaluation.queries == 6 and evaluation.localized == 4
     # within 5 cm and 5 deg: frames 0 and 1; within 10/10: the same; within 50 cm/20 deg: + frame 2
-    assert evaluation.success_of_queries == pytest.approx({"5cm_5deg": 2 / 6, "10cm_10deg": 2 / 6, "50cm_20deg": 3 / 6})
+    assert evaluation.success_of_queries == pytest.approx(
+        {"5cm_5deg": 2 / 6, "10cm_10deg": 2 / 6, "50cm_20deg": 3 / 6}
+    )
     assert evaluation.success_of_localized["50cm_20deg"] == pytest.approx(3 / 4)
     assert evaluation.frames_over_1m == 1
     assert evaluation.dropped == 1 and evaluation.dropped_share == pytest.approx(1 / 6)
-    assert evaluation.throughput_hz == pytest.approx(5 / 2.0)  # processed frames (not dropped) / wall
+    assert evaluation.throughput_hz == pytest.approx(
+        5 / 2.0
+    )  # processed frames (not dropped) / wall
     assert evaluation.stages_of_localized["neighbourhood"] == 1.0
 
 
@@ -51,5 +67,7 @@ def test_aligned_ate_removes_a_rigid_offset_but_the_headline_does_not():
 def test_estimates_without_ground_truth_nearby_are_not_associated():
     stamps = np.array([0, 1_000_000_000])
     truth_stamps = np.array([0, 1_050_000_000])  # second is 50 ms away
-    evaluation = evaluate(stamps, poses_at([[0, 0, 0], [1, 0, 0]]), truth_stamps, poses_at([[0, 0, 0], [1, 0, 0]]))
+    evaluation = evaluate(
+        stamps, poses_at([[0, 0, 0], [1, 0, 0]]), truth_stamps, poses_at([[0, 0, 0], [1, 0, 0]])
+    )
     assert evaluation.associated == 1

@@ -32,7 +32,9 @@ def test_quaternion_round_trip_and_known_value():
 
 
 def test_rotation_angle_and_pose_errors():
-    rotation = rotation_from_quat_xyzw(np.array([np.sin(np.radians(15)), 0, 0, np.cos(np.radians(15))]))
+    rotation = rotation_from_quat_xyzw(
+        np.array([np.sin(np.radians(15)), 0, 0, np.cos(np.radians(15))])
+    )
     assert abs(rotation_angle_deg(rotation) - 30.0) < 1e-9
     truth = pose_from_rt(np.eye(3), [1.0, 2.0, 3.0])
     estimate = pose_from_rt(rotation, [1.0, 2.0, 3.5])

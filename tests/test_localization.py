@@ -26,7 +26,10 @@ def floor_map(seed=0, rows=6, columns=10, spacing=0.5):
                 timestamp_ns=index,
                 world_from_cam=pose,
                 camera=CAMERA,
-                features=Features(rng.uniform(0, 600, (200, 2)).astype(np.float32), rng.integers(0, 256, (200, 32), dtype=np.uint8)),
+                features=Features(
+                    rng.uniform(0, 600, (200, 2)).astype(np.float32),
+                    rng.integers(0, 256, (200, 32), dtype=np.uint8),
+                ),
                 points_world=rng.normal(size=(200, 3)).astype(np.float32),
             )
         )
@@ -41,12 +44,22 @@ def make_localizer(landmark_map, **overrides):
 
 def unmatchable_query(seed=9):
     rng = np.random.default_rng(seed)
-    return QueryFeatures(0, 0, CAMERA, Features(rng.uniform(0, 600, (300, 2)).astype(np.float32), rng.integers(0, 256, (300, 32), dtype=np.uint8)))
+    return QueryFeatures(
+        0,
+        0,
+        CAMERA,
+        Features(
+            rng.uniform(0, 600, (300, 2)).astype(np.float32),
+            rng.integers(0, 256, (300, 32), dtype=np.uint8),
+        ),
+    )
 
 
 def test_a_query_that_cannot_match_expands_then_searches_everything():
     landmark_map = floor_map()
-    localizer = make_localizer(landmark_map, search={"radius_m": 0.6, "growth": 2.0, "max_failures": 2})
+    localizer = make_localizer(
+        landmark_map, search={"radius_m": 0.6, "growth": 2.0, "max_failures": 2}
+    )
     localizer.prior_xyz = np.array([2.0, 1.0, 1.2])
     result = localizer.localize_features(unmatchable_query())
     assert result.status is Status.LOST
@@ -54,7 +67,9 @@ def test_a_query_that_cannot_match_expands_then_searches_everything():
     assert result.stage is Stage.FULL
     assert result.landmarks_searched == len(landmark_map)  # each landmark searched once
     parts = [entry.split(":")[0] for entry in result.workers.split()]
-    assert any(part.startswith("n") for part in parts) and any(part.startswith("e") for part in parts)
+    assert any(part.startswith("n") for part in parts) and any(
+        part.startswith("e") for part in parts
+    )
     assert any(part.startswith("f") for part in parts)
     np.testing.assert_array_equal(localizer.prior_xyz, [2.0, 1.0, 1.2])  # lost: prior kept
 
@@ -82,9 +97,18 @@ def test_a_landmark_copy_is_found_in_the_first_neighbourhood():
     # The query sees exactly what landmark 23 saw, with its 3D points consistent: project them.
     rng = np.random.default_rng(1)
     points_cam = rng.uniform([-1, -0.8, 2], [1, 0.8, 4], (200, 3))
-    uv = np.column_stack([CAMERA.fx * points_cam[:, 0] / points_cam[:, 2] + CAMERA.cx, CAMERA.fy * points_cam[:, 1] / points_cam[:, 2] + CAMERA.cy])
-    landmark_map.points_world[landmark_map.offsets[23] : landmark_map.offsets[24]] = points_cam + target.position_xyz
-    query = QueryFeatures(0, 0, CAMERA, Features(uv.astype(np.float32), target.features.descriptors.copy()))
+    uv = np.column_stack(
+        [
+            CAMERA.fx * points_cam[:, 0] / points_cam[:, 2] + CAMERA.cx,
+            CAMERA.fy * points_cam[:, 1] / points_cam[:, 2] + CAMERA.cy,
+        ]
+    )
+    landmark_map.points_world[landmark_map.offsets[23] : landmark_map.offsets[24]] = (
+        points_cam + target.position_xyz
+    )
+    query = QueryFeatures(
+        0, 0, CAMERA, Features(uv.astype(np.float32), target.features.descriptors.copy())
+    )
     localizer = make_localizer(landmark_map, search={"radius_m": 0.6})
     localizer.prior_xyz = np.array([1.4, 1.1, 1.2])
     result = localizer.localize_features(query)

@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 
 app = typer.Typer(
     name="cloudvslam",
-    help="Realtime visual localization against a landmark database, with the search offloaded to workers.",
+    help="Realtime visual localization against a landmark database, searched by parallel workers.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
@@ -37,18 +37,22 @@ console = Console()
 error_console = Console(stderr=True)
 
 FramesOption = Annotated[
-    str | None, typer.Option("--frames", help="Frame range START:STOP[:STEP] (indices, STOP exclusive).")
+    str | None,
+    typer.Option("--frames", help="Frame range START:STOP[:STEP] (indices, STOP exclusive)."),
 ]
 IntrinsicsOption = Annotated[
     str | None, typer.Option("--intrinsics", help="Camera fx,fy,cx,cy (overrides the dataset's).")
 ]
 ConfigOption = Annotated[
-    Path | None, typer.Option("--config", help="TOML or JSON settings file (sections as in config.json).")
+    Path | None,
+    typer.Option("--config", help="TOML or JSON settings file (sections as in config.json)."),
 ]
 
 
 @app.callback()
-def _configure(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress details.")] = False) -> None:
+def _configure(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress details.")] = False,
+) -> None:
     from rich.logging import RichHandler
 
     logging.basicConfig(
@@ -112,7 +116,9 @@ def synth(
     width: Annotated[int, typer.Option(help="Image width in pixels.")] = 640,
     height: Annotated[int, typer.Option(help="Image height in pixels.")] = 480,
     fps: Annotated[float, typer.Option(help="Frames per second.")] = 30.0,
-    lap_seconds: Annotated[float | None, typer.Option(help="Duration of one lap (scene default if unset).")] = None,
+    lap_seconds: Annotated[
+        float | None, typer.Option(help="Duration of one lap (scene default if unset).")
+    ] = None,
     size: Annotated[int, typer.Option(help="Scale of the building scene (segments).")] = 1,
     force: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
 ) -> None:
@@ -121,12 +127,20 @@ def synth(
 
     _prepare_output_folder(out, force)
     settings = SynthSettings(
-        scene=scene, seed=seed, laps=laps, width=width, height=height, fps=fps, lap_seconds=lap_seconds, size=size
+        scene=scene,
+        seed=seed,
+        laps=laps,
+        width=width,
+        height=height,
+        fps=fps,
+        lap_seconds=lap_seconds,
+        size=size,
     )
     with _progress("rendering") as update:
         summary = synthesize(out, settings, progress=update)
     console.print(
-        f"wrote {summary.frames} frames ({summary.duration_s:.1f} s, {summary.path_length_m:.1f} m path, "
+        f"wrote {summary.frames} frames ({summary.duration_s:.1f} s, "
+        f"{summary.path_length_m:.1f} m path, "
         f"laps start at frames {list(summary.lap_start_indices)}) to {summary.folder}"
     )
 
@@ -148,12 +162,18 @@ def build_db(
     dataset: Annotated[Path, typer.Argument(help="Dataset folder (TUM RGB-D or 7-Scenes layout).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Database file to write.")],
     frames: FramesOption = None,
-    rate: Annotated[float | None, typer.Option(help="Keyframes per second (default 2, the paper's).")] = None,
+    rate: Annotated[
+        float | None, typer.Option(help="Keyframes per second (default 2, the paper's).")
+    ] = None,
     features: Annotated[int | None, typer.Option(help="ORB features per image.")] = None,
     scale_factor: Annotated[float | None, typer.Option(help="ORB pyramid scale factor.")] = None,
     levels: Annotated[int | None, typer.Option(help="ORB pyramid levels.")] = None,
-    downscale: Annotated[float | None, typer.Option(help="Resize images by this factor first.")] = None,
-    preset: Annotated[str, typer.Option(help="Named settings preset: default, fast, accurate.")] = "default",
+    downscale: Annotated[
+        float | None, typer.Option(help="Resize images by this factor first.")
+    ] = None,
+    preset: Annotated[
+        str, typer.Option(help="Named settings preset: default, fast, accurate.")
+    ] = "default",
     config: ConfigOption = None,
     intrinsics: IntrinsicsOption = None,
     force: Annotated[bool, typer.Option(help="Overwrite an existing database.")] = False,
@@ -181,10 +201,13 @@ def build_db(
     )
     source = open_dataset(dataset, _intrinsics(intrinsics))
     with _progress("keyframes") as update:
-        summary = build_database(source, out, build_config, _selection(frames), force, progress=update)
+        summary = build_database(
+            source, out, build_config, _selection(frames), force, progress=update
+        )
     console.print(
         f"wrote {summary.landmarks} landmarks from {summary.keyframes} keyframes "
-        f"({summary.frames_considered} frames considered) to {summary.path} in {summary.seconds:.1f} s"
+        f"({summary.frames_considered} frames considered) to {summary.path} "
+        f"in {summary.seconds:.1f} s"
     )
     for reason in summary.skipped:
         error_console.print(f"[yellow]skipped[/] {reason}")
@@ -214,7 +237,14 @@ def db_info(
         ("extent min x y z (m)", " ".join(f"{v:.3f}" for v in info.extent_min_xyz)),
         ("extent max x y z (m)", " ".join(f"{v:.3f}" for v in info.extent_max_xyz)),
         ("time span (s)", f"{info.time_span_s:.1f}"),
-        ("cameras", "; ".join(f"{c['width']}x{c['height']} f={c['fx']:.1f},{c['fy']:.1f} c={c['cx']:.1f},{c['cy']:.1f}" for c in info.cameras)),
+        (
+            "cameras",
+            "; ".join(
+                f"{c['width']}x{c['height']} f={c['fx']:.1f},{c['fy']:.1f} "
+                f"c={c['cx']:.1f},{c['cy']:.1f}"
+                for c in info.cameras
+            ),
+        ),
         ("features", ", ".join(f"{k}={v}" for k, v in info.features.items())),
         ("keyframes", ", ".join(f"{k}={v}" for k, v in info.keyframes.items())),
         ("source", ", ".join(f"{k}={v}" for k, v in info.source.items())),
@@ -265,18 +295,40 @@ def localize(
     dataset: Annotated[Path, typer.Argument(help="Dataset folder with the query frames.")],
     db: Annotated[Path, typer.Option("--db", help="Landmark database.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Results folder.")],
-    backend: Annotated[str | None, typer.Option(help="inline, process (ray, ros where installed).")] = None,
-    workers: Annotated[int | None, typer.Option(help="Parallel workers of the backend (default 9).")] = None,
+    backend: Annotated[
+        str | None, typer.Option(help="inline, process (ray, ros where installed).")
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option(help="Parallel workers of the backend (default 9).")
+    ] = None,
     frames: FramesOption = None,
-    realtime: Annotated[bool | None, typer.Option("--realtime/--no-realtime", help="Play frames at their recorded times; drop frames that arrive while busy.")] = None,
-    rate: Annotated[float | None, typer.Option(help="Playback speed factor for --realtime.")] = None,
-    pose: Annotated[str | None, typer.Option(help="auto, pnp (6-DoF) or landmark (the paper's).")] = None,
-    radius: Annotated[float | None, typer.Option(help="Half-size of the first neighbourhood, metres.")] = None,
-    max_failures: Annotated[int | None, typer.Option(help="Neighbourhood rounds before the full search.")] = None,
-    min_inliers: Annotated[int | None, typer.Option(help="Inliers the best candidate needs.")] = None,
+    realtime: Annotated[
+        bool | None,
+        typer.Option(
+            "--realtime/--no-realtime",
+            help="Play frames at their recorded times; drop frames that arrive while busy.",
+        ),
+    ] = None,
+    rate: Annotated[
+        float | None, typer.Option(help="Playback speed factor for --realtime.")
+    ] = None,
+    pose: Annotated[
+        str | None, typer.Option(help="auto, pnp (6-DoF) or landmark (the paper's).")
+    ] = None,
+    radius: Annotated[
+        float | None, typer.Option(help="Half-size of the first neighbourhood, metres.")
+    ] = None,
+    max_failures: Annotated[
+        int | None, typer.Option(help="Neighbourhood rounds before the full search.")
+    ] = None,
+    min_inliers: Annotated[
+        int | None, typer.Option(help="Inliers the best candidate needs.")
+    ] = None,
     deadline_ms: Annotated[float | None, typer.Option(help="Per-frame search deadline.")] = None,
     address: Annotated[str | None, typer.Option(help="Cluster address (ray backend).")] = None,
-    no_prior: Annotated[bool, typer.Option("--no-prior", help="Search every frame as if just switched on.")] = False,
+    no_prior: Annotated[
+        bool, typer.Option("--no-prior", help="Search every frame as if just switched on.")
+    ] = False,
     config: ConfigOption = None,
     intrinsics: IntrinsicsOption = None,
 ) -> None:
@@ -284,11 +336,28 @@ def localize(
     from cloudvslam.pipeline import localize_dataset
 
     settings = localization_config(
-        config, backend, workers, realtime, rate, pose, radius, max_failures, min_inliers, deadline_ms, address
+        config,
+        backend,
+        workers,
+        realtime,
+        rate,
+        pose,
+        radius,
+        max_failures,
+        min_inliers,
+        deadline_ms,
+        address,
     )
     with _progress("localizing") as update:
         run = localize_dataset(
-            dataset, db, out, settings, _selection(frames), _intrinsics(intrinsics), not no_prior, update
+            dataset,
+            db,
+            out,
+            settings,
+            _selection(frames),
+            _intrinsics(intrinsics),
+            not no_prior,
+            update,
         )
     print_evaluation(run.evaluation, title=f"{dataset} against {db}")
     console.print(f"results in {run.out}; plot {run.plot}")
@@ -296,9 +365,13 @@ def localize(
 
 @app.command()
 def evaluate(
-    run: Annotated[Path, typer.Argument(help="Results folder of `localize`, or a TUM trajectory file.")],
+    run: Annotated[
+        Path, typer.Argument(help="Results folder of `localize`, or a TUM trajectory file.")
+    ],
     gt: Annotated[Path, typer.Option("--gt", help="Dataset folder or TUM ground-truth file.")],
-    json_out: Annotated[Path | None, typer.Option("--json", help="Also write the metrics as JSON here.")] = None,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Also write the metrics as JSON here.")
+    ] = None,
     intrinsics: IntrinsicsOption = None,
 ) -> None:
     """Compare a run with ground truth: errors, success rates, latency, throughput, drops."""
@@ -332,12 +405,23 @@ def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
     add("localized frames with error > 1 m", str(evaluation.frames_over_1m))
     if evaluation.statuses:
         add("statuses", ", ".join(f"{k} {v}" for k, v in sorted(evaluation.statuses.items())))
-        add("resolved in neighbourhood / expanded / full", " / ".join(f"{v:.1%}" for v in evaluation.stages_of_localized.values()))
+        add(
+            "resolved in neighbourhood / expanded / full",
+            " / ".join(f"{v:.1%}" for v in evaluation.stages_of_localized.values()),
+        )
         add("pose source", ", ".join(f"{k} {v}" for k, v in evaluation.pose_sources.items()))
         add("latency p50 / p95 / max (ms)", _percentile_text(evaluation.latency_ms))
         add("end-to-end p50 / p95 / max (ms)", _percentile_text(evaluation.end_to_end_ms))
-        add("median ms: features / planning / search", " / ".join(f"{evaluation.stage_ms[k]:.1f}" for k in ("features", "planning", "search")))
-        add("median ms: matching / verification / pose (worker sums)", " / ".join(f"{evaluation.stage_ms[k]:.1f}" for k in ("matching", "verification", "pose")))
+        add(
+            "median ms: features / planning / search",
+            " / ".join(f"{evaluation.stage_ms[k]:.1f}" for k in ("features", "planning", "search")),
+        )
+        add(
+            "median ms: matching / verification / pose (worker sums)",
+            " / ".join(
+                f"{evaluation.stage_ms[k]:.1f}" for k in ("matching", "verification", "pose")
+            ),
+        )
         add("landmarks searched per frame (mean)", f"{evaluation.landmarks_searched_mean:.1f}")
         add("throughput (frames/s)", f"{evaluation.throughput_hz:.1f}")
         add("dropped", f"{evaluation.dropped} ({evaluation.dropped_share:.1%})")
@@ -355,12 +439,18 @@ def _percentile_text(values: dict[str, float]) -> str:
 
 @app.command()
 def demo(
-    dataset: Annotated[Path | None, typer.Option(help="Use this real dataset instead of a synthetic scene.")] = None,
-    split: Annotated[float, typer.Option(help="With --dataset: share of frames that builds the database.")] = 0.5,
+    dataset: Annotated[
+        Path | None, typer.Option(help="Use this real dataset instead of a synthetic scene.")
+    ] = None,
+    split: Annotated[
+        float, typer.Option(help="With --dataset: share of frames that builds the database.")
+    ] = 0.5,
     out: Annotated[Path, typer.Option(help="Working folder (replaced).")] = Path("cloudvslam-demo"),
     workers: Annotated[int, typer.Option(help="Worker processes (the paper's 9 parts).")] = 9,
     backend: Annotated[str, typer.Option(help="Backend for the search tasks.")] = "process",
-    realtime: Annotated[bool, typer.Option("--realtime/--no-realtime", help="Real-time playback of the queries.")] = True,
+    realtime: Annotated[
+        bool, typer.Option("--realtime/--no-realtime", help="Real-time playback of the queries.")
+    ] = True,
     seed: Annotated[int, typer.Option(help="Seed of the synthetic scene.")] = 0,
 ) -> None:
     """Synthesize a scene (or take --dataset), build the database from the first pass at 2 Hz,
@@ -387,11 +477,20 @@ def demo(
     source = open_dataset(dataset)
     database_path = out / "map.db"
     with _progress("building the database (2 Hz keyframes)") as update:
-        built = build_database(source, database_path, selection=FrameSelection(0, boundary), progress=update)
+        built = build_database(
+            source, database_path, selection=FrameSelection(0, boundary), progress=update
+        )
     console.print(f"database: {built.landmarks} landmarks from frames 0:{boundary}")
     settings = localization_config(None, backend=backend, workers=workers, realtime=realtime)
     with _progress(f"localizing frames {boundary}:{len(source)}") as update:
-        run = localize_dataset(dataset, database_path, out / "run", settings, FrameSelection(boundary, None), progress=update)
+        run = localize_dataset(
+            dataset,
+            database_path,
+            out / "run",
+            settings,
+            FrameSelection(boundary, None),
+            progress=update,
+        )
     print_evaluation(run.evaluation, title=f"demo: {dataset}")
     console.print(f"plot: {run.plot}")
     console.print(f"results: {run.out}")

@@ -16,7 +16,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from cloudvslam.errors import ConfigError
 
-
 SettingsT = TypeVar("SettingsT", bound=BaseModel)
 
 
@@ -63,9 +62,9 @@ class VerifySettings(_Settings):
     min_matches: int = Field(12, ge=6, description="fewer matches: the landmark scores 0")
     reprojection_px: float = Field(4.0, gt=0.0, description="RANSAC inlier threshold, pixels")
     iterations: int = Field(100, gt=0, description="RANSAC iterations (at most)")
-    pnp_solver: Literal["ap3p", "p3p", "epnp", "sqpnp"] = Field(
-        "ap3p", description="minimal solver inside RANSAC PnP"
-    )
+    pnp_solver: Literal[
+        "ap3p", "p3p", "epnp", "sqpnp", "usac_fast", "usac_default", "usac_magsac"
+    ] = Field("ap3p", description="minimal solver inside RANSAC PnP")
     confidence: float = Field(0.99, gt=0.0, lt=1.0, description="RANSAC confidence")
     verify_top: int = Field(
         1, gt=0, description="per task, only the landmarks with most matches are verified"
@@ -161,7 +160,9 @@ def load_config_file(path: Path) -> dict:
     try:
         return json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except (ValueError, tomllib.TOMLDecodeError) as error:
-        raise ConfigError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {error}") from None
+        raise ConfigError(
+            f"{path}: not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {error}"
+        ) from None
 
 
 def merge(base: dict, override: dict) -> dict:
@@ -191,7 +192,8 @@ def make_settings(model: type[SettingsT], *layers: dict) -> SettingsT:
         return model.model_validate(known)
     except ValidationError as error:
         problems = "; ".join(
-            f"{'.'.join(str(part) for part in item['loc'])}: {item['msg']}" for item in error.errors()
+            f"{'.'.join(str(part) for part in item['loc'])}: {item['msg']}"
+            for item in error.errors()
         )
         raise ConfigError(f"invalid settings: {problems}") from None
 

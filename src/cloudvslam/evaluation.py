@@ -104,7 +104,9 @@ def evaluate(
     has_truth = matched >= 0
     estimates = estimate_poses[has_truth]
     truths = truth_poses[matched[has_truth]]
-    errors = np.array([pose_errors(estimate, truth) for estimate, truth in zip(estimates, truths, strict=True)])
+    errors = np.array(
+        [pose_errors(estimate, truth) for estimate, truth in zip(estimates, truths, strict=True)]
+    )
     errors = errors.reshape(-1, 2)
     translation, rotation = errors[:, 0], errors[:, 1]
 
@@ -117,7 +119,9 @@ def evaluate(
     queries = len(frame_log) if frame_log is not None else len(estimate_ns)
     localized = len(estimate_ns)
     successes = {
-        threshold_name(metres, degrees): int(np.sum((translation <= metres) & (rotation <= degrees)))
+        threshold_name(metres, degrees): int(
+            np.sum((translation <= metres) & (rotation <= degrees))
+        )
         for metres, degrees in SUCCESS_THRESHOLDS
     }
     evaluation = Evaluation(
@@ -129,9 +133,12 @@ def evaluate(
         rotation_deg=ErrorStats.of(rotation),
         ate_rmse_m=ErrorStats.of(translation).rmse,
         ate_aligned_rmse_m=aligned_rmse,
-        success_of_queries={name: count / queries if queries else float("nan") for name, count in successes.items()},
+        success_of_queries={
+            name: count / queries if queries else float("nan") for name, count in successes.items()
+        },
         success_of_localized={
-            name: count / len(translation) if len(translation) else float("nan") for name, count in successes.items()
+            name: count / len(translation) if len(translation) else float("nan")
+            for name, count in successes.items()
         },
         frames_over_1m=int(np.sum(translation > 1.0)),
     )
@@ -140,25 +147,35 @@ def evaluate(
     return evaluation
 
 
-def _add_run_statistics(evaluation: Evaluation, frame_log: Sequence[LocalizationResult], wall_s: float | None) -> None:
+def _add_run_statistics(
+    evaluation: Evaluation, frame_log: Sequence[LocalizationResult], wall_s: float | None
+) -> None:
     statuses = Counter(result.status.value for result in frame_log)
     evaluation.statuses = dict(statuses)
     processed = [result for result in frame_log if result.status is not Status.DROPPED]
     localized = [result for result in frame_log if result.status is Status.OK]
     stage_counts = Counter(result.stage.value for result in localized)
     evaluation.stages_of_localized = {
-        stage.value: stage_counts.get(stage.value, 0) / len(localized) if localized else float("nan")
+        stage.value: stage_counts.get(stage.value, 0) / len(localized)
+        if localized
+        else float("nan")
         for stage in (Stage.NEIGHBOURHOOD, Stage.EXPANDED, Stage.FULL)
     }
     evaluation.pose_sources = dict(Counter(result.pose_source.value for result in localized))
-    evaluation.latency_ms = _percentiles([result.timings_ms.get("total", np.nan) for result in processed])
-    evaluation.end_to_end_ms = _percentiles([result.timings_ms.get("end_to_end", np.nan) for result in processed])
+    evaluation.latency_ms = _percentiles(
+        [result.timings_ms.get("total", np.nan) for result in processed]
+    )
+    evaluation.end_to_end_ms = _percentiles(
+        [result.timings_ms.get("end_to_end", np.nan) for result in processed]
+    )
     stages = ("features", "planning", "search", "matching", "verification", "pose", "total")
     evaluation.stage_ms = {
         stage: _percentiles([result.timings_ms.get(stage, np.nan) for result in processed])["p50"]
         for stage in stages
     }
-    searched = [result.landmarks_searched for result in processed if result.status is not Status.ERROR]
+    searched = [
+        result.landmarks_searched for result in processed if result.status is not Status.ERROR
+    ]
     evaluation.landmarks_searched_mean = float(np.mean(searched)) if searched else float("nan")
     evaluation.dropped = statuses.get(Status.DROPPED.value, 0)
     evaluation.dropped_share = evaluation.dropped / len(frame_log) if frame_log else 0.0

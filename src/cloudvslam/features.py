@@ -103,7 +103,9 @@ def points_from_depth(
     """
     height, width = depth_m.shape
     scale_u, scale_v = width / camera.width, height / camera.height
-    columns = np.clip(np.round((keypoints_uv[:, 0] + 0.5) * scale_u - 0.5).astype(int), 0, width - 1)
+    columns = np.clip(
+        np.round((keypoints_uv[:, 0] + 0.5) * scale_u - 0.5).astype(int), 0, width - 1
+    )
     rows = np.clip(np.round((keypoints_uv[:, 1] + 0.5) * scale_v - 0.5).astype(int), 0, height - 1)
     depth = depth_m[rows, columns].astype(np.float64)
     with np.errstate(invalid="ignore"):

@@ -73,20 +73,28 @@ class Localizer:
         self.config = config
         self.pose_mode = resolve_pose_mode(config.pose.mode, landmark_map)
         plane = GroundPlane.from_positions(landmark_map.positions_xyz, config.search.plane)
-        self.planner = SearchPlanner(landmark_map.ids, landmark_map.positions_xyz, plane, config.search.grid)
+        self.planner = SearchPlanner(
+            landmark_map.ids, landmark_map.positions_xyz, plane, config.search.grid
+        )
         self.prior_xyz: np.ndarray | None = None
 
     def reset(self) -> None:
         """Forget the previous location (the next frame searches the whole database)."""
         self.prior_xyz = None
 
-    def localize(self, frame: Frame, deadline_s: float | None = None, use_prior: bool = True) -> LocalizationResult:
+    def localize(
+        self, frame: Frame, deadline_s: float | None = None, use_prior: bool = True
+    ) -> LocalizationResult:
         """Localize one frame; never raises for a bad frame (the result says what went wrong)."""
         started = time.perf_counter()
         try:
-            features = self.extractor.extract(frame.color_bgr, source=frame.source or f"frame {frame.index}")
+            features = self.extractor.extract(
+                frame.color_bgr, source=frame.source or f"frame {frame.index}"
+            )
         except FrameError as error:
-            return LocalizationResult(frame.index, frame.timestamp_ns, Status.ERROR, message=str(error))
+            return LocalizationResult(
+                frame.index, frame.timestamp_ns, Status.ERROR, message=str(error)
+            )
         query = QueryFeatures(frame.index, frame.timestamp_ns, frame.camera, features)
         features_ms = (time.perf_counter() - started) * 1e3
         remaining = None if deadline_s is None else deadline_s - features_ms / 1e3
@@ -100,12 +108,22 @@ class Localizer:
     ) -> LocalizationResult:
         """Localize from features extracted elsewhere (e.g. on the robot)."""
         started = time.perf_counter()
-        result = LocalizationResult(query.frame_index, query.timestamp_ns, Status.LOST, num_features=len(query.features))
-        timings = {"planning": 0.0, "search": 0.0, "matching": 0.0, "verification": 0.0, "pose": 0.0}
+        result = LocalizationResult(
+            query.frame_index, query.timestamp_ns, Status.LOST, num_features=len(query.features)
+        )
+        timings = {
+            "planning": 0.0,
+            "search": 0.0,
+            "matching": 0.0,
+            "verification": 0.0,
+            "pose": 0.0,
+        }
         result.timings_ms = timings
         if len(query.features) < self.config.verify.min_matches:
             result.status = Status.NO_FEATURES
-            result.message = f"{len(query.features)} features, fewer than {self.config.verify.min_matches}"
+            result.message = (
+                f"{len(query.features)} features, fewer than {self.config.verify.min_matches}"
+            )
             return result
 
         searched: set[int] = set()
@@ -130,9 +148,16 @@ class Localizer:
                 timings["verification"] += task_result.verification_ms
                 result.landmarks_searched += task_result.landmarks_searched
                 candidates.extend(task_result.candidates)
-                assignments.append(f"{stage.value[0]}{task_result.part}:{task_result.worker}@{task_result.node}")
+                assignments.append(
+                    f"{stage.value[0]}{task_result.part}:{task_result.worker}@{task_result.node}"
+                )
                 if task_result.error:
-                    logger.warning("frame %d part %d: %s", query.frame_index, task_result.part, task_result.error)
+                    logger.warning(
+                        "frame %d part %d: %s",
+                        query.frame_index,
+                        task_result.part,
+                        task_result.error,
+                    )
             best = min(candidates, key=Candidate.rank_key) if candidates else None
             return best if best is not None and best.inliers >= search.min_inliers else None
 
@@ -161,10 +186,18 @@ class Localizer:
 
         if candidates:
             top = min(candidates, key=Candidate.rank_key)
-            result.best_landmark_id, result.inliers, result.matches = top.landmark_id, top.inliers, top.matches
+            result.best_landmark_id, result.inliers, result.matches = (
+                top.landmark_id,
+                top.inliers,
+                top.matches,
+            )
         if best is None:
             result.status = Status.LOST
-            result.message = "partial answer" if result.partial else f"best candidate below {search.min_inliers} inliers"
+            result.message = (
+                "partial answer"
+                if result.partial
+                else f"best candidate below {search.min_inliers} inliers"
+            )
             return result
 
         pose_started = time.perf_counter()
@@ -175,13 +208,22 @@ class Localizer:
         self.prior_xyz = result.world_from_cam[:3, 3].copy()
         return result
 
-    def _pose(self, query: QueryFeatures, ranked: Sequence[Candidate]) -> tuple[np.ndarray, PoseSource]:
+    def _pose(
+        self, query: QueryFeatures, ranked: Sequence[Candidate]
+    ) -> tuple[np.ndarray, PoseSource]:
         best = ranked[0]
         landmark = self.map.landmark(best.landmark_id)
-        if self.pose_mode is PoseSource.LANDMARK or best.cam_from_world is None or landmark.points_world is None:
+        if (
+            self.pose_mode is PoseSource.LANDMARK
+            or best.cam_from_world is None
+            or landmark.points_world is None
+        ):
             return landmark.world_from_cam.copy(), PoseSource.LANDMARK
         pose = self.config.pose
-        helpers = [self.map.landmark(candidate.landmark_id) for candidate in ranked[: pose.refine_landmarks]]
+        helpers = [
+            self.map.landmark(candidate.landmark_id)
+            for candidate in ranked[: pose.refine_landmarks]
+        ]
         estimate = refine_pose(
             query.features,
             query.camera,

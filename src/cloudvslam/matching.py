@@ -23,6 +23,10 @@ PNP_SOLVERS = {
     "p3p": cv2.SOLVEPNP_P3P,
     "epnp": cv2.SOLVEPNP_EPNP,
     "sqpnp": cv2.SOLVEPNP_SQPNP,
+    # OpenCV's USAC framework (Ivashechkin et al.), with local optimisation of the inlier set.
+    "usac_fast": cv2.USAC_FAST,
+    "usac_default": cv2.USAC_DEFAULT,
+    "usac_magsac": cv2.USAC_MAGSAC,
 }
 
 
@@ -145,10 +149,17 @@ def verify_pnp(
         return Verification(inliers, None)
     chosen = ransac_inliers[:, 0]
     rotation_vector, translation = cv2.solvePnPRefineLM(
-        object_points[chosen], image_points[chosen], camera.matrix(), None, rotation_vector, translation
+        object_points[chosen],
+        image_points[chosen],
+        camera.matrix(),
+        None,
+        rotation_vector,
+        translation,
     )
     cam_from_world = pose_from_rt(cv2.Rodrigues(rotation_vector)[0], translation)
-    usable_inliers = reprojection_inliers(object_points, image_points, cam_from_world, camera, reprojection_px)
+    usable_inliers = reprojection_inliers(
+        object_points, image_points, cam_from_world, camera, reprojection_px
+    )
     inliers[np.nonzero(usable)[0][usable_inliers]] = True
     return Verification(inliers, cam_from_world)
 
@@ -242,15 +253,34 @@ def refine_pose(
     rotation_vector = cv2.Rodrigues(cam_from_world[:3, :3])[0]
     translation = cam_from_world[:3, 3].reshape(3, 1).copy()
     rotation_vector, translation = cv2.solvePnPRefineLM(
-        seed_points.astype(np.float64), seed_uv.astype(np.float64), matrix, None, rotation_vector, translation
+        seed_points.astype(np.float64),
+        seed_uv.astype(np.float64),
+        matrix,
+        None,
+        rotation_vector,
+        translation,
     )
     best = pose_from_rt(cv2.Rodrigues(rotation_vector)[0], translation)
-    best_count = int(reprojection_inliers(seed_points, seed_uv, best, camera, reprojection_px).sum())
+    best_count = int(
+        reprojection_inliers(seed_points, seed_uv, best, camera, reprojection_px).sum()
+    )
+    map_points, map_descriptors, contributing = _stack_landmark_points(landmarks)
+    if len(query) == 0 or len(map_points) == 0:
+        iterations = 0
+    tree = cKDTree(query.keypoints_uv) if iterations else None
+    query_words = query.descriptors.view(np.uint64)
     used = 1
-    tree = cKDTree(query.keypoints_uv) if len(query) else None
-    for _ in range(iterations if tree is not None else 0):
-        points, image_uv, count_landmarks = _guided_correspondences(
-            query, tree, camera, best, landmarks, radius_px, max_distance
+    for _ in range(iterations):
+        points, image_uv = _guided_correspondences(
+            query_words,
+            query.keypoints_uv,
+            tree,
+            camera,
+            best,
+            map_points,
+            map_descriptors,
+            radius_px,
+            max_distance,
         )
         if len(points) < 6:
             break
@@ -263,75 +293,81 @@ def refine_pose(
             points[inliers], image_uv[inliers], matrix, None, rotation_vector, translation
         )
         candidate = pose_from_rt(cv2.Rodrigues(rotation_vector)[0], translation)
-        count = int(reprojection_inliers(points, image_uv, candidate, camera, reprojection_px).sum())
+        count = int(
+            reprojection_inliers(points, image_uv, candidate, camera, reprojection_px).sum()
+        )
         if count < best_count:
             break
-        best, best_count, used = candidate, count, count_landmarks
+        best, best_count, used = candidate, count, contributing
     return PoseEstimate(invert_pose(best), best_count, used)
 
 
-def _guided_correspondences(
-    query: Features,
-    tree: cKDTree,
-    camera: Camera,
-    cam_from_world: np.ndarray,
-    landmarks: Sequence[Landmark],
-    radius_px: float,
-    max_distance: int,
-    neighbours: int = 8,
-) -> tuple[np.ndarray, np.ndarray, int]:
+def _stack_landmark_points(landmarks: Sequence[Landmark]) -> tuple[np.ndarray, np.ndarray, int]:
+    """(P, 3) float64 valid 3D points and their (P, 4) uint64 descriptor words, of all landmarks."""
     points_all, descriptors_all = [], []
-    contributing = 0
     for landmark in landmarks:
         if landmark.points_world is None:
             continue
         valid = np.isfinite(landmark.points_world[:, 0])
-        if not valid.any():
-            continue
-        points_all.append(landmark.points_world[valid].astype(np.float64))
-        descriptors_all.append(landmark.features.descriptors[valid])
-        contributing += 1
+        if valid.any():
+            points_all.append(landmark.points_world[valid].astype(np.float64))
+            descriptors_all.append(landmark.features.descriptors[valid])
     if not points_all:
-        return np.zeros((0, 3)), np.zeros((0, 2)), 0
-    points = np.concatenate(points_all)
-    descriptors = np.concatenate(descriptors_all)
+        return np.zeros((0, 3)), np.zeros((0, 4), dtype=np.uint64), 0
+    descriptors = np.ascontiguousarray(np.concatenate(descriptors_all))
+    return np.concatenate(points_all), descriptors.view(np.uint64), len(points_all)
+
+
+def _guided_correspondences(
+    query_words: np.ndarray,
+    query_uv: np.ndarray,
+    tree: cKDTree,
+    camera: Camera,
+    cam_from_world: np.ndarray,
+    points: np.ndarray,
+    words: np.ndarray,
+    radius_px: float,
+    max_distance: int,
+    neighbours: int = 4,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Map points matched to the closest-descriptor query keypoint near their projection.
+
+    Args:
+        query_words, map ``words``: descriptors as (N, 4) uint64 words (popcount on 64 bits).
+    """
     points_cam = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    in_front = points_cam[:, 2] > 1e-6
-    points, descriptors, points_cam = points[in_front], descriptors[in_front], points_cam[in_front]
+    depth = points_cam[:, 2]
+    in_front = depth > 1e-6
+    safe_depth = np.where(in_front, depth, 1.0)
     projected = np.stack(
         [
-            camera.fx * points_cam[:, 0] / points_cam[:, 2] + camera.cx,
-            camera.fy * points_cam[:, 1] / points_cam[:, 2] + camera.cy,
+            camera.fx * points_cam[:, 0] / safe_depth + camera.cx,
+            camera.fy * points_cam[:, 1] / safe_depth + camera.cy,
         ],
         axis=1,
     )
-    inside = (
-        (projected[:, 0] >= 0)
-        & (projected[:, 0] < camera.width)
-        & (projected[:, 1] >= 0)
-        & (projected[:, 1] < camera.height)
-    )
-    points, descriptors, projected = points[inside], descriptors[inside], projected[inside]
-    if not len(points):
-        return np.zeros((0, 3)), np.zeros((0, 2)), contributing
-    k = min(neighbours, len(query))
-    distances_px, nearest = tree.query(projected, k=k, distance_upper_bound=radius_px)
-    nearest = np.asarray(nearest).reshape(len(points), k)
-    distances_px = np.asarray(distances_px).reshape(len(points), k)
-    found = np.isfinite(distances_px)
+    visible = in_front & (projected[:, 0] >= 0) & (projected[:, 0] < camera.width)
+    visible &= (projected[:, 1] >= 0) & (projected[:, 1] < camera.height)
+    rows = np.nonzero(visible)[0]
+    if not len(rows):
+        return np.zeros((0, 3)), np.zeros((0, 2))
+    k = min(neighbours, len(query_uv))
+    distances_px, nearest = tree.query(projected[rows], k=k, distance_upper_bound=radius_px)
+    nearest = np.asarray(nearest).reshape(len(rows), k)
+    found = np.isfinite(np.asarray(distances_px).reshape(len(rows), k))
     safe = np.where(found, nearest, 0)
-    xor = np.bitwise_xor(query.descriptors[safe], descriptors[:, None, :])
-    hamming = np.bitwise_count(xor).sum(axis=2, dtype=np.int32)
+    hamming = np.bitwise_count(np.bitwise_xor(query_words[safe], words[rows][:, None, :])).sum(
+        axis=2, dtype=np.int32
+    )
     hamming[~found] = 10_000
     choice = np.argmin(hamming, axis=1)
-    best_hamming = hamming[np.arange(len(points)), choice]
-    query_index = safe[np.arange(len(points)), choice]
+    best_hamming = hamming[np.arange(len(rows)), choice]
+    query_index = safe[np.arange(len(rows)), choice]
     keep = best_hamming <= max_distance
+    rows, best_hamming, query_index = rows[keep], best_hamming[keep], query_index[keep]
     # Each query keypoint is used once: the closest descriptor wins, then the lowest row.
-    rows = np.nonzero(keep)[0]
-    order = np.lexsort((rows, best_hamming[rows], query_index[rows]))
-    rows = rows[order]
-    first = np.ones(len(rows), dtype=bool)
-    first[1:] = query_index[rows][1:] != query_index[rows][:-1]
-    rows = np.sort(rows[first])
-    return points[rows], query.keypoints_uv[query_index[rows]].astype(np.float64), contributing
+    order = np.lexsort((rows, best_hamming, query_index))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = query_index[order][1:] != query_index[order][:-1]
+    chosen = np.sort(order[first])
+    return points[rows[chosen]], query_uv[query_index[chosen]].astype(np.float64)

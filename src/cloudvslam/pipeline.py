@@ -11,6 +11,7 @@ import numpy as np
 
 from cloudvslam import __version__
 from cloudvslam.backends import make_backend
+from cloudvslam.backends.base import default_deadline_s
 from cloudvslam.config import LocalizationConfig
 from cloudvslam.database import LandmarkDatabase, LandmarkMap
 from cloudvslam.datasets import Dataset, FrameSelection, Intrinsics, open_dataset
@@ -38,7 +39,9 @@ class LocalizationRun:
     config: dict
 
 
-def ground_truth_of(dataset: Dataset, selection: FrameSelection | None = None) -> tuple[np.ndarray, np.ndarray]:
+def ground_truth_of(
+    dataset: Dataset, selection: FrameSelection | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Timestamps and ``world_from_cam`` of the selected frames that have ground truth."""
     stamps, poses = [], []
     for index in (selection or FrameSelection()).indices(len(dataset)):
@@ -47,6 +50,15 @@ def ground_truth_of(dataset: Dataset, selection: FrameSelection | None = None) -
             stamps.append(dataset.timestamp_ns(index))
             poses.append(pose)
     return np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4)
+
+
+def frame_period_s(dataset: Dataset, selection: FrameSelection | None = None) -> float:
+    """Median time between the selected frames, in seconds (0 for fewer than two frames)."""
+    indices = list((selection or FrameSelection()).indices(len(dataset)))
+    if len(indices) < 2:
+        return 0.0
+    stamps = np.array([dataset.timestamp_ns(index) for index in indices], dtype=np.int64)
+    return float(np.median(np.diff(stamps))) / 1e9
 
 
 def task_settings_of(config: LocalizationConfig) -> TaskSettings:
@@ -77,7 +89,13 @@ def localize_dataset(
     backend = make_backend(config.backend, database_path, task_settings_of(config), landmark_map)
     try:
         localizer = Localizer(landmark_map, backend, extractor, config)
-        deadline_s = None if config.backend.deadline_ms is None else config.backend.deadline_ms / 1e3
+        deadline_s = (
+            config.backend.deadline_ms / 1e3
+            if config.backend.deadline_ms is not None
+            else default_deadline_s(
+                config.backend.name, frame_period_s(dataset, selection) / config.playback.rate
+            )
+        )
         record = run_sequence(
             dataset,
             localizer,
@@ -110,10 +128,21 @@ def localize_dataset(
     }
     metrics = {
         "evaluation": evaluation.to_dict(),
-        "run": {"wall_s": record.wall_s, "throughput_hz": record.throughput_hz, "processed": record.processed},
+        "run": {
+            "wall_s": record.wall_s,
+            "throughput_hz": record.throughput_hz,
+            "processed": record.processed,
+        },
     }
     write_run(out, record.results, effective, metrics)
-    plot = plot_run(out / PLOT_FILE, landmark_map, record, truth_ns, truth_poses, title=f"{dataset_path} ({localizer.pose_mode.value})")
+    plot = plot_run(
+        out / PLOT_FILE,
+        landmark_map,
+        record,
+        truth_ns,
+        truth_poses,
+        title=f"{dataset_path} ({localizer.pose_mode.value})",
+    )
     return LocalizationRun(record, evaluation, out, plot, effective)
 
 
@@ -134,7 +163,9 @@ def plot_run(
         truth = truth_of.get(result.timestamp_ns)
         if result.status is Status.OK and result.world_from_cam is not None:
             estimates.append(result.world_from_cam[:3, 3])
-            errors.append(pose_errors(result.world_from_cam, truth)[0] if truth is not None else np.nan)
+            errors.append(
+                pose_errors(result.world_from_cam, truth)[0] if truth is not None else np.nan
+            )
         elif result.status is Status.LOST and truth is not None:
             lost.append(truth[:3, 3])
     error_array = np.array(errors)
@@ -150,7 +181,9 @@ def plot_run(
     )
 
 
-def evaluate_path(run_path: Path, truth_path: Path, intrinsics: Intrinsics | None = None) -> Evaluation:
+def evaluate_path(
+    run_path: Path, truth_path: Path, intrinsics: Intrinsics | None = None
+) -> Evaluation:
     """Evaluate a results folder or TUM trajectory against a dataset or a ground-truth file.
 
     Raises:

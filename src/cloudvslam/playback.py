@@ -45,7 +45,9 @@ def _load(dataset: Dataset, index: int) -> Frame | LocalizationResult:
     try:
         return dataset.load_frame(index, with_depth=False)
     except FrameError as error:
-        return LocalizationResult(index, dataset.timestamp_ns(index), Status.ERROR, message=str(error))
+        return LocalizationResult(
+            index, dataset.timestamp_ns(index), Status.ERROR, message=str(error)
+        )
 
 
 def run_sequence(
@@ -74,7 +76,11 @@ def run_sequence(
     started = time.perf_counter()
     for done, index in enumerate(indices, start=1):
         loaded = _load(dataset, index)
-        result = loaded if isinstance(loaded, LocalizationResult) else localizer.localize(loaded, deadline_s, use_prior)
+        result = (
+            loaded
+            if isinstance(loaded, LocalizationResult)
+            else localizer.localize(loaded, deadline_s, use_prior)
+        )
         result.timings_ms.setdefault("end_to_end", result.timings_ms.get("total", 0.0))
         results.append(result)
         if progress:
@@ -145,7 +151,11 @@ def _run_realtime(
     done = 0
     while (taken := slot.take()) is not None:
         position, item, arrival = taken
-        result = item if isinstance(item, LocalizationResult) else localizer.localize(item, deadline_s, use_prior)
+        result = (
+            item
+            if isinstance(item, LocalizationResult)
+            else localizer.localize(item, deadline_s, use_prior)
+        )
         result.timings_ms["end_to_end"] = (time.perf_counter() - arrival) * 1e3
         by_position[position] = result
         done += 1
@@ -155,6 +165,8 @@ def _run_realtime(
     wall = time.perf_counter() - start_at
     for position in slot.dropped:
         index = indices[position]
-        by_position[position] = LocalizationResult(index, dataset.timestamp_ns(index), Status.DROPPED)
+        by_position[position] = LocalizationResult(
+            index, dataset.timestamp_ns(index), Status.DROPPED
+        )
     results = [by_position[position] for position in range(len(indices))]
     return RunRecord(results, wall, realtime=True, rate=rate)

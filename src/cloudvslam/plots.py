@@ -1,4 +1,4 @@
-"""Top-down plot of ground truth and estimate in the map's ground plane (like the paper's Fig. 7)."""
+"""Top-down plot of ground truth and estimate in the map's ground plane (as the paper's Fig. 7)."""
 
 from __future__ import annotations
 
@@ -28,23 +28,42 @@ def plot_trajectories(
     figure, axes = plt.subplots(figsize=(8, 7), dpi=110)
     if len(landmark_xyz):
         uv = plane.project(landmark_xyz)
-        axes.scatter(uv[:, 0], uv[:, 1], marker="^", s=30, c="0.6", label="landmarks (database)", zorder=1)
+        axes.scatter(
+            uv[:, 0], uv[:, 1], marker="^", s=30, c="0.6", label="landmarks (database)", zorder=1
+        )
     if truth_xyz is not None and len(truth_xyz):
         uv = plane.project(truth_xyz)
-        axes.plot(uv[:, 0], uv[:, 1], "-", color="black", linewidth=1.2, label="ground truth", zorder=2)
+        axes.plot(
+            uv[:, 0], uv[:, 1], "-", color="black", linewidth=1.2, label="ground truth", zorder=2
+        )
     if len(estimate_xyz):
         uv = plane.project(estimate_xyz)
         if estimate_errors_m is not None and len(estimate_errors_m) == len(uv):
             points = axes.scatter(
-                uv[:, 0], uv[:, 1], c=np.clip(estimate_errors_m, 0, 0.5), cmap="viridis", s=10, zorder=3,
+                uv[:, 0],
+                uv[:, 1],
+                c=np.clip(estimate_errors_m, 0, 0.5),
+                cmap="viridis",
+                s=10,
+                zorder=3,
                 label="estimate",
             )
             figure.colorbar(points, ax=axes, label="translation error (m, clipped at 0.5)")
         else:
-            axes.plot(uv[:, 0], uv[:, 1], ".", color="tab:blue", markersize=3, label="estimate", zorder=3)
+            axes.plot(
+                uv[:, 0], uv[:, 1], ".", color="tab:blue", markersize=3, label="estimate", zorder=3
+            )
     if lost_xyz is not None and len(lost_xyz):
         uv = plane.project(lost_xyz)
-        axes.scatter(uv[:, 0], uv[:, 1], marker="x", c="tab:red", s=18, label="lost (true position)", zorder=4)
+        axes.scatter(
+            uv[:, 0],
+            uv[:, 1],
+            marker="x",
+            c="tab:red",
+            s=18,
+            label="lost (true position)",
+            zorder=4,
+        )
     axes.set_xlabel("ground plane axis 1 (m)")
     axes.set_ylabel("ground plane axis 2 (m)")
     axes.set_aspect("equal", adjustable="datalim")

@@ -11,6 +11,7 @@ Files:
 from __future__ import annotations
 
 import csv
+import io
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,7 +30,16 @@ METRICS_FILE = "metrics.json"
 CONFIG_FILE = "config.json"
 PLOT_FILE = "trajectory.png"
 
-TIMING_COLUMNS = ("features", "planning", "search", "matching", "verification", "pose", "total", "end_to_end")
+TIMING_COLUMNS = (
+    "features",
+    "planning",
+    "search",
+    "matching",
+    "verification",
+    "pose",
+    "total",
+    "end_to_end",
+)
 POSE_COLUMNS = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
 FRAME_LOG_COLUMNS = (
     "frame_index",
@@ -59,7 +69,11 @@ def write_frame_log(path: Path, results: Sequence[LocalizationResult]) -> None:
         writer = csv.writer(handle)
         writer.writerow(FRAME_LOG_COLUMNS)
         for result in results:
-            pose = tum_from_pose(result.world_from_cam) if result.world_from_cam is not None else [""] * 7
+            pose = (
+                tum_from_pose(result.world_from_cam)
+                if result.world_from_cam is not None
+                else [""] * 7
+            )
             writer.writerow(
                 [
                     result.frame_index,
@@ -91,20 +105,21 @@ def read_frame_log(path: Path) -> list[LocalizationResult]:
         DatasetError: If the file is missing, lacks columns, or a row is malformed.
     """
     try:
-        handle = open(path, newline="")
+        text = Path(path).read_text()
     except OSError as error:
         raise DatasetError(f"{path}: cannot read frame log ({error.strerror})") from None
     results = []
-    with handle:
-        reader = csv.DictReader(handle)
-        missing = set(FRAME_LOG_COLUMNS) - set(reader.fieldnames or ())
-        if missing:
-            raise DatasetError(f"{path}: not a cloudvslam frame log (missing {', '.join(sorted(missing))})")
-        for number, row in enumerate(reader, start=2):
-            try:
-                results.append(_parse_row(row))
-            except (ValueError, KeyError) as error:
-                raise DatasetError(f"{path}:{number}: malformed row ({error})") from None
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    missing = set(FRAME_LOG_COLUMNS) - set(reader.fieldnames or ())
+    if missing:
+        raise DatasetError(
+            f"{path}: not a cloudvslam frame log (missing {', '.join(sorted(missing))})"
+        )
+    for number, row in enumerate(reader, start=2):
+        try:
+            results.append(_parse_row(row))
+        except (ValueError, KeyError) as error:
+            raise DatasetError(f"{path}:{number}: malformed row ({error})") from None
     return results
 
 
@@ -139,7 +154,11 @@ def _format_ms(value: float | None) -> str:
 
 def localized_trajectory(results: Sequence[LocalizationResult]) -> tuple[np.ndarray, np.ndarray]:
     """Timestamps (N,) and poses (N, 4, 4) of the localized frames."""
-    localized = [result for result in results if result.status is Status.OK and result.world_from_cam is not None]
+    localized = [
+        result
+        for result in results
+        if result.status is Status.OK and result.world_from_cam is not None
+    ]
     stamps = np.array([result.timestamp_ns for result in localized], dtype=np.int64)
     poses = np.array([result.world_from_cam for result in localized]).reshape(-1, 4, 4)
     return stamps, poses
@@ -184,7 +203,9 @@ def read_run(path: Path) -> tuple[np.ndarray, np.ndarray, list[LocalizationResul
     if path.is_dir():
         stamps, poses = read_trajectory(path / TRAJECTORY_FILE)
         log = read_frame_log(path / FRAME_LOG_FILE) if (path / FRAME_LOG_FILE).is_file() else None
-        metrics = json.loads((path / METRICS_FILE).read_text()) if (path / METRICS_FILE).is_file() else {}
+        metrics = (
+            json.loads((path / METRICS_FILE).read_text()) if (path / METRICS_FILE).is_file() else {}
+        )
         return stamps, poses, log, metrics
     if not path.is_file():
         raise DatasetError(f"{path}: no such results folder or trajectory file")

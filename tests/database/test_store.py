@@ -23,9 +23,14 @@ def make_landmarks(count=5, seed=0, with_points=True):
             Landmark(
                 id=i,
                 timestamp_ns=i * 500_000_000,
-                world_from_cam=pose_from_rt(rotation_from_quat_xyzw(rng.normal(size=4)), rng.normal(size=3)),
+                world_from_cam=pose_from_rt(
+                    rotation_from_quat_xyzw(rng.normal(size=4)), rng.normal(size=3)
+                ),
                 camera=CAMERA,
-                features=Features(rng.uniform(0, 60, (n, 2)).astype(np.float32), rng.integers(0, 256, (n, 32), dtype=np.uint8)),
+                features=Features(
+                    rng.uniform(0, 60, (n, 2)).astype(np.float32),
+                    rng.integers(0, 256, (n, 32), dtype=np.uint8),
+                ),
                 points_world=points if with_points else None,
             )
         )
@@ -48,8 +53,12 @@ def test_round_trip(tmp_path):
         for original, loaded in zip(landmarks, database.iter_landmarks(batch=2), strict=True):
             assert loaded.id == original.id and loaded.timestamp_ns == original.timestamp_ns
             np.testing.assert_allclose(loaded.world_from_cam, original.world_from_cam, atol=1e-12)
-            np.testing.assert_array_equal(loaded.features.descriptors, original.features.descriptors)
-            np.testing.assert_array_equal(loaded.features.keypoints_uv, original.features.keypoints_uv)
+            np.testing.assert_array_equal(
+                loaded.features.descriptors, original.features.descriptors
+            )
+            np.testing.assert_array_equal(
+                loaded.features.keypoints_uv, original.features.keypoints_uv
+            )
             np.testing.assert_array_equal(loaded.points_world, original.points_world)
     landmark_map = LandmarkMap.load(tmp_path / "map.db")
     view = landmark_map.landmark(3)
@@ -60,7 +69,7 @@ def test_round_trip(tmp_path):
 
 def test_refuses_to_overwrite_without_force(tmp_path):
     write(tmp_path / "map.db", make_landmarks(2))
-    with pytest.raises(DatabaseError, match="exists; pass --force"):
+    with pytest.raises(DatabaseError, match=r"exists; pass --force"):
         write(tmp_path / "map.db", make_landmarks(3))
     write(tmp_path / "map.db", make_landmarks(3), overwrite=True)
     assert len(LandmarkDatabase(tmp_path / "map.db")) == 3
@@ -70,10 +79,14 @@ def test_an_interrupted_build_leaves_nothing_behind(tmp_path):
     write(tmp_path / "old.db", make_landmarks(2))
     before = (tmp_path / "old.db").read_bytes()
     for target in ("new.db", "old.db"):
-        with pytest.raises(KeyboardInterrupt):
-            with DatabaseWriter(tmp_path / target, FeatureSettings(), KeyframeSettings(), overwrite=True) as writer:
-                writer.add(make_landmarks(1)[0])
-                raise KeyboardInterrupt
+        with (
+            pytest.raises(KeyboardInterrupt),
+            DatabaseWriter(
+                tmp_path / target, FeatureSettings(), KeyframeSettings(), overwrite=True
+            ) as writer,
+        ):
+            writer.add(make_landmarks(1)[0])
+            raise KeyboardInterrupt
     assert not (tmp_path / "new.db").exists()
     assert (tmp_path / "old.db").read_bytes() == before  # the old database is untouched
     assert sorted(path.name for path in tmp_path.iterdir()) == ["old.db"]  # no partial files
@@ -86,7 +99,7 @@ def test_corrupt_and_foreign_files_are_rejected_with_the_path(tmp_path):
         LandmarkDatabase(garbage)
     foreign = tmp_path / "foreign.db"
     sqlite3.connect(foreign).execute("CREATE TABLE t (x)").connection.commit()
-    with pytest.raises(DatabaseError, match="foreign.db"):
+    with pytest.raises(DatabaseError, match=r"foreign\.db"):
         LandmarkDatabase(foreign)
     with pytest.raises(DatabaseError, match="no such database file"):
         LandmarkDatabase(tmp_path / "missing.db")

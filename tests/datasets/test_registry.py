@@ -14,7 +14,14 @@ def test_unknown_layout_names_the_path_and_the_known_layouts(tmp_path):
 
 @pytest.mark.parametrize(
     ("text", "expected"),
-    [("", list(range(10))), ("2:5", [2, 3, 4]), (":3", [0, 1, 2]), ("5:", [5, 6, 7, 8, 9]), ("0:10:4", [0, 4, 8]), ("-2:", [8, 9])],
+    [
+        ("", list(range(10))),
+        ("2:5", [2, 3, 4]),
+        (":3", [0, 1, 2]),
+        ("5:", [5, 6, 7, 8, 9]),
+        ("0:10:4", [0, 4, 8]),
+        ("-2:", [8, 9]),
+    ],
 )
 def test_frame_selection(text, expected):
     assert list(FrameSelection.parse(text).indices(10)) == expected

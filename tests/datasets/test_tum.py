@@ -27,7 +27,9 @@ def write_small_tum(folder: Path, name_hint: str = "") -> Path:
     rgb_lines = [f"# color images\n# file: '{name_hint}'\n# timestamp filename"]
     depth_lines = ["# depth maps"]
     for i, stamp in enumerate(["100.000000", "100.033333", "100.066667"]):
-        cv2.imwrite(str(folder / "rgb" / f"{stamp}.png"), rng.integers(0, 255, (24, 32, 3), dtype=np.uint8))
+        cv2.imwrite(
+            str(folder / "rgb" / f"{stamp}.png"), rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)
+        )
         rgb_lines.append(f"{stamp} rgb/{stamp}.png")
         depth = np.full((24, 32), 5000 * (i + 1), dtype=np.uint16)
         depth[0, 0] = 0
@@ -78,7 +80,9 @@ def test_malformed_lines_name_file_and_line(tmp_path):
     lines = (folder / "groundtruth.txt").read_text().splitlines()
     lines[3] = "100.02 1 2 3 0 0 0"  # 7 fields
     (folder / "groundtruth.txt").write_text("\n".join(lines) + "\n")
-    with pytest.raises(DatasetError, match=r"groundtruth.txt:4: expected 'timestamp tx ty tz qx qy qz qw'"):
+    with pytest.raises(
+        DatasetError, match=r"groundtruth.txt:4: expected 'timestamp tx ty tz qx qy qz qw'"
+    ):
         open_dataset(folder)
     lines[3] = "100.02 1 2 3 0 0 0 0"  # zero quaternion
     (folder / "groundtruth.txt").write_text("\n".join(lines) + "\n")
@@ -146,7 +150,7 @@ def test_write_and_read_back_a_sequence(tmp_path):
         np.testing.assert_allclose(loaded.depth_m[valid], original.depth_m[valid], atol=1.0 / 5000)
         assert np.all(np.isnan(loaded.depth_m[~valid]))
         np.testing.assert_allclose(loaded.world_from_cam, original.world_from_cam, atol=1e-9)
-    stamps, poses = read_trajectory(tmp_path / "seq" / "groundtruth.txt")
+    stamps, _ = read_trajectory(tmp_path / "seq" / "groundtruth.txt")
     assert stamps.tolist() == [frame.timestamp_ns for frame in frames]
     selected = [index for index in FrameSelection.parse("1:4:2").indices(len(dataset))]
     assert selected == [1, 3]

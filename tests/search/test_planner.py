@@ -7,7 +7,9 @@ from cloudvslam.search.planner import SearchPlanner
 
 def planner_on_a_floor(count: int = 400, seed: int = 0) -> tuple[SearchPlanner, np.ndarray]:
     rng = np.random.default_rng(seed)
-    positions = np.column_stack([rng.uniform(-5, 5, count), rng.uniform(-3, 3, count), rng.normal(1.2, 0.01, count)])
+    positions = np.column_stack(
+        [rng.uniform(-5, 5, count), rng.uniform(-3, 3, count), rng.normal(1.2, 0.01, count)]
+    )
     # Put some landmarks exactly on the square's edges and inner cell borders.
     positions[:4, :2] = [[1.0, 0.0], [-1.0, 1.0], [1.0 / 3.0, 0.0], [0.0, -1.0 / 3.0]]
     ids = np.arange(100, 100 + count)
@@ -55,7 +57,9 @@ def test_whole_database_split_into_balanced_parts():
 
 def test_pca_ground_plane_finds_the_floor_whatever_axis_is_up():
     rng = np.random.default_rng(4)
-    floor = np.column_stack([rng.uniform(-4, 4, 200), rng.normal(0, 0.02, 200), rng.uniform(-2, 2, 200)])
+    floor = np.column_stack(
+        [rng.uniform(-4, 4, 200), rng.normal(0, 0.02, 200), rng.uniform(-2, 2, 200)]
+    )
     plane = GroundPlane.from_positions(floor)  # y is up here
     normal = np.cross(plane.axes[0], plane.axes[1])
     assert abs(abs(normal[1]) - 1.0) < 0.01

@@ -66,7 +66,26 @@ class SearchBackend(Protocol):
 BACKENDS: dict[str, str] = {
     "inline": "cloudvslam.backends.inline:InlineBackend",
     "process": "cloudvslam.backends.process:ProcessBackend",
+    "ray": "cloudvslam.backends.ray_backend:RayBackend",
+    "ros": "cloudvslam.ros.backend:RosBackend",
 }
+
+# Backends whose workers sit behind a network: a frame waits for them at most a deadline,
+# derived from the frame period unless configured (see ``default_deadline_s``).
+NETWORKED_BACKENDS = frozenset({"ray", "ros"})
+
+
+def default_deadline_s(backend_name: str, frame_period_s: float | None) -> float | None:
+    """The per-frame search deadline when none is configured.
+
+    Local backends wait for every answer (None). Networked ones give a frame three frame
+    periods (at least 100 ms): long enough for a full-database search round on a healthy
+    cluster, short enough that a dead or stalled worker costs a few dropped frames, not a hang.
+    """
+    if backend_name not in NETWORKED_BACKENDS:
+        return None
+    period = frame_period_s if frame_period_s and frame_period_s > 0 else 1.0 / 30.0
+    return max(0.1, 3.0 * period)
 
 
 def make_backend(

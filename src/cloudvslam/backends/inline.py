@@ -20,7 +20,9 @@ class InlineBackend:
     name = "inline"
 
     def __init__(self, landmark_map: LandmarkMap, task_settings: TaskSettings) -> None:
-        self._runner = TaskRunner(landmark_map, task_settings, worker="inline", node=socket.gethostname())
+        self._runner = TaskRunner(
+            landmark_map, task_settings, worker="inline", node=socket.gethostname()
+        )
 
     @classmethod
     def from_settings(

@@ -7,6 +7,7 @@ tasks re-sent to a live worker (counted as retries) and is restarted in the back
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -29,7 +30,9 @@ logger = logging.getLogger(__name__)
 _START_TIMEOUT_S = 120.0
 
 
-def _worker_main(connection: Connection, database_path: str, settings: TaskSettings, label: str) -> None:
+def _worker_main(
+    connection: Connection, database_path: str, settings: TaskSettings, label: str
+) -> None:
     """Entry point of a worker process: load the map, then answer search messages."""
     # One thread per worker: the pool is the parallelism; nested threads would oversubscribe.
     os.environ["OMP_NUM_THREADS"] = "1"
@@ -45,7 +48,15 @@ def _worker_main(connection: Connection, database_path: str, settings: TaskSetti
         connection.send(("error", f"{label}: {error}"))
         return
     connection.send(
-        ("ready", {"pid": os.getpid(), "landmarks": len(landmark_map), "bytes": landmark_map.nbytes(), "kernel": runner.kernel.name})
+        (
+            "ready",
+            {
+                "pid": os.getpid(),
+                "landmarks": len(landmark_map),
+                "bytes": landmark_map.nbytes(),
+                "kernel": runner.kernel.name,
+            },
+        )
     )
     while True:
         try:
@@ -187,10 +198,8 @@ class ProcessBackend:
 
     def close(self) -> None:
         for worker in self._workers:
-            try:
+            with contextlib.suppress(OSError, ValueError):
                 worker.connection.send(("stop",))
-            except (OSError, ValueError):
-                pass
         for worker in self._workers:
             worker.process.join(timeout=5)
             if worker.process.is_alive():
@@ -217,7 +226,9 @@ class ProcessBackend:
         try:
             kind, payload = worker.connection.recv()
         except (EOFError, OSError):
-            raise BackendError(f"{worker.label} exited while starting (exit code {worker.process.exitcode})") from None
+            raise BackendError(
+                f"{worker.label} exited while starting (exit code {worker.process.exitcode})"
+            ) from None
         if kind == "error":
             raise BackendError(payload)
         worker.ready, worker.info = True, payload

@@ -69,18 +69,26 @@ def build_database(
     started = time.perf_counter()
     indices = list((selection or FrameSelection()).indices(len(dataset)))
     stamps = [dataset.timestamp_ns(index) for index in indices]
-    keyframes = [indices[position] for position in select_keyframes(stamps, config.keyframes.rate_hz)]
+    keyframes = [
+        indices[position] for position in select_keyframes(stamps, config.keyframes.rate_hz)
+    ]
     extractor = FeatureExtractor.from_settings(config.features)
     metadata = {
         "source": json.dumps(
-            {"dataset": str(dataset.path), "format": dataset.format_name, "frames": str(selection or FrameSelection())}
+            {
+                "dataset": str(dataset.path),
+                "format": dataset.format_name,
+                "frames": str(selection or FrameSelection()),
+            }
         ),
         "created_unix": str(int(time.time())),
     }
     summary = BuildSummary(Path(out), 0, len(indices), len(keyframes))
     with DatabaseWriter(out, config.features, config.keyframes, metadata, overwrite) as writer:
         for done, index in enumerate(keyframes, start=1):
-            landmark = _make_landmark(dataset, index, summary.landmarks, extractor, config, summary.skipped)
+            landmark = _make_landmark(
+                dataset, index, summary.landmarks, extractor, config, summary.skipped
+            )
             if landmark is not None:
                 writer.add(landmark, source=f"frame {index}")
                 summary.landmarks += 1

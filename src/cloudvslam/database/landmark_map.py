@@ -73,17 +73,25 @@ class LandmarkMap:
         ]
         return cls(
             ids=np.array([landmark.id for landmark in landmarks], dtype=np.int64),
-            world_from_cam=np.array([landmark.world_from_cam for landmark in landmarks]).reshape(-1, 4, 4),
-            timestamps_ns=np.array([landmark.timestamp_ns for landmark in landmarks], dtype=np.int64),
+            world_from_cam=np.array([landmark.world_from_cam for landmark in landmarks]).reshape(
+                -1, 4, 4
+            ),
+            timestamps_ns=np.array(
+                [landmark.timestamp_ns for landmark in landmarks], dtype=np.int64
+            ),
             camera_index=np.array(camera_index, dtype=np.int32),
             cameras=cameras,
             offsets=offsets,
-            keypoints_uv=stack([landmark.features.keypoints_uv for landmark in landmarks], 2, "float32"),
+            keypoints_uv=stack(
+                [landmark.features.keypoints_uv for landmark in landmarks], 2, "float32"
+            ),
             descriptors=stack(
                 [landmark.features.descriptors for landmark in landmarks], DESCRIPTOR_BYTES, "uint8"
             ),
             points_world=stack(points, 3, "float32"),
-            has_points=np.array([landmark.points_world is not None for landmark in landmarks], dtype=bool),
+            has_points=np.array(
+                [landmark.points_world is not None for landmark in landmarks], dtype=bool
+            ),
         )
 
     @classmethod
@@ -106,7 +114,9 @@ class LandmarkMap:
             DatabaseError: If an id is not in this map.
         """
         try:
-            return np.array([self._row_of[int(landmark_id)] for landmark_id in landmark_ids], dtype=np.int64)
+            return np.array(
+                [self._row_of[int(landmark_id)] for landmark_id in landmark_ids], dtype=np.int64
+            )
         except KeyError as error:
             raise DatabaseError(f"landmark {error.args[0]} is not in this map") from None
 
@@ -123,7 +133,9 @@ class LandmarkMap:
             return self.descriptors[starts[0] : stops[-1]], local
         if not len(rows):
             return self.descriptors[:0], local
-        index = np.concatenate([np.arange(start, stop) for start, stop in zip(starts, stops, strict=True)])
+        index = np.concatenate(
+            [np.arange(start, stop) for start, stop in zip(starts, stops, strict=True)]
+        )
         return self.descriptors[index], local
 
     def landmark(self, landmark_id: int) -> Landmark:
@@ -141,5 +153,12 @@ class LandmarkMap:
 
     def nbytes(self) -> int:
         """Memory held by the arrays."""
-        arrays = (self.ids, self.world_from_cam, self.offsets, self.keypoints_uv, self.descriptors, self.points_world)
+        arrays = (
+            self.ids,
+            self.world_from_cam,
+            self.offsets,
+            self.keypoints_uv,
+            self.descriptors,
+            self.points_world,
+        )
         return int(sum(array.nbytes for array in arrays))

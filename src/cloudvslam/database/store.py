@@ -115,7 +115,9 @@ class LandmarkDatabase:
         Raises:
             DatabaseError: If there is no such landmark or its row is corrupt.
         """
-        rows = self._query(f"SELECT {_LANDMARK_COLUMNS} FROM landmarks WHERE id = ?", (int(landmark_id),))
+        rows = self._query(
+            f"SELECT {_LANDMARK_COLUMNS} FROM landmarks WHERE id = ?", (int(landmark_id),)
+        )
         if not rows:
             raise DatabaseError(f"{self.path}: no landmark with id {landmark_id}")
         return self._decode(rows[0])
@@ -215,7 +217,9 @@ class DatabaseWriter:
         self._connection: sqlite3.Connection | None = None
 
     def __enter__(self) -> DatabaseWriter:
-        handle, name = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent)
+        handle, name = tempfile.mkstemp(
+            prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent
+        )
         os.close(handle)
         self._temporary = Path(name)
         self._connection = sqlite3.connect(self._temporary)
@@ -277,13 +281,23 @@ class DatabaseWriter:
             camera_id = len(self._cameras) + 1
             self._connection.execute(
                 "INSERT INTO cameras VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (camera_id, camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy),
+                (
+                    camera_id,
+                    camera.width,
+                    camera.height,
+                    camera.fx,
+                    camera.fy,
+                    camera.cx,
+                    camera.cy,
+                ),
             )
             self._cameras[camera] = camera_id
         return self._cameras[camera]
 
 
-def _decode_array(blob: bytes, dtype: str, shape: tuple[int, int], where: str, name: str) -> np.ndarray:
+def _decode_array(
+    blob: bytes, dtype: str, shape: tuple[int, int], where: str, name: str
+) -> np.ndarray:
     expected = shape[0] * shape[1] * np.dtype(dtype).itemsize
     if not isinstance(blob, bytes) or len(blob) != expected:
         size = len(blob) if isinstance(blob, bytes) else type(blob).__name__

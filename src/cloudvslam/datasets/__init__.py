@@ -37,7 +37,9 @@ def detect_format(path: Path) -> str:
     return matches[0]
 
 
-def open_dataset(path: Path, intrinsics: Intrinsics | None = None, format_name: str | None = None) -> Dataset:
+def open_dataset(
+    path: Path, intrinsics: Intrinsics | None = None, format_name: str | None = None
+) -> Dataset:
     """Open a dataset, detecting its layout unless ``format_name`` is given.
 
     Raises:

@@ -83,7 +83,9 @@ class FrameSelection:
         return range(length)[slice(self.start, self.stop, self.step)]
 
     def __str__(self) -> str:
-        text = f"{'' if self.start is None else self.start}:{'' if self.stop is None else self.stop}"
+        text = (
+            f"{'' if self.start is None else self.start}:{'' if self.stop is None else self.stop}"
+        )
         return text + (f":{self.step}" if self.step is not None else "")
 
 
@@ -141,7 +143,9 @@ def read_depth(path: Path, units_per_metre: float, invalid: tuple[int, ...] = (0
     if raw is None:
         raise FrameError(f"{path}: cannot read depth image (missing or not an image)")
     if raw.ndim != 2 or raw.dtype != np.uint16:
-        raise FrameError(f"{path}: depth must be single-channel 16-bit, got {raw.dtype} {raw.shape}")
+        raise FrameError(
+            f"{path}: depth must be single-channel 16-bit, got {raw.dtype} {raw.shape}"
+        )
     depth = raw.astype(np.float32) / np.float32(units_per_metre)
     depth[np.isin(raw, invalid)] = np.nan
     return depth

@@ -1,4 +1,4 @@
-"""Where a sequence's camera intrinsics come from: a flag, a ``camera.json``, or published values."""
+"""Where a sequence's camera intrinsics come from: a flag, ``camera.json``, or published values."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Microsoft 7-Scenes per-frame layout: ``frame-XXXXXX.color.png|jpg``, ``.depth.png``, ``.pose.txt``.
+"""The Microsoft 7-Scenes per-frame layout, one folder per sequence:
+``frame-XXXXXX.color.png|jpg``, ``frame-XXXXXX.depth.png`` and ``frame-XXXXXX.pose.txt``.
 
 As published with the dataset (J. Shotton et al., "Scene Coordinate Regression Forests for
 Camera Relocalization in RGB-D Images", CVPR 2013): depth is uint16 millimetres with 0 and
@@ -36,7 +37,9 @@ class SevenScenesDataset:
     """
 
     format_name: ClassVar[str] = "7scenes"
-    layout_hint: ClassVar[str] = "frame-XXXXXX.color.png|jpg, frame-XXXXXX.depth.png, frame-XXXXXX.pose.txt"
+    layout_hint: ClassVar[str] = (
+        "frame-XXXXXX.color.png|jpg, frame-XXXXXX.depth.png, frame-XXXXXX.pose.txt"
+    )
 
     def __init__(self, path: Path, intrinsics: Intrinsics | None = None) -> None:
         self.path = Path(path)
@@ -46,7 +49,9 @@ class SevenScenesDataset:
             if match:
                 colors[int(match.group(1))] = entry
         if not colors:
-            raise DatasetError(f"{self.path}: no frame-XXXXXX.color.png|jpg; expected the 7-Scenes layout")
+            raise DatasetError(
+                f"{self.path}: no frame-XXXXXX.color.png|jpg; expected the 7-Scenes layout"
+            )
         self._numbers = sorted(colors)
         self._colors = [colors[number] for number in self._numbers]
         self.has_depth = self._depth_path(0).is_file()
@@ -102,7 +107,9 @@ class SevenScenesDataset:
             try:
                 values = [float(value) for value in line.split()]
             except ValueError:
-                raise DatasetError(f"{path}:{number}: expected 4 numbers, got {line.strip()!r}") from None
+                raise DatasetError(
+                    f"{path}:{number}: expected 4 numbers, got {line.strip()!r}"
+                ) from None
             if len(values) != 4:
                 raise DatasetError(f"{path}:{number}: expected 4 numbers, got {len(values)}")
             rows.append(values)
@@ -112,4 +119,3 @@ class SevenScenesDataset:
         if not is_rigid(pose):
             raise DatasetError(f"{path}: not a rigid camera-to-world transform")
         return pose
-

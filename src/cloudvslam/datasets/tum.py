@@ -83,7 +83,8 @@ def read_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     for number, fields in _data_lines(path):
         if len(fields) != 8:
             raise DatasetError(
-                f"{path}:{number}: expected 'timestamp tx ty tz qx qy qz qw', got {len(fields)} fields"
+                f"{path}:{number}: expected 'timestamp tx ty tz qx qy qz qw', "
+                f"got {len(fields)} fields"
             )
         timestamp = _timestamp(path, number, fields[0])
         try:
@@ -261,13 +262,17 @@ def write_tum_sequence(folder: Path, frames: Iterable[Frame], *, source: str = "
     for frame in frames:
         stamp = format_timestamp(frame.timestamp_ns)
         camera = frame.camera
-        cv2.imwrite(str(folder / "rgb" / f"{stamp}.png"), frame.color_bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        cv2.imwrite(
+            str(folder / "rgb" / f"{stamp}.png"), frame.color_bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1]
+        )
         rgb_lines.append(f"{stamp} rgb/{stamp}.png")
         if frame.depth_m is not None:
             (folder / "depth").mkdir(exist_ok=True)
             depth = np.nan_to_num(frame.depth_m, nan=0.0) * DEPTH_UNITS_PER_METRE
             depth_raw = np.clip(np.round(depth), 0, 65535).astype(np.uint16)
-            cv2.imwrite(str(folder / "depth" / f"{stamp}.png"), depth_raw, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            cv2.imwrite(
+                str(folder / "depth" / f"{stamp}.png"), depth_raw, [cv2.IMWRITE_PNG_COMPRESSION, 1]
+            )
             depth_lines.append(f"{stamp} depth/{stamp}.png")
         if frame.world_from_cam is not None:
             stamps.append(frame.timestamp_ns)

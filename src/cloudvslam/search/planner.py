@@ -20,7 +20,9 @@ class SearchPlanner:
         grid: Cells per side of the neighbourhood (3 for the paper's 9 parts).
     """
 
-    def __init__(self, landmark_ids: np.ndarray, positions_xyz: np.ndarray, plane: GroundPlane, grid: int = 3) -> None:
+    def __init__(
+        self, landmark_ids: np.ndarray, positions_xyz: np.ndarray, plane: GroundPlane, grid: int = 3
+    ) -> None:
         self.landmark_ids = np.asarray(landmark_ids, dtype=np.int64)
         self.plane = plane
         self.grid = grid
@@ -43,7 +45,9 @@ class SearchPlanner:
         cell_size = 2.0 * radius / self.grid
         cells = np.clip(np.floor((offset + radius) / cell_size).astype(int), 0, self.grid - 1)
         part_of = cells[:, 1] * self.grid + cells[:, 0]
-        excluded = np.isin(self.landmark_ids, np.fromiter(exclude, dtype=np.int64, count=len(exclude)))
+        excluded = np.isin(
+            self.landmark_ids, np.fromiter(exclude, dtype=np.int64, count=len(exclude))
+        )
         chosen = inside & ~excluded
         tasks = []
         for part in range(self.grid * self.grid):
@@ -60,9 +64,13 @@ class SearchPlanner:
     def whole(self, parts: int, exclude: Collection[int] = ()) -> list[SearchTask]:
         """Every landmark not in ``exclude``, split into ``parts`` tasks of near-equal size
         (consecutive ids, so a worker reads one contiguous block)."""
-        excluded = np.isin(self.landmark_ids, np.fromiter(exclude, dtype=np.int64, count=len(exclude)))
+        excluded = np.isin(
+            self.landmark_ids, np.fromiter(exclude, dtype=np.int64, count=len(exclude))
+        )
         remaining = self.landmark_ids[~excluded]
         chunks = np.array_split(remaining, max(1, min(parts, len(remaining))))
         return [
-            SearchTask(part, tuple(int(i) for i in chunk)) for part, chunk in enumerate(chunks) if len(chunk)
+            SearchTask(part, tuple(int(i) for i in chunk))
+            for part, chunk in enumerate(chunks)
+            if len(chunk)
         ]

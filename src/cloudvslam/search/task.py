@@ -80,7 +80,8 @@ class TaskRunner:
 
         # Verification is the expensive part: only the best-matched landmarks get it.
         order = sorted(
-            range(len(per_landmark)), key=lambda i: (-len(per_landmark[i][1]), int(self.map.ids[per_landmark[i][0]]))
+            range(len(per_landmark)),
+            key=lambda i: (-len(per_landmark[i][1]), int(self.map.ids[per_landmark[i][0]])),
         )
         candidates = []
         for i in order[: verify.verify_top]:
@@ -113,7 +114,9 @@ class TaskRunner:
     def _verify(self, query: QueryFeatures, row: int, matches: Matches) -> Candidate:
         verify = self.settings.verify
         start, stop = self.map.offsets[row], self.map.offsets[row + 1]
-        use_pnp = verify.method == "pnp" or (verify.method == "auto" and bool(self.map.has_points[row]))
+        use_pnp = verify.method == "pnp" or (
+            verify.method == "auto" and bool(self.map.has_points[row])
+        )
         if use_pnp and self.map.has_points[row]:
             result = verify_pnp(
                 query.features.keypoints_uv,

@@ -1,0 +1,155 @@
+"""synthesize: determinism, the written TUM sequence, ground-truth consistency, bad settings."""
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cloudvslam.datasets import open_dataset
+from cloudvslam.errors import ConfigError
+from cloudvslam.synth import (
+    SynthSettings,
+    make_scene,
+    make_trajectory,
+    read_synth_info,
+    read_synth_settings,
+    synthesize,
+)
+
+# Small and short: 160 x 120 (the 640 x 480 camera scaled by 1/4), 1 s laps at 12 Hz.
+SMALL = SynthSettings(
+    width=160,
+    height=120,
+    fx=131.25,
+    fy=131.25,
+    cx=79.625,
+    cy=59.625,
+    fps=12.0,
+    lap_seconds=1.0,
+    pixels_per_metre=100.0,
+)
+
+
+def folder_bytes(folder: Path) -> dict[str, bytes]:
+    return {
+        str(path.relative_to(folder)): path.read_bytes()
+        for path in sorted(folder.rglob("*"))
+        if path.is_file()
+    }
+
+
+def test_same_settings_give_identical_files_and_another_seed_other_images(tmp_path):
+    first = synthesize(tmp_path / "a", SMALL, workers=1)
+    synthesize(tmp_path / "b", SMALL, workers=1)
+    synthesize(tmp_path / "c", replace(SMALL, seed=1), workers=1)
+    files_a, files_b = folder_bytes(tmp_path / "a"), folder_bytes(tmp_path / "b")
+    files_c = folder_bytes(tmp_path / "c")
+    assert files_a == files_b
+    assert first.frames == 24 and len([name for name in files_a if name.startswith("rgb/")]) == 24
+    images = [name for name in files_a if name.startswith("rgb/")]
+    assert all(files_a[name] != files_c[name] for name in images)
+
+
+def test_worker_processes_write_the_same_bytes(tmp_path):
+    synthesize(tmp_path / "one", SMALL, workers=1)
+    synthesize(tmp_path / "two", SMALL, workers=2)
+    assert folder_bytes(tmp_path / "one") == folder_bytes(tmp_path / "two")
+
+
+def test_sequence_reads_back_with_camera_ground_truth_and_depth(tmp_path):
+    calls = []
+    summary = synthesize(tmp_path, SMALL, lambda done, total: calls.append((done, total)))
+    dataset = open_dataset(tmp_path)
+    trajectory = make_trajectory(SMALL, make_scene(SMALL))
+
+    assert dataset.format_name == "tum"
+    assert dataset.camera == SMALL.camera
+    assert len(dataset) == summary.frames == len(trajectory) == 24
+    assert dataset.has_depth
+    assert calls[-1] == (24, 24) and [done for done, _ in calls] == sorted(
+        done for done, _ in calls
+    )
+    for index in (0, 7, 23):
+        frame = dataset.load_frame(index)
+        assert frame.timestamp_ns == trajectory.timestamps_ns[index] == round(index * 1e9 / 12)
+        np.testing.assert_allclose(
+            frame.world_from_cam, trajectory.world_from_cam[index], atol=1e-8
+        )
+        assert frame.color_bgr.shape == (120, 160, 3)
+        # Depth of a room: every pixel hits a surface between 0.5 m and 7.3 m (the diagonal).
+        assert np.all(np.isfinite(frame.depth_m))
+        assert frame.depth_m.min() > 0.5 and frame.depth_m.max() < 7.3
+
+    info = read_synth_info(tmp_path)
+    assert info == summary
+    assert info.lap_start_indices == (0, 12)
+    assert read_synth_settings(tmp_path) == SMALL
+    assert json.loads((tmp_path / "synth.json").read_text())["settings"]["scene"] == "room"
+    assert read_synth_info(tmp_path / "rgb") is None
+
+
+def test_depth_and_poses_agree_between_the_laps(tmp_path):
+    # Back-project pixels of a lap-1 frame with its depth and pose, project them into the
+    # nearest lap-2 frame: where that frame sees the same point (equal depth), colours agree.
+    synthesize(tmp_path, SMALL)
+    dataset = open_dataset(tmp_path)
+    camera = dataset.camera
+    positions = np.array([dataset.ground_truth(i)[:3, 3] for i in range(len(dataset))])
+    a = 4
+    b = 12 + int(np.argmin(np.linalg.norm(positions[12:] - positions[a], axis=1)))
+    frame_a, frame_b = dataset.load_frame(a), dataset.load_frame(b)
+    assert 0.05 < np.linalg.norm(positions[a] - positions[b]) < 0.3  # not the same view
+
+    v, u = np.mgrid[4 : camera.height - 4 : 3, 4 : camera.width - 4 : 3].reshape(2, -1)
+    z = frame_a.depth_m[v, u].astype(np.float64)
+    points_a = np.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], 1)
+    b_from_a = np.linalg.inv(frame_b.world_from_cam) @ frame_a.world_from_cam
+    points_b = points_a @ b_from_a[:3, :3].T + b_from_a[:3, 3]
+    u_b = np.rint(camera.fx * points_b[:, 0] / points_b[:, 2] + camera.cx).astype(int)
+    v_b = np.rint(camera.fy * points_b[:, 1] / points_b[:, 2] + camera.cy).astype(int)
+    inside = (u_b >= 0) & (u_b < camera.width) & (v_b >= 0) & (v_b < camera.height)
+    u, v, u_b, v_b, points_b = u[inside], v[inside], u_b[inside], v_b[inside], points_b[inside]
+    seen = np.abs(frame_b.depth_m[v_b, u_b] - points_b[:, 2]) < 0.02 * points_b[:, 2]
+    assert seen.mean() > 0.8
+
+    colours_a = frame_a.color_bgr[v[seen], u[seen]].astype(float)
+    colours_b = frame_b.color_bgr[v_b[seen], u_b[seen]].astype(float)
+    difference = np.median(np.abs(colours_a - colours_b).mean(axis=1))
+    shuffled = np.median(np.abs(colours_a - np.roll(colours_b, 37, axis=0)).mean(axis=1))
+    assert difference < 15.0
+    assert shuffled > 3 * difference
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [
+        ({"scene": "castle"}, "scene"),
+        ({"width": 0}, "width"),
+        ({"height": -4}, "height"),
+        ({"fx": 0.0}, "fx"),
+        ({"fps": -30.0}, "fps"),
+        ({"laps": 0}, "laps"),
+        ({"lap_seconds": 0.0}, "lap_seconds"),
+        ({"size": 0}, "size"),
+        ({"seed": -1}, "seed"),
+        ({"pixels_per_metre": float("nan")}, "pixels_per_metre"),
+        ({"width": 64.5}, "width"),
+    ],
+)
+def test_invalid_settings_raise_config_error_naming_the_setting(change, named):
+    with pytest.raises(ConfigError, match=named):
+        SynthSettings(**change)
+
+
+def test_a_folder_of_other_files_is_refused_and_an_earlier_sequence_replaced(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match=r"notes\.txt"):
+        synthesize(tmp_path, SMALL)
+    (tmp_path / "notes.txt").unlink()
+    synthesize(tmp_path, replace(SMALL, fps=6.0))
+    summary = synthesize(tmp_path, SMALL)
+    assert summary.frames == 24 and len(list((tmp_path / "rgb").iterdir())) == 24
+    with pytest.raises(ConfigError, match="workers"):
+        synthesize(tmp_path, SMALL, workers=0)
