@@ -107,6 +107,28 @@ def _progress(description: str, total: int | None = None):
         yield update
 
 
+@contextmanager
+def _phase_progress():
+    """A progress display for work in phases, updated as ``update(phase, done, total)``."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=error_console,
+    ) as progress:
+        tasks: dict[str, Any] = {}
+
+        def update(phase: str, done: int, total: int) -> None:
+            if phase not in tasks:
+                tasks[phase] = progress.add_task(phase, total=total)
+            progress.update(tasks[phase], completed=done, total=total)
+
+        yield update
+
+
 @app.command()
 def synth(
     out: Annotated[Path, typer.Argument(help="Folder to write the sequence to (TUM layout).")],
@@ -200,17 +222,65 @@ def build_db(
         flags,
     )
     source = open_dataset(dataset, _intrinsics(intrinsics))
-    with _progress("keyframes") as update:
+    with _phase_progress() as update:
         summary = build_database(
             source, out, build_config, _selection(frames), force, progress=update
         )
     console.print(
         f"wrote {summary.landmarks} landmarks from {summary.keyframes} keyframes "
-        f"({summary.frames_considered} frames considered) to {summary.path} "
-        f"in {summary.seconds:.1f} s"
+        f"({summary.frames_considered} frames considered, vocabulary of "
+        f"{summary.vocabulary_words} words) to {summary.path} in {summary.seconds:.1f} s"
     )
-    for reason in summary.skipped:
+    _report_skipped(summary.skipped)
+
+
+def _report_skipped(skipped: list[str]) -> None:
+    for reason in skipped:
         error_console.print(f"[yellow]skipped[/] {reason}")
+
+
+@db_app.command("add")
+def db_add(
+    database: Annotated[Path, typer.Argument(help="Existing database file.")],
+    dataset: Annotated[Path, typer.Argument(help="Dataset with the new pass.")],
+    frames: FramesOption = None,
+    rate: Annotated[
+        float | None, typer.Option(help="Keyframes per second (the database's).")
+    ] = None,
+    intrinsics: IntrinsicsOption = None,
+) -> None:
+    """Add keyframes of another pass; the retrieval index is updated, not rebuilt."""
+    from cloudvslam.database import add_to_database
+    from cloudvslam.datasets import open_dataset
+
+    source = open_dataset(dataset, _intrinsics(intrinsics))
+    with _phase_progress() as update:
+        summary = add_to_database(source, database, _selection(frames), rate, progress=update)
+    console.print(
+        f"added {summary.landmarks} landmarks from {summary.keyframes} keyframes to "
+        f"{summary.path} in {summary.seconds:.1f} s"
+    )
+    _report_skipped(summary.skipped)
+
+
+@db_app.command("index")
+def db_index(
+    database: Annotated[Path, typer.Argument(help="Database file.")],
+    branching: Annotated[int, typer.Option(help="Children per vocabulary node.")] = 10,
+    depth: Annotated[int, typer.Option(help="Vocabulary levels (0: from the map size).")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of the training sample.")] = 0,
+) -> None:
+    """Retrain the vocabulary on the database's own descriptors and re-index every landmark."""
+    from cloudvslam.config import VocabularySettings
+    from cloudvslam.database import reindex_database
+
+    settings = VocabularySettings(branching=branching, depth=depth, seed=seed)
+    with _phase_progress() as update:
+        vocabulary = reindex_database(database, settings, progress=update)
+    console.print(
+        f"{database}: vocabulary of {vocabulary.num_words} words "
+        f"(k={vocabulary.branching}, L={vocabulary.depth}); all landmarks indexed"
+    )
 
 
 @db_app.command("info")
@@ -249,43 +319,34 @@ def db_info(
         ("keyframes", ", ".join(f"{k}={v}" for k, v in info.keyframes.items())),
         ("source", ", ".join(f"{k}={v}" for k, v in info.source.items())),
         ("file size", f"{info.file_bytes / 1e6:.1f} MB"),
+        (
+            "retrieval vocabulary",
+            f"{info.vocabulary_words} words ({info.vocabulary_shape}), "
+            f"{info.indexed_landmarks} landmarks indexed"
+            if info.vocabulary_words
+            else "none (cloudvslam db index builds one)",
+        ),
     ]
     for name, value in rows:
         table.add_row(name, value)
     console.print(table)
 
 
-def localization_config(
-    config_file: Path | None,
-    backend: str | None = None,
-    workers: int | None = None,
-    realtime: bool | None = None,
-    rate: float | None = None,
-    pose: str | None = None,
-    radius: float | None = None,
-    max_failures: int | None = None,
-    min_inliers: int | None = None,
-    deadline_ms: float | None = None,
-    address: str | None = None,
-):
-    """Defaults < config file < flags, as one validated ``LocalizationConfig``."""
+def localization_config(config_file: Path | None, overrides: dict[str, Any] | None = None):
+    """Defaults < config file < flags, as one validated ``LocalizationConfig``.
+
+    Args:
+        config_file: TOML or JSON with sections as in ``config.json``.
+        overrides: Flag values by dotted setting name (``"backend.name"``); None values are
+            flags the user did not give.
+    """
     from cloudvslam import config as settings_module
 
-    flags: dict = {"backend": {}, "playback": {}, "pose": {}, "search": {}}
-    for section, key, value in (
-        ("backend", "name", backend),
-        ("backend", "workers", workers),
-        ("backend", "deadline_ms", deadline_ms),
-        ("backend", "address", address),
-        ("playback", "realtime", realtime),
-        ("playback", "rate", rate),
-        ("pose", "mode", pose),
-        ("search", "radius_m", radius),
-        ("search", "max_failures", max_failures),
-        ("search", "min_inliers", min_inliers),
-    ):
+    flags: dict = {}
+    for dotted, value in (overrides or {}).items():
         if value is not None:
-            flags[section][key] = value
+            section, key = dotted.split(".")
+            flags.setdefault(section, {})[key] = value
     file_layer = settings_module.load_config_file(config_file) if config_file else {}
     return settings_module.make_settings(settings_module.LocalizationConfig, file_layer, flags)
 
@@ -326,6 +387,13 @@ def localize(
     ] = None,
     deadline_ms: Annotated[float | None, typer.Option(help="Per-frame search deadline.")] = None,
     address: Annotated[str | None, typer.Option(help="Cluster address (ray backend).")] = None,
+    retrieval: Annotated[
+        str | None,
+        typer.Option(help="Bag-of-words retrieval before matching: auto, always or never."),
+    ] = None,
+    retrieval_top_k: Annotated[
+        int | None, typer.Option(help="Landmarks retrieval keeps for matching.")
+    ] = None,
     no_prior: Annotated[
         bool, typer.Option("--no-prior", help="Search every frame as if just switched on.")
     ] = False,
@@ -337,16 +405,20 @@ def localize(
 
     settings = localization_config(
         config,
-        backend,
-        workers,
-        realtime,
-        rate,
-        pose,
-        radius,
-        max_failures,
-        min_inliers,
-        deadline_ms,
-        address,
+        {
+            "backend.name": backend,
+            "backend.workers": workers,
+            "backend.deadline_ms": deadline_ms,
+            "backend.address": address,
+            "playback.realtime": realtime,
+            "playback.rate": rate,
+            "pose.mode": pose,
+            "search.radius_m": radius,
+            "search.max_failures": max_failures,
+            "search.min_inliers": min_inliers,
+            "retrieval.mode": retrieval,
+            "retrieval.top_k": retrieval_top_k,
+        },
     )
     with _progress("localizing") as update:
         run = localize_dataset(
@@ -476,12 +548,14 @@ def demo(
         boundary = round(len(open_dataset(dataset)) * split)
     source = open_dataset(dataset)
     database_path = out / "map.db"
-    with _progress("building the database (2 Hz keyframes)") as update:
+    with _phase_progress() as update:
         built = build_database(
             source, database_path, selection=FrameSelection(0, boundary), progress=update
         )
     console.print(f"database: {built.landmarks} landmarks from frames 0:{boundary}")
-    settings = localization_config(None, backend=backend, workers=workers, realtime=realtime)
+    settings = localization_config(
+        None, {"backend.name": backend, "backend.workers": workers, "playback.realtime": realtime}
+    )
     with _progress(f"localizing frames {boundary}:{len(source)}") as update:
         run = localize_dataset(
             dataset,

@@ -44,6 +44,19 @@ class KeyframeSettings(_Settings):
     max_depth_m: float = Field(10.0, gt=0.0, description="farther depth is treated as invalid")
 
 
+class VocabularySettings(_Settings):
+    """The bag-of-words vocabulary trained on the map's own descriptors at build time."""
+
+    enabled: bool = Field(True, description="train a vocabulary and index every landmark")
+    branching: int = Field(10, ge=2, le=64, description="children per vocabulary node (k)")
+    depth: int = Field(0, ge=0, le=8, description="levels (L); 0 picks one from the map size")
+    max_training_descriptors: int = Field(
+        300_000, gt=0, description="training sample size (drawn with the seed)"
+    )
+    iterations: int = Field(8, gt=0, description="k-majority iterations per node")
+    seed: int = Field(0, description="seed of the training sample and the seeding")
+
+
 class MatchSettings(_Settings):
     """Brute-force Hamming matching of the query against one landmark."""
 
@@ -60,14 +73,23 @@ class VerifySettings(_Settings):
         "auto", description="auto: PnP where the landmark has 3D points, else fundamental matrix"
     )
     min_matches: int = Field(12, ge=6, description="fewer matches: the landmark scores 0")
-    reprojection_px: float = Field(4.0, gt=0.0, description="RANSAC inlier threshold, pixels")
+    # 10 px tolerates the error of 3D points from depth that is not registered to colour
+    # (as in 7-Scenes); measured on that data: 4 px 82 %, 8 px 88 %, 10 px 88.4 % within 10 cm.
+    reprojection_px: float = Field(10.0, gt=0.0, description="RANSAC inlier threshold, pixels")
     iterations: int = Field(100, gt=0, description="RANSAC iterations (at most)")
     pnp_solver: Literal[
         "ap3p", "p3p", "epnp", "sqpnp", "usac_fast", "usac_default", "usac_magsac"
     ] = Field("ap3p", description="minimal solver inside RANSAC PnP")
     confidence: float = Field(0.99, gt=0.0, lt=1.0, description="RANSAC confidence")
+    min_inlier_cells: int = Field(
+        6,
+        ge=0,
+        le=64,
+        description="inliers must cover this many cells of an 8 x 8 grid over the query image; "
+        "a pose supported by one small patch (a repeated poster) is not trusted",
+    )
     verify_top: int = Field(
-        1, gt=0, description="per task, only the landmarks with most matches are verified"
+        2, gt=0, description="per task, only the landmarks with most matches are verified"
     )
 
 
@@ -80,10 +102,36 @@ class SearchSettings(_Settings):
         2, ge=1, description="neighbourhood rounds before the whole database is searched"
     )
     min_inliers: int = Field(20, ge=6, description="the best candidate needs this many inliers")
+    # A ratio test between places (Lowe's idea applied to landmarks): when a candidate whose
+    # pose disagrees with the best one scores nearly as well, the frame is ambiguous (repeated
+    # posters, screens) and reported lost rather than guessed.
+    ambiguity_ratio: float = Field(
+        0.8, ge=0.0, le=1.0, description="0 disables; see ambiguity_distance_m / _angle_deg"
+    )
+    ambiguity_distance_m: float = Field(0.3, gt=0.0, description="poses further apart disagree")
+    ambiguity_angle_deg: float = Field(15.0, gt=0.0, description="poses turned more disagree")
     top_k: int = Field(3, gt=0, description="candidates each task returns")
     grid: int = Field(3, ge=1, description="the neighbourhood is split into grid x grid parts")
+    full_parts: int = Field(
+        9,
+        ge=1,
+        description="parts of the whole-database search; fixed, not the worker count, so that "
+        "every backend verifies the same candidates and gives the same answer",
+    )
     plane: Literal["pca", "xy", "xz", "yz"] = Field(
         "pca", description="ground plane: principal axes of landmark positions, or two world axes"
+    )
+
+
+class RetrievalSettings(_Settings):
+    """Bag-of-words retrieval in front of brute-force matching, for large searches."""
+
+    mode: Literal["auto", "always", "never"] = Field(
+        "auto", description="auto: when a round would match more than brute_force_limit landmarks"
+    )
+    top_k: int = Field(20, gt=0, description="landmarks kept by retrieval, then matched")
+    brute_force_limit: int = Field(
+        64, gt=0, description="rounds with at most this many landmarks are matched exhaustively"
     )
 
 
@@ -98,7 +146,7 @@ class PoseSettings(_Settings):
     )
     guided_radius_px: float = Field(8.0, gt=0.0, description="search radius of guided matching")
     guided_max_distance: int = Field(50, gt=0, le=256, description="Hamming limit, guided matching")
-    refine_iterations: int = Field(2, ge=0, description="rounds of guided matching + refinement")
+    refine_iterations: int = Field(1, ge=0, description="rounds of guided matching + refinement")
 
 
 class BackendSettings(_Settings):
@@ -125,6 +173,7 @@ class LocalizationConfig(_Settings):
     match: MatchSettings = Field(default_factory=MatchSettings)
     verify: VerifySettings = Field(default_factory=VerifySettings)
     search: SearchSettings = Field(default_factory=SearchSettings)
+    retrieval: RetrievalSettings = Field(default_factory=RetrievalSettings)
     pose: PoseSettings = Field(default_factory=PoseSettings)
     backend: BackendSettings = Field(default_factory=BackendSettings)
     playback: PlaybackSettings = Field(default_factory=PlaybackSettings)
@@ -135,6 +184,7 @@ class BuildConfig(_Settings):
 
     features: FeatureSettings = Field(default_factory=FeatureSettings)
     keyframes: KeyframeSettings = Field(default_factory=KeyframeSettings)
+    vocabulary: VocabularySettings = Field(default_factory=VocabularySettings)
 
 
 # Named presets: partial overrides applied on top of the defaults.

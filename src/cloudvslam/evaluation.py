@@ -168,7 +168,16 @@ def _add_run_statistics(
     evaluation.end_to_end_ms = _percentiles(
         [result.timings_ms.get("end_to_end", np.nan) for result in processed]
     )
-    stages = ("features", "planning", "search", "matching", "verification", "pose", "total")
+    stages = (
+        "features",
+        "planning",
+        "retrieval",
+        "search",
+        "matching",
+        "verification",
+        "pose",
+        "total",
+    )
     evaluation.stage_ms = {
         stage: _percentiles([result.timings_ms.get(stage, np.nan) for result in processed])["p50"]
         for stage in stages

@@ -19,9 +19,12 @@ from cloudvslam.config import LocalizationConfig
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import ConfigError, FrameError
 from cloudvslam.features import FeatureExtractor
+from cloudvslam.geometry import invert_pose, pose_errors
 from cloudvslam.matching import refine_pose
+from cloudvslam.retrieval.index import WordHistogram
+from cloudvslam.retrieval.retriever import Retriever
 from cloudvslam.search.plane import GroundPlane
-from cloudvslam.search.planner import SearchPlanner
+from cloudvslam.search.planner import SearchPlanner, split
 from cloudvslam.types import (
     Candidate,
     Frame,
@@ -58,6 +61,8 @@ class Localizer:
         backend: Where the search tasks run.
         extractor: ORB with the database's settings.
         config: Search, pose and matching settings.
+        retriever: Bag-of-words retrieval over the map, used for rounds larger than
+            ``config.retrieval.brute_force_limit`` (or always/never, as configured).
     """
 
     def __init__(
@@ -66,8 +71,12 @@ class Localizer:
         backend: SearchBackend,
         extractor: FeatureExtractor,
         config: LocalizationConfig,
+        retriever: Retriever | None = None,
     ) -> None:
         self.map = landmark_map
+        self.retriever = retriever
+        if config.retrieval.mode == "always" and retriever is None:
+            raise ConfigError("retrieval mode 'always' needs a database with a vocabulary")
         self.backend = backend
         self.extractor = extractor
         self.config = config
@@ -113,6 +122,7 @@ class Localizer:
         )
         timings = {
             "planning": 0.0,
+            "retrieval": 0.0,
             "search": 0.0,
             "matching": 0.0,
             "verification": 0.0,
@@ -133,7 +143,12 @@ class Localizer:
         prior = self.prior_xyz if use_prior else None
         deadline = None if deadline_s is None else started + deadline_s
 
+        histogram: list[WordHistogram] = []  # computed once, when retrieval is first needed
+
         def run_round(tasks: list[SearchTask], stage: Stage) -> Candidate | None:
+            tasks = self._retrieve(query, tasks, stage, histogram, timings)
+            if not tasks:
+                return None
             result.rounds += 1
             result.stage = stage
             remaining = None if deadline is None else max(0.0, deadline - time.perf_counter())
@@ -177,7 +192,7 @@ class Localizer:
                 radius *= search.growth
         if best is None and not covered_all and not self._past(deadline):
             plan_started = time.perf_counter()
-            tasks = self.planner.whole(self.backend.parallelism, exclude=searched)
+            tasks = self.planner.whole(self.config.search.full_parts, exclude=searched)
             timings["planning"] += (time.perf_counter() - plan_started) * 1e3
             best = run_round(tasks, Stage.FULL) if tasks else None
         elif best is None and covered_all:
@@ -200,6 +215,15 @@ class Localizer:
             )
             return result
 
+        rival = self._rival(best, candidates)
+        if rival is not None:
+            result.status = Status.LOST
+            result.message = (
+                f"ambiguous: landmark {rival.landmark_id} ({rival.inliers} inliers) disagrees "
+                f"with landmark {best.landmark_id} ({best.inliers})"
+            )
+            return result
+
         pose_started = time.perf_counter()
         ranked = sorted(candidates, key=Candidate.rank_key)
         result.world_from_cam, result.pose_source = self._pose(query, ranked)
@@ -207,6 +231,62 @@ class Localizer:
         result.status = Status.OK
         self.prior_xyz = result.world_from_cam[:3, 3].copy()
         return result
+
+    def _rival(self, best: Candidate, candidates: Sequence[Candidate]) -> Candidate | None:
+        """The strongest candidate that scores at least ``ambiguity_ratio`` of the best but puts
+        the camera elsewhere, or None."""
+        search = self.config.search
+        if search.ambiguity_ratio <= 0:
+            return None
+        best_pose = self._candidate_pose(best)
+        for other in sorted(candidates, key=Candidate.rank_key):
+            if other is best or other.inliers < search.ambiguity_ratio * best.inliers:
+                continue
+            distance, angle = pose_errors(self._candidate_pose(other), best_pose)
+            if distance > search.ambiguity_distance_m or angle > search.ambiguity_angle_deg:
+                return other
+        return None
+
+    def _candidate_pose(self, candidate: Candidate) -> np.ndarray:
+        """``world_from_cam`` a candidate implies: its PnP pose, else its landmark's pose."""
+        if candidate.cam_from_world is not None:
+            return invert_pose(candidate.cam_from_world)
+        return self.map.landmark(candidate.landmark_id).world_from_cam
+
+    def _retrieve(
+        self,
+        query: QueryFeatures,
+        tasks: list[SearchTask],
+        stage: Stage,
+        histogram: list[WordHistogram],
+        timings: dict[str, float],
+    ) -> list[SearchTask]:
+        """Keep only the ``top_k`` landmarks of a large round that retrieval ranks highest.
+
+        Neighbourhood rounds keep their 9-part split (a part may become empty); a full round is
+        split again into as many parts as the backend runs in parallel.
+        """
+        settings = self.config.retrieval
+        candidates = [landmark_id for task in tasks for landmark_id in task.landmark_ids]
+        use = settings.mode == "always" or (
+            settings.mode == "auto" and len(candidates) > settings.brute_force_limit
+        )
+        if self.retriever is None or not use:
+            return tasks
+        started = time.perf_counter()
+        if not histogram:
+            histogram.append(self.retriever.histogram(query.features.descriptors))
+        kept = set(self.retriever.rank(histogram[0], settings.top_k, candidates))
+        if stage is Stage.FULL:
+            selected = split(kept, self.config.search.full_parts)
+        else:
+            selected = [
+                SearchTask(task.part, tuple(i for i in task.landmark_ids if i in kept))
+                for task in tasks
+            ]
+            selected = [task for task in selected if task.landmark_ids]
+        timings["retrieval"] += (time.perf_counter() - started) * 1e3
+        return selected
 
     def _pose(
         self, query: QueryFeatures, ranked: Sequence[Candidate]

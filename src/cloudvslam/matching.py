@@ -214,6 +214,22 @@ def reprojection_inliers(
     return in_front & (error < threshold_px)
 
 
+COVERAGE_GRID = 8
+
+
+def covered_cells(keypoints_uv: np.ndarray, camera: Camera, grid: int = COVERAGE_GRID) -> int:
+    """How many cells of a ``grid x grid`` partition of the image hold at least one keypoint.
+
+    A measure of how much of the image supports a pose: inliers bunched on one small object
+    (a poster that also hangs elsewhere) can give a consistent but wrong pose.
+    """
+    if not len(keypoints_uv):
+        return 0
+    columns = np.clip((keypoints_uv[:, 0] * grid / camera.width).astype(int), 0, grid - 1)
+    rows = np.clip((keypoints_uv[:, 1] * grid / camera.height).astype(int), 0, grid - 1)
+    return len(np.unique(rows * grid + columns))
+
+
 @dataclass
 class PoseEstimate:
     """A refined 6-DoF pose and the correspondences supporting it."""

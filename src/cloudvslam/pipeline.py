@@ -24,6 +24,7 @@ from cloudvslam.localization import Localizer
 from cloudvslam.playback import ProgressCallback, RunRecord, run_sequence
 from cloudvslam.plots import plot_trajectories
 from cloudvslam.results import PLOT_FILE, localized_trajectory, read_run, write_run
+from cloudvslam.retrieval.retriever import Retriever
 from cloudvslam.search.task import TaskSettings
 from cloudvslam.types import Status
 
@@ -84,11 +85,12 @@ def localize_dataset(
     dataset = open_dataset(dataset_path, intrinsics)
     with LandmarkDatabase(database_path) as database:
         feature_settings = database.feature_settings
+        retriever = Retriever.from_database(database)
     landmark_map = LandmarkMap.load(database_path)
     extractor = FeatureExtractor.from_settings(feature_settings)
     backend = make_backend(config.backend, database_path, task_settings_of(config), landmark_map)
     try:
-        localizer = Localizer(landmark_map, backend, extractor, config)
+        localizer = Localizer(landmark_map, backend, extractor, config, retriever)
         deadline_s = (
             config.backend.deadline_ms / 1e3
             if config.backend.deadline_ms is not None

@@ -33,6 +33,7 @@ PLOT_FILE = "trajectory.png"
 TIMING_COLUMNS = (
     "features",
     "planning",
+    "retrieval",
     "search",
     "matching",
     "verification",

@@ -5,6 +5,7 @@ import pytest
 
 from cloudvslam.config import FeatureSettings, KeyframeSettings
 from cloudvslam.database import DatabaseWriter, LandmarkDatabase, LandmarkMap
+from cloudvslam.database.schema import SCHEMA_VERSION
 from cloudvslam.errors import DatabaseError
 from cloudvslam.geometry import pose_from_rt, rotation_from_quat_xyzw
 from cloudvslam.types import Camera, Features, Landmark
@@ -112,7 +113,8 @@ def test_wrong_schema_version_is_named(tmp_path):
     connection.execute("UPDATE metadata SET value = '99' WHERE key = 'schema_version'")
     connection.commit()
     connection.close()
-    with pytest.raises(DatabaseError, match=r"schema version 99, this cloudvslam reads version 1"):
+    expected = rf"schema version 99, this cloudvslam reads version {SCHEMA_VERSION}"
+    with pytest.raises(DatabaseError, match=expected):
         LandmarkDatabase(path)
 
 

@@ -46,7 +46,7 @@ class SearchBackend(Protocol):
 
     @property
     def parallelism(self) -> int:
-        """How many tasks run at once (the full-database search is split this many ways)."""
+        """How many tasks can run at once (workers); reported, never used to plan the search."""
         ...
 
     def search(

@@ -1,15 +1,29 @@
 """The landmark database: SQLite store, in-memory map for workers, and building from a sequence."""
 
-from cloudvslam.database.build import BuildSummary, DatabaseInfo, build_database, describe_database
+from cloudvslam.database.build import (
+    BuildSummary,
+    DatabaseInfo,
+    add_to_database,
+    build_database,
+    describe_database,
+)
 from cloudvslam.database.landmark_map import LandmarkMap
-from cloudvslam.database.store import DatabaseWriter, LandmarkDatabase
+from cloudvslam.database.store import (
+    DatabaseAppender,
+    DatabaseWriter,
+    LandmarkDatabase,
+    reindex_database,
+)
 
 __all__ = [
     "BuildSummary",
+    "DatabaseAppender",
     "DatabaseInfo",
     "DatabaseWriter",
     "LandmarkDatabase",
     "LandmarkMap",
+    "add_to_database",
     "build_database",
     "describe_database",
+    "reindex_database",
 ]

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from cloudvslam.config import BuildConfig
-from cloudvslam.database.store import DatabaseWriter, LandmarkDatabase
+from cloudvslam.database.store import DatabaseAppender, DatabaseWriter, LandmarkDatabase
 from cloudvslam.datasets import Dataset, FrameSelection
 from cloudvslam.errors import FrameError
 from cloudvslam.features import FeatureExtractor, points_from_depth
@@ -46,6 +46,10 @@ class BuildSummary:
     keyframes: int
     skipped: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    vocabulary_words: int = 0
+
+
+BuildProgress = Callable[[str, int, int], None]
 
 
 def build_database(
@@ -54,36 +58,36 @@ def build_database(
     config: BuildConfig | None = None,
     selection: FrameSelection | None = None,
     overwrite: bool = False,
-    progress: Callable[[int, int], None] | None = None,
+    progress: BuildProgress | None = None,
 ) -> BuildSummary:
     """Build a landmark database from the selected frames of a dataset.
 
     Keyframes are chosen by timestamp at ``config.keyframes.rate_hz``. Each keyframe needs a
     ground-truth (or recorded) pose; frames without one, with an unreadable image, or without
-    features are skipped and listed in the summary.
+    features are skipped and listed in the summary. Then, unless disabled, a vocabulary is
+    trained on the landmarks' descriptors and every landmark is indexed for retrieval.
+
+    Args:
+        progress: Called with (phase, done, total).
 
     Raises:
         DatabaseError: If ``out`` exists and ``overwrite`` is false.
     """
     config = config or BuildConfig()
     started = time.perf_counter()
-    indices = list((selection or FrameSelection()).indices(len(dataset)))
-    stamps = [dataset.timestamp_ns(index) for index in indices]
-    keyframes = [
-        indices[position] for position in select_keyframes(stamps, config.keyframes.rate_hz)
-    ]
+    keyframes, considered = _keyframes(dataset, selection, config.keyframes.rate_hz)
     extractor = FeatureExtractor.from_settings(config.features)
     metadata = {
         "source": json.dumps(
             {
-                "dataset": str(dataset.path),
+                "dataset": str(Path(dataset.path).resolve()),
                 "format": dataset.format_name,
                 "frames": str(selection or FrameSelection()),
             }
         ),
         "created_unix": str(int(time.time())),
     }
-    summary = BuildSummary(Path(out), 0, len(indices), len(keyframes))
+    summary = BuildSummary(Path(out), 0, considered, len(keyframes))
     with DatabaseWriter(out, config.features, config.keyframes, metadata, overwrite) as writer:
         for done, index in enumerate(keyframes, start=1):
             landmark = _make_landmark(
@@ -93,9 +97,56 @@ def build_database(
                 writer.add(landmark, source=f"frame {index}")
                 summary.landmarks += 1
             if progress:
-                progress(done, len(keyframes))
+                progress("keyframes", done, len(keyframes))
+        if config.vocabulary.enabled and summary.landmarks:
+            summary.vocabulary_words = writer.index(config.vocabulary, progress).num_words
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+def add_to_database(
+    dataset: Dataset,
+    path: Path,
+    selection: FrameSelection | None = None,
+    rate_hz: float | None = None,
+    progress: BuildProgress | None = None,
+) -> BuildSummary:
+    """Add the keyframes of another pass to an existing database, in one transaction.
+
+    Features are extracted with the database's own settings and indexed with its stored
+    vocabulary (no retraining), so retrieval covers the new landmarks at once.
+
+    Raises:
+        DatabaseError: If the file is not a database of this version.
+    """
+    started = time.perf_counter()
+    appender = DatabaseAppender(path)
+    with LandmarkDatabase(path) as database:
+        keyframe_settings = database.keyframe_settings
+    config = BuildConfig(features=appender.feature_settings, keyframes=keyframe_settings)
+    keyframes, considered = _keyframes(dataset, selection, rate_hz or keyframe_settings.rate_hz)
+    extractor = FeatureExtractor.from_settings(appender.feature_settings)
+    summary = BuildSummary(Path(path), 0, considered, len(keyframes))
+    with appender:
+        for done, index in enumerate(keyframes, start=1):
+            landmark = _make_landmark(
+                dataset, index, appender.next_id, extractor, config, summary.skipped
+            )
+            if landmark is not None:
+                appender.add(landmark, source=f"{Path(dataset.path).name} frame {index}")
+                summary.landmarks += 1
+            if progress:
+                progress("keyframes", done, len(keyframes))
+    summary.seconds = time.perf_counter() - started
+    return summary
+
+
+def _keyframes(
+    dataset: Dataset, selection: FrameSelection | None, rate_hz: float
+) -> tuple[list[int], int]:
+    indices = list((selection or FrameSelection()).indices(len(dataset)))
+    stamps = [dataset.timestamp_ns(index) for index in indices]
+    return [indices[position] for position in select_keyframes(stamps, rate_hz)], len(indices)
 
 
 def _make_landmark(
@@ -150,6 +201,9 @@ class DatabaseInfo:
     keyframes: dict
     source: dict
     file_bytes: int
+    vocabulary_words: int = 0
+    vocabulary_shape: str = ""
+    indexed_landmarks: int = 0
 
 
 def describe_database(path: Path) -> DatabaseInfo:
@@ -165,6 +219,8 @@ def describe_database(path: Path) -> DatabaseInfo:
                 valid_points += int(np.isfinite(landmark.points_world[:, 0]).sum())
         positions = poses[:, :3, 3] if len(ids) else np.zeros((1, 3))
         total = int(sum(counts))
+        vocabulary = database.vocabulary()
+        indexed, _ = database.word_histograms()
         return DatabaseInfo(
             path=Path(path),
             schema_version=database.metadata["schema_version"],
@@ -181,4 +237,9 @@ def describe_database(path: Path) -> DatabaseInfo:
             keyframes=database.keyframe_settings.model_dump(),
             source=json.loads(database.metadata.get("source", "{}")),
             file_bytes=Path(path).stat().st_size,
+            vocabulary_words=vocabulary.num_words if vocabulary else 0,
+            vocabulary_shape=f"k={vocabulary.branching}, L={vocabulary.depth}"
+            if vocabulary
+            else "",
+            indexed_landmarks=len(indexed),
         )

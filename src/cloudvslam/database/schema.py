@@ -1,16 +1,17 @@
-"""The SQLite layout of a landmark database (version 1). See docs/formats.md.
+"""The SQLite layout of a landmark database (version 2). See docs/formats.md.
 
 Arrays are stored as little-endian BLOBs of known dtype and shape (never pickle), so that
 another language can read them: keypoints ``<f4`` (N, 2), descriptors ``u1`` (N, 32),
 points ``<f4`` (N, 3) with NaN rows where a keypoint had no depth.
 """
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: vocabulary and per-landmark word histograms for retrieval
 APPLICATION_ID = 0x43565331  # "CVS1": lets `file` and our reader tell our databases apart
 
 KEYPOINT_DTYPE = "<f4"
 DESCRIPTOR_DTYPE = "u1"
 POINT_DTYPE = "<f4"
+WORD_DTYPE = "<i4"
 
 CREATE_STATEMENTS = (
     """CREATE TABLE metadata (
@@ -34,5 +35,24 @@ CREATE_STATEMENTS = (
         descriptors   BLOB NOT NULL,
         points        BLOB,
         source        TEXT NOT NULL DEFAULT ''
+    )""",
+    # At most one vocabulary tree: node arrays as BLOBs (centroids u1 (N, 32), children <i4
+    # (N, branching), word of each node <i4 (N,), -1 for inner nodes).
+    """CREATE TABLE vocabulary (
+        id          INTEGER PRIMARY KEY CHECK (id = 1),
+        branching   INTEGER NOT NULL,
+        depth       INTEGER NOT NULL,
+        node_count  INTEGER NOT NULL,
+        centroids   BLOB NOT NULL,
+        children    BLOB NOT NULL,
+        words       BLOB NOT NULL,
+        trained_on  INTEGER NOT NULL
+    )""",
+    # The bag-of-words index: each landmark's distinct words (ascending) and their counts.
+    """CREATE TABLE landmark_words (
+        landmark_id INTEGER PRIMARY KEY REFERENCES landmarks(id),
+        word_count  INTEGER NOT NULL,
+        words       BLOB NOT NULL,
+        counts      BLOB NOT NULL
     )""",
 )

@@ -62,15 +62,20 @@ class SearchPlanner:
         return bool(np.all(np.abs(offset) <= radius))
 
     def whole(self, parts: int, exclude: Collection[int] = ()) -> list[SearchTask]:
-        """Every landmark not in ``exclude``, split into ``parts`` tasks of near-equal size
-        (consecutive ids, so a worker reads one contiguous block)."""
+        """Every landmark not in ``exclude``, split into ``parts`` tasks of near-equal size."""
         excluded = np.isin(
             self.landmark_ids, np.fromiter(exclude, dtype=np.int64, count=len(exclude))
         )
-        remaining = self.landmark_ids[~excluded]
-        chunks = np.array_split(remaining, max(1, min(parts, len(remaining))))
-        return [
-            SearchTask(part, tuple(int(i) for i in chunk))
-            for part, chunk in enumerate(chunks)
-            if len(chunk)
-        ]
+        return split(self.landmark_ids[~excluded], parts)
+
+
+def split(landmark_ids: Collection[int], parts: int) -> list[SearchTask]:
+    """Landmark ids split into at most ``parts`` tasks of near-equal size, in ascending id
+    order (consecutive ids, so a worker reads one contiguous block)."""
+    ordered = np.sort(np.fromiter(landmark_ids, dtype=np.int64, count=len(landmark_ids)))
+    chunks = np.array_split(ordered, max(1, min(parts, len(ordered))))
+    return [
+        SearchTask(part, tuple(int(i) for i in chunk))
+        for part, chunk in enumerate(chunks)
+        if len(chunk)
+    ]

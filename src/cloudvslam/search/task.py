@@ -12,7 +12,14 @@ from cloudvslam.config import MatchSettings, VerifySettings
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import CloudVslamError
 from cloudvslam.kernels import HammingKernel, make_kernel
-from cloudvslam.matching import Matches, mutual_filter, ratio_test, verify_fundamental, verify_pnp
+from cloudvslam.matching import (
+    Matches,
+    covered_cells,
+    mutual_filter,
+    ratio_test,
+    verify_fundamental,
+    verify_pnp,
+)
 from cloudvslam.types import Candidate, QueryFeatures, SearchTask, TaskResult
 
 
@@ -140,9 +147,12 @@ class TaskRunner:
                 verify.min_matches,
             )
         inliers = result.inliers
+        inlier_uv = query.features.keypoints_uv[matches.query_indices[inliers]]
+        if covered_cells(inlier_uv, query.camera) < verify.min_inlier_cells:
+            inliers = np.zeros_like(inliers)
         return Candidate(
             landmark_id=int(self.map.ids[row]),
-            inliers=result.count,
+            inliers=int(inliers.sum()),
             matches=len(matches),
             query_indices=matches.query_indices[inliers],
             landmark_indices=matches.landmark_indices[inliers],
