@@ -32,3 +32,61 @@ def seven_scenes() -> Path:
     if not (SEVEN_SCENES / "frame-000000.color.jpg").is_file():
         skip_or_fail(f"7-Scenes data not found at {SEVEN_SCENES}")
     return SEVEN_SCENES
+
+
+@pytest.fixture(scope="session")
+def small_room(tmp_path_factory) -> Path:
+    """A synthetic room, two laps at 320 x 240 and 10 Hz, with ground truth (TUM layout)."""
+    from cloudvslam.synth import synthesize
+
+    folder = tmp_path_factory.mktemp("small_room") / "scene"
+    synthesize(folder, SMALL_ROOM, workers=1)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def small_room_db(small_room, tmp_path_factory) -> Path:
+    """Database of the first lap of ``small_room`` at 2 Hz (with a vocabulary)."""
+    from cloudvslam.database import build_database
+    from cloudvslam.datasets import FrameSelection, open_dataset
+
+    path = tmp_path_factory.mktemp("small_room_db") / "map.db"
+    build_database(open_dataset(small_room), path, selection=FrameSelection(0, SMALL_ROOM_LAP))
+    return path
+
+
+@pytest.fixture(scope="session")
+def small_room_lap() -> int:
+    """First frame of the second lap of ``small_room``."""
+    return SMALL_ROOM_LAP
+
+
+def _small_room_settings():
+    from cloudvslam.synth import SynthSettings
+
+    return SynthSettings(
+        scene="room",
+        width=320,
+        height=240,
+        fx=262.5,
+        fy=262.5,
+        cx=159.5,
+        cy=119.5,
+        fps=10.0,
+        lap_seconds=12.0,
+    )
+
+
+SMALL_ROOM = _small_room_settings()
+SMALL_ROOM_LAP = int(SMALL_ROOM.fps * SMALL_ROOM.lap_seconds)
+
+
+@pytest.fixture(scope="session")
+def seven_scenes_db(seven_scenes, tmp_path_factory) -> Path:
+    """The core issue's database: 7-Scenes frames 0:500 at 2 Hz (every 15th frame)."""
+    from cloudvslam.database import build_database
+    from cloudvslam.datasets import FrameSelection, open_dataset
+
+    path = tmp_path_factory.mktemp("seven_scenes_db") / "map.db"
+    build_database(open_dataset(seven_scenes), path, selection=FrameSelection(0, 500))
+    return path

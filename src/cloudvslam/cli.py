@@ -221,11 +221,10 @@ def build_db(
         settings_module.load_config_file(config) if config else {},
         flags,
     )
+    selection = _selection(frames)  # flags are checked before any work
     source = open_dataset(dataset, _intrinsics(intrinsics))
     with _phase_progress() as update:
-        summary = build_database(
-            source, out, build_config, _selection(frames), force, progress=update
-        )
+        summary = build_database(source, out, build_config, selection, force, progress=update)
     console.print(
         f"wrote {summary.landmarks} landmarks from {summary.keyframes} keyframes "
         f"({summary.frames_considered} frames considered, vocabulary of "
@@ -253,9 +252,10 @@ def db_add(
     from cloudvslam.database import add_to_database
     from cloudvslam.datasets import open_dataset
 
+    selection = _selection(frames)
     source = open_dataset(dataset, _intrinsics(intrinsics))
     with _phase_progress() as update:
-        summary = add_to_database(source, database, _selection(frames), rate, progress=update)
+        summary = add_to_database(source, database, selection, rate, progress=update)
     console.print(
         f"added {summary.landmarks} landmarks from {summary.keyframes} keyframes to "
         f"{summary.path} in {summary.seconds:.1f} s"
@@ -420,17 +420,9 @@ def localize(
             "retrieval.top_k": retrieval_top_k,
         },
     )
+    selection, camera = _selection(frames), _intrinsics(intrinsics)
     with _progress("localizing") as update:
-        run = localize_dataset(
-            dataset,
-            db,
-            out,
-            settings,
-            _selection(frames),
-            _intrinsics(intrinsics),
-            not no_prior,
-            update,
-        )
+        run = localize_dataset(dataset, db, out, settings, selection, camera, not no_prior, update)
     print_evaluation(run.evaluation, title=f"{dataset} against {db}")
     console.print(f"results in {run.out}; plot {run.plot}")
 

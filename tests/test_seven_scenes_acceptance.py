@@ -1,0 +1,84 @@
+"""The core issue's acceptance numbers on real data: 7-Scenes redkitchen, database from frames
+0:500 at 2 Hz, queries 500:1000. These guard the numbers the README reports."""
+
+import pytest
+
+from cloudvslam.config import LocalizationConfig, make_settings
+from cloudvslam.database import LandmarkDatabase
+from cloudvslam.datasets import FrameSelection
+from cloudvslam.pipeline import localize_dataset
+
+QUERIES = FrameSelection(500, 1000)
+
+
+def localize(
+    seven_scenes, seven_scenes_db, tmp_path, selection=QUERIES, use_prior=True, **settings
+):
+    config = make_settings(LocalizationConfig, settings)
+    return localize_dataset(
+        seven_scenes, seven_scenes_db, tmp_path / "run", config, selection, use_prior=use_prior
+    )
+
+
+def test_the_database_holds_every_15th_frame(seven_scenes_db):
+    with LandmarkDatabase(seven_scenes_db) as database:
+        ids, _ = database.poses()
+        assert len(ids) == 34
+        sources = [database.read_landmark(int(i)).timestamp_ns for i in ids]
+    assert [round(stamp * 30 / 1e9) for stamp in sources] == list(range(0, 500, 15))
+
+
+@pytest.mark.slow
+def test_pnp_pose_meets_the_targets(seven_scenes, seven_scenes_db, tmp_path):
+    evaluation = localize(seven_scenes, seven_scenes_db, tmp_path, pose={"mode": "pnp"}).evaluation
+    assert evaluation.queries == 500
+    assert evaluation.success_of_queries["10cm_10deg"] >= 0.85
+    assert evaluation.translation_m.median <= 0.05
+    assert evaluation.frames_over_1m == 0
+    assert evaluation.pose_sources == {"pnp": evaluation.localized}
+
+
+@pytest.mark.slow
+def test_landmark_pose_is_reported_and_coarser(seven_scenes, seven_scenes_db, tmp_path):
+    evaluation = localize(
+        seven_scenes, seven_scenes_db, tmp_path, pose={"mode": "landmark"}
+    ).evaluation
+    assert evaluation.pose_sources == {"landmark": evaluation.localized}
+    assert evaluation.localized_share > 0.9
+    # The pose of the best keyframe: right place, but up to half a keyframe spacing away.
+    assert 0.05 < evaluation.translation_m.median < 0.5
+
+
+@pytest.mark.slow
+def test_relocalization_without_prior(seven_scenes, seven_scenes_db, tmp_path):
+    evaluation = localize(
+        seven_scenes,
+        seven_scenes_db,
+        tmp_path,
+        use_prior=False,
+        retrieval={"mode": "always", "top_k": 10},
+    ).evaluation
+    assert evaluation.stages_of_localized["full"] == 1.0
+    assert evaluation.success_of_queries["10cm_10deg"] >= 0.85
+    assert evaluation.frames_over_1m == 0
+
+
+def test_process_backend_gives_the_inline_results(seven_scenes, seven_scenes_db, tmp_path):
+    subset = FrameSelection(500, 1000, 10)
+    inline = localize(seven_scenes, seven_scenes_db, tmp_path / "inline", subset).record.results
+    process = localize(
+        seven_scenes,
+        seven_scenes_db,
+        tmp_path / "process",
+        subset,
+        backend={"name": "process", "workers": 9},
+    ).record.results
+    for a, b in zip(inline, process, strict=True):
+        assert (a.status, a.best_landmark_id, a.inliers, a.stage) == (
+            b.status,
+            b.best_landmark_id,
+            b.inliers,
+            b.stage,
+        )
+        if a.world_from_cam is not None:
+            assert abs(a.world_from_cam - b.world_from_cam).max() < 1e-9
