@@ -56,7 +56,7 @@ def test_relocalization_without_prior(seven_scenes, seven_scenes_db, tmp_path):
         seven_scenes_db,
         tmp_path,
         use_prior=False,
-        retrieval={"mode": "always", "top_k": 10},
+        retrieval={"mode": "always", "full_top_k": 10},
     ).evaluation
     assert evaluation.stages_of_localized["full"] == 1.0
     assert evaluation.success_of_queries["10cm_10deg"] >= 0.85

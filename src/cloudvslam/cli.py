@@ -392,7 +392,10 @@ def localize(
         typer.Option(help="Bag-of-words retrieval before matching: auto, always or never."),
     ] = None,
     retrieval_top_k: Annotated[
-        int | None, typer.Option(help="Landmarks retrieval keeps for matching.")
+        int | None, typer.Option(help="Landmarks retrieval keeps in a neighbourhood round.")
+    ] = None,
+    relocalization_top_k: Annotated[
+        int | None, typer.Option(help="Landmarks retrieval keeps in a whole-database round.")
     ] = None,
     no_prior: Annotated[
         bool, typer.Option("--no-prior", help="Search every frame as if just switched on.")
@@ -418,6 +421,7 @@ def localize(
             "search.min_inliers": min_inliers,
             "retrieval.mode": retrieval,
             "retrieval.top_k": retrieval_top_k,
+            "retrieval.full_top_k": relocalization_top_k,
         },
     )
     selection, camera = _selection(frames), _intrinsics(intrinsics)

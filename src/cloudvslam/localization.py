@@ -276,7 +276,8 @@ class Localizer:
         started = time.perf_counter()
         if not histogram:
             histogram.append(self.retriever.histogram(query.features.descriptors))
-        kept = set(self.retriever.rank(histogram[0], settings.top_k, candidates))
+        top_k = settings.full_top_k if stage is Stage.FULL else settings.top_k
+        kept = set(self.retriever.rank(histogram[0], top_k, candidates))
         if stage is Stage.FULL:
             selected = split(kept, self.config.search.full_parts)
         else:
