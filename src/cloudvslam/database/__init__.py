@@ -6,6 +6,7 @@ from cloudvslam.database.build import (
     add_to_database,
     build_database,
     describe_database,
+    landmark_from_frame,
 )
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.database.store import (
@@ -25,5 +26,6 @@ __all__ = [
     "add_to_database",
     "build_database",
     "describe_database",
+    "landmark_from_frame",
     "reindex_database",
 ]

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cloudvslam.config import BuildConfig
+from cloudvslam.config import BuildConfig, KeyframeSettings
 from cloudvslam.database.store import DatabaseAppender, DatabaseWriter, LandmarkDatabase
 from cloudvslam.datasets import Dataset, FrameSelection
 from cloudvslam.errors import FrameError
 from cloudvslam.features import FeatureExtractor, points_from_depth
-from cloudvslam.types import Landmark
+from cloudvslam.types import Frame, Landmark
 
 logger = logging.getLogger(__name__)
 
@@ -157,19 +157,37 @@ def _make_landmark(
     config: BuildConfig,
     skipped: list[str],
 ) -> Landmark | None:
-    pose = dataset.ground_truth(index)
-    if pose is None:
+    """The landmark of frame ``index``, or None (with the reason in ``skipped``)."""
+    if dataset.ground_truth(index) is None:
         skipped.append(f"frame {index}: no pose")
         return None
     try:
         frame = dataset.load_frame(index, with_depth=True)
-        features = extractor.extract(frame.color_bgr, source=frame.source)
+        landmark = landmark_from_frame(frame, landmark_id, extractor, config.keyframes)
     except FrameError as error:
         skipped.append(f"frame {index}: {error}")
         logger.warning("skipping frame %d: %s", index, error)
         return None
-    if len(features) == 0:
+    if landmark is None:
         skipped.append(f"frame {index}: no features")
+    return landmark
+
+
+def landmark_from_frame(
+    frame: Frame, landmark_id: int, extractor: FeatureExtractor, keyframes: KeyframeSettings
+) -> Landmark | None:
+    """A keyframe's landmark: its pose, ORB features and their 3D points from depth.
+
+    Returns:
+        None when the frame has no features.
+
+    Raises:
+        FrameError: If the frame has no pose or its image is unusable.
+    """
+    if frame.world_from_cam is None:
+        raise FrameError(f"{frame.source or f'frame {frame.index}'}: no pose")
+    features = extractor.extract(frame.color_bgr, source=frame.source)
+    if len(features) == 0:
         return None
     points = None
     if frame.depth_m is not None:
@@ -177,11 +195,13 @@ def _make_landmark(
             features.keypoints_uv,
             frame.depth_m,
             frame.camera,
-            pose,
-            config.keyframes.min_depth_m,
-            config.keyframes.max_depth_m,
+            frame.world_from_cam,
+            keyframes.min_depth_m,
+            keyframes.max_depth_m,
         )
-    return Landmark(landmark_id, frame.timestamp_ns, pose, frame.camera, features, points)
+    return Landmark(
+        landmark_id, frame.timestamp_ns, frame.world_from_cam, frame.camera, features, points
+    )
 
 
 @dataclass
