@@ -178,25 +178,34 @@ class Localizer:
 
         best = None
         covered_all = False
+        out_of_time = False
         if prior is not None:
             radius = search.radius_m
             for attempt in range(search.max_failures):
+                if attempt and self._past(deadline):
+                    out_of_time = True
+                    break
                 plan_started = time.perf_counter()
                 tasks = self.planner.neighbourhood(prior, radius, exclude=searched)
                 covered_all = self.planner.covers_all(prior, radius)
                 timings["planning"] += (time.perf_counter() - plan_started) * 1e3
                 stage = Stage.NEIGHBOURHOOD if attempt == 0 else Stage.EXPANDED
                 best = run_round(tasks, stage) if tasks else None
-                if best is not None or covered_all or self._past(deadline):
+                if best is not None or covered_all:
                     break
                 radius *= search.growth
-        if best is None and not covered_all and not self._past(deadline):
-            plan_started = time.perf_counter()
-            tasks = self.planner.whole(self.config.search.full_parts, exclude=searched)
-            timings["planning"] += (time.perf_counter() - plan_started) * 1e3
-            best = run_round(tasks, Stage.FULL) if tasks else None
-        elif best is None and covered_all:
+        if best is None and covered_all:
             result.stage = Stage.FULL  # the neighbourhood already held the whole database
+        elif best is None and not out_of_time:
+            if prior is not None and self._past(deadline):
+                out_of_time = True
+            else:
+                plan_started = time.perf_counter()
+                tasks = self.planner.whole(self.config.search.full_parts, exclude=searched)
+                timings["planning"] += (time.perf_counter() - plan_started) * 1e3
+                best = run_round(tasks, Stage.FULL) if tasks else None
+        # A round not run for lack of time makes the answer partial, never silently lost.
+        result.partial |= out_of_time
         result.workers = " ".join(assignments)
 
         if candidates:
@@ -208,11 +217,12 @@ class Localizer:
             )
         if best is None:
             result.status = Status.LOST
-            result.message = (
-                "partial answer"
-                if result.partial
-                else f"best candidate below {search.min_inliers} inliers"
-            )
+            if out_of_time:
+                result.message = f"deadline passed after {result.rounds} search rounds"
+            elif result.partial:
+                result.message = "partial answer: some parts missed the deadline"
+            else:
+                result.message = f"best candidate below {search.min_inliers} inliers"
             return result
 
         rival = self._rival(best, candidates)

@@ -96,3 +96,25 @@ def test_a_killed_worker_is_replaced_and_no_frame_is_lost(
     assert sum(result.status is Status.OK for result in results) >= 0.9 * len(results)
     restarted = [worker for worker in description["workers"] if worker["restarts"]]
     assert len(restarted) == 1 and restarted[0]["alive"]
+
+
+def test_a_missed_deadline_gives_partial_answers_not_a_hang(
+    small_room, small_room_db, small_room_lap
+):
+    config = LocalizationConfig(backend=BackendSettings(name="process", workers=2))
+    landmark_map = LandmarkMap.load(small_room_db)
+    backend = make_backend(config.backend, small_room_db, task_settings_of(config), landmark_map)
+    try:
+        localizer = Localizer(landmark_map, backend, FeatureExtractor(), config)
+        dataset = open_dataset(small_room)
+        results = [
+            localizer.localize(dataset.load_frame(index, with_depth=False), deadline_s=0.0005)
+            for index in range(small_room_lap, small_room_lap + 6)
+        ]
+        # Then with time enough, the same backend answers fully again (stale answers dropped).
+        full = localizer.localize(dataset.load_frame(small_room_lap + 6, with_depth=False))
+    finally:
+        backend.close()
+    assert all(result.partial and result.status is Status.LOST for result in results)
+    assert all("partial" in result.message for result in results)
+    assert full.status is Status.OK and not full.partial

@@ -140,3 +140,22 @@ def test_a_truncated_file_is_an_error_not_a_crash(tmp_path):
     path.write_bytes(data[: len(data) // 3])
     with pytest.raises(DatabaseError):
         LandmarkMap.load(path)
+
+
+def test_build_database_interrupted_mid_sequence_leaves_no_file(small_room, tmp_path):
+    from cloudvslam.database import build_database
+    from cloudvslam.datasets import FrameSelection, open_dataset
+
+    dataset = open_dataset(small_room)
+
+    class CtrlCAtFrame40(type(dataset)):
+        def load_frame(self, index, *, with_depth=True):
+            if index >= 40:
+                raise KeyboardInterrupt
+            return super().load_frame(index, with_depth=with_depth)
+
+    with pytest.raises(KeyboardInterrupt):
+        build_database(
+            CtrlCAtFrame40(small_room), tmp_path / "map.db", selection=FrameSelection(0, 100)
+        )
+    assert list(tmp_path.iterdir()) == []

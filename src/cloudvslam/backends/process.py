@@ -58,15 +58,57 @@ def _worker_main(
             },
         )
     )
-    while True:
+    inbox = _Inbox(connection)
+    while (work := inbox.next_round()) is not None:
+        round_id, query, tasks = work
+        results = []
+        for task in tasks:
+            if inbox.superseded(round_id):
+                break  # the master gave up on this round: the rest would be thrown away
+            results.append(runner.run(query, task))
+            tasks.extend(inbox.more_tasks(round_id))
+        connection.send(("results", round_id, results))
+
+
+class _Inbox:
+    """The worker's view of its pipe: rounds arrive in order; a newer round means the master
+    gave up on the current one; more tasks of the current round are failover re-sends."""
+
+    def __init__(self, connection: Connection) -> None:
+        self._connection = connection
+        self._queued: list[tuple] = []
+        self._stopped = False
+
+    def _drain(self, block: bool) -> None:
         try:
-            message = connection.recv()
+            if block and not self._queued:
+                self._queued.append(self._connection.recv())
+            while self._connection.poll():
+                self._queued.append(self._connection.recv())
         except (EOFError, OSError):
-            return
-        if message[0] == "stop":
-            return
-        _, round_id, query, tasks = message
-        connection.send(("results", round_id, [runner.run(query, task) for task in tasks]))
+            self._stopped = True
+        if any(message[0] == "stop" for message in self._queued):
+            self._stopped = True
+
+    def next_round(self) -> tuple[int, object, list] | None:
+        """The newest round's query and all its tasks; None when the master stopped us."""
+        self._drain(block=True)
+        if self._stopped or not self._queued:
+            return None
+        newest = max(message[1] for message in self._queued)
+        messages = [message for message in self._queued if message[1] == newest]
+        self._queued = []
+        return newest, messages[0][2], [task for message in messages for task in message[3]]
+
+    def superseded(self, round_id: int) -> bool:
+        self._drain(block=False)
+        return self._stopped or any(message[1] > round_id for message in self._queued)
+
+    def more_tasks(self, round_id: int) -> list:
+        """Tasks of ``round_id`` re-sent while it runs (taken out of the queue)."""
+        extra = [message for message in self._queued if message[1] == round_id]
+        self._queued = [message for message in self._queued if message[1] != round_id]
+        return [task for message in extra for task in message[3]]
 
 
 @dataclass
