@@ -19,6 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cloudvslam.errors import CloudVslamError, ConfigError
+from cloudvslam.ros.cli import app as ros_app
 
 if TYPE_CHECKING:
     from cloudvslam.evaluation import Evaluation
@@ -30,8 +31,10 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-db_app = typer.Typer(help="Inspect landmark databases.", no_args_is_help=True)
+db_app = typer.Typer(help="Inspect, extend and index landmark databases.", no_args_is_help=True)
 app.add_typer(db_app, name="db")
+# Front-ends in their own modules; importing them imports neither rospy nor ray.
+app.add_typer(ros_app, name="ros")
 
 console = Console()
 error_console = Console(stderr=True)

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from cloudvslam import __version__
-from cloudvslam.backends import make_backend
+from cloudvslam.backends import SearchBackend, make_backend
 from cloudvslam.backends.base import default_deadline_s
-from cloudvslam.config import LocalizationConfig
+from cloudvslam.config import FeatureSettings, LocalizationConfig
 from cloudvslam.database import LandmarkDatabase, LandmarkMap
 from cloudvslam.datasets import Dataset, FrameSelection, Intrinsics, open_dataset
 from cloudvslam.datasets.tum import read_trajectory
@@ -66,6 +66,40 @@ def task_settings_of(config: LocalizationConfig) -> TaskSettings:
     return TaskSettings(match=config.match, verify=config.verify, top_k=config.search.top_k)
 
 
+@dataclass
+class LoadedMap:
+    """What a localizer needs from a database, loaded once."""
+
+    landmark_map: LandmarkMap
+    extractor: FeatureExtractor
+    retriever: Retriever | None
+    feature_settings: FeatureSettings
+
+
+def load_map(database_path: Path) -> LoadedMap:
+    """Landmarks, the feature extractor with the database's settings, and its retriever.
+
+    Raises:
+        DatabaseError: If the file is missing, corrupt or of another version.
+    """
+    with LandmarkDatabase(database_path) as database:
+        feature_settings = database.feature_settings
+        retriever = Retriever.from_database(database)
+    return LoadedMap(
+        LandmarkMap.load(database_path),
+        FeatureExtractor.from_settings(feature_settings),
+        retriever,
+        feature_settings,
+    )
+
+
+def make_localizer(
+    loaded: LoadedMap, config: LocalizationConfig, backend: SearchBackend
+) -> Localizer:
+    """The localizer every front-end (CLI, ROS node, tests) uses, so that they agree."""
+    return Localizer(loaded.landmark_map, backend, loaded.extractor, config, loaded.retriever)
+
+
 def localize_dataset(
     dataset_path: Path,
     database_path: Path,
@@ -83,14 +117,11 @@ def localize_dataset(
             cannot start. Bad single frames do not raise; they get a status in the log.
     """
     dataset = open_dataset(dataset_path, intrinsics)
-    with LandmarkDatabase(database_path) as database:
-        feature_settings = database.feature_settings
-        retriever = Retriever.from_database(database)
-    landmark_map = LandmarkMap.load(database_path)
-    extractor = FeatureExtractor.from_settings(feature_settings)
+    loaded = load_map(database_path)
+    landmark_map, feature_settings = loaded.landmark_map, loaded.feature_settings
     backend = make_backend(config.backend, database_path, task_settings_of(config), landmark_map)
     try:
-        localizer = Localizer(landmark_map, backend, extractor, config, retriever)
+        localizer = make_localizer(loaded, config, backend)
         deadline_s = (
             config.backend.deadline_ms / 1e3
             if config.backend.deadline_ms is not None

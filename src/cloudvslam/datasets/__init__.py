@@ -6,6 +6,7 @@ from pathlib import Path
 
 from cloudvslam.datasets.base import Dataset, FrameSelection, iter_frames
 from cloudvslam.datasets.intrinsics import Intrinsics
+from cloudvslam.datasets.rosbag import RosbagDataset
 from cloudvslam.datasets.seven_scenes import SevenScenesDataset
 from cloudvslam.datasets.tum import TumDataset
 from cloudvslam.errors import DatasetError
@@ -14,6 +15,7 @@ from cloudvslam.errors import DatasetError
 DATASET_FORMATS: dict[str, type] = {
     TumDataset.format_name: TumDataset,
     SevenScenesDataset.format_name: SevenScenesDataset,
+    RosbagDataset.format_name: RosbagDataset,
 }
 
 
@@ -56,6 +58,7 @@ __all__ = [
     "Dataset",
     "FrameSelection",
     "Intrinsics",
+    "RosbagDataset",
     "SevenScenesDataset",
     "TumDataset",
     "detect_format",

@@ -1,0 +1,281 @@
+"""The ROS nodes against a real roscore: `ros play` of 7-Scenes query frames into
+`ros localize` (inline and --backend ros with 3 worker nodes, one killed midway); the poses
+on the topic, read by a test subscriber and by `rostopic echo`, equal `cloudvslam localize`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import signal
+import time
+
+import numpy as np
+import pytest
+from ros_helpers import Collector, wait_for_subscribers
+
+from cloudvslam.config import LocalizationConfig
+from cloudvslam.database import build_database
+from cloudvslam.datasets import FrameSelection, open_dataset
+from cloudvslam.geometry import quat_xyzw_from_rotation
+from cloudvslam.pipeline import localize_dataset
+from cloudvslam.types import Status
+
+pytestmark = pytest.mark.filterwarnings("ignore:notifyAll:DeprecationWarning")
+
+QUERIES = FrameSelection(500, 700, 4)  # 50 frames, 133 ms apart at rate 1
+COLOR_TOPIC = "/camera/rgb/image_color"
+NODE = "/cloudvslam_localizer"
+
+
+@pytest.fixture(scope="module")
+def kitchen_map(seven_scenes, tmp_path_factory):
+    path = tmp_path_factory.mktemp("kitchen") / "map.db"
+    build_database(open_dataset(seven_scenes), path, selection=FrameSelection(0, 500))
+    return path
+
+
+@pytest.fixture(scope="module")
+def reference(seven_scenes, kitchen_map, tmp_path_factory):
+    """What `cloudvslam localize` computes for the query frames (inline backend)."""
+    out = tmp_path_factory.mktemp("reference")
+    run = localize_dataset(seven_scenes, kitchen_map, out, LocalizationConfig(), QUERIES)
+    return {result.timestamp_ns: result for result in run.record.results}
+
+
+def localize_over_ros(
+    nodes, test_node, seven_scenes, localize_arguments, rate, on_image=None, frames=QUERIES
+):
+    """Start the localizer node, `rostopic echo` its poses, play the frames; return what came."""
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import String
+
+    statuses = Collector(test_node, f"{NODE}/status", String)
+    poses = Collector(test_node, f"{NODE}/pose", PoseStamped)
+    images = Collector(test_node, COLOR_TOPIC, Image, on_message=on_image)
+    localizer = nodes.start("localize", "localize", *localize_arguments)
+    wait_for_subscribers(COLOR_TOPIC, 2, timeout_s=120, process=localizer)
+    echo = nodes.start("echo", "echo", "-p", f"{NODE}/pose", command=["rostopic"])
+    wait_for_subscribers(f"{NODE}/pose", 2, process=echo)
+    expected = len(frames.indices(3000))
+    player = nodes.start(
+        "play",
+        "play",
+        str(seven_scenes),
+        "--frames",
+        str(frames),
+        "--rate",
+        str(rate),
+        "--wait-subscribers",
+        "2",
+    )
+    assert player.wait(timeout=300) == 0, nodes.log(player)
+    arrived = statuses.wait_for(lambda messages: len(messages) >= expected, timeout_s=60)
+    assert arrived, f"{len(statuses.messages)} statuses of {expected}:\n{nodes.log(localizer)}"
+    time.sleep(0.5)  # the last pose may trail its status
+    assert localizer.poll() is None, nodes.log(localizer)
+    nodes.stop(echo, signal.SIGINT)
+    nodes.stop(localizer)
+    for collector in (statuses, poses, images):
+        collector.close()
+    return (
+        [json.loads(message.data) for message in statuses.messages],
+        poses,
+        images,
+        nodes.log(echo),
+    )
+
+
+def assert_matches_reference(statuses, poses, echo_text, reference):
+    """Same frames, same outcome, same pose (to 1e-6) as `cloudvslam localize`."""
+    assert len(statuses) == len(reference)
+    assert [status["status"] for status in statuses].count("dropped") == 0
+    assert statuses[-1]["dropped_total"] == 0 and statuses[-1]["malformed_total"] == 0
+    for status in statuses:
+        want = reference[status["stamp_ns"]]
+        assert (status["status"], status["stage"], status["best_landmark"], status["inliers"]) == (
+            want.status.value,
+            want.stage.value,
+            want.best_landmark_id,
+            want.inliers,
+        ), status
+    localized = {stamp: result for stamp, result in reference.items() if result.localized}
+    assert len(localized) > 0.8 * len(reference)
+    received = {}
+    for message in poses.messages:
+        stamp = message.header.stamp.to_nsec()
+        position, orientation = message.pose.position, message.pose.orientation
+        received[stamp] = (
+            np.array([position.x, position.y, position.z]),
+            np.array([orientation.x, orientation.y, orientation.z, orientation.w]),
+        )
+        assert message.header.frame_id == "map"
+    assert sorted(received) == sorted(localized)
+    for stamp, (position, quat) in received.items():
+        want = localized[stamp].world_from_cam
+        np.testing.assert_allclose(position, want[:3, 3], atol=1e-6)
+        np.testing.assert_allclose(quat, quat_xyzw_from_rotation(want[:3, :3]), atol=1e-6)
+
+    rows = list(csv.DictReader(io.StringIO(echo_text)))
+    echoed = {int(row["field.header.stamp"]): row for row in rows}
+    assert sorted(echoed) == sorted(localized)
+    for stamp, row in echoed.items():
+        want = localized[stamp].world_from_cam[:3, 3]
+        got = [float(row[f"field.pose.position.{axis}"]) for axis in "xyz"]
+        np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def latencies_ms(poses, images) -> np.ndarray:
+    """Image arrival at the test subscriber (about the publish time) -> pose arrival."""
+    image_arrival = {
+        message.header.stamp.to_nsec(): arrival
+        for message, arrival in zip(images.messages, images.arrivals, strict=True)
+    }
+    return np.array(
+        [
+            (arrival - image_arrival[message.header.stamp.to_nsec()]) * 1e3
+            for message, arrival in zip(poses.messages, poses.arrivals, strict=True)
+        ]
+    )
+
+
+def test_play_into_localize_gives_the_poses_of_cloudvslam_localize(
+    nodes, test_node, seven_scenes, kitchen_map, reference
+):
+    statuses, poses, images, echo_text = localize_over_ros(
+        nodes, test_node, seven_scenes, ["--db", str(kitchen_map)], rate=0.5
+    )
+    assert_matches_reference(statuses, poses, echo_text, reference)
+    latency = latencies_ms(poses, images)
+    print(
+        f"inline: publish -> pose received p50 {np.median(latency):.1f} ms, "
+        f"p95 {np.percentile(latency, 95):.1f} ms, max {latency.max():.1f} ms"
+    )
+    assert np.median(latency) < 1000
+
+
+def test_malformed_images_are_reported_and_skipped(
+    nodes, test_node, seven_scenes, kitchen_map, reference
+):
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import String
+
+    from cloudvslam.ros.messages import image_message
+
+    statuses = Collector(test_node, f"{NODE}/status", String)
+    localizer = nodes.start("localize", "localize", "--db", str(kitchen_map))
+    wait_for_subscribers(COLOR_TOPIC, 1, timeout_s=120, process=localizer)
+    publisher = test_node.Publisher(COLOR_TOPIC, Image, queue_size=10)
+    give_up = time.monotonic() + 30
+    while publisher.get_num_connections() < 1 and time.monotonic() < give_up:
+        time.sleep(0.05)
+
+    frame = open_dataset(seven_scenes).load_frame(500, with_depth=False)
+    good = image_message(
+        np.ascontiguousarray(frame.color_bgr[:, :, ::-1]), "rgb8", frame.timestamp_ns, "camera", 8
+    )
+    truncated = image_message(frame.color_bgr, "bgr8", 1, "camera")
+    truncated.data = truncated.data[:-100]
+    unknown = image_message(frame.color_bgr, "bgr8", 2, "camera")
+    unknown.encoding = "yuv422"
+    for message in (truncated, unknown, good):
+        publisher.publish(message)
+        time.sleep(0.5)
+    arrived = statuses.wait_for(lambda messages: len(messages) >= 3, timeout_s=30)
+    assert arrived, nodes.log(localizer)
+    assert localizer.poll() is None, nodes.log(localizer)
+    reported = [json.loads(message.data) for message in statuses.messages]
+    assert [status["status"] for status in reported] == ["error", "error", "ok"]
+    assert "data bytes" in reported[0]["message"] and "yuv422" in reported[1]["message"]
+    assert reported[2]["malformed_total"] == 2
+    want = reference[frame.timestamp_ns]  # the first query frame, searched without a prior
+    assert want.status is Status.OK
+    assert (reported[2]["best_landmark"], reported[2]["inliers"]) == (
+        want.best_landmark_id,
+        want.inliers,
+    )
+    assert "skipping a malformed image" in nodes.log(localizer)
+    publisher.unregister()
+    statuses.close()
+
+
+def start_workers(nodes, kitchen_map, count=3):
+    return [
+        nodes.start(f"worker{index}", "worker", "--id", str(index), "--db", str(kitchen_map))
+        for index in range(count)
+    ]
+
+
+@pytest.mark.slow
+def test_ros_backend_with_three_worker_nodes_gives_the_same_results(
+    nodes, test_node, seven_scenes, kitchen_map, reference
+):
+    workers = start_workers(nodes, kitchen_map)
+    statuses, poses, images, echo_text = localize_over_ros(
+        nodes,
+        test_node,
+        seven_scenes,
+        ["--db", str(kitchen_map), "--backend", "ros", "--workers", "3", "--deadline-ms", "20000"],
+        rate=0.5,
+    )
+    assert_matches_reference(statuses, poses, echo_text, reference)
+    used = {entry.split(":")[1].split("@")[0] for s in statuses for entry in s["workers"].split()}
+    assert used == {"ros-0", "ros-1", "ros-2"}
+    assert not any(status["partial"] for status in statuses)
+    assert all(worker.poll() is None for worker in workers)
+    latency = latencies_ms(poses, images)
+    print(
+        f"ros, 3 workers: publish -> pose received p50 {np.median(latency):.1f} ms, "
+        f"p95 {np.percentile(latency, 95):.1f} ms"
+    )
+
+
+@pytest.mark.slow
+def test_a_worker_that_hangs_then_dies_costs_no_frame(
+    nodes, test_node, seven_scenes, kitchen_map, reference
+):
+    workers = start_workers(nodes, kitchen_map)
+    events = {}
+
+    def fail_midway(images_seen: int) -> None:
+        # Frames come every 0.53 s and a silent worker is dead after 0.8 s: the round after
+        # worker 0 hangs still gives it a part (the first part goes to the lowest id), which
+        # is re-sent when its heartbeats stop. The stall is shorter than two frame periods,
+        # so no frame is dropped. A killed worker's connections close at once: the master
+        # stops using it without waiting for the heartbeats.
+        if images_seen == 12:
+            workers[0].send_signal(signal.SIGSTOP)
+            events["hung"] = images_seen
+        elif images_seen == 30:
+            workers[0].send_signal(signal.SIGKILL)
+            events["killed"] = images_seen
+
+    statuses, poses, _, echo_text = localize_over_ros(
+        nodes,
+        test_node,
+        seven_scenes,
+        [
+            "--db",
+            str(kitchen_map),
+            "--backend",
+            "ros",
+            "--workers",
+            "3",
+            "--deadline-ms",
+            "20000",
+            "--heartbeat-timeout",
+            "0.8",
+        ],
+        rate=0.25,
+        on_image=fail_midway,
+    )
+    assert workers[0].wait(5) == -signal.SIGKILL
+    # Every frame got its answer, the same as without the failure.
+    assert_matches_reference(statuses, poses, echo_text, reference)
+    assert sum(status["retries"] for status in statuses) >= 1
+    after = statuses[events["hung"] + 3 :]
+    assert after and not any("ros-0@" in status["workers"] for status in after)
+    assert all("ros-1@" in status["workers"] for status in after)
+    assert all(worker.poll() is None for worker in workers[1:])

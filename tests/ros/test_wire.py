@@ -1,0 +1,134 @@
+"""The byte encoding of features, assignments and results of --backend ros (no ROS needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cloudvslam.ros.wire import (
+    Assignment,
+    Heartbeat,
+    RoundId,
+    WireError,
+    decode_assignment,
+    decode_features,
+    decode_result,
+    encode_assignment,
+    encode_features,
+    encode_result,
+)
+from cloudvslam.types import Camera, Candidate, Features, QueryFeatures, SearchTask, TaskResult
+
+RNG = np.random.default_rng(3)
+CAMERA = Camera(640, 480, 585.0, 585.5, 320.25, 240.75)
+
+
+def make_query(count=300) -> QueryFeatures:
+    return QueryFeatures(
+        frame_index=512,
+        timestamp_ns=17_066_666_667,
+        camera=CAMERA,
+        features=Features(
+            RNG.uniform(0, 640, (count, 2)).astype(np.float32),
+            RNG.integers(0, 256, (count, 32), dtype=np.uint8),
+        ),
+    )
+
+
+def test_features_round_trip_exactly():
+    query = make_query()
+    round_id, decoded = decode_features(encode_features(RoundId(2**62 + 5, 41), query))
+    assert round_id == RoundId(2**62 + 5, 41)
+    assert (decoded.frame_index, decoded.timestamp_ns, decoded.camera) == (
+        query.frame_index,
+        query.timestamp_ns,
+        query.camera,
+    )
+    np.testing.assert_array_equal(decoded.features.keypoints_uv, query.features.keypoints_uv)
+    np.testing.assert_array_equal(decoded.features.descriptors, query.features.descriptors)
+    assert decoded.features.keypoints_uv.dtype == np.float32
+
+
+def test_zero_features_round_trip():
+    _, decoded = decode_features(encode_features(RoundId(1, 1), make_query(0)))
+    assert len(decoded.features) == 0 and decoded.features.descriptors.shape == (0, 32)
+
+
+def test_assignments_round_trip():
+    entries = [
+        Assignment(0, SearchTask(3, (1, 2, 2**40)), 0),
+        Assignment(7, SearchTask(4, ()), 2),
+    ]
+    round_id, decoded = decode_assignment(encode_assignment(RoundId(9, 10), entries))
+    assert round_id == RoundId(9, 10) and decoded == entries
+
+
+def test_results_round_trip_with_and_without_pose_and_error():
+    pose = np.eye(4)
+    pose[:3, 3] = [0.5, -1.25, 3.0]
+    result = TaskResult(
+        part=5,
+        candidates=[
+            Candidate(
+                11,
+                40,
+                55,
+                np.arange(40, dtype=np.int32),
+                np.arange(40, 80, dtype=np.int32),
+                pose,
+            ),
+            Candidate(12, 0, 13, np.zeros(0, np.int32), np.zeros(0, np.int32), None),
+        ],
+        worker="ros-2",
+        node="cloud-node-7",
+        matching_ms=1.5,
+        verification_ms=2.25,
+        landmarks_searched=17,
+        error=None,
+    )
+    decoded = decode_result(encode_result(RoundId(4, 8), 2, 1, result))
+    assert (decoded.round_id, decoded.worker, decoded.attempt) == (RoundId(4, 8), 2, 1)
+    got = decoded.result
+    assert (got.part, got.worker, got.node, got.landmarks_searched, got.error) == (
+        5,
+        "ros-2",
+        "cloud-node-7",
+        17,
+        None,
+    )
+    assert (got.matching_ms, got.verification_ms) == (1.5, 2.25)
+    for want, have in zip(result.candidates, got.candidates, strict=True):
+        assert (have.landmark_id, have.inliers, have.matches) == (
+            want.landmark_id,
+            want.inliers,
+            want.matches,
+        )
+        np.testing.assert_array_equal(have.query_indices, want.query_indices)
+        np.testing.assert_array_equal(have.landmark_indices, want.landmark_indices)
+        if want.cam_from_world is None:
+            assert have.cam_from_world is None
+        else:
+            np.testing.assert_array_equal(have.cam_from_world, want.cam_from_world)
+
+    failed = TaskResult(part=1, candidates=[], node="n", error="landmark 9 is not in this map")
+    assert decode_result(encode_result(RoundId(1, 1), 0, 0, failed)).result.error == failed.error
+
+
+def test_foreign_truncated_and_padded_records_are_rejected():
+    data = encode_features(RoundId(1, 2), make_query(10))
+    with pytest.raises(WireError, match="not a assignment record"):
+        decode_assignment(data)
+    with pytest.raises(WireError, match="truncated"):
+        decode_features(data[:-1])
+    with pytest.raises(WireError, match="trailing"):
+        decode_features(data + b"\x00")
+    with pytest.raises(WireError, match="version"):
+        decode_features(data[:4] + b"\x09" + data[5:])
+
+
+def test_heartbeats_are_json_and_keep_unknown_fields():
+    beat = Heartbeat(worker=3, node="n", pid=10, landmarks=34, connected=True, extra={"x": 1})
+    decoded = Heartbeat.from_json(beat.to_json())
+    assert decoded == beat
+    with pytest.raises(WireError):
+        Heartbeat.from_json("[1, 2]")
