@@ -26,18 +26,9 @@ from cloudvslam.database import LandmarkMap, build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.kernels import make_kernel
 from cloudvslam.pipeline import localize_dataset
+from cloudvslam.types import TIMING_STAGES as STAGES
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
-STAGES = (
-    "features",
-    "planning",
-    "retrieval",
-    "search",
-    "matching",
-    "verification",
-    "pose",
-    "total",
-)
 
 
 def run_configuration(name, dataset, database, out, settings, selection, warm_up):

@@ -19,6 +19,13 @@ from rich.console import Console
 from rich.table import Table
 
 from cloudvslam.errors import CloudVslamError, ConfigError
+from cloudvslam.flags import (
+    ConfigOption,
+    FramesOption,
+    IntrinsicsOption,
+    parse_intrinsics,
+    parse_selection,
+)
 from cloudvslam.ros.cli import app as ros_app
 
 if TYPE_CHECKING:
@@ -39,18 +46,6 @@ app.add_typer(ros_app, name="ros")
 console = Console()
 error_console = Console(stderr=True)
 
-FramesOption = Annotated[
-    str | None,
-    typer.Option("--frames", help="Frame range START:STOP[:STEP] (indices, STOP exclusive)."),
-]
-IntrinsicsOption = Annotated[
-    str | None, typer.Option("--intrinsics", help="Camera fx,fy,cx,cy (overrides the dataset's).")
-]
-ConfigOption = Annotated[
-    Path | None,
-    typer.Option("--config", help="TOML or JSON settings file (sections as in config.json)."),
-]
-
 
 @app.callback()
 def _configure(
@@ -63,26 +58,6 @@ def _configure(
         format="%(message)s",
         handlers=[RichHandler(console=error_console, show_path=False)],
     )
-
-
-def _selection(text: str | None):
-    from cloudvslam.datasets import FrameSelection
-
-    try:
-        return FrameSelection.parse(text)
-    except ValueError as error:
-        raise ConfigError(f"--frames: {error}") from None
-
-
-def _intrinsics(text: str | None):
-    from cloudvslam.datasets import Intrinsics
-
-    if text is None:
-        return None
-    try:
-        return Intrinsics.parse(text)
-    except ValueError as error:
-        raise ConfigError(f"--intrinsics: {error}") from None
 
 
 @contextmanager
@@ -224,8 +199,8 @@ def build_db(
         settings_module.load_config_file(config) if config else {},
         flags,
     )
-    selection = _selection(frames)  # flags are checked before any work
-    source = open_dataset(dataset, _intrinsics(intrinsics))
+    selection = parse_selection(frames)  # flags are checked before any work
+    source = open_dataset(dataset, parse_intrinsics(intrinsics))
     with _phase_progress() as update:
         summary = build_database(source, out, build_config, selection, force, progress=update)
     console.print(
@@ -255,8 +230,8 @@ def db_add(
     from cloudvslam.database import add_to_database
     from cloudvslam.datasets import open_dataset
 
-    selection = _selection(frames)
-    source = open_dataset(dataset, _intrinsics(intrinsics))
+    selection = parse_selection(frames)
+    source = open_dataset(dataset, parse_intrinsics(intrinsics))
     with _phase_progress() as update:
         summary = add_to_database(source, database, selection, rate, progress=update)
     console.print(
@@ -427,7 +402,7 @@ def localize(
             "retrieval.full_top_k": relocalization_top_k,
         },
     )
-    selection, camera = _selection(frames), _intrinsics(intrinsics)
+    selection, camera = parse_selection(frames), parse_intrinsics(intrinsics)
     with _progress("localizing") as update:
         run = localize_dataset(dataset, db, out, settings, selection, camera, not no_prior, update)
     print_evaluation(run.evaluation, title=f"{dataset} against {db}")
@@ -449,7 +424,7 @@ def evaluate(
     from cloudvslam.pipeline import evaluate_path
     from cloudvslam.results import write_json
 
-    evaluation = evaluate_path(run, gt, _intrinsics(intrinsics))
+    evaluation = evaluate_path(run, gt, parse_intrinsics(intrinsics))
     print_evaluation(evaluation, title=f"{run} against {gt}")
     if json_out:
         write_json(json_out, evaluation.to_dict())

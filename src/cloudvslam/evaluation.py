@@ -17,7 +17,7 @@ import numpy as np
 
 from cloudvslam.datasets.tum import MAX_ASSOCIATION_NS, associate_nearest
 from cloudvslam.geometry import align_rigid, pose_errors, transform_points
-from cloudvslam.types import LocalizationResult, Stage, Status
+from cloudvslam.types import TIMING_STAGES, LocalizationResult, Stage, Status
 
 SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.10, 10.0), (0.50, 20.0))
 
@@ -168,19 +168,9 @@ def _add_run_statistics(
     evaluation.end_to_end_ms = _percentiles(
         [result.timings_ms.get("end_to_end", np.nan) for result in processed]
     )
-    stages = (
-        "features",
-        "planning",
-        "retrieval",
-        "search",
-        "matching",
-        "verification",
-        "pose",
-        "total",
-    )
     evaluation.stage_ms = {
         stage: _percentiles([result.timings_ms.get(stage, np.nan) for result in processed])["p50"]
-        for stage in stages
+        for stage in TIMING_STAGES
     }
     searched = [
         result.landmarks_searched for result in processed if result.status is not Status.ERROR

@@ -22,7 +22,7 @@ from cloudvslam.datasets.base import format_timestamp, parse_timestamp_ns
 from cloudvslam.datasets.tum import read_trajectory, write_trajectory
 from cloudvslam.errors import DatasetError
 from cloudvslam.geometry import pose_from_tum, tum_from_pose
-from cloudvslam.types import LocalizationResult, PoseSource, Stage, Status
+from cloudvslam.types import TIMING_STAGES, LocalizationResult, PoseSource, Stage, Status
 
 TRAJECTORY_FILE = "trajectory.txt"
 FRAME_LOG_FILE = "frames.csv"
@@ -30,17 +30,7 @@ METRICS_FILE = "metrics.json"
 CONFIG_FILE = "config.json"
 PLOT_FILE = "trajectory.png"
 
-TIMING_COLUMNS = (
-    "features",
-    "planning",
-    "retrieval",
-    "search",
-    "matching",
-    "verification",
-    "pose",
-    "total",
-    "end_to_end",
-)
+TIMING_COLUMNS = (*TIMING_STAGES, "end_to_end")
 POSE_COLUMNS = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
 FRAME_LOG_COLUMNS = (
     "frame_index",

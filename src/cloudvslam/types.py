@@ -186,6 +186,21 @@ class TaskResult:
     retries: int = 0
 
 
+# Per-frame processing stages timed in ``LocalizationResult.timings_ms`` (milliseconds).
+# ``matching`` and ``verification`` are summed over a frame's tasks (CPU time on the workers);
+# ``search`` is the wall time of the search rounds at the master.
+TIMING_STAGES = (
+    "features",
+    "planning",
+    "retrieval",
+    "search",
+    "matching",
+    "verification",
+    "pose",
+    "total",
+)
+
+
 class Stage(StrEnum):
     """How far the search went for a frame."""
 

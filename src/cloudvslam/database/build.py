@@ -89,15 +89,7 @@ def build_database(
     }
     summary = BuildSummary(Path(out), 0, considered, len(keyframes))
     with DatabaseWriter(out, config.features, config.keyframes, metadata, overwrite) as writer:
-        for done, index in enumerate(keyframes, start=1):
-            landmark = _make_landmark(
-                dataset, index, summary.landmarks, extractor, config, summary.skipped
-            )
-            if landmark is not None:
-                writer.add(landmark, source=f"frame {index}")
-                summary.landmarks += 1
-            if progress:
-                progress("keyframes", done, len(keyframes))
+        _add_keyframes(dataset, keyframes, 0, extractor, config, writer.add, summary, progress)
         if config.vocabulary.enabled and summary.landmarks:
             summary.vocabulary_words = writer.index(config.vocabulary, progress).num_words
     summary.seconds = time.perf_counter() - started
@@ -128,17 +120,33 @@ def add_to_database(
     extractor = FeatureExtractor.from_settings(appender.feature_settings)
     summary = BuildSummary(Path(path), 0, considered, len(keyframes))
     with appender:
-        for done, index in enumerate(keyframes, start=1):
-            landmark = _make_landmark(
-                dataset, index, appender.next_id, extractor, config, summary.skipped
-            )
-            if landmark is not None:
-                appender.add(landmark, source=f"{Path(dataset.path).name} frame {index}")
-                summary.landmarks += 1
-            if progress:
-                progress("keyframes", done, len(keyframes))
+        first_id = appender.next_id
+        _add_keyframes(
+            dataset, keyframes, first_id, extractor, config, appender.add, summary, progress
+        )
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+def _add_keyframes(
+    dataset: Dataset,
+    keyframes: list[int],
+    first_id: int,
+    extractor: FeatureExtractor,
+    config: BuildConfig,
+    add: Callable[[Landmark, str], None],
+    summary: BuildSummary,
+    progress: BuildProgress | None,
+) -> None:
+    """Turn keyframes into landmarks with consecutive ids from ``first_id`` and ``add`` them."""
+    for done, index in enumerate(keyframes, start=1):
+        landmark_id = first_id + summary.landmarks
+        landmark = _make_landmark(dataset, index, landmark_id, extractor, config, summary.skipped)
+        if landmark is not None:
+            add(landmark, f"{Path(dataset.path).name} frame {index}")
+            summary.landmarks += 1
+        if progress:
+            progress("keyframes", done, len(keyframes))
 
 
 def _keyframes(

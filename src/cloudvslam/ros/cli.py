@@ -17,6 +17,12 @@ from typing import Annotated
 import typer
 
 from cloudvslam.errors import CloudVslamError, ConfigError
+from cloudvslam.flags import (
+    FramesOption,
+    IntrinsicsOption,
+    parse_intrinsics,
+    parse_selection,
+)
 from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, GROUND_TRUTH_TOPIC
 from cloudvslam.ros import SEARCH_NAMESPACE as NAMESPACE
 
@@ -31,12 +37,6 @@ app = typer.Typer(
 )
 _EXTRA = {"allow_extra_args": True, "ignore_unknown_options": True}
 
-FramesOption = Annotated[
-    str | None, typer.Option("--frames", help="Frame range START:STOP[:STEP] (STOP exclusive).")
-]
-IntrinsicsOption = Annotated[
-    str | None, typer.Option("--intrinsics", help="Camera fx,fy,cx,cy (overrides the dataset's).")
-]
 NamespaceOption = Annotated[
     str | None,
     typer.Option("--namespace", help=f"Topics of the ros search backend [{NAMESPACE}]."),
@@ -60,26 +60,6 @@ def _stop_on_sigterm() -> None:
     import rospy
 
     signal.signal(signal.SIGTERM, lambda *_: rospy.signal_shutdown("SIGTERM"))
-
-
-def _selection(text: str | None):
-    from cloudvslam.datasets import FrameSelection
-
-    try:
-        return FrameSelection.parse(text)
-    except ValueError as error:
-        raise ConfigError(f"--frames: {error}") from None
-
-
-def _intrinsics(text: str | None):
-    from cloudvslam.datasets import Intrinsics
-
-    if not text:
-        return None
-    try:
-        return Intrinsics.parse(text)
-    except ValueError as error:
-        raise ConfigError(f"--intrinsics: {error}") from None
 
 
 @app.command(context_settings=_EXTRA)
@@ -140,7 +120,7 @@ def play(
     options = PlayOptions(
         rate=float(parameter("rate", rate, defaults.rate)),
         loop=bool(parameter("loop", loop, defaults.loop)),
-        selection=_selection(parameter("frames", frames, None)),
+        selection=parse_selection(parameter("frames", frames, None)),
         color_topic=parameter("image_topic", image_topic, defaults.color_topic),
         depth_topic=parameter("depth_topic", depth_topic, defaults.depth_topic),
         camera_info_topic=parameter(
@@ -160,7 +140,7 @@ def play(
     )
     source = open_dataset(
         Path(parameter("dataset", str(dataset), str(dataset))),
-        _intrinsics(parameter("intrinsics", intrinsics, None)),
+        parse_intrinsics(parameter("intrinsics", intrinsics, None)),
     )
     player = Player(source, options)
     try:
@@ -254,7 +234,7 @@ def localize(
         flags,
     )
     defaults = LocalizerNodeOptions()
-    intrinsics_value = _intrinsics(parameter("intrinsics", intrinsics, None))
+    intrinsics_value = parse_intrinsics(parameter("intrinsics", intrinsics, None))
     database_path = Path(database)
     loaded = load_map(database_path)
     landmark_map = loaded.landmark_map
