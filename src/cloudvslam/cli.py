@@ -18,6 +18,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from cloudvslam.backends.ray_cli import app as cluster_app
 from cloudvslam.errors import CloudVslamError, ConfigError
 from cloudvslam.flags import (
     ConfigOption,
@@ -42,6 +43,7 @@ db_app = typer.Typer(help="Inspect, extend and index landmark databases.", no_ar
 app.add_typer(db_app, name="db")
 # Front-ends in their own modules; importing them imports neither rospy nor ray.
 app.add_typer(ros_app, name="ros")
+app.add_typer(cluster_app, name="cluster")
 
 console = Console()
 error_console = Console(stderr=True)
@@ -375,6 +377,20 @@ def localize(
     relocalization_top_k: Annotated[
         int | None, typer.Option(help="Landmarks retrieval keeps in a whole-database round.")
     ] = None,
+    extract_on: Annotated[
+        str | None,
+        typer.Option(help="ray: ORB on the robot (send features) or in the cloud (send images)."),
+    ] = None,
+    image_codec: Annotated[
+        str | None, typer.Option(help="ray, --extract-on cloud: jpeg, png or raw images.")
+    ] = None,
+    map_mode: Annotated[
+        str | None,
+        typer.Option(help="ray: ship the map through the object store, or read --db per node."),
+    ] = None,
+    node_resource: Annotated[
+        str | None, typer.Option(help="ray: only nodes with this custom resource get workers.")
+    ] = None,
     no_prior: Annotated[
         bool, typer.Option("--no-prior", help="Search every frame as if just switched on.")
     ] = False,
@@ -400,6 +416,10 @@ def localize(
             "retrieval.mode": retrieval,
             "retrieval.top_k": retrieval_top_k,
             "retrieval.full_top_k": relocalization_top_k,
+            "backend.extract_on": extract_on,
+            "backend.image_codec": image_codec,
+            "backend.map_mode": map_mode,
+            "backend.node_resource": node_resource,
         },
     )
     selection, camera = parse_selection(frames), parse_intrinsics(intrinsics)

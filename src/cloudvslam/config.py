@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from cloudvslam.errors import ConfigError
 
@@ -161,6 +161,28 @@ class BackendSettings(_Settings):
     deadline_ms: float | None = Field(
         None, gt=0.0, description="per-frame search deadline; None derives it from the frame rate"
     )
+    map_mode: Literal["object_store", "path"] = Field(
+        "object_store",
+        description="ray: workers get the map through the object store (shipped once by the "
+        "master) or read the database path on every node",
+    )
+    node_resource: str | None = Field(
+        None, description="ray: place workers only on nodes offering this custom resource"
+    )
+    extract_on: Literal["robot", "cloud"] = Field(
+        "robot",
+        description="where ORB runs: robot (features are sent) or cloud (the image is sent; "
+        "ray backend)",
+    )
+    image_codec: Literal["jpeg", "png", "raw"] = Field(
+        "jpeg", description="how images are sent when extract_on is cloud"
+    )
+
+    @model_validator(mode="after")
+    def _cloud_extraction_needs_ray(self) -> BackendSettings:
+        if self.extract_on == "cloud" and self.name != "ray":
+            raise ValueError("extract_on=cloud needs the ray backend")
+        return self
 
 
 class PlaybackSettings(_Settings):

@@ -121,6 +121,11 @@ def localize_dataset(
     landmark_map, feature_settings = loaded.landmark_map, loaded.feature_settings
     backend = make_backend(config.backend, database_path, task_settings_of(config), landmark_map)
     try:
+        if config.backend.extract_on == "cloud":
+            # The paper's other split: the robot sends images, ORB runs on a cloud actor.
+            loaded.extractor = backend.cloud_extractor(
+                feature_settings, codec=config.backend.image_codec
+            )
         localizer = make_localizer(loaded, config, backend)
         deadline_s = (
             config.backend.deadline_ms / 1e3

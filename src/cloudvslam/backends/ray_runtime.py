@@ -1,0 +1,178 @@
+"""Connecting to Ray, and what the cluster backend needs to know about its nodes.
+
+Everything cloudvslam puts on a cluster lives in one Ray namespace (``cloudvslam``) under
+named actors, so that another process (``cloudvslam cluster status``) can find the workers of a
+running localization and ask them how they are doing.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+from dataclasses import dataclass
+
+from cloudvslam.errors import BackendError, ConfigError
+
+logger = logging.getLogger(__name__)
+
+NAMESPACE = "cloudvslam"
+ACTOR_PREFIX = "cloudvslam"  # named actors: cloudvslam-<run>-worker-<index>-g<generation>
+REACH_TIMEOUT_S = 5.0
+
+
+@dataclass
+class RayConnection:
+    """How this process is attached to Ray, so that closing undoes exactly what opening did.
+
+    Attributes:
+        address: The address asked for; None for a Ray started here.
+        started_local: This process started a local single-node Ray (stopped on disconnect).
+        owns_connection: This process called ``ray.init`` (and so calls ``ray.shutdown``).
+    """
+
+    address: str | None
+    started_local: bool
+    owns_connection: bool
+
+    def disconnect(self) -> None:
+        """Leave the cluster; a local Ray started by ``connect`` stops with it."""
+        import ray
+
+        if self.owns_connection and ray.is_initialized():
+            ray.shutdown()
+        self.owns_connection = False
+
+
+def connect(address: str | None, num_cpus: int | None = None) -> RayConnection:
+    """Attach this process to Ray.
+
+    Args:
+        address: None starts a local Ray on this machine (``num_cpus`` logical CPUs, default
+            all, no dashboard); ``auto`` finds a running cluster on this machine;
+            ``HOST:PORT`` is the head's GCS address; ``ray://HOST:10001`` goes through the Ray
+            Client (needs ``ray[client]``). A process already attached (``ray.init`` called by
+            the caller) is reused as it is.
+
+    Raises:
+        ConfigError: For a ``ray://`` address without the Ray Client installed.
+        BackendError: If the cluster cannot be reached or refuses the connection.
+    """
+    import ray
+
+    if ray.is_initialized():
+        logger.info("reusing this process's Ray connection (address %s ignored)", address)
+        return RayConnection(address, started_local=False, owns_connection=False)
+    if address and address.startswith("ray://"):
+        try:
+            import grpc  # noqa: F401  (the Ray Client runs over gRPC)
+        except ImportError:
+            raise ConfigError(
+                f"{address}: ray:// addresses go through the Ray Client, which is not installed; "
+                "pip install 'ray[client]', or use the head's HOST:PORT from a cluster node"
+            ) from None
+    if address and address not in ("auto", "local") and not address.startswith("ray://"):
+        check_reachable(address)
+    options = {
+        "namespace": NAMESPACE,
+        "logging_level": logging.WARNING,
+        "log_to_driver": False,
+    }
+    try:
+        if address is None:
+            ray.init(
+                address="local",
+                num_cpus=num_cpus or os.cpu_count(),
+                include_dashboard=False,
+                **options,
+            )
+        else:
+            ray.init(address=address, **options)
+    except ray.exceptions.AuthenticationError as error:
+        raise BackendError(
+            f"Ray cluster at {address} refused the connection: {error}. Put the cluster's token "
+            "in ~/.ray/auth_token or RAY_AUTH_TOKEN (see docs/cluster.md)"
+        ) from None
+    except (ConnectionError, TimeoutError, RuntimeError, ValueError) as error:
+        target = address or "a local Ray"
+        raise BackendError(f"cannot connect to {target}: {error}") from None
+    logger.info("connected to Ray at %s", address or "a new local instance")
+    return RayConnection(address, started_local=address is None, owns_connection=True)
+
+
+def check_reachable(address: str, timeout_s: float = REACH_TIMEOUT_S) -> None:
+    """Fail fast on a GCS address nobody answers at (``ray.init`` would retry for minutes).
+
+    Raises:
+        ConfigError: If the address is not HOST:PORT.
+        BackendError: If nothing accepts a TCP connection there.
+    """
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(
+            f"{address}: not a Ray address; expected auto, HOST:PORT or ray://HOST:10001"
+        )
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            pass
+    except OSError as error:
+        raise BackendError(
+            f"cannot connect to the Ray cluster at {address}: {error.strerror or error}; is "
+            "`ray start --head` running there, and is the port open (see docs/cluster.md)?"
+        ) from None
+
+
+@dataclass(frozen=True)
+class NodeInfo:
+    """One node of the cluster, as the GCS sees it.
+
+    Attributes:
+        node_id: Ray's hex node id.
+        ip: The node's address.
+        alive: False once the GCS has declared the node dead.
+        is_head: Whether it runs the GCS.
+        resources: Total resources (CPU, memory, object_store_memory, custom ones).
+    """
+
+    node_id: str
+    ip: str
+    alive: bool
+    is_head: bool
+    resources: dict
+
+    @property
+    def label(self) -> str:
+        """Short name for logs: the IP, which is what operators know their VMs by."""
+        return self.ip
+
+
+def list_nodes() -> list[NodeInfo]:
+    """Every node the GCS knows, alive or dead, head first, then by IP."""
+    import ray
+
+    nodes = [
+        NodeInfo(
+            node_id=node["NodeID"],
+            ip=node["NodeManagerAddress"],
+            alive=bool(node["Alive"]),
+            is_head="node:__internal_head__" in node.get("Resources", {}),
+            resources=dict(node.get("Resources", {})),
+        )
+        for node in ray.nodes()
+    ]
+    return sorted(nodes, key=lambda node: (not node.is_head, node.ip, node.node_id))
+
+
+def eligible_nodes(node_resource: str | None = None) -> list[NodeInfo]:
+    """Alive nodes that may hold workers: those offering ``node_resource`` if it is given,
+    else every node with a CPU (a robot that joined with ``--num-cpus=0`` gets no workers)."""
+    return [
+        node
+        for node in list_nodes()
+        if node.alive
+        and (
+            node.resources.get(node_resource, 0) > 0
+            if node_resource
+            else node.resources.get("CPU", 0) > 0
+        )
+    ]

@@ -1,0 +1,63 @@
+"""A real multi-node Ray cluster on loopback addresses for the Ray backend tests.
+
+The head (127.0.0.2) and a second node (127.0.0.3, with a resource ``node2`` of its own) are
+``ray start`` processes, so placement over nodes, a killed worker and a lost node are the real
+thing. Every process they start is ended after the tests, failed or not; only this cluster's
+processes are touched (its nodes run in sessions of their own), never another Ray here.
+
+Test modules import what they need from here (``from ray_fixtures import ...``).
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+
+import pytest
+
+# One token for the whole test session: Ray's client caches the token it first read.
+SESSION_TOKEN = secrets.token_hex(16)
+
+
+def require_ray() -> None:
+    """Skip the calling test module when Ray is not importable; under CI=true, fail instead
+    (as tests/conftest.py's ``skip_or_fail`` does for data and system parts)."""
+    try:
+        import ray  # noqa: F401
+    except ImportError as error:
+        reason = f"ray is not importable ({error}); pip install 'cloudvslam[ray]'"
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(f"{reason} (CI=true: optional parts must be present)", pytrace=False)
+        pytest.skip(reason, allow_module_level=True)
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """A head node and one more node, 1 CPU each; the token is in RAY_AUTH_TOKEN meanwhile."""
+    from cloudvslam.backends.ray_loopback import LoopbackCluster
+
+    saved = {key: os.environ.get(key) for key in ("RAY_AUTH_TOKEN", "RAY_ADDRESS")}
+    os.environ.pop("RAY_ADDRESS", None)
+    os.environ["RAY_AUTH_TOKEN"] = SESSION_TOKEN
+    cluster = LoopbackCluster(token=SESSION_TOKEN)
+    try:
+        cluster.start(num_cpus=1, resources={"head_node": 1})
+        cluster.add_node(num_cpus=1, resources={"node2": 1})
+        yield cluster
+    finally:
+        _disconnect()
+        cluster.stop()
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+    leftover = cluster.leftover_processes()
+    assert not leftover, f"Ray processes left running: {leftover}"
+
+
+def _disconnect() -> None:
+    import ray
+
+    if ray.is_initialized():
+        ray.shutdown()

@@ -1,0 +1,435 @@
+"""The Ray backend on a real two-node loopback cluster: the same answers as inline, a worker
+killed mid-run, a whole node lost, deadlines, cloud-side extraction and `cluster status`.
+
+The 7-Scenes split of the core issue: database from frames 0:500 at 2 Hz, queries 500:1000.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+from ray_fixtures import SESSION_TOKEN, ray_cluster, require_ray
+
+require_ray()
+
+import ray  # noqa: E402
+
+from cloudvslam.backends import make_backend  # noqa: E402
+from cloudvslam.backends.inline import InlineBackend  # noqa: E402
+from cloudvslam.backends.ray_backend import RayBackend  # noqa: E402
+from cloudvslam.backends.ray_runtime import NAMESPACE  # noqa: E402
+from cloudvslam.config import BackendSettings, LocalizationConfig, make_settings  # noqa: E402
+from cloudvslam.database import LandmarkDatabase, LandmarkMap  # noqa: E402
+from cloudvslam.datasets import FrameSelection, open_dataset  # noqa: E402
+from cloudvslam.errors import BackendError, ConfigError  # noqa: E402
+from cloudvslam.evaluation import evaluate  # noqa: E402
+from cloudvslam.features import FeatureExtractor  # noqa: E402
+from cloudvslam.localization import Localizer  # noqa: E402
+from cloudvslam.pipeline import ground_truth_of, localize_dataset, task_settings_of  # noqa: E402
+from cloudvslam.results import localized_trajectory  # noqa: E402
+from cloudvslam.retrieval.retriever import Retriever  # noqa: E402
+from cloudvslam.types import Status  # noqa: E402
+
+__all__ = ["ray_cluster"]  # the fixture, imported for pytest
+
+QUERIES = FrameSelection(500, 1000)
+EVERY_SECOND = FrameSelection(500, 1000, 2)
+EVERY_TENTH = FrameSelection(500, 1000, 10)
+FAULT_DEADLINE_S = 0.5  # generous for a loaded 2-core machine; a dead worker still misses it
+
+
+def run_frames(
+    backend, database, dataset, selection, deadline_s=None, between_frames=None, extractor=None
+):
+    """Localize the selected frames with ``backend``, as ``localize_dataset`` does."""
+    config = LocalizationConfig()
+    landmark_map = LandmarkMap.load(database)
+    with LandmarkDatabase(database) as store:
+        extractor = extractor or FeatureExtractor.from_settings(store.feature_settings)
+        retriever = Retriever.from_database(store)
+    localizer = Localizer(landmark_map, backend, extractor, config, retriever)
+    results = []
+    for position, index in enumerate(selection.indices(len(dataset))):
+        if between_frames:
+            between_frames(position)
+        frame = dataset.load_frame(index, with_depth=False)
+        results.append(localizer.localize(frame, deadline_s))
+    return results
+
+
+def ray_backend(cluster, database, workers=9, **options) -> RayBackend:
+    config = LocalizationConfig()
+    return RayBackend(
+        database,
+        task_settings_of(config),
+        workers=workers,
+        address=cluster.address,
+        landmark_map=LandmarkMap.load(database),
+        **options,
+    )
+
+
+def inline_results(database, dataset, selection):
+    backend = InlineBackend(LandmarkMap.load(database), task_settings_of(LocalizationConfig()))
+    return run_frames(backend, database, dataset, selection)
+
+
+def assert_same_results(expected, actual):
+    assert len(expected) == len(actual)
+    for a, b in zip(expected, actual, strict=True):
+        assert (a.frame_index, a.status, a.stage, a.rounds, a.best_landmark_id) == (
+            b.frame_index,
+            b.status,
+            b.stage,
+            b.rounds,
+            b.best_landmark_id,
+        ), f"frame {a.frame_index}"
+        assert (a.inliers, a.matches, a.landmarks_searched) == (
+            b.inliers,
+            b.matches,
+            b.landmarks_searched,
+        ), f"frame {a.frame_index}"
+        assert not b.partial and b.retries == 0
+        if a.world_from_cam is None:
+            assert b.world_from_cam is None
+        else:
+            assert np.allclose(a.world_from_cam, b.world_from_cam, atol=1e-9), a.frame_index
+
+
+def success_share(results, dataset, selection) -> float:
+    truth_ns, truth_poses = ground_truth_of(dataset, selection)
+    stamps, poses = localized_trajectory(results)
+    return evaluate(stamps, poses, truth_ns, truth_poses, results).success_of_queries["10cm_10deg"]
+
+
+def nodes_used(results) -> set[str]:
+    return {entry.split("@")[1] for result in results for entry in result.workers.split()}
+
+
+@pytest.fixture(scope="module")
+def dataset(seven_scenes):
+    return open_dataset(seven_scenes)
+
+
+@pytest.fixture(scope="module")
+def inline_every_second(seven_scenes_db, dataset):
+    return inline_results(seven_scenes_db, dataset, EVERY_SECOND)
+
+
+# ---- same answers ---------------------------------------------------------------------------
+
+
+def test_workers_spread_over_the_nodes_and_answer_as_inline(ray_cluster, seven_scenes_db, dataset):
+    expected = inline_results(seven_scenes_db, dataset, EVERY_TENTH)
+    settings = BackendSettings(name="ray", workers=9, address=ray_cluster.address)
+    backend = make_backend(settings, seven_scenes_db, task_settings_of(LocalizationConfig()), None)
+    try:
+        results = run_frames(backend, seven_scenes_db, dataset, EVERY_TENTH)
+        description = backend.describe()
+    finally:
+        backend.close()
+    assert_same_results(expected, results)
+    workers = description["workers"]
+    assert len(workers) == 9 and all(worker["alive"] for worker in workers)
+    assert {worker["node"] for worker in workers} == {"127.0.0.2", "127.0.0.3"}
+    assert sorted(collections_count(worker["node"] for worker in workers)) == [4, 5]
+    assert all(worker["shared_map"] and worker["landmarks"] == 34 for worker in workers)
+    assert nodes_used(results) == {"127.0.0.2", "127.0.0.3"}  # the per-frame log says where
+    assert description["wire"]["frames"] == len(results)
+    assert 40_000 < description["wire"]["query_features_bytes_per_frame"] < 120_000
+    assert not ray.is_initialized()  # close() disconnects; the cluster stays up
+
+
+def collections_count(values) -> list[int]:
+    counts: dict = {}
+    for value in values:
+        counts[value] = counts.get(value, 0) + 1
+    return list(counts.values())
+
+
+@pytest.mark.slow
+def test_the_whole_split_equals_inline_through_localize_dataset(
+    ray_cluster, seven_scenes, seven_scenes_db, tmp_path
+):
+    def localize(backend: dict):
+        config = make_settings(LocalizationConfig, {"backend": backend})
+        return localize_dataset(
+            seven_scenes, seven_scenes_db, tmp_path / backend["name"], config, QUERIES
+        )
+
+    inline = localize({"name": "inline"})
+    clustered = localize(
+        {"name": "ray", "workers": 9, "address": ray_cluster.address, "deadline_ms": 60_000}
+    )
+    assert len(clustered.record.results) == 500
+    assert_same_results(inline.record.results, clustered.record.results)
+    assert clustered.evaluation.success_of_queries == inline.evaluation.success_of_queries
+    saved = json.loads((tmp_path / "ray" / "config.json").read_text())
+    assert saved["backend"]["backend"] == "ray" and len(saved["backend"]["workers"]) == 9
+
+
+def test_path_mode_reads_the_database_on_each_node(ray_cluster, seven_scenes_db, dataset):
+    selection = FrameSelection(500, 1000, 50)
+    expected = inline_results(seven_scenes_db, dataset, selection)
+    backend = ray_backend(ray_cluster, seven_scenes_db, workers=4, map_mode="path")
+    try:
+        results = run_frames(backend, seven_scenes_db, dataset, selection)
+        workers = backend.describe()["workers"]
+    finally:
+        backend.close()
+    assert_same_results(expected, results)
+    for worker in workers:
+        assert worker["map_source"] == f"path {seven_scenes_db} (read on {worker['node']})"
+        assert worker["shared_map"]  # an object of the node's store, not a private copy
+
+
+# ---- rounds and deadlines -------------------------------------------------------------------
+
+
+def test_a_missed_deadline_is_partial_and_its_answers_never_reach_a_later_round(
+    ray_cluster, seven_scenes_db, dataset
+):
+    landmark_map = LandmarkMap.load(seven_scenes_db)
+    settings = task_settings_of(LocalizationConfig())
+    inline = InlineBackend(landmark_map, settings)
+    with LandmarkDatabase(seven_scenes_db) as store:
+        extractor = FeatureExtractor.from_settings(store.feature_settings)
+    frame = dataset.load_frame(600, with_depth=False)
+    from cloudvslam.types import QueryFeatures, SearchTask
+
+    query = QueryFeatures(600, frame.timestamp_ns, frame.camera, extractor.extract(frame.color_bgr))
+    ids = [int(i) for i in landmark_map.ids]
+    first = [SearchTask(part, tuple(ids[part::9])) for part in range(9)]
+    second = [SearchTask(part, tuple(ids[(part + 4) % 9 :: 9])) for part in range(9)]
+    backend = ray_backend(ray_cluster, seven_scenes_db, workers=3)
+    try:
+        late = backend.search(query, first, deadline_s=1e-4)
+        assert late.partial and late.missing_parts and len(late.results) < 9
+        answered = backend.search(query, second)  # no deadline: waits for every part
+        repeated = backend.search(query, second, deadline_s=30.0)
+        puts = backend.describe()["wire"]["frames"]
+    finally:
+        backend.close()
+    assert puts == 1  # the query went into the object store once for its three rounds
+    reference = {result.part: result for result in inline.search(query, second).results}
+    for round_ in (answered, repeated):
+        assert not round_.partial and len(round_.results) == 9
+        for result in round_.results:
+            expected = reference[result.part]
+            assert [c.landmark_id for c in result.candidates] == [
+                c.landmark_id for c in expected.candidates
+            ]
+            assert [c.inliers for c in result.candidates] == [
+                c.inliers for c in expected.candidates
+            ]
+
+
+# ---- failures -------------------------------------------------------------------------------
+
+
+def test_a_killed_worker_actor_is_replaced_and_no_frame_is_lost(
+    ray_cluster, seven_scenes_db, dataset, inline_every_second
+):
+    backend = ray_backend(ray_cluster, seven_scenes_db, workers=9)
+    victim = backend.worker_names()[4]
+
+    def kill_during_the_next_frame(position):
+        if position == 40:
+            actor = ray.get_actor(victim, namespace=NAMESPACE)
+            threading.Timer(0.01, ray.kill, [actor], {"no_restart": True}).start()
+
+    try:
+        results = run_frames(
+            backend,
+            seven_scenes_db,
+            dataset,
+            EVERY_SECOND,
+            FAULT_DEADLINE_S,
+            kill_during_the_next_frame,
+        )
+        description = backend.describe()
+    finally:
+        backend.close()
+    assert len(results) == len(inline_every_second) == 250
+    assert all(result.status in (Status.OK, Status.LOST) for result in results)
+    assert sum(result.retries for result in results) >= 1  # its parts went to another worker
+    replaced = [worker for worker in description["workers"] if worker["restarts"]]
+    assert [worker["worker"] for worker in replaced] == ["ray-4"]
+    assert replaced[0]["alive"] and replaced[0]["generation"] == 1
+    assert all(worker["alive"] for worker in description["workers"])
+    assert victim not in {worker["name"] for worker in description["workers"]}
+    fault_free = success_share(inline_every_second, dataset, EVERY_SECOND)
+    assert abs(success_share(results, dataset, EVERY_SECOND) - fault_free) <= 0.02
+
+
+def test_cluster_status_shows_nodes_workers_and_latency(ray_cluster, seven_scenes_db, dataset):
+    backend = ray_backend(ray_cluster, seven_scenes_db, workers=4)
+    try:
+        run_frames(backend, seven_scenes_db, dataset, FrameSelection(500, 560, 6))
+        environment = dict(os.environ, RAY_AUTH_TOKEN=SESSION_TOKEN, COLUMNS="200")
+        command = [sys.executable, "-c", "from cloudvslam.backends.ray_cli import app; app()"]
+        as_json = subprocess.run(
+            [*command, "status", "--address", ray_cluster.address, "--json"],
+            capture_output=True,
+            text=True,
+            env=environment,
+            timeout=120,
+            check=True,
+        )
+        table = subprocess.run(
+            [*command, "status", "--address", ray_cluster.address],
+            capture_output=True,
+            text=True,
+            env=environment,
+            timeout=120,
+            check=True,
+        )
+    finally:
+        backend.close()
+    status = json.loads(as_json.stdout)
+    assert sorted(node["ip"] for node in status["nodes"] if node["alive"]) == [
+        "127.0.0.2",
+        "127.0.0.3",
+    ]
+    mine = [worker for worker in status["workers"] if worker["run"] == backend.run_id]
+    assert len(mine) == 4 and all(worker["answered"] for worker in mine)
+    assert {worker["node_ip"] for worker in mine} == {"127.0.0.2", "127.0.0.3"}
+    for worker in mine:
+        assert worker["landmarks"] == 34 and worker["kernel"]
+        assert worker["tasks_served"] > 0 and worker["task_ms"]["p95"] >= worker["task_ms"]["p50"]
+        assert worker["memory"]["rss"] > 0
+    assert "ray-3" in table.stdout and "127.0.0.3" in table.stdout
+
+
+def test_cloud_extraction_ships_images_and_png_gives_the_robot_results(
+    ray_cluster, seven_scenes_db, dataset
+):
+    selection = FrameSelection(500, 1000, 50)
+    with LandmarkDatabase(seven_scenes_db) as store:
+        feature_settings = store.feature_settings
+    backend = ray_backend(ray_cluster, seven_scenes_db, workers=3)
+    try:
+        robot = run_frames(backend, seven_scenes_db, dataset, selection)
+        robot_wire = backend.describe()["wire"]
+        sent = {}
+        for codec in ("png", "jpeg"):
+            extractor = backend.cloud_extractor(feature_settings, codec=codec)
+            before = backend.wire.image_bytes
+            cloud = run_frames(backend, seven_scenes_db, dataset, selection, extractor=extractor)
+            sent[codec] = (backend.wire.image_bytes - before) / len(cloud)
+            assert extractor.local_fallbacks == 0
+            if codec == "png":  # lossless: the very same features, so the same answers
+                assert_same_results(robot, cloud)
+            else:
+                assert sum(result.localized for result in cloud) >= 0.8 * len(cloud)
+    finally:
+        backend.close()
+    features_per_frame = robot_wire["query_features_bytes_per_frame"]
+    assert robot_wire["extract_on"] == "robot" and features_per_frame > 0
+    # ORB descriptors hardly compress: a JPEG at quality 90 is about as big as the features.
+    assert features_per_frame < sent["png"] and sent["jpeg"] < sent["png"] < 640 * 480 * 3
+
+
+def test_connection_problems_are_clear_errors(ray_cluster):
+    from cloudvslam.backends.ray_loopback import free_port
+
+    config = LocalizationConfig()
+    with pytest.raises(BackendError, match=r"cannot connect to the Ray cluster at 127\.0\.0\.2"):
+        RayBackend("unused.db", task_settings_of(config), address=f"127.0.0.2:{free_port()}")
+    with pytest.raises(ConfigError, match="not a Ray address"):
+        RayBackend("unused.db", task_settings_of(config), address="no-port-here")
+    with pytest.raises(
+        BackendError, match=r"ray-\d failed to start on .*: .*no such database file"
+    ):
+        RayBackend(
+            "/nowhere/map.db", task_settings_of(config), 2, ray_cluster.address, map_mode="path"
+        )
+    with pytest.raises(ConfigError, match="map mode"):
+        RayBackend("unused.db", task_settings_of(config), map_mode="carrier-pigeon")
+    assert not ray.is_initialized()
+
+
+def test_without_an_address_a_local_ray_is_started_and_stopped(monkeypatch):
+    from cloudvslam.types import Camera, Features, Landmark, QueryFeatures, SearchTask
+
+    monkeypatch.setenv("RAY_AUTH_TOKEN", SESSION_TOKEN)  # else Ray writes ~/.ray/auth_token
+    camera = Camera(640, 480, 525.0, 525.0, 319.5, 239.5)
+    rng = np.random.default_rng(0)
+    landmarks = [
+        Landmark(
+            index,
+            index,
+            np.eye(4),
+            camera,
+            Features(
+                rng.uniform(0, 600, (300, 2)).astype(np.float32),
+                rng.integers(0, 256, (300, 32), dtype=np.uint8),
+            ),
+        )
+        for index in range(12)
+    ]
+    landmark_map = LandmarkMap.from_landmarks(landmarks)
+    target = landmark_map.landmark(5)
+    query = QueryFeatures(
+        0,
+        0,
+        camera,
+        Features(target.features.keypoints_uv.copy(), target.features.descriptors.copy()),
+    )
+    tasks = [SearchTask(part, tuple(range(part * 4, part * 4 + 4))) for part in range(3)]
+    settings = task_settings_of(LocalizationConfig())
+    backend = RayBackend("in-memory", settings, workers=2, landmark_map=landmark_map)
+    try:
+        assert ray.is_initialized() and len(ray.nodes()) == 1
+        answer = backend.search(query, tasks)
+    finally:
+        backend.close()
+    assert not ray.is_initialized()  # the local Ray stopped with the backend
+    expected = InlineBackend(landmark_map, settings).search(query, tasks)
+    by_part = {result.part: result for result in answer.results}
+    for result in expected.results:
+        assert [c.landmark_id for c in by_part[result.part].candidates] == [
+            c.landmark_id for c in result.candidates
+        ]
+    assert by_part[1].candidates[0].landmark_id == 5
+
+
+# The lost node runs last: the cluster keeps a dead node afterwards.
+def test_a_lost_node_is_survived_and_its_workers_move(
+    ray_cluster, seven_scenes_db, dataset, inline_every_second
+):
+    victim = ray_cluster.add_node(num_cpus=1, resources={"victim": 1})
+    backend = ray_backend(ray_cluster, seven_scenes_db, workers=9, unresponsive_s=10.0)
+
+    def kill_the_node(position):
+        if position == 60:
+            threading.Timer(0.01, ray_cluster.kill_node, [victim]).start()
+
+    try:
+        placed = {worker["worker"]: worker["node"] for worker in backend.describe()["workers"]}
+        assert sorted(set(placed.values())) == ["127.0.0.2", "127.0.0.3", victim.ip]
+        results = run_frames(
+            backend, seven_scenes_db, dataset, EVERY_SECOND, FAULT_DEADLINE_S, kill_the_node
+        )
+        description = backend.describe()
+    finally:
+        backend.close()
+    assert not victim.alive() and victim.raylet_pid() is None
+    assert len(results) == 250
+    assert all(result.status in (Status.OK, Status.LOST) for result in results)
+    assert sum(result.retries for result in results) + sum(r.partial for r in results) >= 1
+    lost = {label for label, node in placed.items() if node == victim.ip}
+    assert len(lost) == 3
+    for worker in description["workers"]:
+        if worker["worker"] in lost:
+            assert worker["restarts"] >= 1 and worker["node"] != victim.ip
+        assert worker["alive"], worker
+    assert victim.ip not in nodes_used(results[80:])
+    fault_free = success_share(inline_every_second, dataset, EVERY_SECOND)
+    assert abs(success_share(results, dataset, EVERY_SECOND) - fault_free) <= 0.02
