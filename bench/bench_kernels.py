@@ -13,20 +13,18 @@ a clock far too high); the VPOPCNTQ ceiling is also measured directly, with 1 an
 before and after the timings, since on a shared virtual machine the two vCPUs do not always
 get two whole cores.
 
-    python bench/bench_kernels.py --out bench/results/kernels.json
+    python -m bench.bench_kernels --out bench/results/kernels.json
 """
 
 from __future__ import annotations
 
 import argparse
 import ctypes
-import importlib.metadata
 import json
 import os
 import platform
 import statistics
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -38,6 +36,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from bench.common import machine, versions
 from cloudvslam.kernels import (
     FaissKernel,
     NativeKernel,
@@ -147,7 +146,7 @@ def main() -> None:
         "repeats": args.repeats,
         "statistic": "median",
         "machine": machine_info(),
-        "versions": versions(),
+        "versions": compiler_and_versions(),
         "hardware_bound": hardware,
         "results": [asdict(measurement) for measurement in measurements],
     }
@@ -506,42 +505,24 @@ def _cpu_flag(flag: str) -> bool:
 
 
 def machine_info() -> dict[str, object]:
-    model = None
+    """The common machine record, plus the CPU flags and native paths that matter here."""
     flags: list[str] = []
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name") and model is None:
-                model = line.split(":", 1)[1].strip()
-            if line.startswith("flags") and not flags:
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith("flags"):
                 flags = line.split(":", 1)[1].split()
-    except OSError:
-        pass
+                break
     wanted = ("popcnt", "avx2", "avx512f", "avx512_vpopcntdq", "avx512_bitalg", "avx512_vbmi2")
     return {
-        "cpu_model": model,
-        "cpu_count": os.cpu_count(),
+        **machine(),
         "cpu_flags": [flag for flag in wanted if flag in flags],
-        "platform": platform.platform(),
-        "python": sys.version.split()[0],
         "native_paths": list(supported_paths()),
     }
 
 
-def versions() -> dict[str, str | None]:
-    found: dict[str, str | None] = {}
-    for package in (
-        "cloudvslam",
-        "numpy",
-        "faiss-cpu",
-        "opencv-python-headless",
-        "simsimd",
-        "numkong",
-        "usearch",
-    ):
-        try:
-            found[package] = importlib.metadata.version(package)
-        except importlib.metadata.PackageNotFoundError:
-            found[package] = None
+def compiler_and_versions() -> dict[str, str | None]:
+    found: dict[str, str | None] = versions("faiss-cpu", "simsimd", "numkong", "usearch")
     try:
         found["cc"] = subprocess.run(
             [os.environ.get("CC", "cc"), "--version"], capture_output=True, text=True, check=True

@@ -109,6 +109,16 @@ def main() -> None:
             "process-9 realtime",
             {"backend": {"name": "process", "workers": 9}, "playback": {"realtime": True}},
         ),
+        # The paper's search exactly: every landmark of the neighbourhood matched, no retrieval.
+        ("inline, paper search", {"backend": {"name": "inline"}, "retrieval": {"mode": "never"}}),
+        (
+            "process-9 realtime, paper search",
+            {
+                "backend": {"name": "process", "workers": 9},
+                "playback": {"realtime": True},
+                "retrieval": {"mode": "never"},
+            },
+        ),
     ]
     results = []
     for name, settings in configurations:

@@ -19,19 +19,16 @@ and a sizing model (how many nodes a database size and frame rate need).
 
 Warm-up rounds first, then ``--repeats`` (``--rounds`` for the fan-out) timed ones; medians.
 
-    python bench/bench_ray.py --out bench/results/ray.json
+    python -m bench.bench_ray --out bench/results/ray.json
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import json
 import math
 import os
-import platform
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -40,6 +37,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from bench.common import machine, versions
 from cloudvslam.backends.inline import InlineBackend
 from cloudvslam.backends.process import ProcessBackend
 from cloudvslam.backends.ray_backend import RayBackend, wire_bytes
@@ -79,8 +77,8 @@ def main() -> None:
     settings = task_settings_of(LocalizationConfig())
     report: dict = {
         "benchmark": "ray_backend",
-        "machine": machine_info(),
-        "versions": versions(),
+        "machine": machine(),
+        "versions": versions("ray"),
         "statistic": "median",
         "seed": args.seed,
     }
@@ -578,37 +576,6 @@ def sizing_model(report: dict, args, console) -> dict:
         )
     console.print(table)
     return model
-
-
-# ---- machine -------------------------------------------------------------------------------
-
-
-def machine_info() -> dict:
-    model = None
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu_model": model,
-        "cpu_count": os.cpu_count(),
-        "memory_bytes": os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"),
-        "platform": platform.platform(),
-        "python": sys.version.split()[0],
-    }
-
-
-def versions() -> dict:
-    found = {}
-    for package in ("cloudvslam", "ray", "numpy", "opencv-python-headless"):
-        try:
-            found[package] = importlib.metadata.version(package)
-        except importlib.metadata.PackageNotFoundError:
-            found[package] = None
-    return found
 
 
 if __name__ == "__main__":

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import importlib.metadata
-import json
 import os
 import platform
 from pathlib import Path
 
-import numpy as np
+from cloudvslam import results
 
 
 def machine() -> dict:
@@ -44,15 +43,6 @@ def versions(*packages: str) -> dict:
 
 
 def write_json(path: Path, data: dict) -> None:
+    """Write a benchmark's results (numpy values and paths included), creating the folder."""
     path.parent.mkdir(parents=True, exist_ok=True)
-
-    def default(value: object) -> object:
-        if isinstance(value, np.generic):
-            return value.item()
-        if isinstance(value, np.ndarray):
-            return value.tolist()
-        if isinstance(value, Path):
-            return str(value)
-        raise TypeError(type(value).__name__)
-
-    path.write_text(json.dumps(data, indent=2, default=default) + "\n")
+    results.write_json(path, data)

@@ -120,14 +120,9 @@ class Localizer:
         result = LocalizationResult(
             query.frame_index, query.timestamp_ns, Status.LOST, num_features=len(query.features)
         )
-        timings = {
-            "planning": 0.0,
-            "retrieval": 0.0,
-            "search": 0.0,
-            "matching": 0.0,
-            "verification": 0.0,
-            "pose": 0.0,
-        }
+        timings = dict.fromkeys(
+            ("planning", "retrieval", "search", "matching", "verification", "pose"), 0.0
+        )
         result.timings_ms = timings
         if len(query.features) < self.config.verify.min_matches:
             result.status = Status.NO_FEATURES
@@ -136,77 +131,14 @@ class Localizer:
             )
             return result
 
-        searched: set[int] = set()
-        candidates: list[Candidate] = []
-        assignments: list[str] = []
-        search = self.config.search
-        prior = self.prior_xyz if use_prior else None
         deadline = None if deadline_s is None else started + deadline_s
-
-        histogram: list[WordHistogram] = []  # computed once, when retrieval is first needed
-
-        def run_round(tasks: list[SearchTask], stage: Stage) -> Candidate | None:
-            tasks = self._retrieve(query, tasks, stage, histogram, timings)
-            if not tasks:
-                return None
-            result.rounds += 1
-            result.stage = stage
-            remaining = None if deadline is None else max(0.0, deadline - time.perf_counter())
-            round_result = self.backend.search(query, tasks, remaining)
-            timings["search"] += round_result.elapsed_ms
-            result.partial |= round_result.partial
-            result.retries += round_result.retries
-            for task in tasks:
-                searched.update(task.landmark_ids)
-            for task_result in sorted(round_result.results, key=lambda item: item.part):
-                timings["matching"] += task_result.matching_ms
-                timings["verification"] += task_result.verification_ms
-                result.landmarks_searched += task_result.landmarks_searched
-                candidates.extend(task_result.candidates)
-                assignments.append(
-                    f"{stage.value[0]}{task_result.part}:{task_result.worker}@{task_result.node}"
-                )
-                if task_result.error:
-                    logger.warning(
-                        "frame %d part %d: %s",
-                        query.frame_index,
-                        task_result.part,
-                        task_result.error,
-                    )
-            best = min(candidates, key=Candidate.rank_key) if candidates else None
-            return best if best is not None and best.inliers >= search.min_inliers else None
-
-        best = None
-        covered_all = False
-        out_of_time = False
-        if prior is not None:
-            radius = search.radius_m
-            for attempt in range(search.max_failures):
-                if attempt and self._past(deadline):
-                    out_of_time = True
-                    break
-                plan_started = time.perf_counter()
-                tasks = self.planner.neighbourhood(prior, radius, exclude=searched)
-                covered_all = self.planner.covers_all(prior, radius)
-                timings["planning"] += (time.perf_counter() - plan_started) * 1e3
-                stage = Stage.NEIGHBOURHOOD if attempt == 0 else Stage.EXPANDED
-                best = run_round(tasks, stage) if tasks else None
-                if best is not None or covered_all:
-                    break
-                radius *= search.growth
-        if best is None and covered_all:
-            result.stage = Stage.FULL  # the neighbourhood already held the whole database
-        elif best is None and not out_of_time:
-            if prior is not None and self._past(deadline):
-                out_of_time = True
-            else:
-                plan_started = time.perf_counter()
-                tasks = self.planner.whole(self.config.search.full_parts, exclude=searched)
-                timings["planning"] += (time.perf_counter() - plan_started) * 1e3
-                best = run_round(tasks, Stage.FULL) if tasks else None
+        rounds = _FrameSearch(self, query, result, deadline)
+        best, out_of_time = self._search(rounds, self.prior_xyz if use_prior else None)
         # A round not run for lack of time makes the answer partial, never silently lost.
         result.partial |= out_of_time
-        result.workers = " ".join(assignments)
+        result.workers = " ".join(rounds.assignments)
+        candidates = rounds.candidates
+        search = self.config.search
 
         if candidates:
             top = min(candidates, key=Candidate.rank_key)
@@ -241,6 +173,40 @@ class Localizer:
         result.status = Status.OK
         self.prior_xyz = result.world_from_cam[:3, 3].copy()
         return result
+
+    def _search(
+        self, rounds: _FrameSearch, prior: np.ndarray | None
+    ) -> tuple[Candidate | None, bool]:
+        """The paper's rounds: neighbourhoods around the prior, growing after each failure,
+        then the whole database. Returns the accepted best candidate (or None) and whether a
+        round was skipped because the deadline had passed."""
+        search = self.config.search
+        best, covered_all = None, False
+        if prior is not None:
+            radius = search.radius_m
+            for attempt in range(search.max_failures):
+                if attempt and rounds.past_deadline():
+                    return None, True
+                plan_started = time.perf_counter()
+                tasks = self.planner.neighbourhood(prior, radius, exclude=rounds.searched)
+                covered_all = self.planner.covers_all(prior, radius)
+                rounds.add_time("planning", plan_started)
+                stage = Stage.NEIGHBOURHOOD if attempt == 0 else Stage.EXPANDED
+                best = rounds.run(tasks, stage)
+                if best is not None or covered_all:
+                    break
+                radius *= search.growth
+        if best is not None:
+            return best, False
+        if covered_all:
+            rounds.result.stage = Stage.FULL  # the neighbourhood already held every landmark
+            return None, False
+        if prior is not None and rounds.past_deadline():
+            return None, True
+        plan_started = time.perf_counter()
+        tasks = self.planner.whole(search.full_parts, exclude=rounds.searched)
+        rounds.add_time("planning", plan_started)
+        return rounds.run(tasks, Stage.FULL), False
 
     def _rival(self, best: Candidate, candidates: Sequence[Candidate]) -> Candidate | None:
         """The strongest candidate that scores at least ``ambiguity_ratio`` of the best but puts
@@ -329,6 +295,61 @@ class Localizer:
         )
         return estimate.world_from_cam, PoseSource.PNP
 
-    @staticmethod
-    def _past(deadline: float | None) -> bool:
-        return deadline is not None and time.perf_counter() >= deadline
+
+class _FrameSearch:
+    """The search rounds of one frame: what was searched, what came back, where it ran."""
+
+    def __init__(
+        self,
+        localizer: Localizer,
+        query: QueryFeatures,
+        result: LocalizationResult,
+        deadline: float | None,
+    ) -> None:
+        self.localizer = localizer
+        self.query = query
+        self.result = result
+        self.deadline = deadline
+        self.searched: set[int] = set()
+        self.candidates: list[Candidate] = []
+        self.assignments: list[str] = []
+        self.histogram: list[WordHistogram] = []  # computed once, when retrieval is needed
+
+    def past_deadline(self) -> bool:
+        return self.deadline is not None and time.perf_counter() >= self.deadline
+
+    def add_time(self, stage: str, started: float) -> None:
+        self.result.timings_ms[stage] += (time.perf_counter() - started) * 1e3
+
+    def run(self, tasks: list[SearchTask], stage: Stage) -> Candidate | None:
+        """One round on the backend; the best candidate so far if it has enough inliers."""
+        localizer, result, timings = self.localizer, self.result, self.result.timings_ms
+        tasks = localizer._retrieve(self.query, tasks, stage, self.histogram, timings)
+        if not tasks:
+            return None
+        result.rounds += 1
+        result.stage = stage
+        remaining = None if self.deadline is None else max(0.0, self.deadline - time.perf_counter())
+        round_result = localizer.backend.search(self.query, tasks, remaining)
+        timings["search"] += round_result.elapsed_ms
+        result.partial |= round_result.partial
+        result.retries += round_result.retries
+        for task in tasks:
+            self.searched.update(task.landmark_ids)
+        for task_result in sorted(round_result.results, key=lambda item: item.part):
+            timings["matching"] += task_result.matching_ms
+            timings["verification"] += task_result.verification_ms
+            result.landmarks_searched += task_result.landmarks_searched
+            self.candidates.extend(task_result.candidates)
+            where = f"{task_result.worker}@{task_result.node}"
+            self.assignments.append(f"{stage.value[0]}{task_result.part}:{where}")
+            if task_result.error:
+                logger.warning(
+                    "frame %d part %d: %s",
+                    self.query.frame_index,
+                    task_result.part,
+                    task_result.error,
+                )
+        best = min(self.candidates, key=Candidate.rank_key) if self.candidates else None
+        enough = best is not None and best.inliers >= localizer.config.search.min_inliers
+        return best if enough else None
