@@ -18,6 +18,7 @@ against brute-force whole-database search.
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing
 import os
 import tempfile
@@ -182,17 +183,34 @@ def part_one(args, console: Console) -> dict:
             top_k=25, verify=LocalizationConfig().verify.model_copy(update={"verify_top": 25})
         ),
     )
+    queries = [
+        QueryFeatures(
+            frame.index, frame.timestamp_ns, frame.camera, extractor.extract(frame.color_bgr)
+        )
+        for frame in queries
+    ]
+    # The exhaustive answers take seconds per query: kept beside the database for --reuse.
+    cache = work / f"brute-force-{args.size}-{args.queries}.json"
+    cached = json.loads(cache.read_text()) if args.reuse and cache.is_file() else {}
     references = []
     with Progress(console=console) as progress:
         task = progress.add_task("exhaustive brute force", total=len(queries))
-        for frame in queries:
-            query = QueryFeatures(
-                frame.index, frame.timestamp_ns, frame.camera, extractor.extract(frame.color_bgr)
-            )
-            references.append(
-                (query, *brute_force_best(reference_runner, kernel, landmark_map, query))
-            )
+        for query in queries:
+            key = str(query.frame_index)
+            if key not in cached:
+                best, seconds, verified = brute_force_best(
+                    reference_runner, kernel, landmark_map, query
+                )
+                cached[key] = {
+                    "landmark_id": None if best is None else best.landmark_id,
+                    "inliers": 0 if best is None else best.inliers,
+                    "seconds": seconds,
+                    "verified": verified,
+                }
+            entry = cached[key]
+            references.append((query, entry["landmark_id"], entry["seconds"], entry["verified"]))
             progress.advance(task)
+    cache.write_text(json.dumps(cached))
     for top_k in args.top_k:
         config = make_settings(
             LocalizationConfig, {"retrieval": {"mode": "always", "full_top_k": top_k}}
@@ -205,13 +223,13 @@ def part_one(args, console: Console) -> dict:
             retriever,
         )
         latencies, retrieval_ms, agree, found = [], [], 0, 0
+        localizer.localize_features(references[0][0], use_prior=False)  # warm-up
         for query, reference, _, _ in references:
+            started = time.perf_counter()
             result = localizer.localize_features(query, use_prior=False)
-            latencies.append(
-                sum(result.timings_ms[k] for k in ("planning", "retrieval", "search", "pose"))
-            )
+            latencies.append((time.perf_counter() - started) * 1e3)  # features excluded
             retrieval_ms.append(result.timings_ms["retrieval"])
-            agree += reference is not None and result.best_landmark_id == reference.landmark_id
+            agree += reference is not None and result.best_landmark_id == reference
             found += reference is not None
         results[f"top_{top_k}"] = {
             "latency_ms_p50": float(np.median(latencies)),

@@ -66,6 +66,10 @@ class BowIndex:
         self._histograms.extend(histograms)
         self._dirty = True
 
+    def prepare(self) -> None:
+        """Build the inverted lists now (otherwise the first query does)."""
+        self._prepare()
+
     def histogram(self, landmark_id: int) -> WordHistogram:
         row = int(np.nonzero(self.landmark_ids == landmark_id)[0][0])
         return self._histograms[row]
@@ -93,12 +97,25 @@ class BowIndex:
         """
         self._prepare()
         scores = self.scores(histogram)
-        if candidate_ids is not None:
-            allowed = np.isin(self.landmark_ids, candidate_ids)
-            scores = np.where(allowed, scores, -1.0)
-        order = np.lexsort((self.landmark_ids, -scores))
+        if candidate_ids is not None and len(candidate_ids) < len(scores):
+            allowed = np.zeros(len(scores), dtype=bool)
+            allowed[self._rows_of(np.asarray(candidate_ids, dtype=np.int64))] = True
+            scores[~allowed] = -1.0
+        if top_k < len(scores):
+            # Everything scoring at least the k-th best, then an exact ordering of those few.
+            threshold = np.partition(scores, len(scores) - top_k)[len(scores) - top_k]
+            rows = np.nonzero(scores >= threshold)[0]
+        else:
+            rows = np.arange(len(scores))
+        order = rows[np.lexsort((self.landmark_ids[rows], -scores[rows]))]
         order = order[scores[order] >= 0][:top_k]
         return self.landmark_ids[order], scores[order]
+
+    def _rows_of(self, landmark_ids: np.ndarray) -> np.ndarray:
+        positions = np.searchsorted(self._sorted_ids, landmark_ids)
+        positions = np.clip(positions, 0, len(self._sorted_ids) - 1)
+        known = self._sorted_ids[positions] == landmark_ids
+        return self._sorted_order[positions[known]]
 
     def scores(self, histogram: WordHistogram) -> np.ndarray:
         """(L,) L1 scores of every indexed landmark against the query histogram."""
@@ -144,6 +161,8 @@ class BowIndex:
         order = np.argsort(words, kind="stable")
         self._rows = rows[order]
         self._weights = weights[order]
+        self._sorted_order = np.argsort(self.landmark_ids, kind="stable")
+        self._sorted_ids = self.landmark_ids[self._sorted_order]
         self._starts = np.concatenate(
             [[0], np.cumsum(np.bincount(words, minlength=self.num_words))]
         ).astype(np.int64)

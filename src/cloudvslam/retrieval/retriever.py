@@ -32,6 +32,7 @@ class Retriever:
         index = BowIndex(vocabulary.num_words)
         ids, histograms = database.word_histograms()
         index.add_many(ids, histograms)
+        index.prepare()  # at load time, not in the first frame's latency
         return cls(vocabulary, index)
 
     def histogram(self, descriptors: np.ndarray) -> WordHistogram:

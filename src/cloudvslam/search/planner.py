@@ -53,7 +53,7 @@ class SearchPlanner:
         for part in range(self.grid * self.grid):
             ids = self.landmark_ids[chosen & (part_of == part)]
             if len(ids):
-                tasks.append(SearchTask(part, tuple(int(i) for i in ids)))
+                tasks.append(SearchTask(part, tuple(ids.tolist())))
         return tasks
 
     def covers_all(self, center_xyz: np.ndarray, radius: float) -> bool:
@@ -75,7 +75,5 @@ def split(landmark_ids: Collection[int], parts: int) -> list[SearchTask]:
     ordered = np.sort(np.fromiter(landmark_ids, dtype=np.int64, count=len(landmark_ids)))
     chunks = np.array_split(ordered, max(1, min(parts, len(ordered))))
     return [
-        SearchTask(part, tuple(int(i) for i in chunk))
-        for part, chunk in enumerate(chunks)
-        if len(chunk)
+        SearchTask(part, tuple(chunk.tolist())) for part, chunk in enumerate(chunks) if len(chunk)
     ]
