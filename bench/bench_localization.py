@@ -180,7 +180,7 @@ def main() -> None:
     console.print(kernel_table)
     console.print(
         "Chosen: the native AVX-512 VPOPCNTDQ kernel, the fastest exact option measured "
-        "(bench/bench_kernels.py compares faiss, OpenCV, numpy, simsimd, numkong, usearch); "
+        "(python -m bench.bench_kernels compares faiss, OpenCV, numpy, simsimd, numkong, usearch); "
         "it is single-threaded inside each worker, the workers are the parallelism."
     )
     write_json(
