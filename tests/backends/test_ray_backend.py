@@ -102,6 +102,19 @@ def assert_same_results(expected, actual):
             assert np.allclose(a.world_from_cam, b.world_from_cam, atol=1e-9), a.frame_index
 
 
+def assert_accuracy_kept(fault, results, fault_free_results, dataset) -> None:
+    """Within 2 points of the fault-free share within 10 cm and 10 deg (printed for the log)."""
+    fault_free = success_share(fault_free_results, dataset, EVERY_SECOND)
+    faulty = success_share(results, dataset, EVERY_SECOND)
+    retries = sum(result.retries for result in results)
+    partial = sum(result.partial for result in results)
+    print(
+        f"{fault}: {faulty:.1%} within 10 cm, 10 deg against {fault_free:.1%} fault-free; "
+        f"{retries} retries, {partial} partial frames of {len(results)}"
+    )
+    assert abs(faulty - fault_free) <= 0.02
+
+
 def success_share(results, dataset, selection) -> float:
     truth_ns, truth_poses = ground_truth_of(dataset, selection)
     stamps, poses = localized_trajectory(results)
@@ -264,8 +277,7 @@ def test_a_killed_worker_actor_is_replaced_and_no_frame_is_lost(
     assert replaced[0]["alive"] and replaced[0]["generation"] == 1
     assert all(worker["alive"] for worker in description["workers"])
     assert victim not in {worker["name"] for worker in description["workers"]}
-    fault_free = success_share(inline_every_second, dataset, EVERY_SECOND)
-    assert abs(success_share(results, dataset, EVERY_SECOND) - fault_free) <= 0.02
+    assert_accuracy_kept("killed actor", results, inline_every_second, dataset)
 
 
 def test_cluster_status_shows_nodes_workers_and_latency(ray_cluster, seven_scenes_db, dataset):
@@ -431,5 +443,4 @@ def test_a_lost_node_is_survived_and_its_workers_move(
             assert worker["restarts"] >= 1 and worker["node"] != victim.ip
         assert worker["alive"], worker
     assert victim.ip not in nodes_used(results[80:])
-    fault_free = success_share(inline_every_second, dataset, EVERY_SECOND)
-    assert abs(success_share(results, dataset, EVERY_SECOND) - fault_free) <= 0.02
+    assert_accuracy_kept("killed node", results, inline_every_second, dataset)
