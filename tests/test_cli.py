@@ -40,7 +40,7 @@ def test_build_info_localize_evaluate(small_room, small_room_lap, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())["evaluation"]
     assert metrics["queries"] == len(range(small_room_lap, 2 * small_room_lap, 3))
     assert metrics["success_of_queries"]["10cm_10deg"] > 0.9
-    assert json.loads((out / "config.json").read_text())["backend"]["backend"] == "inline"
+    assert json.loads((out / "config.json").read_text())["run"]["backend"]["backend"] == "inline"
 
     evaluated = run("evaluate", out, "--gt", small_room, "--json", tmp_path / "metrics.json")
     again = json.loads((tmp_path / "metrics.json").read_text())

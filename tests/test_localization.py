@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from cloudvslam.backends.inline import InlineBackend
+from cloudvslam.backends.inline import inline_backend
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import LandmarkMap
 from cloudvslam.features import FeatureExtractor
@@ -38,8 +38,8 @@ def floor_map(seed=0, rows=6, columns=10, spacing=0.5):
 
 def make_localizer(landmark_map, **overrides):
     config = make_settings(LocalizationConfig, overrides)
-    backend = InlineBackend(landmark_map, task_settings_of(config))
-    return Localizer(landmark_map, backend, FeatureExtractor(), config)
+    backend = inline_backend(landmark_map, task_settings_of(config))
+    return Localizer.from_config(landmark_map, backend, FeatureExtractor(), config)
 
 
 def unmatchable_query(seed=9):

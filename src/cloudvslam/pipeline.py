@@ -1,9 +1,15 @@
-"""The library functions behind the CLI commands: localize a dataset, evaluate a run."""
+"""The library functions behind the CLI commands: localize a dataset, evaluate a run.
+
+``localize_dataset`` is a pipeline of named steps: open the inputs, start (and warm) the
+backend, run the sequence, evaluate, write the results folder and its plot.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import platform
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,17 +20,24 @@ from cloudvslam.backends import SearchBackend, make_backend
 from cloudvslam.backends.base import default_deadline_s
 from cloudvslam.config import FeatureSettings, LocalizationConfig
 from cloudvslam.database import LandmarkDatabase, LandmarkMap
-from cloudvslam.datasets import Dataset, FrameSelection, Intrinsics, open_dataset
+from cloudvslam.datasets import (
+    DATASET_FORMATS,
+    Dataset,
+    FrameSelection,
+    Intrinsics,
+    open_dataset,
+)
 from cloudvslam.datasets.tum import read_trajectory
-from cloudvslam.errors import DatasetError
+from cloudvslam.errors import ConfigError, DatasetError
 from cloudvslam.evaluation import Evaluation, evaluate
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.geometry import pose_errors
-from cloudvslam.localization import Localizer
+from cloudvslam.localization import FeatureExtraction, Localizer
 from cloudvslam.playback import ProgressCallback, RunRecord, run_sequence
 from cloudvslam.plots import plot_trajectories
 from cloudvslam.results import PLOT_FILE, localized_trajectory, read_run, write_run
 from cloudvslam.retrieval.retriever import Retriever
+from cloudvslam.search.plane import GroundPlane
 from cloudvslam.search.task import TaskSettings
 from cloudvslam.types import Status
 
@@ -93,11 +106,48 @@ def load_map(database_path: Path) -> LoadedMap:
     )
 
 
+@contextlib.contextmanager
+def started_backend(
+    config: LocalizationConfig, database_path: Path, loaded: LoadedMap
+) -> Iterator[SearchBackend]:
+    """The configured backend, every worker warmed by a first task; closed on exit."""
+    backend = make_backend(
+        config.backend, database_path, task_settings_of(config), loaded.landmark_map
+    )
+    try:
+        backend.warm_up(loaded.landmark_map)
+        yield backend
+    finally:
+        backend.close()
+
+
+def extractor_for(
+    config: LocalizationConfig, loaded: LoadedMap, backend: SearchBackend
+) -> FeatureExtraction:
+    """ORB here (``extract_on = robot``), or on the cluster (``cloud``: the image is sent).
+
+    Raises:
+        ConfigError: For cloud extraction on a backend without it.
+    """
+    if config.backend.extract_on == "robot":
+        return loaded.extractor
+    if backend.cloud_extraction is None:
+        raise ConfigError(f"extract_on=cloud: the {backend.name} backend cannot extract features")
+    return backend.cloud_extraction.cloud_extractor(
+        loaded.feature_settings, config.backend.image_codec
+    )
+
+
 def make_localizer(
-    loaded: LoadedMap, config: LocalizationConfig, backend: SearchBackend
+    loaded: LoadedMap,
+    config: LocalizationConfig,
+    backend: SearchBackend,
+    extractor: FeatureExtraction | None = None,
 ) -> Localizer:
     """The localizer every front-end (CLI, ROS node, tests) uses, so that they agree."""
-    return Localizer(loaded.landmark_map, backend, loaded.extractor, config, loaded.retriever)
+    return Localizer.from_config(
+        loaded.landmark_map, backend, extractor or loaded.extractor, config, loaded.retriever
+    )
 
 
 def localize_dataset(
@@ -118,50 +168,43 @@ def localize_dataset(
     """
     dataset = open_dataset(dataset_path, intrinsics)
     loaded = load_map(database_path)
-    landmark_map, feature_settings = loaded.landmark_map, loaded.feature_settings
-    backend = make_backend(config.backend, database_path, task_settings_of(config), landmark_map)
-    try:
-        if config.backend.extract_on == "cloud":
-            # The paper's other split: the robot sends images, ORB runs on a cloud actor.
-            loaded.extractor = backend.cloud_extractor(
-                feature_settings, codec=config.backend.image_codec
-            )
-        localizer = make_localizer(loaded, config, backend)
+    with started_backend(config, database_path, loaded) as backend:
+        localizer = make_localizer(loaded, config, backend, extractor_for(config, loaded, backend))
+        playback = config.playback
         deadline_s = (
             config.backend.deadline_ms / 1e3
             if config.backend.deadline_ms is not None
             else default_deadline_s(
-                config.backend.name, frame_period_s(dataset, selection) / config.playback.rate
+                backend, playback.realtime, frame_period_s(dataset, selection) / playback.rate
             )
         )
         record = run_sequence(
             dataset,
             localizer,
             selection,
-            realtime=config.playback.realtime,
-            rate=config.playback.rate,
+            realtime=playback.realtime,
+            rate=playback.rate,
             deadline_s=deadline_s,
             use_prior=use_prior,
             progress=progress,
         )
         backend_description = backend.describe()
-    finally:
-        backend.close()
-
     truth_ns, truth_poses = ground_truth_of(dataset, selection)
     stamps, poses = localized_trajectory(record.results)
     evaluation = evaluate(stamps, poses, truth_ns, truth_poses, record.results, record.wall_s)
-    effective = {
+    # config.json: the settings sections, loadable again with --config, and the run's metadata.
+    effective = config.model_dump(mode="json")
+    effective["run"] = {
         "cloudvslam": __version__,
         "python": platform.python_version(),
         "dataset": str(dataset_path),
         "dataset_format": dataset.format_name,
         "frames": str(selection or FrameSelection()),
         "database": str(database_path),
-        "features": feature_settings.model_dump(),
+        "features": loaded.feature_settings.model_dump(),
         "pose_mode": localizer.pose_mode.value,
         "use_prior": use_prior,
-        "localization": config.model_dump(),
+        "deadline_ms": None if deadline_s is None else deadline_s * 1e3,
         "backend": backend_description,
     }
     metrics = {
@@ -175,7 +218,7 @@ def localize_dataset(
     write_run(out, record.results, effective, metrics)
     plot = plot_run(
         out / PLOT_FILE,
-        landmark_map,
+        loaded.landmark_map,
         record,
         truth_ns,
         truth_poses,
@@ -192,8 +235,6 @@ def plot_run(
     truth_poses: np.ndarray,
     title: str = "",
 ) -> Path:
-    from cloudvslam.search.plane import GroundPlane
-
     plane = GroundPlane.from_positions(landmark_map.positions_xyz)
     truth_of = {int(stamp): pose for stamp, pose in zip(truth_ns, truth_poses, strict=True)}
     estimates, errors, lost = [], [], []
@@ -229,11 +270,11 @@ def evaluate_path(
     """
     stamps, poses, log, metrics = read_run(run_path)
     truth_path = Path(truth_path)
-    if truth_path.is_dir():
-        truth_ns, truth_poses = ground_truth_of(open_dataset(truth_path, intrinsics))
-    elif truth_path.is_file():
-        truth_ns, truth_poses = read_trajectory(truth_path)
-    else:
+    if not truth_path.exists():
         raise DatasetError(f"{truth_path}: no such dataset or ground-truth file")
+    if truth_path.is_dir() or any(reader.detect(truth_path) for reader in DATASET_FORMATS.values()):
+        truth_ns, truth_poses = ground_truth_of(open_dataset(truth_path, intrinsics))
+    else:
+        truth_ns, truth_poses = read_trajectory(truth_path)
     wall_s = metrics.get("run", {}).get("wall_s")
     return evaluate(stamps, poses, truth_ns, truth_poses, log, wall_s)

@@ -34,7 +34,7 @@ def require_ray() -> None:
 @pytest.fixture(scope="module")
 def ray_cluster():
     """A head node and one more node, 1 CPU each; the token is in RAY_AUTH_TOKEN meanwhile."""
-    from cloudvslam.backends.ray_loopback import LoopbackCluster
+    from testing.ray_cluster import LoopbackCluster
 
     saved = {key: os.environ.get(key) for key in ("RAY_AUTH_TOKEN", "RAY_ADDRESS")}
     os.environ.pop("RAY_ADDRESS", None)

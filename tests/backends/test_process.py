@@ -19,7 +19,7 @@ def localize_with(database, dataset, selection, backend_settings, between_frames
         extractor = FeatureExtractor.from_settings(store.feature_settings)
     backend = make_backend(config.backend, database, task_settings_of(config), landmark_map)
     try:
-        localizer = Localizer(landmark_map, backend, extractor, config)
+        localizer = Localizer.from_config(landmark_map, backend, extractor, config)
         results = []
         for position, index in enumerate(selection.indices(len(dataset))):
             if between_frames:
@@ -81,7 +81,7 @@ def test_a_killed_worker_is_replaced_and_no_frame_is_lost(
 
     def kill_worker_one(position, backend):
         if position == 5:
-            backend.kill_worker(1)
+            backend.transport.kill_worker(1)
 
     results, description = localize_with(
         small_room_db,
@@ -105,7 +105,7 @@ def test_a_missed_deadline_gives_partial_answers_not_a_hang(
     landmark_map = LandmarkMap.load(small_room_db)
     backend = make_backend(config.backend, small_room_db, task_settings_of(config), landmark_map)
     try:
-        localizer = Localizer(landmark_map, backend, FeatureExtractor(), config)
+        localizer = Localizer.from_config(landmark_map, backend, FeatureExtractor(), config)
         dataset = open_dataset(small_room)
         results = [
             localizer.localize(dataset.load_frame(index, with_depth=False), deadline_s=0.0005)

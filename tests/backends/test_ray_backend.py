@@ -20,10 +20,10 @@ require_ray()
 
 import ray  # noqa: E402
 
-from cloudvslam.backends import make_backend  # noqa: E402
-from cloudvslam.backends.inline import InlineBackend  # noqa: E402
-from cloudvslam.backends.ray_backend import RayBackend  # noqa: E402
-from cloudvslam.backends.ray_runtime import NAMESPACE  # noqa: E402
+from cloudvslam.backends import SearchBackend, make_backend  # noqa: E402
+from cloudvslam.backends.inline import inline_backend  # noqa: E402
+from cloudvslam.backends.ray.runtime import NAMESPACE  # noqa: E402
+from cloudvslam.backends.ray.transport import RayTransport  # noqa: E402
 from cloudvslam.config import BackendSettings, LocalizationConfig, make_settings  # noqa: E402
 from cloudvslam.database import LandmarkDatabase, LandmarkMap  # noqa: E402
 from cloudvslam.datasets import FrameSelection, open_dataset  # noqa: E402
@@ -53,7 +53,7 @@ def run_frames(
     with LandmarkDatabase(database) as store:
         extractor = extractor or FeatureExtractor.from_settings(store.feature_settings)
         retriever = Retriever.from_database(store)
-    localizer = Localizer(landmark_map, backend, extractor, config, retriever)
+    localizer = Localizer.from_config(landmark_map, backend, extractor, config, retriever)
     results = []
     for position, index in enumerate(selection.indices(len(dataset))):
         if between_frames:
@@ -63,9 +63,9 @@ def run_frames(
     return results
 
 
-def ray_backend(cluster, database, workers=9, **options) -> RayBackend:
+def ray_backend(cluster, database, workers=9, **options) -> SearchBackend:
     config = LocalizationConfig()
-    return RayBackend(
+    transport = RayTransport(
         database,
         task_settings_of(config),
         workers=workers,
@@ -73,10 +73,11 @@ def ray_backend(cluster, database, workers=9, **options) -> RayBackend:
         landmark_map=LandmarkMap.load(database),
         **options,
     )
+    return SearchBackend(transport, networked=True, cloud_extraction=transport)
 
 
 def inline_results(database, dataset, selection):
-    backend = InlineBackend(LandmarkMap.load(database), task_settings_of(LocalizationConfig()))
+    backend = inline_backend(LandmarkMap.load(database), task_settings_of(LocalizationConfig()))
     return run_frames(backend, database, dataset, selection)
 
 
@@ -152,7 +153,10 @@ def test_workers_spread_over_the_nodes_and_answer_as_inline(ray_cluster, seven_s
     assert len(workers) == 9 and all(worker["alive"] for worker in workers)
     assert {worker["node"] for worker in workers} == {"127.0.0.2", "127.0.0.3"}
     assert sorted(collections_count(worker["node"] for worker in workers)) == [4, 5]
-    assert all(worker["shared_map"] and worker["landmarks"] == 34 for worker in workers)
+    assert all(worker["landmarks"] == 34 for worker in workers)
+    actors = description["actors"]  # one per node, holding the map once in its object store
+    assert len(actors) == 2 and all(actor["shared_map"] for actor in actors)
+    assert sorted(len(actor["slots"]) for actor in actors) == [4, 5]
     assert nodes_used(results) == {"127.0.0.2", "127.0.0.3"}  # the per-frame log says where
     assert description["wire"]["frames"] == len(results)
     assert 40_000 < description["wire"]["query_features_bytes_per_frame"] < 120_000
@@ -176,15 +180,22 @@ def test_the_whole_split_equals_inline_through_localize_dataset(
             seven_scenes, seven_scenes_db, tmp_path / backend["name"], config, QUERIES
         )
 
+    # Offline runs have no deadline and warm every worker first: every backend gives the very
+    # same trajectory file, byte for byte.
     inline = localize({"name": "inline"})
-    clustered = localize(
-        {"name": "ray", "workers": 9, "address": ray_cluster.address, "deadline_ms": 60_000}
-    )
+    process = localize({"name": "process", "workers": 2})
+    clustered = localize({"name": "ray", "workers": 9, "address": ray_cluster.address})
     assert len(clustered.record.results) == 500
     assert_same_results(inline.record.results, clustered.record.results)
+    assert_same_results(inline.record.results, process.record.results)
+    trajectory = (tmp_path / "inline" / "trajectory.txt").read_bytes()
+    assert (tmp_path / "process" / "trajectory.txt").read_bytes() == trajectory
+    assert (tmp_path / "ray" / "trajectory.txt").read_bytes() == trajectory
     assert clustered.evaluation.success_of_queries == inline.evaluation.success_of_queries
     saved = json.loads((tmp_path / "ray" / "config.json").read_text())
-    assert saved["backend"]["backend"] == "ray" and len(saved["backend"]["workers"]) == 9
+    assert saved["backend"]["name"] == "ray" and saved["backend"]["deadline_ms"] is None
+    assert saved["run"]["backend"]["backend"] == "ray"
+    assert len(saved["run"]["backend"]["workers"]) == 9
 
 
 def test_path_mode_reads_the_database_on_each_node(ray_cluster, seven_scenes_db, dataset):
@@ -193,13 +204,13 @@ def test_path_mode_reads_the_database_on_each_node(ray_cluster, seven_scenes_db,
     backend = ray_backend(ray_cluster, seven_scenes_db, workers=4, map_mode="path")
     try:
         results = run_frames(backend, seven_scenes_db, dataset, selection)
-        workers = backend.describe()["workers"]
+        actors = backend.describe()["actors"]
     finally:
         backend.close()
     assert_same_results(expected, results)
-    for worker in workers:
-        assert worker["map_source"] == f"path {seven_scenes_db} (read on {worker['node']})"
-        assert worker["shared_map"]  # an object of the node's store, not a private copy
+    for actor in actors:
+        assert actor["map_source"] == f"path {seven_scenes_db} (read on {actor['node']})"
+        assert actor["shared_map"]  # an object of the node's store, not a private copy
 
 
 # ---- rounds and deadlines -------------------------------------------------------------------
@@ -210,7 +221,7 @@ def test_a_missed_deadline_is_partial_and_its_answers_never_reach_a_later_round(
 ):
     landmark_map = LandmarkMap.load(seven_scenes_db)
     settings = task_settings_of(LocalizationConfig())
-    inline = InlineBackend(landmark_map, settings)
+    inline = inline_backend(landmark_map, settings)
     with LandmarkDatabase(seven_scenes_db) as store:
         extractor = FeatureExtractor.from_settings(store.feature_settings)
     frame = dataset.load_frame(600, with_depth=False)
@@ -229,7 +240,7 @@ def test_a_missed_deadline_is_partial_and_its_answers_never_reach_a_later_round(
         puts = backend.describe()["wire"]["frames"]
     finally:
         backend.close()
-    assert puts == 1  # the query went into the object store once for its three rounds
+    assert puts == 1  # the wire statistics count the query once for its three rounds
     reference = {result.part: result for result in inline.search(query, second).results}
     for round_ in (answered, repeated):
         assert not round_.partial and len(round_.results) == 9
@@ -246,11 +257,12 @@ def test_a_missed_deadline_is_partial_and_its_answers_never_reach_a_later_round(
 # ---- failures -------------------------------------------------------------------------------
 
 
-def test_a_killed_worker_actor_is_replaced_and_no_frame_is_lost(
+def test_a_killed_node_actor_is_replaced_and_no_frame_is_lost(
     ray_cluster, seven_scenes_db, dataset, inline_every_second
 ):
     backend = ray_backend(ray_cluster, seven_scenes_db, workers=9)
-    victim = backend.worker_names()[4]
+    placed = {worker["worker"]: worker["node"] for worker in backend.describe()["workers"]}
+    victim = next(name for name in backend.transport.worker_names() if "127.0.0.3" in name)
 
     def kill_during_the_next_frame(position):
         if position == 40:
@@ -272,11 +284,15 @@ def test_a_killed_worker_actor_is_replaced_and_no_frame_is_lost(
     assert len(results) == len(inline_every_second) == 250
     assert all(result.status in (Status.OK, Status.LOST) for result in results)
     assert sum(result.retries for result in results) >= 1  # its parts went to another worker
-    replaced = [worker for worker in description["workers"] if worker["restarts"]]
-    assert [worker["worker"] for worker in replaced] == ["ray-4"]
-    assert replaced[0]["alive"] and replaced[0]["generation"] == 1
-    assert all(worker["alive"] for worker in description["workers"])
-    assert victim not in {worker["name"] for worker in description["workers"]}
+    moved = {label for label, node in placed.items() if node == "127.0.0.3"}
+    assert len(moved) == 4
+    # The node that lost its actor is suspect for a while: its workers joined the other actor.
+    for worker in description["workers"]:
+        assert worker["alive"], worker
+        if worker["worker"] in moved:
+            assert worker["node"] == "127.0.0.2"
+    assert description["replacements"] == 1
+    assert victim not in {actor["name"] for actor in description["actors"]}
     assert_accuracy_kept("killed actor", results, inline_every_second, dataset)
 
 
@@ -285,7 +301,7 @@ def test_cluster_status_shows_nodes_workers_and_latency(ray_cluster, seven_scene
     try:
         run_frames(backend, seven_scenes_db, dataset, FrameSelection(500, 560, 6))
         environment = dict(os.environ, RAY_AUTH_TOKEN=SESSION_TOKEN, COLUMNS="200")
-        command = [sys.executable, "-c", "from cloudvslam.backends.ray_cli import app; app()"]
+        command = [sys.executable, "-c", "from cloudvslam.backends.ray.cli import app; app()"]
         as_json = subprocess.run(
             [*command, "status", "--address", ray_cluster.address, "--json"],
             capture_output=True,
@@ -309,14 +325,15 @@ def test_cluster_status_shows_nodes_workers_and_latency(ray_cluster, seven_scene
         "127.0.0.2",
         "127.0.0.3",
     ]
-    mine = [worker for worker in status["workers"] if worker["run"] == backend.run_id]
-    assert len(mine) == 4 and all(worker["answered"] for worker in mine)
+    mine = [worker for worker in status["workers"] if worker["run"] == backend.transport.run_id]
+    assert len(mine) == 2 and all(worker["answered"] for worker in mine)  # an actor per node
     assert {worker["node_ip"] for worker in mine} == {"127.0.0.2", "127.0.0.3"}
+    assert sorted(worker["threads"] for worker in mine) == [2, 2]  # 4 workers over 2 nodes
     for worker in mine:
         assert worker["landmarks"] == 34 and worker["kernel"]
         assert worker["tasks_served"] > 0 and worker["task_ms"]["p95"] >= worker["task_ms"]["p50"]
         assert worker["memory"]["rss"] > 0
-    assert "ray-3" in table.stdout and "127.0.0.3" in table.stdout
+    assert "127.0.0.2" in table.stdout and "127.0.0.3" in table.stdout
 
 
 def test_cloud_extraction_ships_images_and_png_gives_the_robot_results(
@@ -330,11 +347,12 @@ def test_cloud_extraction_ships_images_and_png_gives_the_robot_results(
         robot = run_frames(backend, seven_scenes_db, dataset, selection)
         robot_wire = backend.describe()["wire"]
         sent = {}
+        wire = backend.transport.wire
         for codec in ("png", "jpeg"):
-            extractor = backend.cloud_extractor(feature_settings, codec=codec)
-            before = backend.wire.image_bytes
+            extractor = backend.cloud_extraction.cloud_extractor(feature_settings, codec=codec)
+            before = wire.image_bytes
             cloud = run_frames(backend, seven_scenes_db, dataset, selection, extractor=extractor)
-            sent[codec] = (backend.wire.image_bytes - before) / len(cloud)
+            sent[codec] = (wire.image_bytes - before) / len(cloud)
             assert extractor.local_fallbacks == 0
             if codec == "png":  # lossless: the very same features, so the same answers
                 assert_same_results(robot, cloud)
@@ -349,21 +367,21 @@ def test_cloud_extraction_ships_images_and_png_gives_the_robot_results(
 
 
 def test_connection_problems_are_clear_errors(ray_cluster):
-    from cloudvslam.backends.ray_loopback import free_port
+    from testing.ray_cluster import free_port
 
     config = LocalizationConfig()
     with pytest.raises(BackendError, match=r"cannot connect to the Ray cluster at 127\.0\.0\.2"):
-        RayBackend("unused.db", task_settings_of(config), address=f"127.0.0.2:{free_port()}")
+        RayTransport("unused.db", task_settings_of(config), 9, address=f"127.0.0.2:{free_port()}")
     with pytest.raises(ConfigError, match="not a Ray address"):
-        RayBackend("unused.db", task_settings_of(config), address="no-port-here")
+        RayTransport("unused.db", task_settings_of(config), 9, address="no-port-here")
     with pytest.raises(
-        BackendError, match=r"ray-\d failed to start on .*: .*no such database file"
+        BackendError, match=r"search actor on .* failed to start: .*no such database file"
     ):
-        RayBackend(
+        RayTransport(
             "/nowhere/map.db", task_settings_of(config), 2, ray_cluster.address, map_mode="path"
         )
     with pytest.raises(ConfigError, match="map mode"):
-        RayBackend("unused.db", task_settings_of(config), map_mode="carrier-pigeon")
+        RayTransport("unused.db", task_settings_of(config), 9, map_mode="carrier-pigeon")
     assert not ray.is_initialized()
 
 
@@ -396,14 +414,15 @@ def test_without_an_address_a_local_ray_is_started_and_stopped(monkeypatch):
     )
     tasks = [SearchTask(part, tuple(range(part * 4, part * 4 + 4))) for part in range(3)]
     settings = task_settings_of(LocalizationConfig())
-    backend = RayBackend("in-memory", settings, workers=2, landmark_map=landmark_map)
+    transport = RayTransport("in-memory", settings, workers=2, landmark_map=landmark_map)
+    backend = SearchBackend(transport, networked=True)
     try:
         assert ray.is_initialized() and len(ray.nodes()) == 1
         answer = backend.search(query, tasks)
     finally:
         backend.close()
     assert not ray.is_initialized()  # the local Ray stopped with the backend
-    expected = InlineBackend(landmark_map, settings).search(query, tasks)
+    expected = inline_backend(landmark_map, settings).search(query, tasks)
     by_part = {result.part: result for result in answer.results}
     for result in expected.results:
         assert [c.landmark_id for c in by_part[result.part].candidates] == [
@@ -440,7 +459,11 @@ def test_a_lost_node_is_survived_and_its_workers_move(
     assert len(lost) == 3
     for worker in description["workers"]:
         if worker["worker"] in lost:
-            assert worker["restarts"] >= 1 and worker["node"] != victim.ip
+            assert worker["node"] != victim.ip
         assert worker["alive"], worker
-    assert victim.ip not in nodes_used(results[80:])
+    assert description["replacements"] >= 1
+    # The node's actor processes die when their raylet's death reaches them (about a second):
+    # until then they may answer; from the replacement on, nothing runs there.
+    assert victim.ip in nodes_used(results[:60])
+    assert victim.ip not in nodes_used(results[-60:])
     assert_accuracy_kept("killed node", results, inline_every_second, dataset)

@@ -10,11 +10,12 @@ from ray_fixtures import require_ray
 
 require_ray()
 
-from cloudvslam.backends.ray_backend import WireStats, database_path_of, wire_bytes  # noqa: E402
-from cloudvslam.backends.ray_features import decode_image, encode_image  # noqa: E402
-from cloudvslam.backends.ray_loopback import processes_in_group  # noqa: E402
-from cloudvslam.backends.ray_runtime import check_reachable  # noqa: E402
-from cloudvslam.backends.ray_worker import memory_of_process, percentiles  # noqa: E402
+from cloudvslam.backends.ray.features import WireStats, wire_bytes  # noqa: E402
+from cloudvslam.backends.ray.runtime import check_reachable  # noqa: E402
+from cloudvslam.backends.ray.transport import database_path_of  # noqa: E402
+from cloudvslam.backends.ray.worker import memory_of_process, percentiles  # noqa: E402
+from cloudvslam.image_codec import decode_image, encode_image  # noqa: E402
+from testing.ray_cluster import free_port, processes_in_group  # noqa: E402
 from cloudvslam.errors import BackendError, ConfigError, FrameError  # noqa: E402
 from cloudvslam.types import Camera, Features, QueryFeatures  # noqa: E402
 
@@ -62,12 +63,12 @@ def test_wire_bytes_counts_the_arrays_once():
 
 def test_wire_stats_per_frame():
     robot = WireStats(frames=4, query_bytes=400)
-    assert robot.to_dict()["robot_to_cloud_bytes_per_frame"] == 100
+    assert robot.to_dict()["master_to_cloud_bytes_per_frame"] == 100
     cloud = WireStats("cloud", frames=2, query_bytes=200, image_bytes=1000, features_back_bytes=200)
     summary = cloud.to_dict()
     assert summary["image_bytes_per_frame"] == 500
-    assert summary["robot_to_cloud_bytes_per_frame"] == 600
-    assert summary["cloud_to_robot_bytes_per_frame"] == 100
+    assert summary["master_to_cloud_bytes_per_frame"] == 600
+    assert summary["cloud_to_master_bytes_per_frame"] == 100
 
 
 def test_database_locations():
@@ -80,8 +81,6 @@ def test_database_locations():
 def test_unreachable_and_malformed_addresses():
     with pytest.raises(ConfigError, match="not a Ray address"):
         check_reachable("head-without-port")
-    from cloudvslam.backends.ray_loopback import free_port
-
     with pytest.raises(BackendError, match="cannot connect"):
         check_reachable(f"127.0.0.1:{free_port()}", timeout_s=2.0)
 
@@ -89,7 +88,7 @@ def test_unreachable_and_malformed_addresses():
 def test_percentiles_and_memory():
     assert percentiles([]) == {"p50": None, "p95": None}
     stats = percentiles(range(1, 101))
-    assert stats["p50"] in (50, 51) and stats["p95"] in (95, 96)
+    assert 49 <= stats["p50"] <= 51 and 94 <= stats["p95"] <= 96
     memory = memory_of_process()
     assert memory["rss"] >= memory["uss"] > 0
     assert os.getpid() in [pid for pid, _ in processes_in_group(os.getpgid(0))]

@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from cloudvslam.backends.inline import InlineBackend
+from cloudvslam.backends.inline import inline_backend
 from cloudvslam.database import LandmarkMap, build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.errors import BackendError
@@ -40,15 +40,15 @@ def fingerprint_of(landmark_map):
 
 
 def test_without_workers_the_backend_says_so(test_node, room):
-    from cloudvslam.ros.backend import RosBackend
+    from cloudvslam.ros.backend import RosTransport
 
     landmark_map = LandmarkMap.load(room[0])
     started = time.monotonic()
     with pytest.raises(BackendError, match="no search worker"):
-        RosBackend(
+        RosTransport(
             TaskSettings(),
             fingerprint_of(landmark_map),
-            parallelism=2,
+            expected_workers=2,
             namespace="/empty_search",
             startup_timeout_s=0.5,
         )
@@ -56,22 +56,24 @@ def test_without_workers_the_backend_says_so(test_node, room):
 
 
 def test_late_answers_make_a_round_partial_and_are_discarded_later(nodes, test_node, room):
-    from cloudvslam.ros.backend import RosBackend
+    from cloudvslam.backends import SearchBackend
+    from cloudvslam.ros.backend import RosTransport
 
     database, query = room
     landmark_map = LandmarkMap.load(database)
     worker = nodes.start(
         "worker", "worker", "--id", "4", "--db", str(database), "--namespace", "/room_search"
     )
-    backend = RosBackend(
+    transport = RosTransport(
         TaskSettings(),
         fingerprint_of(landmark_map),
-        parallelism=1,
+        expected_workers=1,
         namespace="/room_search",
         startup_timeout_s=120,
     )
+    backend = SearchBackend(transport, networked=True)
     try:
-        assert backend.live_workers() == [4], nodes.log(worker)
+        assert transport.workers() == [4], nodes.log(worker)
         ids = tuple(int(value) for value in landmark_map.ids)
         tasks = [SearchTask(part, ids[part::3]) for part in range(3)]
         late = backend.search(query, tasks, deadline_s=0.0)
@@ -79,7 +81,7 @@ def test_late_answers_make_a_round_partial_and_are_discarded_later(nodes, test_n
 
         full = backend.search(query, tasks, deadline_s=30.0)
         assert not full.partial and sorted(r.part for r in full.results) == [0, 1, 2]
-        inline = InlineBackend(landmark_map, TaskSettings()).search(query, tasks)
+        inline = inline_backend(landmark_map, TaskSettings()).search(query, tasks)
         for got, want in zip(
             sorted(full.results, key=lambda r: r.part),
             sorted(inline.results, key=lambda r: r.part),

@@ -1,91 +1,173 @@
-"""The interface between the search logic and wherever the search tasks run.
+"""What the localizer calls to run a round: the round engine over a transport, and the registry.
 
-The localizer hands a backend the query features and a round's tasks; the backend returns
-one ``TaskResult`` per task (or marks the round partial). Backends never rank, plan or
-compute poses, so every backend gives the same answer for the same input.
+A backend is the core's one round engine (``search.rounds``) over a transport: ``inline`` runs
+the tasks in the calling thread, ``process`` in worker processes on this machine, ``ray`` on
+the nodes of a Ray cluster, ``ros`` on worker nodes over ROS topics. Transports never rank,
+plan or compute poses, so every backend gives the same answer for the same input.
 """
 
 from __future__ import annotations
 
-import importlib
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Protocol
 
-from cloudvslam.config import BackendSettings
+from cloudvslam.config import BackendSettings, FeatureSettings
 from cloudvslam.database.landmark_map import LandmarkMap
-from cloudvslam.errors import ConfigError
+from cloudvslam.errors import BackendError, ConfigError
+from cloudvslam.localization import FeatureExtraction
+from cloudvslam.search.rounds import RoundEngine, RoundSettings, SearchRound, Transport
 from cloudvslam.search.task import TaskSettings
-from cloudvslam.types import QueryFeatures, SearchTask, TaskResult
+from cloudvslam.types import QueryFeatures, SearchTask
+
+# A realtime frame waits for networked workers at most this many frame periods, and at least
+# ``MIN_NETWORK_DEADLINE_S``: long enough for a full-database round on a healthy cluster, short
+# enough that a dead or stalled worker costs a few dropped frames, not a hang.
+NETWORK_DEADLINE_PERIODS = 3.0
+MIN_NETWORK_DEADLINE_S = 0.1
+DEFAULT_FRAME_PERIOD_S = 1.0 / 30.0
+WARM_UP_TIMEOUT_S = 120.0
 
 
-@dataclass
-class SearchRound:
-    """The results of one round of tasks.
+class CloudExtraction(Protocol):
+    """An optional capability of a transport: ORB on the cluster (the robot sends images)."""
 
-    Attributes:
-        results: One result per task that came back, in any order.
-        partial: True when some task got no answer before the deadline or from any worker.
-        missing_parts: Parts without an answer.
-        retries: Tasks re-sent to another worker in this round.
-        elapsed_ms: Wall time of the round at the master.
+    def cloud_extractor(
+        self, feature_settings: FeatureSettings, codec: str
+    ) -> FeatureExtraction: ...
+
+
+class SearchBackend:
+    """The round engine over one transport.
+
+    Args:
+        transport: Where the tasks run.
+        round_settings: Hedging and waiting of the engine.
+        networked: Whether the workers sit behind a network (then realtime frames get a
+            deadline by default, see ``default_deadline_s``).
+        cloud_extraction: The transport's cloud-side feature extraction, if it has one.
     """
 
-    results: list[TaskResult]
-    partial: bool = False
-    missing_parts: list[int] = field(default_factory=list)
-    retries: int = 0
-    elapsed_ms: float = 0.0
-
-
-class SearchBackend(Protocol):
-    """Runs search tasks; created by ``make_backend`` and closed by the caller."""
-
-    name: str
+    def __init__(
+        self,
+        transport: Transport,
+        round_settings: RoundSettings | None = None,
+        networked: bool = False,
+        cloud_extraction: CloudExtraction | None = None,
+    ) -> None:
+        self.transport = transport
+        self.engine = RoundEngine(transport, round_settings)
+        self.networked = networked
+        self.cloud_extraction = cloud_extraction
 
     @property
-    def parallelism(self) -> int:
-        """How many tasks can run at once (workers); reported, never used to plan the search."""
-        ...
+    def name(self) -> str:
+        return self.transport.name
+
+    @property
+    def workers(self) -> int:
+        """How many workers are usable now (reported, never used to plan the search)."""
+        return len(self.transport.workers())
 
     def search(
         self, query: QueryFeatures, tasks: Sequence[SearchTask], deadline_s: float | None = None
     ) -> SearchRound:
         """Run ``tasks`` for ``query``; give up on missing answers after ``deadline_s`` seconds."""
-        ...
+        return self.engine.search(query, tasks, deadline_s)
+
+    def warm_up(self, landmark_map: LandmarkMap, timeout_s: float = WARM_UP_TIMEOUT_S) -> None:
+        """Run one task on every worker before the first frame, so that no frame pays for a
+        worker's first call (imports, caches, connections).
+
+        The query is a landmark's own features matched against that landmark, which runs
+        matching and verification. Raises ``BackendError`` if a worker does not answer.
+        """
+        if not len(landmark_map):
+            return
+        landmark = landmark_map.landmark(int(landmark_map.ids[0]))
+        query = QueryFeatures(-1, 0, landmark.camera, landmark.features)
+        started = time.perf_counter()
+        live = self.transport.workers() or self.transport.wait_for_workers(timeout_s)
+        tasks = [SearchTask(part, (landmark.id,)) for part in range(max(1, len(live)))]
+        remaining = max(0.0, timeout_s - (time.perf_counter() - started))
+        answer = self.engine.search(query, tasks, remaining)
+        if answer.partial:
+            raise BackendError(
+                f"{self.name}: {len(answer.missing_parts)} of {len(tasks)} workers did not "
+                f"answer a first task within {timeout_s:.0f} s"
+            )
 
     def describe(self) -> dict:
-        """Workers, where they run and what they hold (for logs and status commands)."""
-        ...
+        description = self.transport.describe()
+        description["rounds"] = self.engine.counts
+        return description
 
-    def close(self) -> None: ...
-
-
-# Explicit registry, imported lazily so that the core never imports Ray or ROS.
-BACKENDS: dict[str, str] = {
-    "inline": "cloudvslam.backends.inline:InlineBackend",
-    "process": "cloudvslam.backends.process:ProcessBackend",
-    "ray": "cloudvslam.backends.ray_backend:RayBackend",
-    "ros": "cloudvslam.ros.backend:RosBackend",
-}
-
-# Backends whose workers sit behind a network: a frame waits for them at most a deadline,
-# derived from the frame period unless configured (see ``default_deadline_s``).
-NETWORKED_BACKENDS = frozenset({"ray", "ros"})
+    def close(self) -> None:
+        self.engine.close()
 
 
-def default_deadline_s(backend_name: str, frame_period_s: float | None) -> float | None:
+def default_deadline_s(
+    backend: SearchBackend, realtime: bool, frame_period_s: float | None
+) -> float | None:
     """The per-frame search deadline when none is configured.
 
-    Local backends wait for every answer (None). Networked ones give a frame three frame
-    periods (at least 100 ms): long enough for a full-database search round on a healthy
-    cluster, short enough that a dead or stalled worker costs a few dropped frames, not a hang.
+    Offline runs (every frame processed) have none: every answer is waited for, so the result
+    does not depend on the machine's load. Realtime frames on networked workers get
+    ``NETWORK_DEADLINE_PERIODS`` frame periods, at least ``MIN_NETWORK_DEADLINE_S``; local
+    workers are waited for.
     """
-    if backend_name not in NETWORKED_BACKENDS:
+    if not realtime or not backend.networked:
         return None
-    period = frame_period_s if frame_period_s and frame_period_s > 0 else 1.0 / 30.0
-    return max(0.1, 3.0 * period)
+    period = frame_period_s if frame_period_s and frame_period_s > 0 else DEFAULT_FRAME_PERIOD_S
+    return max(MIN_NETWORK_DEADLINE_S, NETWORK_DEADLINE_PERIODS * period)
+
+
+BackendFactory = Callable[[BackendSettings, Path, TaskSettings, LandmarkMap], SearchBackend]
+
+
+def _inline(
+    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
+) -> SearchBackend:
+    from cloudvslam.backends.inline import inline_backend
+
+    return inline_backend(landmarks, task_settings)
+
+
+def _process(
+    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
+) -> SearchBackend:
+    from cloudvslam.backends.process import ProcessTransport
+
+    return SearchBackend(ProcessTransport(landmarks, task_settings, settings.workers))
+
+
+def _ray(
+    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
+) -> SearchBackend:
+    from cloudvslam.backends.ray.transport import RayTransport
+
+    transport = RayTransport.from_settings(settings, database, task_settings, landmarks)
+    return SearchBackend(transport, networked=True, cloud_extraction=transport)
+
+
+def _ros(
+    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
+) -> SearchBackend:
+    from cloudvslam.ros.backend import RosTransport
+
+    transport = RosTransport.from_settings(settings, task_settings, landmarks)
+    return SearchBackend(transport, networked=True)
+
+
+# Explicit registry: backend name -> factory. Factories import their transport when called,
+# so that the core never imports Ray or ROS.
+BACKENDS: dict[str, BackendFactory] = {
+    "inline": _inline,
+    "process": _process,
+    "ray": _ray,
+    "ros": _ros,
+}
 
 
 def make_backend(
@@ -98,21 +180,22 @@ def make_backend(
 
     Args:
         settings: Backend name, worker count, cluster address.
-        database_path: The database the workers load.
+        database_path: The database the workers load (where they read it themselves).
         task_settings: Matching and verification settings for the workers.
-        landmark_map: An already loaded map the backend may share (inline does).
+        landmark_map: The map, already loaded by the caller (read from the database if None).
 
     Raises:
         ConfigError: For an unknown backend name, or one whose optional dependency is missing.
+        BackendError: If the backend cannot start.
     """
-    if settings.name not in BACKENDS:
+    factory = BACKENDS.get(settings.name)
+    if factory is None:
         raise ConfigError(f"unknown backend {settings.name!r}; known: {', '.join(BACKENDS)}")
-    module_name, class_name = BACKENDS[settings.name].split(":")
+    if landmark_map is None:
+        landmark_map = LandmarkMap.load(Path(database_path))
     try:
-        module = importlib.import_module(module_name)
+        return factory(settings, Path(database_path), task_settings, landmark_map)
     except ImportError as error:
         raise ConfigError(
             f"backend {settings.name!r} needs a package that is not installed ({error.name})"
         ) from None
-    backend_class = getattr(module, class_name)
-    return backend_class.from_settings(settings, Path(database_path), task_settings, landmark_map)

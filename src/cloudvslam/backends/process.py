@@ -1,8 +1,10 @@
-"""The process backend: a pool of worker processes on this machine, each holding the map.
+"""The process transport: a pool of worker processes on this machine sharing one map.
 
-Each worker loads the database once at start. Per round the master sends every busy worker
-the query once with its list of tasks and gathers the answers; a worker that dies has its
-tasks re-sent to a live worker (counted as retries) and is restarted in the background.
+The map is in shared memory once (``shared_memory.SharedMap``); each worker maps it
+read-only. Per round the master puts the query features into a shared ring once per frame and
+sends each busy worker a small message: the round, the ring slot, its tasks. A worker that dies
+is reported lost (the round engine re-sends its parts) and restarted in the background; a
+round the engine gave up on is skipped by the workers that still hold its tasks.
 """
 
 from __future__ import annotations
@@ -12,28 +14,48 @@ import logging
 import multiprocessing
 import os
 import socket
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
-from pathlib import Path
 
-from cloudvslam.backends.base import SearchRound
-from cloudvslam.config import BackendSettings
+from cloudvslam.backends.shared_memory import (
+    QueryReader,
+    QueryRef,
+    QueryRing,
+    SharedMap,
+    SharedMapSpec,
+    attach_map,
+    sweep_stale_files,
+)
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import BackendError
+from cloudvslam.search.rounds import Answer, RoundKey, TransportEvent, WorkerKey, WorkerLost
 from cloudvslam.search.task import TaskSettings
 from cloudvslam.types import QueryFeatures, SearchTask, TaskResult
 
 logger = logging.getLogger(__name__)
 
-_START_TIMEOUT_S = 120.0
+START_TIMEOUT_S = 120.0
+_ABANDONED_KEPT = 256
+
+
+@dataclass(frozen=True)
+class _RingSpec:
+    path: str
+    slots: int
+    slot_bytes: int
 
 
 def _worker_main(
-    connection: Connection, database_path: str, settings: TaskSettings, label: str
+    connection: Connection,
+    map_spec: SharedMapSpec,
+    ring_spec: _RingSpec,
+    settings: TaskSettings,
+    label: str,
 ) -> None:
-    """Entry point of a worker process: load the map, then answer search messages."""
+    """Entry point of a worker process: map the shared map, then answer search messages."""
     # One thread per worker: the pool is the parallelism; nested threads would oversubscribe.
     os.environ["OMP_NUM_THREADS"] = "1"
     import cv2
@@ -42,7 +64,8 @@ def _worker_main(
 
     cv2.setNumThreads(1)
     try:
-        landmark_map = LandmarkMap.load(Path(database_path))
+        landmark_map, _memory = attach_map(map_spec)
+        queries = QueryReader(ring_spec.path, ring_spec.slots, ring_spec.slot_bytes)
         runner = TaskRunner(landmark_map, settings, worker=label, node=socket.gethostname())
     except Exception as error:  # reported to the master, which raises it there
         connection.send(("error", f"{label}: {error}"))
@@ -50,65 +73,67 @@ def _worker_main(
     connection.send(
         (
             "ready",
-            {
-                "pid": os.getpid(),
-                "landmarks": len(landmark_map),
-                "bytes": landmark_map.nbytes(),
-                "kernel": runner.kernel.name,
-            },
+            {"pid": os.getpid(), "landmarks": len(landmark_map), "kernel": runner.kernel.name},
         )
     )
     inbox = _Inbox(connection)
-    while (work := inbox.next_round()) is not None:
-        round_id, query, tasks = work
-        results = []
+    while (message := inbox.next_search()) is not None:
+        round_key, reference, tasks = message
+        query = queries.get(reference) if isinstance(reference, QueryRef) else reference
+        results: list[TaskResult] = []
         for task in tasks:
-            if inbox.superseded(round_id):
-                break  # the master gave up on this round: the rest would be thrown away
+            if inbox.abandoned(round_key):
+                break  # the master stopped waiting: the rest would be thrown away
+            if query is None:
+                results.append(TaskResult(task.part, [], label, error="query slot was reused"))
+                continue
             results.append(runner.run(query, task))
-            tasks.extend(inbox.more_tasks(round_id))
-        connection.send(("results", round_id, results))
+        connection.send(("results", round_key, results))
 
 
 class _Inbox:
-    """The worker's view of its pipe: rounds arrive in order; a newer round means the master
-    gave up on the current one; more tasks of the current round are failover re-sends."""
+    """A worker's view of its pipe: search messages in arrival order, minus abandoned rounds."""
 
     def __init__(self, connection: Connection) -> None:
         self._connection = connection
-        self._queued: list[tuple] = []
+        self._searches: list[tuple] = []
+        self._abandoned: dict[RoundKey, None] = {}
         self._stopped = False
 
     def _drain(self, block: bool) -> None:
         try:
-            if block and not self._queued:
-                self._queued.append(self._connection.recv())
-            while self._connection.poll():
-                self._queued.append(self._connection.recv())
+            if block and not self._searches:
+                self._take(self._connection.recv())
+            while not self._stopped and self._connection.poll():
+                self._take(self._connection.recv())
         except (EOFError, OSError):
             self._stopped = True
-        if any(message[0] == "stop" for message in self._queued):
+
+    def _take(self, message: tuple) -> None:
+        kind = message[0]
+        if kind == "stop":
             self._stopped = True
+        elif kind == "abandon":
+            self._abandoned[message[1]] = None
+            while len(self._abandoned) > _ABANDONED_KEPT:
+                del self._abandoned[next(iter(self._abandoned))]
+        elif kind == "search":
+            self._searches.append(message[1:])
 
-    def next_round(self) -> tuple[int, object, list] | None:
-        """The newest round's query and all its tasks; None when the master stopped us."""
-        self._drain(block=True)
-        if self._stopped or not self._queued:
-            return None
-        newest = max(message[1] for message in self._queued)
-        messages = [message for message in self._queued if message[1] == newest]
-        self._queued = []
-        return newest, messages[0][2], [task for message in messages for task in message[3]]
+    def next_search(self) -> tuple | None:
+        """The oldest search not abandoned; None when the master stopped this worker."""
+        while True:
+            self._drain(block=True)
+            if self._stopped:
+                return None
+            while self._searches:
+                message = self._searches.pop(0)
+                if message[0] not in self._abandoned:
+                    return message
 
-    def superseded(self, round_id: int) -> bool:
+    def abandoned(self, round_key: RoundKey) -> bool:
         self._drain(block=False)
-        return self._stopped or any(message[1] > round_id for message in self._queued)
-
-    def more_tasks(self, round_id: int) -> list:
-        """Tasks of ``round_id`` re-sent while it runs (taken out of the queue)."""
-        extra = [message for message in self._queued if message[1] == round_id]
-        self._queued = [message for message in self._queued if message[1] != round_id]
-        return [task for message in extra for task in message[3]]
+        return self._stopped or round_key in self._abandoned
 
 
 @dataclass
@@ -119,105 +144,127 @@ class _Worker:
     ready: bool = False
     info: dict = field(default_factory=dict)
     restarts: int = 0
+    send_lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
     def label(self) -> str:
         return f"process-{self.index}"
 
 
-class ProcessBackend:
-    """A pool of ``workers`` processes.
+class ProcessTransport:
+    """A pool of ``workers`` processes holding one shared copy of the map.
 
     Args:
-        database_path: Database every worker loads.
+        landmark_map: The map (copied once into shared memory).
         task_settings: Matching and verification settings.
         workers: Number of processes.
+        start_timeout_s: How long to wait for the workers at start.
 
     Raises:
-        BackendError: If the workers cannot start (e.g. the database cannot be read).
+        BackendError: If the workers cannot start.
     """
 
     name = "process"
 
-    def __init__(self, database_path: Path, task_settings: TaskSettings, workers: int) -> None:
-        self._database_path = str(database_path)
+    def __init__(
+        self,
+        landmark_map: LandmarkMap,
+        task_settings: TaskSettings,
+        workers: int,
+        start_timeout_s: float = START_TIMEOUT_S,
+    ) -> None:
+        if workers < 1:
+            raise BackendError(f"the process backend needs at least one worker, got {workers}")
         self._task_settings = task_settings
         self._context = multiprocessing.get_context("spawn")
-        self._round = 0
         self._workers: list[_Worker] = []
+        self._events: list[TransportEvent] = []
+        self._receive_lock = threading.Lock()
+        self._map: SharedMap | None = None
+        self._ring: QueryRing | None = None
+        sweep_stale_files()
         try:
+            self._map = SharedMap(landmark_map)
+            self._ring = QueryRing()
+            self._ring_spec = _RingSpec(
+                str(self._ring.path), self._ring.slots, self._ring.slot_bytes
+            )
             self._workers = [self._spawn(index) for index in range(workers)]
             for worker in self._workers:
-                self._await_ready(worker, _START_TIMEOUT_S)
+                self._await_ready(worker, start_timeout_s)
         except BaseException:
             self.close()
             raise
 
-    @classmethod
-    def from_settings(
-        cls,
-        settings: BackendSettings,
-        database_path: Path,
-        task_settings: TaskSettings,
-        landmark_map: LandmarkMap | None = None,
-    ) -> ProcessBackend:
-        return cls(database_path, task_settings, settings.workers)
+    def workers(self) -> list[WorkerKey]:
+        return [worker.index for worker in self._workers if worker.ready]
 
-    @property
-    def parallelism(self) -> int:
-        return len(self._workers)
+    def send(
+        self, round_key: RoundKey, query: QueryFeatures, work: Mapping[WorkerKey, list[SearchTask]]
+    ) -> None:
+        assert self._ring is not None
+        reference: QueryRef | QueryFeatures = self._ring.put(query) or query
+        for index, tasks in work.items():
+            worker = self._workers[int(index)]
+            try:
+                with worker.send_lock:
+                    worker.connection.send(("search", round_key, reference, tasks))
+            except (OSError, ValueError) as error:
+                with self._receive_lock:
+                    self._events.append(WorkerLost(index, f"cannot send ({error})"))
 
-    def search(
-        self, query: QueryFeatures, tasks: Sequence[SearchTask], deadline_s: float | None = None
-    ) -> SearchRound:
-        started = time.perf_counter()
-        deadline = None if deadline_s is None else started + deadline_s
-        self._round += 1
-        self._collect_restarted()
-        live = [worker for worker in self._workers if worker.ready]
-        if not live and tasks:
-            live = self._wait_for_any_ready(deadline)
-        if not live:
-            return SearchRound([], partial=bool(tasks), missing_parts=sorted(t.part for t in tasks))
-        owner: dict[int, _Worker] = {}
-        pending = {task.part: task for task in tasks}
-        retries: dict[int, int] = {}
-        for position, task in enumerate(tasks):
-            owner[task.part] = live[position % len(live)]
-        for worker in {id(w): w for w in owner.values()}.values():
-            self._send(worker, query, [task for task in tasks if owner[task.part] is worker])
+    def poll(self, timeout_s: float) -> list[TransportEvent]:
+        with self._receive_lock:
+            if not self._events:
+                self._collect(timeout_s)
+            events, self._events = self._events, []
+        return events
 
-        results: dict[int, TaskResult] = {}
-        while pending:
-            remaining = None if deadline is None else deadline - time.perf_counter()
-            if remaining is not None and remaining <= 0:
+    def wait_for_workers(self, timeout_s: float) -> list[WorkerKey]:
+        give_up = time.perf_counter() + timeout_s
+        while not self.workers():
+            remaining = give_up - time.perf_counter()
+            if remaining <= 0:
                 break
-            busy = {id(owner[part]): owner[part] for part in pending}
-            ready = wait([worker.connection for worker in busy.values()], timeout=remaining)
-            for connection in ready:
-                worker = next(w for w in busy.values() if w.connection is connection)
-                try:
-                    message = connection.recv()
-                except (EOFError, OSError):
-                    self._reassign(worker, query, pending, owner, retries, deadline)
-                    continue
-                if message[0] == "results" and message[1] == self._round:
-                    for result in message[2]:
-                        if result.part in pending:
-                            result.retries = retries.get(result.part, 0)
-                            results[result.part] = result
-                            del pending[result.part]
-        return SearchRound(
-            results=list(results.values()),
-            partial=bool(pending),
-            missing_parts=sorted(pending),
-            retries=sum(retries.values()),
-            elapsed_ms=(time.perf_counter() - started) * 1e3,
-        )
+            with self._receive_lock:
+                self._collect(min(remaining, 0.1))
+        return self.workers()
+
+    def abandon(self, round_key: RoundKey, workers: Collection[WorkerKey]) -> None:
+        for index in workers:
+            worker = self._workers[int(index)]
+            with contextlib.suppress(OSError, ValueError), worker.send_lock:
+                worker.connection.send(("abandon", round_key))
+
+    def _collect(self, timeout_s: float) -> None:
+        """Receive what the workers sent within ``timeout_s`` (receive lock held)."""
+        by_connection = {worker.connection: worker for worker in self._workers}
+        for connection in wait(list(by_connection), timeout=timeout_s):
+            worker = by_connection[connection]
+            try:
+                message = connection.recv()
+            except (EOFError, OSError):
+                self._events.append(
+                    WorkerLost(worker.index, f"exited (exit code {worker.process.exitcode})")
+                )
+                self._restart(worker)
+                continue
+            if message[0] == "results":
+                self._events.append(Answer(message[1], worker.index, message[2]))
+            elif message[0] == "ready":
+                worker.ready, worker.info = True, message[1]
+                logger.info("%s is up (pid %s)", worker.label, message[1].get("pid"))
+            elif message[0] == "error":
+                logger.error("%s could not start: %s", worker.label, message[1])
+
+    def kill_worker(self, index: int) -> None:
+        """Kill one worker process (for fault-injection tests and demos)."""
+        self._workers[index].process.kill()
 
     def describe(self) -> dict:
         return {
             "backend": self.name,
+            "shared_map_bytes": self._map.nbytes if self._map else 0,
             "workers": [
                 {
                     "worker": worker.label,
@@ -226,17 +273,12 @@ class ProcessBackend:
                     "alive": worker.process.is_alive(),
                     "ready": worker.ready,
                     "landmarks": worker.info.get("landmarks"),
-                    "bytes": worker.info.get("bytes"),
                     "kernel": worker.info.get("kernel"),
                     "restarts": worker.restarts,
                 }
                 for worker in self._workers
             ],
         }
-
-    def kill_worker(self, index: int) -> None:
-        """Kill one worker process (for fault-injection tests and demos)."""
-        self._workers[index].process.kill()
 
     def close(self) -> None:
         for worker in self._workers:
@@ -249,12 +291,17 @@ class ProcessBackend:
                 worker.process.join(timeout=5)
             worker.connection.close()
         self._workers = []
+        for shared in (self._ring, self._map):
+            if shared is not None:
+                shared.close()
+        self._ring = self._map = None
 
     def _spawn(self, index: int) -> _Worker:
+        assert self._map is not None
         parent, child = self._context.Pipe(duplex=True)
         process = self._context.Process(
             target=_worker_main,
-            args=(child, self._database_path, self._task_settings, f"process-{index}"),
+            args=(child, self._map.spec, self._ring_spec, self._task_settings, f"process-{index}"),
             name=f"cloudvslam-process-{index}",
             daemon=True,
         )
@@ -275,60 +322,10 @@ class ProcessBackend:
             raise BackendError(payload)
         worker.ready, worker.info = True, payload
 
-    def _send(self, worker: _Worker, query: QueryFeatures, tasks: list[SearchTask]) -> bool:
-        try:
-            worker.connection.send(("search", self._round, query, tasks))
-            return True
-        except (OSError, ValueError):
-            return False
-
-    def _reassign(
-        self,
-        dead: _Worker,
-        query: QueryFeatures,
-        pending: dict[int, SearchTask],
-        owner: dict[int, _Worker],
-        retries: dict[int, int],
-        deadline: float | None,
-    ) -> None:
-        logger.warning("%s died (exit code %s); restarting it", dead.label, dead.process.exitcode)
-        orphans = [pending[part] for part in pending if owner[part] is dead]
-        self._restart(dead)
-        live = [worker for worker in self._workers if worker.ready]
-        if not live:
-            live = self._wait_for_any_ready(deadline)
-            if not live:
-                return
-        for position, task in enumerate(orphans):
-            target = live[position % len(live)]
-            owner[task.part] = target
-            retries[task.part] = retries.get(task.part, 0) + 1
-        for worker in {id(owner[t.part]): owner[t.part] for t in orphans}.values():
-            self._send(worker, query, [task for task in orphans if owner[task.part] is worker])
-
     def _restart(self, dead: _Worker) -> None:
+        logger.warning("%s died (exit code %s); restarting it", dead.label, dead.process.exitcode)
         dead.connection.close()
         dead.process.join(timeout=1)
         replacement = self._spawn(dead.index)
         replacement.restarts = dead.restarts + 1
         self._workers[self._workers.index(dead)] = replacement
-
-    def _collect_restarted(self) -> None:
-        for worker in self._workers:
-            if not worker.ready and worker.connection.poll(0):
-                try:
-                    self._await_ready(worker, 0)
-                except BackendError as error:
-                    logger.error("restart failed: %s", error)
-
-    def _wait_for_any_ready(self, deadline: float | None) -> list[_Worker]:
-        starting = [worker for worker in self._workers if not worker.ready]
-        timeout = _START_TIMEOUT_S if deadline is None else max(0.0, deadline - time.perf_counter())
-        ready = wait([worker.connection for worker in starting], timeout=timeout)
-        for worker in starting:
-            if worker.connection in ready:
-                self._await_ready(worker, 0)
-        live = [worker for worker in self._workers if worker.ready]
-        if not live and deadline is None:
-            raise BackendError("no process worker is alive")
-        return live

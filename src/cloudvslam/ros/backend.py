@@ -1,17 +1,15 @@
-"""``--backend ros``: the paper's MPI-like master/worker search over ROS topics.
+"""``--backend ros``: the paper's MPI-like master/worker search over ROS topics, as a transport.
 
-The master (this backend, inside whichever process localizes) knows the workers from their
+The master (this transport, inside whichever process localizes) knows the workers from their
 heartbeats on ``<namespace>/workers``. Per round it publishes the query features once on
-``<namespace>/features`` and the assignment of the parts to the live workers on
-``<namespace>/assignments``; each worker answers every part it was given on
-``<namespace>/results``. A part whose worker is no longer live is given to another live
-worker (a retry): a worker that died is noticed at once (its connections close), one that
-hangs when its heartbeats stop. Parts without an answer at the deadline make the round
-partial.
-Answers carry the master's session and round ids, so late answers of earlier rounds are
-discarded. The task settings and the database fingerprint go out latched on
-``<namespace>/settings``; a worker counts as live only once it holds the same database and
-settings and its subscriptions are connected.
+``<namespace>/features`` and the assignment of parts to workers on ``<namespace>/assignments``;
+each worker answers every part it was given on ``<namespace>/results``. The round engine
+(``search.rounds``) decides the assignment and re-sends the parts of a worker that is no longer
+live: a worker that died is noticed at once (its connections close), one that hangs when its
+heartbeats stop. Answers carry the engine's round key (session and round on the wire), so late
+answers of earlier rounds are discarded. The task settings and the database fingerprint go out
+latched on ``<namespace>/settings``; a worker counts as live only once it holds the same
+database and settings and its subscriptions are connected.
 """
 
 from __future__ import annotations
@@ -19,17 +17,15 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import random
 import threading
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections import Counter, OrderedDict
+from collections.abc import Collection, Mapping
+from dataclasses import dataclass
 
 import rospy
 from std_msgs.msg import String, UInt8MultiArray
 
-from cloudvslam.backends.base import SearchRound
 from cloudvslam.config import BackendSettings
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import BackendError
@@ -46,14 +42,15 @@ from cloudvslam.ros.wire import (
     map_fingerprint,
 )
 from cloudvslam.ros.worker import BUFFER_BYTES, settings_to_json, topic_names
+from cloudvslam.search.rounds import Answer, RoundKey, TransportEvent, WorkerKey
 from cloudvslam.search.task import TaskSettings
-from cloudvslam.types import QueryFeatures, SearchTask, TaskResult
+from cloudvslam.types import QueryFeatures, SearchTask
 
 logger = logging.getLogger(__name__)
 
 HEARTBEAT_TIMEOUT_S = 0.5
 STARTUP_TIMEOUT_S = 60.0
-_POLL_S = 0.02
+_KEPT_ROUNDS = 64
 
 
 @dataclass
@@ -63,27 +60,16 @@ class _WorkerState:
     mismatch_logged: bool = False
 
 
-@dataclass
-class _Round:
-    round_id: RoundId
-    pending: dict[int, SearchTask]
-    owner: dict[int, int] = field(default_factory=dict)
-    attempts: dict[int, int] = field(default_factory=dict)
-    results: dict[int, TaskResult] = field(default_factory=dict)
-
-
-class RosBackend:
+class RosTransport:
     """The master side of the ROS search.
 
     Args:
         task_settings: Matching and verification settings, sent to the workers.
         fingerprint: ``map_fingerprint`` of the database; workers holding another are ignored.
-        parallelism: Parts the full-database search is split into, and the number of workers
-            to wait for at start. It does not follow the live worker count, so that results
-            do not depend on which workers happen to be up.
+        expected_workers: How many workers to wait for at start.
         namespace: Where the search topics are.
-        heartbeat_timeout_s: A worker silent this long is dead; its parts go to another.
-        startup_timeout_s: How long to wait for ``parallelism`` workers at start (then go on
+        heartbeat_timeout_s: A worker silent this long is no longer live.
+        startup_timeout_s: How long to wait for ``expected_workers`` at start (then go on
             with those that came; raise if none did).
 
     Raises:
@@ -96,23 +82,21 @@ class RosBackend:
         self,
         task_settings: TaskSettings,
         fingerprint: str,
-        parallelism: int = 9,
+        expected_workers: int = 9,
         namespace: str = SEARCH_NAMESPACE,
         heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S,
         startup_timeout_s: float = STARTUP_TIMEOUT_S,
     ) -> None:
-        if parallelism < 1:
-            raise BackendError(f"the ros backend needs at least 1 part, got {parallelism}")
+        if expected_workers < 1:
+            raise BackendError(f"the ros backend needs at least 1 worker, got {expected_workers}")
         init_node("cloudvslam_master", anonymous=True)
-        self._parallelism = parallelism
         self._fingerprint = fingerprint
         self._heartbeat_timeout_s = heartbeat_timeout_s
-        self._session = random.getrandbits(63)
-        self._round_number = 0
-        self._round: _Round | None = None
         self._workers: dict[int, _WorkerState] = {}
+        self._answers: list[TransportEvent] = []
+        self._published: OrderedDict[RoundKey, None] = OrderedDict()
+        self._attempts: Counter = Counter()
         self._condition = threading.Condition()
-        self.stale_answers = 0
         self.namespace = namespace
         settings_json = settings_to_json(task_settings)
         self._settings_hash = hashlib.blake2b(
@@ -150,45 +134,36 @@ class RosBackend:
             ),
             rospy.Subscriber(topics["workers"], String, self._on_heartbeat, queue_size=100),
         ]
-        live = self.wait_for_workers(parallelism, startup_timeout_s)
+        live = self.wait_for_count(expected_workers, startup_timeout_s)
         if not live:
             self.close()
             raise BackendError(
                 f"no search worker on {namespace} within {startup_timeout_s:.0f} s; start "
                 "`cloudvslam ros worker --id K --db MAP` nodes with the same database"
             )
-        if len(live) < parallelism:
+        if len(live) < expected_workers:
             logger.warning(
                 "%d of %d search workers after %.0f s; going on with them",
                 len(live),
-                parallelism,
+                expected_workers,
                 startup_timeout_s,
             )
 
     @classmethod
     def from_settings(
-        cls,
-        settings: BackendSettings,
-        database_path: Path,
-        task_settings: TaskSettings,
-        landmark_map: LandmarkMap | None = None,
-    ) -> RosBackend:
-        """``settings.workers`` is the part count; ``settings.address`` a ROS master URI."""
+        cls, settings: BackendSettings, task_settings: TaskSettings, landmark_map: LandmarkMap
+    ) -> RosTransport:
+        """``settings.workers`` workers are waited for; ``settings.address`` a ROS master URI."""
         import os
 
         if settings.address:
             os.environ["ROS_MASTER_URI"] = settings.address
-        landmark_map = landmark_map or LandmarkMap.load(database_path)
         fingerprint = map_fingerprint(
             landmark_map.ids, landmark_map.world_from_cam, landmark_map.descriptors
         )
-        return cls(task_settings, fingerprint, parallelism=settings.workers)
+        return cls(task_settings, fingerprint, expected_workers=settings.workers)
 
-    @property
-    def parallelism(self) -> int:
-        return self._parallelism
-
-    def live_workers(self) -> list[int]:
+    def workers(self) -> list[WorkerKey]:
         """Ids of the workers that are up, connected and hold our database and settings."""
         now = time.monotonic()
         with self._condition:
@@ -198,99 +173,46 @@ class RosBackend:
                 if now - state.last_seen <= self._heartbeat_timeout_s and self._usable(state)
             )
 
-    def wait_for_workers(self, count: int, timeout_s: float) -> list[int]:
+    def wait_for_count(self, count: int, timeout_s: float) -> list[WorkerKey]:
         """Wait until ``count`` workers are live, at most ``timeout_s``; return the live ones."""
         give_up = time.monotonic() + timeout_s
-        while len(live := self.live_workers()) < count and time.monotonic() < give_up:
+        while len(live := self.workers()) < count and time.monotonic() < give_up:
             if rospy.is_shutdown():
                 break
-            time.sleep(_POLL_S)
+            time.sleep(0.02)
         return live
 
-    def search(
-        self, query: QueryFeatures, tasks: Sequence[SearchTask], deadline_s: float | None = None
-    ) -> SearchRound:
-        started = time.perf_counter()
-        deadline = None if deadline_s is None else started + deadline_s
-        with self._condition:
-            self._round_number += 1
-            current = _Round(
-                RoundId(self._session, self._round_number), {task.part: task for task in tasks}
-            )
-            self._round = current
-        if not tasks:
-            return SearchRound([], elapsed_ms=(time.perf_counter() - started) * 1e3)
-        live = self.live_workers()
-        if not live:
-            wait = STARTUP_TIMEOUT_S if deadline is None else deadline - time.perf_counter()
-            live = self.wait_for_workers(1, max(0.0, wait))
-        self._features.publish(UInt8MultiArray(data=encode_features(current.round_id, query)))
-        retries = 0
-        if live:
-            self._assign(current, list(tasks), live, retry=False)
-        while True:
-            with self._condition:
-                if not current.pending:
-                    break
-                remaining = None if deadline is None else deadline - time.perf_counter()
-                if remaining is not None and remaining <= 0:
-                    break
-                self._condition.wait(_POLL_S if remaining is None else min(_POLL_S, remaining))
-                if not current.pending:
-                    break
-            live = self.live_workers()
-            orphans = [
-                task
-                for part, task in current.pending.items()
-                if current.owner.get(part) not in live
-            ]
-            if orphans and live:
-                lost = sorted({current.owner.get(task.part) for task in orphans} - {None})
-                if lost:
-                    logger.warning(
-                        "worker(s) %s stopped answering; parts %s go to %s",
-                        lost,
-                        [task.part for task in orphans],
-                        live,
-                    )
-                retries += sum(task.part in current.owner for task in orphans)
-                self._assign(current, orphans, live, retry=True)
-            elif (
-                not live and deadline is None and time.perf_counter() - started > STARTUP_TIMEOUT_S
-            ):
-                logger.error("no live search worker for %.0f s", STARTUP_TIMEOUT_S)
-                break
-        with self._condition:
-            self._round = None
-            missing = sorted(current.pending)
-            results = list(current.results.values())
-        return SearchRound(
-            results=results,
-            partial=bool(missing),
-            missing_parts=missing,
-            retries=retries,
-            elapsed_ms=(time.perf_counter() - started) * 1e3,
-        )
+    def wait_for_workers(self, timeout_s: float) -> list[WorkerKey]:
+        return self.wait_for_count(1, timeout_s)
 
-    def _assign(
-        self, current: _Round, tasks: list[SearchTask], live: list[int], retry: bool
+    def send(
+        self, round_key: RoundKey, query: QueryFeatures, work: Mapping[WorkerKey, list[SearchTask]]
     ) -> None:
+        round_id = RoundId(round_key.engine, round_key.number)
+        if round_key not in self._published:
+            self._published[round_key] = None
+            while len(self._published) > _KEPT_ROUNDS:
+                self._published.popitem(last=False)
+            self._features.publish(UInt8MultiArray(data=encode_features(round_id, query)))
         entries = []
+        for worker, tasks in work.items():
+            for task in tasks:
+                attempt = self._attempts[(round_key, task.part)]
+                self._attempts[(round_key, task.part)] += 1
+                entries.append(Assignment(int(worker), task, attempt))
+        self._assignments.publish(UInt8MultiArray(data=encode_assignment(round_id, entries)))
+
+    def poll(self, timeout_s: float) -> list[TransportEvent]:
         with self._condition:
-            for position, task in enumerate(tasks):
-                if task.part not in current.pending:
-                    continue
-                worker = live[position % len(live)]
-                if retry and len(live) > 1 and worker == current.owner.get(task.part):
-                    worker = live[(position + 1) % len(live)]
-                attempt = current.attempts.get(task.part, -1) + 1
-                current.owner[task.part] = worker
-                current.attempts[task.part] = attempt
-                entries.append(Assignment(worker, task, attempt))
-        if entries:
-            self._assignments.publish(
-                UInt8MultiArray(data=encode_assignment(current.round_id, entries))
-            )
+            if not self._answers:
+                self._condition.wait(timeout_s)
+            events, self._answers = self._answers, []
+        return events
+
+    def abandon(self, round_key: RoundKey, workers: Collection[WorkerKey]) -> None:
+        # Workers skip tasks of rounds older than the newest they saw from this master.
+        for key in [key for key in self._attempts if key[0] == round_key]:
+            del self._attempts[key]
 
     def _on_result(self, message: UInt8MultiArray) -> None:
         try:
@@ -298,17 +220,10 @@ class RosBackend:
         except WireError as error:
             logger.warning("ignoring a results message: %s", error)
             return
+        key = RoundKey(answer.round_id.session, answer.round_id.round)
         with self._condition:
-            current = self._round
-            if current is None or answer.round_id != current.round_id:
-                self.stale_answers += 1
-                return
-            part = answer.result.part
-            if part in current.pending:
-                answer.result.retries = current.attempts.get(part, 0)
-                current.results[part] = answer.result
-                del current.pending[part]
-                self._condition.notify_all()
+            self._answers.append(Answer(key, answer.worker, [answer.result]))
+            self._condition.notify_all()
 
     def _on_heartbeat(self, message: String) -> None:
         try:
@@ -383,8 +298,6 @@ class RosBackend:
         return {
             "backend": self.name,
             "namespace": self.namespace,
-            "parallelism": self._parallelism,
-            "stale_answers": self.stale_answers,
             "workers": workers,
         }
 

@@ -255,15 +255,16 @@ def localize(
     )
     task_settings = task_settings_of(settings)
     if settings.backend.name == "ros":
-        from cloudvslam.ros.backend import RosBackend
+        from cloudvslam.backends.base import SearchBackend
+        from cloudvslam.ros.backend import RosTransport
         from cloudvslam.ros.wire import map_fingerprint
 
-        search_backend = RosBackend(
+        transport = RosTransport(
             task_settings,
             map_fingerprint(
                 landmark_map.ids, landmark_map.world_from_cam, landmark_map.descriptors
             ),
-            parallelism=settings.backend.workers,
+            expected_workers=settings.backend.workers,
             namespace=parameter("namespace", namespace, NAMESPACE),
             heartbeat_timeout_s=float(
                 parameter("heartbeat_timeout", heartbeat_timeout, HEARTBEAT_TIMEOUT_S)
@@ -272,6 +273,7 @@ def localize(
                 parameter("startup_timeout", startup_timeout, STARTUP_TIMEOUT_S)
             ),
         )
+        search_backend = SearchBackend(transport, networked=True)
     else:
         from cloudvslam.backends import make_backend
 
@@ -280,7 +282,7 @@ def localize(
     try:
         # As pipeline.localize_dataset builds it, so that results equal `cloudvslam localize`.
         localizer = make_localizer(loaded, settings, search_backend)
-        node = LocalizerNode(localizer, settings.backend.name, options)
+        node = LocalizerNode(localizer, search_backend, options)
         node.on_result = results.append
         logger.info("localizing %s with the %s backend", node.image_topic, search_backend.name)
         try:

@@ -30,7 +30,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import String
 from tf2_msgs.msg import TFMessage
 
-from cloudvslam.backends.base import default_deadline_s
+from cloudvslam.backends.base import SearchBackend, default_deadline_s
 from cloudvslam.errors import FrameError
 from cloudvslam.localization import Localizer
 from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC
@@ -126,15 +126,15 @@ class LocalizerNode:
 
     Args:
         localizer: The localizer (its backend is any of the registry's).
-        backend_name: For the default deadline.
+        backend: The localizer's backend (networked ones get a deadline by default).
         options: Topics and frames.
     """
 
     def __init__(
-        self, localizer: Localizer, backend_name: str, options: LocalizerNodeOptions
+        self, localizer: Localizer, backend: SearchBackend, options: LocalizerNodeOptions
     ) -> None:
         self.localizer = localizer
-        self.backend_name = backend_name
+        self.backend = backend
         self.options = options
         self.frames_received = 0
         self.processed = 0
@@ -278,7 +278,8 @@ class LocalizerNode:
         period = None
         if len(self._stamps) >= 2:
             period = float(np.median(np.diff(np.array(self._stamps, dtype=np.int64)))) / 1e9
-        return default_deadline_s(self.backend_name, period)
+        # A live image stream is realtime by nature.
+        return default_deadline_s(self.backend, True, period)
 
     def _publish_status(self, result: LocalizationResult, seq: int, arrival: float | None) -> None:
         with self._lock:

@@ -20,6 +20,7 @@ from cloudvslam.matching import (
     verify_fundamental,
     verify_pnp,
 )
+from cloudvslam.search.ranking import rank
 from cloudvslam.types import Candidate, QueryFeatures, SearchTask, TaskResult
 
 
@@ -96,8 +97,7 @@ class TaskRunner:
             if len(matches) < verify.min_matches:
                 continue
             candidates.append(self._verify(query, row, matches))
-        candidates = [candidate for candidate in candidates if candidate.inliers > 0]
-        candidates.sort(key=Candidate.rank_key)
+        candidates = rank(candidate for candidate in candidates if candidate.inliers > 0)
         finished = time.perf_counter()
         return TaskResult(
             part=task.part,

@@ -1,6 +1,6 @@
 """``cloudvslam cluster ...``: the Ray cluster the ray backend runs on.
 
-Mounted by the main CLI as ``app.add_typer(ray_cli.app, name="cluster")``; Ray is imported
+Mounted by the main CLI as ``app.add_typer(ray.cli.app, name="cluster")``; Ray is imported
 inside the commands only.
 """
 
@@ -45,7 +45,7 @@ def status(
     timeout: Annotated[float, typer.Option(help="Seconds to wait for each worker's answer.")] = 5.0,
 ) -> None:
     """Nodes, cloudvslam workers, what each holds, and recent latency per worker."""
-    from cloudvslam.backends.ray_status import collect_status
+    from cloudvslam.backends.ray.status import collect_status
 
     cluster = collect_status(address, timeout)
     if as_json:
@@ -72,17 +72,17 @@ def status(
     if not cluster.workers:
         console.print("no cloudvslam workers are running on this cluster")
         return
-    workers = Table(title="cloudvslam workers (latency over their last tasks)")
+    workers = Table(title="cloudvslam search actors, one per node (latency over their last tasks)")
     columns = (
         ("run", "left"),
-        ("worker", "left"),
-        ("node", "left"),
+        ("actor on", "left"),
+        ("threads", "right"),
         ("landmarks", "right"),
         ("map MiB", "right"),
         ("kernel", "left"),
         ("tasks", "right"),
         ("task ms p50/p95", "right"),
-        ("round trip ms p50/p95", "right"),
+        ("call ms p50/p95", "right"),
         ("RSS/USS MiB", "right"),
         ("restarts", "right"),
     )
@@ -97,14 +97,14 @@ def status(
         memory = worker.memory
         workers.add_row(
             worker.run,
-            worker.label,
             worker.node_ip,
+            str(worker.threads),
             str(worker.landmarks),
             _mib(worker.bytes) + (" shared" if worker.shared_map else ""),
             worker.kernel,
             str(worker.tasks_served),
             _ms(worker.task_ms),
-            _ms(worker.round_trip_ms),
+            _ms(worker.call_ms),
             f"{_mib(memory.get('rss'))}/{_mib(memory.get('uss'))}" if memory else "-",
             str(worker.generation),
         )
@@ -115,5 +115,5 @@ def status(
         console.print(f"feature extraction service: {service}")
 
 
-if __name__ == "__main__":  # `python -m cloudvslam.backends.ray_cli status`, before it is mounted
+if __name__ == "__main__":  # `python -m cloudvslam.backends.ray.cli status`, before it is mounted
     app()

@@ -19,6 +19,7 @@ logger = logging.getLogger(__name__)
 NAMESPACE = "cloudvslam"
 ACTOR_PREFIX = "cloudvslam"  # named actors: cloudvslam-<run>-worker-<index>-g<generation>
 REACH_TIMEOUT_S = 5.0
+LOCAL_ADDRESS = "127.0.0.1"
 
 
 @dataclass
@@ -44,12 +45,14 @@ class RayConnection:
         self.owns_connection = False
 
 
-def connect(address: str | None, num_cpus: int | None = None) -> RayConnection:
+def connect(
+    address: str | None, num_cpus: int | None = None, runtime_env: dict | None = None
+) -> RayConnection:
     """Attach this process to Ray.
 
     Args:
-        address: None starts a local Ray on this machine (``num_cpus`` logical CPUs, default
-            all, no dashboard); ``auto`` finds a running cluster on this machine;
+        address: None starts a local Ray on this machine, listening on loopback only
+            (``num_cpus`` logical CPUs, default all, no dashboard); ``auto`` finds a running cluster on this machine;
             ``HOST:PORT`` is the head's GCS address; ``ray://HOST:10001`` goes through the Ray
             Client (needs ``ray[client]``). A process already attached (``ray.init`` called by
             the caller) is reused as it is.
@@ -75,15 +78,18 @@ def connect(address: str | None, num_cpus: int | None = None) -> RayConnection:
         check_reachable(address)
     options = {
         "namespace": NAMESPACE,
+        "runtime_env": runtime_env,
         "logging_level": logging.WARNING,
         "log_to_driver": False,
     }
     try:
         if address is None:
+            # A Ray started here serves only this process: its services listen on loopback.
             ray.init(
                 address="local",
                 num_cpus=num_cpus or os.cpu_count(),
                 include_dashboard=False,
+                _node_ip_address=LOCAL_ADDRESS,
                 **options,
             )
         else:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict, dataclass, field
 
-from cloudvslam.backends.ray_runtime import ACTOR_PREFIX, NAMESPACE, connect, list_nodes
+from cloudvslam.backends.ray.runtime import ACTOR_PREFIX, NAMESPACE, connect, list_nodes
 
 logger = logging.getLogger(__name__)
 
@@ -31,7 +31,7 @@ class NodeStatus:
 
 @dataclass
 class WorkerStatus:
-    """One worker actor, as it describes itself (``answered`` False: it did not, in time)."""
+    """One node's search actor, as it describes itself (``answered`` False: it did not, in time)."""
 
     name: str
     run: str
@@ -50,7 +50,7 @@ class WorkerStatus:
     calls_served: int = 0
     task_ms: dict = field(default_factory=dict)
     call_ms: dict = field(default_factory=dict)
-    round_trip_ms: dict = field(default_factory=dict)
+    threads: int = 0
     memory: dict = field(default_factory=dict)
     error: str = ""
 
@@ -107,7 +107,7 @@ def collect_status(
             for name in ray.util.list_named_actors(all_namespaces=False)
             if name.startswith(f"{ACTOR_PREFIX}-")
         )
-        worker_names = [name for name in names if "-worker-" in name]
+        worker_names = [name for name in names if "-node-" in name]
         services = [name for name in names if name.endswith("-features")]
         workers = _ask_workers(worker_names, timeout_s)
         by_node = {node.node_id: node for node in nodes}
@@ -125,7 +125,7 @@ def _ask_workers(names: list[str], timeout_s: float) -> list[WorkerStatus]:
     statuses: dict[str, WorkerStatus] = {}
     refs = {}
     for name in names:
-        run = name[len(ACTOR_PREFIX) + 1 :].split("-worker-")[0]
+        run = name[len(ACTOR_PREFIX) + 1 :].split("-node-")[0]
         statuses[name] = WorkerStatus(name=name, run=run, answered=False)
         try:
             refs[ray.get_actor(name, namespace=NAMESPACE).stats.remote()] = name
@@ -148,7 +148,7 @@ def _ask_workers(names: list[str], timeout_s: float) -> list[WorkerStatus]:
         status.map_source = stats["map_source"]
         status.tasks_served, status.calls_served = stats["tasks_served"], stats["calls_served"]
         status.task_ms, status.call_ms = stats["task_ms"], stats["call_ms"]
-        status.round_trip_ms, status.memory = stats["round_trip_ms"], stats["memory"]
+        status.threads, status.memory = stats["threads"], stats["memory"]
     for ref in waiting:
         statuses[refs[ref]].error = f"no answer within {timeout_s:.0f} s"
     return list(statuses.values())
