@@ -18,7 +18,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from cloudvslam.backends.ray_cli import app as cluster_app
+from cloudvslam.backends.ray.cli import app as cluster_app
 from cloudvslam.errors import CloudVslamError, ConfigError
 from cloudvslam.flags import (
     ConfigOption,
