@@ -36,17 +36,19 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 from rich.table import Table
+from testing.ray_cluster import LoopbackCluster
 
-from bench.common import machine, versions
-from cloudvslam.backends.inline import InlineBackend
-from cloudvslam.backends.process import ProcessBackend
-from cloudvslam.backends.ray_backend import RayBackend, wire_bytes
-from cloudvslam.backends.ray_features import encode_image
-from cloudvslam.backends.ray_loopback import LoopbackCluster
-from cloudvslam.backends.ray_runtime import NAMESPACE
-from cloudvslam.config import FeatureSettings, KeyframeSettings, LocalizationConfig
-from cloudvslam.database import DatabaseWriter, LandmarkMap
+from bench.common import provenance
+from cloudvslam.backends import SearchBackend
+from cloudvslam.backends.inline import inline_backend
+from cloudvslam.backends.process import ProcessTransport
+from cloudvslam.backends.ray.features import wire_bytes
+from cloudvslam.backends.ray.runtime import NAMESPACE
+from cloudvslam.backends.ray.transport import RayTransport
+from cloudvslam.config import FeatureSettings, LocalizationConfig
+from cloudvslam.database import LandmarkMap
 from cloudvslam.features import FeatureExtractor
+from cloudvslam.image_codec import encode_image
 from cloudvslam.pipeline import task_settings_of
 from cloudvslam.search.planner import split
 from cloudvslam.types import Camera, Features, Landmark, QueryFeatures, SearchTask
@@ -77,8 +79,7 @@ def main() -> None:
     settings = task_settings_of(LocalizationConfig())
     report: dict = {
         "benchmark": "ray_backend",
-        "machine": machine(),
-        "versions": versions("ray"),
+        **provenance("ray"),
         "statistic": "median",
         "seed": args.seed,
     }
@@ -134,6 +135,13 @@ def random_query(rng: np.random.Generator, rows: int, index: int = 0) -> QueryFe
     )
 
 
+def ray_backend(cluster, settings, workers, landmark_map, **options) -> SearchBackend:
+    transport = RayTransport(
+        "in-memory", settings, workers, cluster.address, landmark_map=landmark_map, **options
+    )
+    return SearchBackend(transport, networked=True, cloud_extraction=transport)
+
+
 def time_rounds(backend, queries, tasks, repeat_same_frame: bool) -> dict:
     """Per-round wall time and wall time minus the slowest task's compute (the overhead)."""
     walls, overheads, second = [], [], []
@@ -141,7 +149,9 @@ def time_rounds(backend, queries, tasks, repeat_same_frame: bool) -> dict:
         started = time.perf_counter()
         answer = backend.search(query, tasks)
         wall = (time.perf_counter() - started) * 1e3
-        compute = max(result.matching_ms + result.verification_ms for result in answer.results)
+        compute = max(
+            (result.matching_ms + result.verification_ms for result in answer.results), default=0
+        )
         walls.append(wall)
         overheads.append(wall - compute)
         if repeat_same_frame:
@@ -162,58 +172,53 @@ def time_rounds(backend, queries, tasks, repeat_same_frame: bool) -> dict:
 def bench_fanout(cluster, settings, args, console) -> tuple[dict, dict]:
     landmark_map = tiny_map(args.seed)
     tasks = [SearchTask(part, (int(landmark_map.ids[part]),)) for part in range(9)]
+    empty = [SearchTask(part, ()) for part in range(9)]  # no landmark: the round's cost alone
     rng = np.random.default_rng(args.seed)
     warmup = [random_query(rng, 500, index) for index in range(20)]
     timed = [random_query(rng, 500, index) for index in range(args.rounds)]
     results: dict = {"tasks": 9, "landmark_descriptors": 100, "query_descriptors": 500}
 
-    inline = InlineBackend(landmark_map, settings)
-    time_rounds(inline, warmup, tasks, False)
-    results["inline"] = time_rounds(inline, timed, tasks, False)
+    def measure(name: str, backend: SearchBackend, repeat_same_frame: bool) -> None:
+        backend.warm_up(landmark_map)
+        time_rounds(backend, warmup, tasks, False)
+        results[name] = time_rounds(backend, timed, tasks, repeat_same_frame)
+        results[name]["empty_tasks"] = time_rounds(backend, timed, empty, False)
 
-    with tempfile.TemporaryDirectory() as folder:
-        database = Path(folder) / "tiny.db"
-        with DatabaseWriter(database, FeatureSettings(), KeyframeSettings()) as writer:
-            for landmark_id in landmark_map.ids:
-                writer.add(landmark_map.landmark(int(landmark_id)))
-        process = ProcessBackend(database, settings, 9)
-        try:
-            time_rounds(process, warmup, tasks, False)
-            results["process"] = time_rounds(process, timed, tasks, True)
-        finally:
-            process.close()
-
-    # The same 9 actors all on the head node: what the second node's network hop costs.
-    one_node = RayBackend(
-        "in-memory",
-        settings,
-        workers=9,
-        address=cluster.address,
-        landmark_map=landmark_map,
-        node_resource="head",
-    )
+    measure("inline", inline_backend(landmark_map, settings), False)
+    process = SearchBackend(ProcessTransport(landmark_map, settings, 9))
     try:
-        time_rounds(one_node, warmup, tasks, False)
-        results["ray_one_node"] = time_rounds(one_node, timed, tasks, True)
+        measure("process", process, True)
+    finally:
+        process.close()
+    # The same 9 workers all on the head node: what the second node's hop costs.
+    one_node = ray_backend(cluster, settings, 9, landmark_map, node_resource="head")
+    try:
+        measure("ray_one_node", one_node, True)
     finally:
         one_node.close()
-    ray_backend = RayBackend(
-        "in-memory", settings, workers=9, address=cluster.address, landmark_map=landmark_map
-    )
+    two_nodes = ray_backend(cluster, settings, 9, landmark_map)
     try:
-        nodes = sorted({worker["node"] for worker in ray_backend.describe()["workers"]})
-        time_rounds(ray_backend, warmup, tasks, False)
-        results["ray"] = time_rounds(ray_backend, timed, tasks, True)
+        nodes = sorted({worker["node"] for worker in two_nodes.describe()["workers"]})
+        measure("ray", two_nodes, True)
         results["ray"]["nodes"] = nodes
-        split_report = bench_split(ray_backend, console)
+        split_report = bench_split(two_nodes, console)
     finally:
-        ray_backend.close()
+        two_nodes.close()
     results["ray_over_process_overhead"] = (
         results["ray"]["overhead_ms_median"] / results["process"]["overhead_ms_median"]
     )
 
-    table = Table(title="fan-out of 9 tiny tasks per round (same rounds, same run)")
-    for column in ("backend", "round wall ms median", "p95", "overhead ms", "same frame again"):
+    table = Table(title="fan-out of a 9-part round (same rounds, same run)")
+    columns = (
+        "backend",
+        "tiny tasks: round ms p50",
+        "p95",
+        "overhead ms",
+        "same frame again",
+        "empty tasks: round ms p50",
+        "p95",
+    )
+    for column in columns:
         table.add_column(column, justify="right")
     names = {
         "inline": "inline",
@@ -230,6 +235,8 @@ def bench_fanout(cluster, settings, args, console) -> tuple[dict, dict]:
             f"{entry['wall_ms_p95']:.2f}",
             f"{entry['overhead_ms_median']:.2f}",
             "-" if again is None else f"{again:.2f}",
+            f"{entry['empty_tasks']['wall_ms_median']:.2f}",
+            f"{entry['empty_tasks']['wall_ms_p95']:.2f}",
         )
     console.print(table)
     console.print(
@@ -261,7 +268,7 @@ def split_frames() -> tuple[list[np.ndarray], str]:
     return [dataset.load_frame(i, with_depth=False).color_bgr for i in range(0, 60, 2)], "synth"
 
 
-def bench_split(backend: RayBackend, console) -> dict:
+def bench_split(backend: SearchBackend, console) -> dict:
     images, source = split_frames()
     feature_settings = FeatureSettings()
     extractor = FeatureExtractor.from_settings(feature_settings)
@@ -282,7 +289,7 @@ def bench_split(backend: RayBackend, console) -> dict:
         },
     }
     for codec in ("jpeg", "png", "raw"):
-        cloud = backend.cloud_extractor(feature_settings, codec=codec)
+        cloud = backend.cloud_extraction.cloud_extractor(feature_settings, codec=codec)
         cloud.extract(images[0])  # warm-up: the service starts on first use
         sizes, cloud_ms = [], []
         for image in images:
@@ -388,13 +395,7 @@ def bench_full_database(cluster, settings, args, console) -> dict:
 
     for workers in args.workers:
         started = time.perf_counter()
-        backend = RayBackend(
-            "in-memory",
-            settings,
-            workers=workers,
-            address=cluster.address,
-            landmark_map=landmark_map,
-        )
+        backend = ray_backend(cluster, settings, workers, landmark_map)
         start_s = time.perf_counter() - started
         try:
             backend.search(query, tasks)  # warm-up: pages the map in on every node
@@ -418,7 +419,7 @@ def bench_full_database(cluster, settings, args, console) -> dict:
             stats = ray.get(
                 [
                     ray.get_actor(name, namespace=NAMESPACE).stats.remote()
-                    for name in backend.worker_names()
+                    for name in backend.transport.worker_names()
                 ]
             )
         finally:
@@ -436,8 +437,8 @@ def bench_full_database(cluster, settings, args, console) -> dict:
             "best_landmark": best_id,
             "expected_landmark": len(landmark_map) // 3,
             "nodes": sorted({entry["node_ip"] for entry in stats}),
-            "memory_per_worker": [
-                {"worker": entry["label"], "node": entry["node_ip"], **entry["memory"]}
+            "memory_per_actor": [
+                {"actor": entry["label"], "threads": entry["threads"], **entry["memory"]}
                 for entry in stats
             ],
         }
@@ -461,12 +462,12 @@ def bench_full_database(cluster, settings, args, console) -> dict:
         "slowest worker s",
         "fan-out+wait s",
         "Gpairs/s/task",
-        "RSS / PSS / USS MiB per worker",
+        "RSS / PSS / USS MiB per node actor",
     )
     for column in columns:
         table.add_column(column, justify="right")
     for run in report["runs"]:
-        memory = run["memory_per_worker"]
+        memory = run["memory_per_actor"]
         table.add_row(
             str(run["workers"]),
             str(len(run["nodes"])),
@@ -484,7 +485,7 @@ def bench_full_database(cluster, settings, args, console) -> dict:
     console.print(table)
     console.print(
         f"the map ({landmark_map.nbytes() / 2**20:.0f} MiB) sits once per node in Ray's object "
-        "store; RSS counts the pages of it a worker touched, USS is what a worker holds alone"
+        "store; RSS counts the pages of it an actor touched, USS is what it holds alone"
     )
     return report
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.metadata
 import os
 import platform
+import subprocess
 from pathlib import Path
 
 from cloudvslam import results
@@ -40,6 +41,26 @@ def versions(*packages: str) -> dict:
         except importlib.metadata.PackageNotFoundError:
             found[package] = None
     return found
+
+
+def commit() -> dict:
+    """The git commit the benchmark ran at, and whether the work tree had changes."""
+    folder = Path(__file__).resolve().parents[1]
+
+    def git(*arguments: str) -> str:
+        try:
+            return subprocess.run(
+                ["git", *arguments], cwd=folder, capture_output=True, text=True, timeout=10
+            ).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    return {"commit": git("rev-parse", "HEAD") or None, "dirty": bool(git("status", "--porcelain"))}
+
+
+def provenance(*packages: str) -> dict:
+    """What every benchmark's JSON starts with: machine, versions, commit."""
+    return {"machine": machine(), "versions": versions(*packages), "git": commit()}
 
 
 def write_json(path: Path, data: dict) -> None:

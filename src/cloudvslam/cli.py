@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -125,9 +124,9 @@ def synth(
     force: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
 ) -> None:
     """Render a synthetic indoor RGB-D sequence with ground truth (TUM layout)."""
+    from cloudvslam.outputs import output_folder
     from cloudvslam.synth import SynthSettings, synthesize
 
-    _prepare_output_folder(out, force)
     settings = SynthSettings(
         scene=scene,
         seed=seed,
@@ -138,25 +137,13 @@ def synth(
         lap_seconds=lap_seconds,
         size=size,
     )
-    with _progress("rendering") as update:
-        summary = synthesize(out, settings, progress=update)
+    with output_folder(out, force, "synthetic scene") as staging, _progress("rendering") as update:
+        summary = synthesize(staging, settings, progress=update)
     console.print(
         f"wrote {summary.frames} frames ({summary.duration_s:.1f} s, "
         f"{summary.path_length_m:.1f} m path, "
-        f"laps start at frames {list(summary.lap_start_indices)}) to {summary.folder}"
+        f"laps start at frames {list(summary.lap_start_indices)}) to {out}"
     )
-
-
-def _prepare_output_folder(out: Path, force: bool) -> None:
-    occupied = out.is_file() or (out.is_dir() and any(out.iterdir()))
-    if not occupied:
-        return
-    if not force:
-        raise ConfigError(f"{out}: exists and is not empty; pass --force to replace it")
-    if out.is_dir():
-        shutil.rmtree(out)
-    else:
-        out.unlink()
 
 
 @app.command("build-db")
@@ -333,11 +320,19 @@ def localization_config(config_file: Path | None, overrides: dict[str, Any] | No
 
 @app.command()
 def localize(
-    dataset: Annotated[Path, typer.Argument(help="Dataset folder with the query frames.")],
-    db: Annotated[Path, typer.Option("--db", help="Landmark database.")],
+    dataset: Annotated[
+        Path, typer.Argument(help="Dataset with the query frames (and their ground truth).")
+    ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Results folder.")],
+    db: Annotated[
+        Path | None, typer.Option("--db", help="Landmark database (not needed with remote).")
+    ] = None,
     backend: Annotated[
-        str | None, typer.Option(help="inline, process (ray, ros where installed).")
+        str | None,
+        typer.Option(
+            help="inline, process, ray, ros; remote: send frames to `cloudvslam serve` at "
+            "--address."
+        ),
     ] = None,
     workers: Annotated[
         int | None, typer.Option(help="Parallel workers of the backend (default 9).")
@@ -366,7 +361,10 @@ def localize(
         int | None, typer.Option(help="Inliers the best candidate needs.")
     ] = None,
     deadline_ms: Annotated[float | None, typer.Option(help="Per-frame search deadline.")] = None,
-    address: Annotated[str | None, typer.Option(help="Cluster address (ray backend).")] = None,
+    address: Annotated[
+        str | None,
+        typer.Option(help="ray: cluster address; remote: HOST:PORT of `cloudvslam serve`."),
+    ] = None,
     retrieval: Annotated[
         str | None,
         typer.Option(help="Bag-of-words retrieval before matching: auto, always or never."),
@@ -379,11 +377,21 @@ def localize(
     ] = None,
     extract_on: Annotated[
         str | None,
-        typer.Option(help="ray: ORB on the robot (send features) or in the cloud (send images)."),
+        typer.Option(help="ray, remote: ORB here (send features) or in the cloud (send images)."),
     ] = None,
     image_codec: Annotated[
-        str | None, typer.Option(help="ray, --extract-on cloud: jpeg, png or raw images.")
+        str | None, typer.Option(help="--extract-on cloud: jpeg, png or raw images.")
     ] = None,
+    in_flight: Annotated[
+        int | None, typer.Option(help="remote: frames sent before their results are back.")
+    ] = None,
+    camera: Annotated[
+        Path | None,
+        typer.Option(help="Take frames from `cloudvslam camera --socket PATH` (real time)."),
+    ] = None,
+    force: Annotated[
+        bool, typer.Option(help="Replace an existing results folder cloudvslam wrote.")
+    ] = False,
     map_mode: Annotated[
         str | None,
         typer.Option(help="ray: ship the map through the object store, or read --db per node."),
@@ -420,12 +428,24 @@ def localize(
             "backend.image_codec": image_codec,
             "backend.map_mode": map_mode,
             "backend.node_resource": node_resource,
+            "backend.in_flight": in_flight,
         },
     )
-    selection, camera = parse_selection(frames), parse_intrinsics(intrinsics)
+    selection, cameras = parse_selection(frames), parse_intrinsics(intrinsics)
     with _progress("localizing") as update:
-        run = localize_dataset(dataset, db, out, settings, selection, camera, not no_prior, update)
-    print_evaluation(run.evaluation, title=f"{dataset} against {db}")
+        run = localize_dataset(
+            dataset,
+            db,
+            out,
+            settings,
+            selection,
+            cameras,
+            not no_prior,
+            update,
+            camera_socket=camera,
+            force=force,
+        )
+    print_evaluation(run.evaluation, title=f"{dataset} against {db or settings.backend.address}")
     console.print(f"results in {run.out}; plot {run.plot}")
 
 
@@ -461,46 +481,59 @@ def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
         table.add_row(name, value)
 
     add("query frames", str(evaluation.queries))
-    add("localized", f"{evaluation.localized} ({evaluation.localized_share:.1%})")
+    add("localized", f"{evaluation.localized} ({_value(evaluation.localized_share, '{:.1%}')})")
     add("translation error median / mean / RMSE (m)", _triple(evaluation.translation_m, "{:.3f}"))
     add("rotation error median / mean / RMSE (deg)", _triple(evaluation.rotation_deg, "{:.2f}"))
-    add("ATE RMSE, no alignment (m)", f"{evaluation.ate_rmse_m:.3f}")
-    add("ATE RMSE, SE(3)-aligned (m)", f"{evaluation.ate_aligned_rmse_m:.3f}")
+    add("ATE RMSE, no alignment (m)", _value(evaluation.ate_rmse_m, "{:.3f}"))
+    add("ATE RMSE, SE(3)-aligned (m)", _value(evaluation.ate_aligned_rmse_m, "{:.3f}"))
     for name, share in evaluation.success_of_queries.items():
-        add(f"within {name.replace('_', ', ')} (of queries)", f"{share:.1%}")
+        add(f"within {name.replace('_', ', ')} (of queries)", _value(share, "{:.1%}"))
     add("localized frames with error > 1 m", str(evaluation.frames_over_1m))
     if evaluation.statuses:
         add("statuses", ", ".join(f"{k} {v}" for k, v in sorted(evaluation.statuses.items())))
         add(
             "resolved in neighbourhood / expanded / full",
-            " / ".join(f"{v:.1%}" for v in evaluation.stages_of_localized.values()),
+            " / ".join(_value(v, "{:.1%}") for v in evaluation.stages_of_localized.values()),
         )
         add("pose source", ", ".join(f"{k} {v}" for k, v in evaluation.pose_sources.items()))
         add("latency p50 / p95 / max (ms)", _percentile_text(evaluation.latency_ms))
         add("end-to-end p50 / p95 / max (ms)", _percentile_text(evaluation.end_to_end_ms))
         add(
             "median ms: features / planning / search",
-            " / ".join(f"{evaluation.stage_ms[k]:.1f}" for k in ("features", "planning", "search")),
+            " / ".join(
+                _value(evaluation.stage_ms[k], "{:.1f}") for k in ("features", "planning", "search")
+            ),
         )
         add(
             "median ms: matching / verification / pose (worker sums)",
             " / ".join(
-                f"{evaluation.stage_ms[k]:.1f}" for k in ("matching", "verification", "pose")
+                _value(evaluation.stage_ms[k], "{:.1f}")
+                for k in ("matching", "verification", "pose")
             ),
         )
-        add("landmarks searched per frame (mean)", f"{evaluation.landmarks_searched_mean:.1f}")
-        add("throughput (frames/s)", f"{evaluation.throughput_hz:.1f}")
+        add(
+            "landmarks searched per frame (mean)",
+            _value(evaluation.landmarks_searched_mean, "{:.1f}"),
+        )
+        add("throughput (frames/s)", _value(evaluation.throughput_hz, "{:.1f}"))
         add("dropped", f"{evaluation.dropped} ({evaluation.dropped_share:.1%})")
         add("partial answers", str(evaluation.partial))
     console.print(table)
 
 
+def _value(value: float | None, fmt: str) -> str:
+    """A number as ``fmt``; ``-`` where there is none (no frame had that value)."""
+    if value is None or (isinstance(value, float) and value != value):
+        return "-"
+    return fmt.format(value)
+
+
 def _triple(stats: Any, fmt: str) -> str:
-    return " / ".join(fmt.format(value) for value in (stats.median, stats.mean, stats.rmse))
+    return " / ".join(_value(value, fmt) for value in (stats.median, stats.mean, stats.rmse))
 
 
-def _percentile_text(values: dict[str, float]) -> str:
-    return " / ".join(f"{values.get(key, float('nan')):.1f}" for key in ("p50", "p95", "max"))
+def _percentile_text(values: dict[str, float | None]) -> str:
+    return " / ".join(_value(values.get(key), "{:.1f}") for key in ("p50", "p95", "max"))
 
 
 @app.command()
@@ -511,7 +544,9 @@ def demo(
     split: Annotated[
         float, typer.Option(help="With --dataset: share of frames that builds the database.")
     ] = 0.5,
-    out: Annotated[Path, typer.Option(help="Working folder (replaced).")] = Path("cloudvslam-demo"),
+    out: Annotated[
+        Path, typer.Option(help="Working folder (an earlier demo's folder is replaced).")
+    ] = Path("cloudvslam-demo"),
     workers: Annotated[int, typer.Option(help="Worker processes (the paper's 9 parts).")] = 9,
     backend: Annotated[str, typer.Option(help="Backend for the search tasks.")] = "process",
     realtime: Annotated[
@@ -523,13 +558,19 @@ def demo(
     localize the second pass with 9 workers in real-time playback, print the evaluation."""
     from cloudvslam.database import build_database
     from cloudvslam.datasets import FrameSelection, open_dataset
+    from cloudvslam.outputs import fresh_folder
     from cloudvslam.pipeline import localize_dataset
 
     if not 0.0 < split < 1.0:
         raise ConfigError(f"--split must be between 0 and 1, got {split}")
-    if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
+    settings = localization_config(
+        None, {"backend.name": backend, "backend.workers": workers, "playback.realtime": realtime}
+    )
+    if dataset is not None:
+        real = open_dataset(dataset)  # every input is checked before the folder is touched
+        if Path(out).resolve() in (Path(dataset).resolve(), *Path(dataset).resolve().parents):
+            raise ConfigError(f"--out {out} would hold the dataset {dataset}; choose another")
+    fresh_folder(out, True, "demo")  # replaces only an earlier demo's folder
     if dataset is None:
         from cloudvslam.synth import SynthSettings, synthesize
 
@@ -539,7 +580,7 @@ def demo(
         boundary = summary.lap_start_indices[1]
         dataset = scene
     else:
-        boundary = round(len(open_dataset(dataset)) * split)
+        boundary = round(len(real) * split)
     source = open_dataset(dataset)
     database_path = out / "map.db"
     with _phase_progress() as update:
@@ -547,9 +588,6 @@ def demo(
             source, database_path, selection=FrameSelection(0, boundary), progress=update
         )
     console.print(f"database: {built.landmarks} landmarks from frames 0:{boundary}")
-    settings = localization_config(
-        None, {"backend.name": backend, "backend.workers": workers, "playback.realtime": realtime}
-    )
     with _progress(f"localizing frames {boundary}:{len(source)}") as update:
         run = localize_dataset(
             dataset,
@@ -562,6 +600,89 @@ def demo(
     print_evaluation(run.evaluation, title=f"demo: {dataset}")
     console.print(f"plot: {run.plot}")
     console.print(f"results: {run.out}")
+
+
+@app.command()
+def serve(
+    db: Annotated[Path, typer.Option("--db", help="Landmark database.")],
+    listen: Annotated[
+        str, typer.Option(help="HOST:PORT to listen on (0.0.0.0 opens it to the network).")
+    ] = "127.0.0.1:7447",
+    backend: Annotated[
+        str | None, typer.Option(help="Where the search runs: inline, process, ray, ros.")
+    ] = None,
+    workers: Annotated[int | None, typer.Option(help="Workers of the backend.")] = None,
+    address: Annotated[str | None, typer.Option(help="ray: the cluster's address.")] = None,
+    config: ConfigOption = None,
+) -> None:
+    """The master in the cloud: robots send frames (`localize --backend remote`), get poses."""
+    from cloudvslam.remote.client import DEFAULT_PORT
+    from cloudvslam.remote.protocol import parse_address
+    from cloudvslam.remote.server import serve as serve_robots
+
+    settings = localization_config(
+        config, {"backend.name": backend, "backend.workers": workers, "backend.address": address}
+    )
+    if settings.backend.name == "remote":
+        raise ConfigError("serve runs the search itself: --backend inline, process, ray or ros")
+    host, port = parse_address(listen, DEFAULT_PORT)
+
+    def ready(where: tuple[str, int]) -> None:
+        error_console.print(
+            f"ready: serving robots on {where[0]}:{where[1]} with the {settings.backend.name} "
+            f"backend ({settings.backend.workers} workers); Ctrl-C stops"
+        )
+
+    with _sigterm_as_interrupt():
+        try:
+            sessions = serve_robots(db, settings, host, port, ready)
+        except KeyboardInterrupt:
+            sessions = []
+    for session in sessions:
+        console.print(f"robot {session.robot}: {session.stats}")
+
+
+@app.command()
+def camera(
+    dataset: Annotated[Path, typer.Argument(help="Dataset to play.")],
+    socket_path: Annotated[
+        Path, typer.Option("--socket", help="Unix socket the robot connects to.")
+    ],
+    frames: FramesOption = None,
+    rate: Annotated[float, typer.Option(help="Speed factor of the recorded times.")] = 1.0,
+    jpeg: Annotated[
+        bool, typer.Option(help="Deliver the colour files' JPEG bytes too, as a JPEG camera.")
+    ] = False,
+    wait: Annotated[float, typer.Option(help="Seconds to wait for the robot.")] = 60.0,
+    intrinsics: IntrinsicsOption = None,
+) -> None:
+    """A camera in a process of its own: plays a dataset at its rate into shared memory for
+    `localize --camera SOCKET` (so that a robot's CPU budget does not pay for decoding)."""
+    from cloudvslam.camera import play_camera
+    from cloudvslam.datasets import open_dataset
+
+    if rate <= 0:
+        raise ConfigError(f"--rate must be positive, got {rate}")
+    selection = parse_selection(frames)
+    source = open_dataset(dataset, parse_intrinsics(intrinsics))
+    indices = list(selection.indices(len(source)))
+    released = play_camera(source, indices, rate, socket_path, jpeg, wait)
+    error_console.print(f"camera: released {released} of {len(indices)} frames")
+
+
+@contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM (kill, a service manager) stops a long command as Ctrl-C does: cleanly."""
+    import signal
+
+    def interrupt(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def main() -> None:

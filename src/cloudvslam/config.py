@@ -8,6 +8,7 @@ value fails with a message naming the field. Classes in the core take plain valu
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from pathlib import Path
 from typing import Literal, TypeVar
@@ -155,9 +156,15 @@ class PoseSettings(_Settings):
 class BackendSettings(_Settings):
     """Where the search tasks run."""
 
-    name: str = Field("inline", description="inline, process (and ray, ros where installed)")
-    workers: int = Field(9, gt=0, description="worker processes / actors / nodes")
-    address: str | None = Field(None, description="cluster address for cluster backends")
+    name: Literal["inline", "process", "ray", "ros", "remote"] = Field(
+        "inline",
+        description="inline, process, ray, ros; remote: a master in the cloud "
+        "(`cloudvslam serve` at address) localizes, this process only sends frames",
+    )
+    workers: int = Field(9, gt=0, le=1024, description="worker processes / actors / nodes")
+    address: str | None = Field(
+        None, description="ray: cluster address; ros: master URI; remote: HOST:PORT of the master"
+    )
     deadline_ms: float | None = Field(
         None, gt=0.0, description="per-frame search deadline; None derives it from the frame rate"
     )
@@ -172,16 +179,25 @@ class BackendSettings(_Settings):
     extract_on: Literal["robot", "cloud"] = Field(
         "robot",
         description="where ORB runs: robot (features are sent) or cloud (the image is sent; "
-        "ray backend)",
+        "ray and remote backends)",
     )
     image_codec: Literal["jpeg", "png", "raw"] = Field(
         "jpeg", description="how images are sent when extract_on is cloud"
     )
+    in_flight: int = Field(
+        2,
+        ge=1,
+        le=16,
+        description="remote: frames sent before their results are back, so that the link's "
+        "latency overlaps the master's work",
+    )
 
     @model_validator(mode="after")
-    def _cloud_extraction_needs_ray(self) -> BackendSettings:
-        if self.extract_on == "cloud" and self.name != "ray":
-            raise ValueError("extract_on=cloud needs the ray backend")
+    def _cloud_extraction_needs_a_cloud(self) -> BackendSettings:
+        if self.extract_on == "cloud" and self.name not in ("ray", "remote"):
+            raise ValueError("extract_on=cloud needs the ray or remote backend")
+        if self.name == "remote" and not self.address:
+            raise ValueError("the remote backend needs the master's address (HOST:PORT)")
         return self
 
 
@@ -217,27 +233,83 @@ PRESETS: dict[str, dict] = {
     "default": {},
     # The knob the paper's authors used to stay real-time on the robot: fewer, coarser features.
     "fast": {"features": {"n_features": 1000, "downscale": 0.75}},
-    "accurate": {"features": {"n_features": 3000}, "verify": {"iterations": 500}},
+    "accurate": {"features": {"n_features": 3000}},
 }
+
+# Sections a config file may hold: those of every command's settings, and ``run``, the
+# metadata a run writes beside its settings in config.json (read back and ignored).
+METADATA_SECTIONS = ("run",)
+
+
+def config_sections() -> dict[str, type[BaseModel]]:
+    """Every settings section a config file may hold, by name."""
+    sections: dict[str, type[BaseModel]] = {}
+    for model in (BuildConfig, LocalizationConfig):
+        for name, field in model.model_fields.items():
+            sections[name] = field.annotation  # type: ignore[assignment]
+    return sections
 
 
 def load_config_file(path: Path) -> dict:
-    """Read a TOML or JSON settings file into a plain dict.
+    """Read a TOML or JSON settings file into a plain dict, checking every section and key.
 
     Raises:
-        ConfigError: If the file cannot be read or parsed.
+        ConfigError: If the file cannot be read or parsed, or names a section or key that no
+            command knows (with the line, for TOML).
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise ConfigError(f"{path}: cannot read config ({error.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a UTF-8 text file") from None
+    is_json = path.suffix == ".json"
     try:
-        return json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+        data = json.loads(text) if is_json else tomllib.loads(text)
     except (ValueError, tomllib.TOMLDecodeError) as error:
-        raise ConfigError(
-            f"{path}: not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {error}"
-        ) from None
+        raise ConfigError(f"{path}: not valid {'JSON' if is_json else 'TOML'}: {error}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected sections of settings, got {type(data).__name__}")
+    sections = config_sections()
+    for name, values in data.items():
+        if name in METADATA_SECTIONS:
+            continue
+        where = f"{path}{_line_of(text, name, None, is_json)}"
+        if name not in sections:
+            raise ConfigError(
+                f"{where}: unknown section [{name}]; known: {', '.join(sorted(sections))}"
+            )
+        if not isinstance(values, dict):
+            raise ConfigError(f"{where}: [{name}] must be a table of settings")
+        fields = sections[name].model_fields
+        for key in values:
+            if key not in fields:
+                raise ConfigError(
+                    f"{path}{_line_of(text, name, key, is_json)}: unknown setting {name}.{key}; "
+                    f"[{name}] has {', '.join(fields)}"
+                )
+    return {name: values for name, values in data.items() if name not in METADATA_SECTIONS}
+
+
+def _line_of(text: str, section: str, key: str | None, is_json: bool) -> str:
+    """``:LINE`` of a section header (or of a key inside it) in a TOML file, else ''."""
+    if is_json:
+        return ""
+    lines = text.splitlines()
+    header = re.compile(rf"^\s*\[\s*{re.escape(section)}\s*\]")
+    start = next((number for number, line in enumerate(lines) if header.match(line)), None)
+    if start is None:
+        return ""
+    if key is None:
+        return f":{start + 1}"
+    assignment = re.compile(rf"^\s*{re.escape(key)}\s*=")
+    for number in range(start + 1, len(lines)):
+        if lines[number].lstrip().startswith("["):
+            break
+        if assignment.match(lines[number]):
+            return f":{number + 1}"
+    return f":{start + 1}"
 
 
 def merge(base: dict, override: dict) -> dict:
@@ -254,7 +326,9 @@ def merge(base: dict, override: dict) -> dict:
 def make_settings(model: type[SettingsT], *layers: dict) -> SettingsT:
     """Build a settings model from layered dicts (defaults < preset < file < flags).
 
-    Unknown top-level sections are ignored so that one file can configure several commands.
+    Sections of other commands are left out, so that one file can configure several
+    commands (``load_config_file`` has checked them); within this command's sections every key
+    is checked.
 
     Raises:
         ConfigError: Naming the field, if a value is invalid.

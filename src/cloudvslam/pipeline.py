@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import platform
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +17,7 @@ import numpy as np
 
 from cloudvslam import __version__
 from cloudvslam.backends import SearchBackend, make_backend
-from cloudvslam.backends.base import default_deadline_s
+from cloudvslam.backends.base import deadline_for
 from cloudvslam.config import FeatureSettings, LocalizationConfig
 from cloudvslam.database import LandmarkDatabase, LandmarkMap
 from cloudvslam.datasets import (
@@ -33,7 +33,15 @@ from cloudvslam.evaluation import Evaluation, evaluate
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.geometry import pose_errors
 from cloudvslam.localization import FeatureExtraction, Localizer
-from cloudvslam.playback import ProgressCallback, RunRecord, run_sequence
+from cloudvslam.outputs import check_output, output_folder
+from cloudvslam.playback import (
+    FrameProcessor,
+    LocalProcessor,
+    ProgressCallback,
+    RunRecord,
+    Waker,
+    run_sequence,
+)
 from cloudvslam.plots import plot_trajectories
 from cloudvslam.results import PLOT_FILE, localized_trajectory, read_run, write_run
 from cloudvslam.retrieval.retriever import Retriever
@@ -150,45 +158,122 @@ def make_localizer(
     )
 
 
+@dataclass
+class RunTarget:
+    """Where a run's frames go, and what the results folder needs to know about it."""
+
+    processor: FrameProcessor
+    networked: bool
+    pose_mode: str
+    landmark_positions: np.ndarray  # (L, 3), for the plot; empty when the map is elsewhere
+    feature_settings: dict
+    describe: Callable[[], dict]
+
+
+@contextlib.contextmanager
+def started_target(
+    config: LocalizationConfig, database_path: Path | None, waker: Waker
+) -> Iterator[RunTarget]:
+    """A localizer here over the configured backend, or (``remote``) a master in the cloud."""
+    if config.backend.name == "remote":
+        from cloudvslam.remote.client import RemoteMaster
+
+        assert config.backend.address is not None  # checked by BackendSettings
+        master = RemoteMaster(
+            config.backend.address,
+            extract_on=config.backend.extract_on,
+            image_codec=config.backend.image_codec,
+            window=config.backend.in_flight,
+            waker=waker,
+        )
+        try:
+            yield RunTarget(
+                master,
+                networked=True,
+                pose_mode=str(master.welcome.get("pose_mode", "")),
+                landmark_positions=np.zeros((0, 3)),
+                feature_settings=master.feature_settings.model_dump(),
+                describe=master.describe,
+            )
+        finally:
+            master.close()
+        return
+    if database_path is None:
+        raise ConfigError(f"the {config.backend.name} backend needs --db")
+    loaded = load_map(database_path)
+    with started_backend(config, database_path, loaded) as backend:
+        localizer = make_localizer(loaded, config, backend, extractor_for(config, loaded, backend))
+        yield RunTarget(
+            LocalProcessor(localizer),
+            networked=backend.networked,
+            pose_mode=localizer.pose_mode.value,
+            landmark_positions=loaded.landmark_map.positions_xyz,
+            feature_settings=loaded.feature_settings.model_dump(),
+            describe=backend.describe,
+        )
+
+
 def localize_dataset(
     dataset_path: Path,
-    database_path: Path,
+    database_path: Path | None,
     out: Path,
     config: LocalizationConfig,
     selection: FrameSelection | None = None,
     intrinsics: Intrinsics | None = None,
     use_prior: bool = True,
     progress: ProgressCallback | None = None,
+    camera_socket: Path | None = None,
+    force: bool = False,
 ) -> LocalizationRun:
-    """Localize the selected frames of a dataset against a database and write the results folder.
+    """Localize the selected frames of a dataset and write the results folder.
+
+    Args:
+        dataset_path: The query frames (and their ground truth, for the evaluation).
+        database_path: The map (not needed with a remote master).
+        camera_socket: Frames come from a camera process there (``cloudvslam camera``)
+            instead of this process reading the dataset.
+        force: Replace an existing results folder (one cloudvslam wrote).
 
     Raises:
         DatasetError, DatabaseError, ConfigError, BackendError: On bad input or a backend that
             cannot start. Bad single frames do not raise; they get a status in the log.
     """
+    check_output(out, force)  # before any work
     dataset = open_dataset(dataset_path, intrinsics)
-    loaded = load_map(database_path)
-    with started_backend(config, database_path, loaded) as backend:
-        localizer = make_localizer(loaded, config, backend, extractor_for(config, loaded, backend))
-        playback = config.playback
+    indices = list((selection or FrameSelection()).indices(len(dataset)))
+    if not indices:
+        raise ConfigError(f"{dataset_path}: the selection {selection} holds no frame")
+    playback = config.playback
+    waker = Waker()
+    with started_target(config, database_path, waker) as target:
         deadline_s = (
             config.backend.deadline_ms / 1e3
             if config.backend.deadline_ms is not None
-            else default_deadline_s(
-                backend, playback.realtime, frame_period_s(dataset, selection) / playback.rate
+            else deadline_for(
+                target.networked,
+                playback.realtime,
+                frame_period_s(dataset, selection) / playback.rate,
             )
         )
+        feed = None
+        if camera_socket is not None:
+            from cloudvslam.camera import CameraFeed
+
+            feed = CameraFeed(camera_socket, waker)
         record = run_sequence(
             dataset,
-            localizer,
+            target.processor,
             selection,
-            realtime=playback.realtime,
+            realtime=playback.realtime or feed is not None,
             rate=playback.rate,
             deadline_s=deadline_s,
             use_prior=use_prior,
             progress=progress,
+            waker=waker,
+            feed=feed,
+            with_jpeg=config.backend.extract_on == "cloud" and config.backend.image_codec == "jpeg",
         )
-        backend_description = backend.describe()
+        description = target.describe()
     truth_ns, truth_poses = ground_truth_of(dataset, selection)
     stamps, poses = localized_trajectory(record.results)
     evaluation = evaluate(stamps, poses, truth_ns, truth_poses, record.results, record.wall_s)
@@ -200,12 +285,13 @@ def localize_dataset(
         "dataset": str(dataset_path),
         "dataset_format": dataset.format_name,
         "frames": str(selection or FrameSelection()),
-        "database": str(database_path),
-        "features": loaded.feature_settings.model_dump(),
-        "pose_mode": localizer.pose_mode.value,
+        "database": None if database_path is None else str(database_path),
+        "camera": None if camera_socket is None else str(camera_socket),
+        "features": target.feature_settings,
+        "pose_mode": target.pose_mode,
         "use_prior": use_prior,
         "deadline_ms": None if deadline_s is None else deadline_s * 1e3,
-        "backend": backend_description,
+        "backend": description,
     }
     metrics = {
         "evaluation": evaluation.to_dict(),
@@ -215,27 +301,30 @@ def localize_dataset(
             "processed": record.processed,
         },
     }
-    write_run(out, record.results, effective, metrics)
-    plot = plot_run(
-        out / PLOT_FILE,
-        loaded.landmark_map,
-        record,
-        truth_ns,
-        truth_poses,
-        title=f"{dataset_path} ({localizer.pose_mode.value})",
-    )
-    return LocalizationRun(record, evaluation, out, plot, effective)
+    with output_folder(out, force, "results") as staging:
+        write_run(staging, record.results, effective, metrics)
+        plot_run(
+            staging / PLOT_FILE,
+            target.landmark_positions,
+            record,
+            truth_ns,
+            truth_poses,
+            title=f"{dataset_path} ({target.pose_mode})",
+        )
+    return LocalizationRun(record, evaluation, out, out / PLOT_FILE, effective)
 
 
 def plot_run(
     path: Path,
-    landmark_map: LandmarkMap,
+    landmark_positions: np.ndarray,
     record: RunRecord,
     truth_ns: np.ndarray,
     truth_poses: np.ndarray,
     title: str = "",
 ) -> Path:
-    plane = GroundPlane.from_positions(landmark_map.positions_xyz)
+    """The top-down plot of a run: landmarks (if known), ground truth, estimates, lost frames."""
+    reference = landmark_positions if len(landmark_positions) else truth_poses[:, :3, 3]
+    plane = GroundPlane.from_positions(reference)
     truth_of = {int(stamp): pose for stamp, pose in zip(truth_ns, truth_poses, strict=True)}
     estimates, errors, lost = [], [], []
     for result in record.results:
@@ -251,7 +340,7 @@ def plot_run(
     return plot_trajectories(
         path,
         plane,
-        landmark_map.positions_xyz,
+        landmark_positions,
         truth_poses[:, :3, 3] if len(truth_poses) else None,
         np.array(estimates).reshape(-1, 3),
         error_array if np.all(np.isfinite(error_array)) else None,

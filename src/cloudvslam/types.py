@@ -64,6 +64,8 @@ class Frame:
             invalid. None when the sequence has no depth (or it was not requested).
         world_from_cam: Ground-truth pose (4, 4) float64, or None.
         source: Where the frame came from (file name), for error messages.
+        color_jpeg: The colour image as the camera delivered it, when it delivers JPEG (a
+            robot can send these bytes as they are), else None.
     """
 
     index: int
@@ -73,6 +75,7 @@ class Frame:
     depth_m: np.ndarray | None = None
     world_from_cam: np.ndarray | None = None
     source: str = ""
+    color_jpeg: bytes | None = field(default=None, repr=False)
 
 
 @dataclass

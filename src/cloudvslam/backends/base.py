@@ -45,7 +45,7 @@ class SearchBackend:
         transport: Where the tasks run.
         round_settings: Hedging and waiting of the engine.
         networked: Whether the workers sit behind a network (then realtime frames get a
-            deadline by default, see ``default_deadline_s``).
+            deadline by default, see ``deadline_for``).
         cloud_extraction: The transport's cloud-side feature extraction, if it has one.
     """
 
@@ -107,9 +107,7 @@ class SearchBackend:
         self.engine.close()
 
 
-def default_deadline_s(
-    backend: SearchBackend, realtime: bool, frame_period_s: float | None
-) -> float | None:
+def deadline_for(networked: bool, realtime: bool, frame_period_s: float | None) -> float | None:
     """The per-frame search deadline when none is configured.
 
     Offline runs (every frame processed) have none: every answer is waited for, so the result
@@ -117,7 +115,7 @@ def default_deadline_s(
     ``NETWORK_DEADLINE_PERIODS`` frame periods, at least ``MIN_NETWORK_DEADLINE_S``; local
     workers are waited for.
     """
-    if not realtime or not backend.networked:
+    if not realtime or not networked:
         return None
     period = frame_period_s if frame_period_s and frame_period_s > 0 else DEFAULT_FRAME_PERIOD_S
     return max(MIN_NETWORK_DEADLINE_S, NETWORK_DEADLINE_PERIODS * period)

@@ -30,7 +30,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import String
 from tf2_msgs.msg import TFMessage
 
-from cloudvslam.backends.base import SearchBackend, default_deadline_s
+from cloudvslam.backends.base import SearchBackend, deadline_for
 from cloudvslam.errors import FrameError
 from cloudvslam.localization import Localizer
 from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC
@@ -77,7 +77,7 @@ class LocalizerNodeOptions:
         camera_info_topic: The camera (K); without it ``camera`` is used.
         camera: Fallback intrinsics: a parameter, else the database's camera.
         deadline_ms: Per-frame search deadline; None derives it from the backend and the
-            observed frame period (``default_deadline_s``).
+            observed frame period (``deadline_for``).
         publish_tf: Also publish TF ``map_frame -> camera_frame``.
         max_path: Poses kept in the published path.
     """
@@ -279,7 +279,7 @@ class LocalizerNode:
         if len(self._stamps) >= 2:
             period = float(np.median(np.diff(np.array(self._stamps, dtype=np.int64)))) / 1e9
         # A live image stream is realtime by nature.
-        return default_deadline_s(self.backend, True, period)
+        return deadline_for(self.backend.networked, True, period)
 
     def _publish_status(self, result: LocalizationResult, seq: int, arrival: float | None) -> None:
         with self._lock:

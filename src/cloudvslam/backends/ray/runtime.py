@@ -52,10 +52,10 @@ def connect(
 
     Args:
         address: None starts a local Ray on this machine, listening on loopback only
-            (``num_cpus`` logical CPUs, default all, no dashboard); ``auto`` finds a running cluster on this machine;
-            ``HOST:PORT`` is the head's GCS address; ``ray://HOST:10001`` goes through the Ray
-            Client (needs ``ray[client]``). A process already attached (``ray.init`` called by
-            the caller) is reused as it is.
+            (``num_cpus`` logical CPUs, default all, no dashboard); ``auto`` finds a running
+            cluster on this machine; ``HOST:PORT`` is the head's GCS address;
+            ``ray://HOST:10001`` goes through the Ray Client (needs ``ray[client]``). A process
+            already attached (``ray.init`` called by the caller) is reused as it is.
 
     Raises:
         ConfigError: For a ``ray://`` address without the Ray Client installed.

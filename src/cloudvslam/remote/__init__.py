@@ -1,0 +1,1 @@
+"""The master in the cloud and the robot's light client: frames up, results down, over TCP."""

@@ -1,0 +1,217 @@
+"""The robot's side of a master in the cloud: send frames, get results.
+
+``RemoteMaster`` is a ``playback.FrameProcessor``: each submitted frame is sent as its
+features (ORB here, with the map's settings from the master's welcome) or as its image
+(JPEG, PNG or raw; a JPEG the camera delivered is sent as it is), and a reader thread collects
+the results. A few frames may be in flight at once (``window``), so that the link's latency
+overlaps the master's work instead of adding to it. The robot computes nothing else: this is
+the light client a small robot computer can afford.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import socket
+import threading
+import time
+
+from cloudvslam.config import FeatureSettings
+from cloudvslam.errors import BackendError, FrameError
+from cloudvslam.features import FeatureExtractor
+from cloudvslam.image_codec import EncodedImage, check_codec, encode_image
+from cloudvslam.playback import Waker
+from cloudvslam.remote.protocol import (
+    BYE,
+    ERROR,
+    FRAME,
+    HELLO,
+    RESULT,
+    WELCOME,
+    FrameMessage,
+    ProtocolError,
+    decode_json,
+    decode_result,
+    encode_frame,
+    encode_json,
+    parse_address,
+    receive_message,
+    send_message,
+)
+from cloudvslam.types import Frame, LocalizationResult, Status
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_PORT = 7447
+CONNECT_TIMEOUT_S = 10.0
+DEFAULT_WINDOW = 2
+
+
+class RemoteMaster:
+    """A connection to ``cloudvslam serve``.
+
+    Args:
+        address: ``HOST:PORT`` of the master.
+        robot: This robot's name (in the master's logs).
+        extract_on: ``robot``: ORB here, the features are sent; ``cloud``: the image is sent.
+        image_codec: How images are sent (``jpeg``, ``png``, ``raw``).
+        window: Frames in flight at once.
+        waker: Notified when a result arrives (the run loop sleeps on it).
+
+    Raises:
+        BackendError: If the master cannot be reached or refuses the robot.
+    """
+
+    def __init__(
+        self,
+        address: str,
+        robot: str = "robot",
+        extract_on: str = "cloud",
+        image_codec: str = "jpeg",
+        window: int = DEFAULT_WINDOW,
+        waker: Waker | None = None,
+    ) -> None:
+        host, port = parse_address(address, DEFAULT_PORT)
+        self.extract_on = extract_on
+        self.codec = check_codec(image_codec)
+        self.window = max(1, window)
+        self._waker = waker or Waker()
+        try:
+            self._socket = socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S)
+        except OSError as error:
+            raise BackendError(
+                f"cannot reach the master at {host}:{port} ({error.strerror or error}); is "
+                "`cloudvslam serve` running there?"
+            ) from None
+        self._socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.bytes_up = 0
+        self.bytes_down = 0
+        self.welcome = self._hello(robot)
+        self._socket.settimeout(None)
+        self.feature_settings = FeatureSettings.model_validate(self.welcome["features"])
+        self._extractor = (
+            FeatureExtractor.from_settings(self.feature_settings) if extract_on == "robot" else None
+        )
+        self._lock = threading.Lock()
+        self._done: list[LocalizationResult] = []
+        self._sent: dict[int, Frame] = {}
+        self._prepare_ms: dict[int, float] = {}
+        self._failure: str | None = None
+        self._reader = threading.Thread(target=self._read, name="cloudvslam-results", daemon=True)
+        self._reader.start()
+
+    def _hello(self, robot: str) -> dict:
+        try:
+            self.bytes_up += send_message(self._socket, HELLO, encode_json({"robot": robot}))
+            message = receive_message(self._socket)
+        except (OSError, ProtocolError) as error:
+            raise BackendError(f"the master did not welcome this robot ({error})") from None
+        if message is None:
+            raise BackendError("the master closed the connection before its welcome")
+        kind, body = message
+        self.bytes_down += len(body) + 10
+        if kind == ERROR:
+            raise BackendError(f"the master refused: {decode_json(body, 'error').get('message')}")
+        if kind != WELCOME:
+            raise BackendError(f"expected the master's welcome, got message kind {kind}")
+        return decode_json(body, "welcome")
+
+    def submit(self, frame: Frame, deadline_s: float | None, use_prior: bool) -> None:
+        """Send one frame (features extracted here, or the encoded image)."""
+        started = time.perf_counter()
+        message = FrameMessage(
+            frame.index,
+            frame.timestamp_ns,
+            time.time_ns(),
+            frame.camera,
+            use_prior,
+            None if deadline_s is None else deadline_s * 1e3,
+        )
+        try:
+            if self._extractor is not None:
+                message.features = self._extractor.extract(frame.color_bgr, frame.source)
+            elif self.codec == "jpeg" and frame.color_jpeg is not None:
+                message.image = EncodedImage("jpeg", frame.color_jpeg, frame.color_bgr.shape)
+            else:
+                message.image = encode_image(frame.color_bgr, self.codec)
+        except FrameError as error:
+            self._finish(self._lost(frame, str(error)))
+            return
+        body = encode_frame(message)
+        with self._lock:
+            self._sent[frame.index] = frame
+            self._prepare_ms[frame.index] = (time.perf_counter() - started) * 1e3
+            failure = self._failure
+        if failure is not None:
+            self._finish(self._lost(frame, failure))
+            return
+        try:
+            self.bytes_up += send_message(self._socket, FRAME, body)
+        except OSError as error:
+            self._fail(f"cannot send to the master ({error})")
+
+    def collect(self) -> list[LocalizationResult]:
+        with self._lock:
+            done, self._done = self._done, []
+        return done
+
+    def _read(self) -> None:
+        try:
+            while (message := receive_message(self._socket)) is not None:
+                kind, body = message
+                self.bytes_down += len(body) + 10
+                if kind == ERROR:
+                    self._fail(f"the master says: {decode_json(body, 'error').get('message')}")
+                    return
+                if kind != RESULT:
+                    continue
+                result, _sent_ns = decode_result(body)
+                with self._lock:
+                    self._sent.pop(result.frame_index, None)
+                    prepare_ms = self._prepare_ms.pop(result.frame_index, None)
+                if prepare_ms is not None:  # ORB or encoding on the robot
+                    result.timings_ms["robot"] = prepare_ms
+                self._finish(result)
+            self._fail("the master closed the connection")
+        except (OSError, ProtocolError) as error:
+            self._fail(f"lost the master ({error})")
+
+    def _finish(self, result: LocalizationResult) -> None:
+        with self._lock:
+            self._done.append(result)
+        self._waker.notify()
+
+    def _fail(self, reason: str) -> None:
+        """Every frame in flight is answered with an error; later ones too."""
+        with self._lock:
+            if self._failure is None:
+                logger.error("%s", reason)
+            self._failure = self._failure or reason
+            orphans, self._sent = list(self._sent.values()), {}
+        for frame in orphans:
+            self._finish(self._lost(frame, reason))
+
+    @staticmethod
+    def _lost(frame: Frame, reason: str) -> LocalizationResult:
+        return LocalizationResult(frame.index, frame.timestamp_ns, Status.ERROR, message=reason)
+
+    def describe(self) -> dict:
+        """The master's welcome and what crossed the link so far."""
+        return {
+            "backend": "remote",
+            "master": self.welcome,
+            "extract_on": self.extract_on,
+            "image_codec": self.codec,
+            "in_flight": self.window,
+            "bytes_up": self.bytes_up,
+            "bytes_down": self.bytes_down,
+        }
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            send_message(self._socket, BYE, b"")
+        with contextlib.suppress(OSError):
+            self._socket.shutdown(socket.SHUT_WR)
+        self._reader.join(timeout=5)
+        with contextlib.suppress(OSError):
+            self._socket.close()

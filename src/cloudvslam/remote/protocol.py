@@ -1,0 +1,320 @@
+"""The bytes between a robot and a master in the cloud: frames up, results down.
+
+A robot sends each frame either as its features (``features``: ORB ran on the robot) or as
+its image (``jpeg``, ``png``, ``raw``: ORB runs in the cloud); the master answers each frame
+with its localization result. Over TCP every message is framed as::
+
+    magic "CVLM" | version u8 | kind u8 | length u32 | body (length bytes)
+
+Bodies (little-endian, arrays C-order without padding; never pickle: the robot may run
+another Python, or no Python at all):
+
+    HELLO, WELCOME, RESULT, ERROR: UTF-8 JSON objects
+    FRAME: frame_index i64 | timestamp_ns i64 | sent_ns i64 | width u32 | height u32
+           | fx f64 | fy f64 | cx f64 | cy f64 | use_prior u8 | deadline_ms f64 (NaN: none)
+           | payload u8 (0 features, 1 jpeg, 2 png, 3 raw) | then
+           features: n u32 | keypoints_uv f32[n, 2] | descriptors u8[n, 32]
+           image:    channels u8 | length u32 | bytes (raw: uint8 pixels, H x W x channels)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from cloudvslam.errors import CloudVslamError, ConfigError
+from cloudvslam.geometry import is_rigid
+from cloudvslam.image_codec import EncodedImage
+from cloudvslam.types import (
+    DESCRIPTOR_BYTES,
+    Camera,
+    Features,
+    LocalizationResult,
+    PoseSource,
+    Stage,
+    Status,
+)
+
+VERSION = 1
+MAGIC = b"CVLM"
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+
+HELLO, WELCOME, FRAME, RESULT, ERROR, BYE = range(1, 7)
+KINDS = {HELLO: "hello", WELCOME: "welcome", FRAME: "frame", RESULT: "result", ERROR: "error"}
+KINDS[BYE] = "bye"
+
+PAYLOADS = ("features", "jpeg", "png", "raw")
+
+_HEAD = struct.Struct("<4sBBI")
+_FRAME_HEAD = struct.Struct("<qqqIIddddBdB")
+_COUNT = struct.Struct("<I")
+_IMAGE_HEAD = struct.Struct("<BI")
+
+
+class ProtocolError(CloudVslamError):
+    """A message between robot and master is truncated, foreign or of another version."""
+
+
+@dataclass
+class FrameMessage:
+    """One frame as the robot sends it.
+
+    Attributes:
+        frame_index, timestamp_ns: The frame's position and capture time.
+        sent_ns: The robot's clock when it sent the frame (echoed in the result).
+        camera: The robot's camera for this frame (robots differ).
+        use_prior: False searches the frame as if the robot had just been switched on.
+        deadline_ms: The search deadline the robot asks for, or None.
+        features: The features (``payload == "features"``), else None.
+        image: The encoded image (``payload`` jpeg, png, raw), else None.
+    """
+
+    frame_index: int
+    timestamp_ns: int
+    sent_ns: int
+    camera: Camera
+    use_prior: bool = True
+    deadline_ms: float | None = None
+    features: Features | None = None
+    image: EncodedImage | None = None
+
+    @property
+    def payload(self) -> str:
+        return "features" if self.image is None else self.image.codec
+
+
+def encode_frame(message: FrameMessage) -> bytes:
+    camera = message.camera
+    payload = PAYLOADS.index(message.payload)
+    head = _FRAME_HEAD.pack(
+        message.frame_index,
+        message.timestamp_ns,
+        message.sent_ns,
+        camera.width,
+        camera.height,
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        int(message.use_prior),
+        math.nan if message.deadline_ms is None else float(message.deadline_ms),
+        payload,
+    )
+    if message.image is None:
+        features = message.features
+        if features is None:
+            raise ProtocolError("a frame needs features or an image")
+        keypoints = np.ascontiguousarray(features.keypoints_uv, dtype="<f4")
+        descriptors = np.ascontiguousarray(features.descriptors, dtype=np.uint8)
+        return b"".join(
+            [head, _COUNT.pack(len(features)), keypoints.tobytes(), descriptors.tobytes()]
+        )
+    image = message.image
+    data = image.payload if isinstance(image.payload, bytes) else image.payload.tobytes()
+    channels = image.shape[2] if len(image.shape) == 3 else 1
+    return b"".join([head, _IMAGE_HEAD.pack(channels, len(data)), data])
+
+
+def decode_frame(data: bytes) -> FrameMessage:
+    """Decode a FRAME body.
+
+    Raises:
+        ProtocolError: For a truncated or malformed body.
+    """
+    view = memoryview(data)
+    fields = _unpack(_FRAME_HEAD, view, 0, "frame header")
+    (index, stamp, sent, width, height, fx, fy, cx, cy, use_prior, deadline, payload) = fields
+    if not 0 < width <= 1 << 15 or not 0 < height <= 1 << 15:
+        raise ProtocolError(f"frame {index}: image size {width}x{height} is out of range")
+    if not all(math.isfinite(value) for value in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
+        raise ProtocolError(f"frame {index}: camera {fx}, {fy}, {cx}, {cy} is not valid")
+    if payload >= len(PAYLOADS):
+        raise ProtocolError(f"frame {index}: unknown payload {payload}")
+    message = FrameMessage(
+        index,
+        stamp,
+        sent,
+        Camera(width, height, fx, fy, cx, cy),
+        bool(use_prior),
+        None if math.isnan(deadline) else deadline,
+    )
+    offset = _FRAME_HEAD.size
+    if PAYLOADS[payload] == "features":
+        (count,) = _unpack(_COUNT, view, offset, "feature count")
+        offset += _COUNT.size
+        end = offset + count * (8 + DESCRIPTOR_BYTES)
+        if end != len(view):
+            raise ProtocolError(
+                f"frame {index}: {count} features need {end} bytes, got {len(view)}"
+            )
+        keypoints = np.frombuffer(view, "<f4", count * 2, offset).reshape(count, 2)
+        descriptors = np.frombuffer(view, np.uint8, count * DESCRIPTOR_BYTES, offset + count * 8)
+        message.features = Features(
+            keypoints.astype(np.float32), descriptors.reshape(count, DESCRIPTOR_BYTES).copy()
+        )
+        return message
+    channels, length = _unpack(_IMAGE_HEAD, view, offset, "image header")
+    offset += _IMAGE_HEAD.size
+    if channels not in (1, 3) or offset + length != len(view):
+        raise ProtocolError(
+            f"frame {index}: image of {channels} channels, {length} bytes is malformed"
+        )
+    shape = (height, width, 3) if channels == 3 else (height, width)
+    codec = PAYLOADS[payload]
+    body = bytes(view[offset:])
+    if codec == "raw":
+        if length != int(np.prod(shape)):
+            raise ProtocolError(f"frame {index}: {length} raw bytes for a {shape} image")
+        message.image = EncodedImage(codec, np.frombuffer(body, np.uint8).reshape(shape), shape)
+    else:
+        message.image = EncodedImage(codec, body, shape)
+    return message
+
+
+def encode_result(result: LocalizationResult, sent_ns: int, session: int) -> bytes:
+    """A result as UTF-8 JSON (the pose row-major), echoing the frame's ``sent_ns``."""
+    pose = None if result.world_from_cam is None else result.world_from_cam.reshape(-1).tolist()
+    body = {
+        "session": session,
+        "sent_ns": sent_ns,
+        "frame_index": result.frame_index,
+        "timestamp_ns": result.timestamp_ns,
+        "status": result.status.value,
+        "stage": result.stage.value,
+        "rounds": result.rounds,
+        "landmarks_searched": result.landmarks_searched,
+        "best_landmark_id": result.best_landmark_id,
+        "inliers": result.inliers,
+        "matches": result.matches,
+        "num_features": result.num_features,
+        "world_from_cam": pose,
+        "pose_source": result.pose_source.value,
+        "timings_ms": result.timings_ms,
+        "partial": result.partial,
+        "retries": result.retries,
+        "workers": result.workers,
+        "message": result.message,
+    }
+    return json.dumps(body, allow_nan=False).encode()
+
+
+def decode_result(data: bytes) -> tuple[LocalizationResult, int]:
+    """A RESULT body as a ``LocalizationResult`` and the ``sent_ns`` it echoes.
+
+    Raises:
+        ProtocolError: For a body that is not such a JSON object.
+    """
+    fields = decode_json(data, "result")
+    try:
+        pose = fields["world_from_cam"]
+        world_from_cam = None if pose is None else np.array(pose, dtype=np.float64).reshape(4, 4)
+        if world_from_cam is not None and not is_rigid(world_from_cam):
+            raise ValueError("the pose is not a rigid transform")
+        result = LocalizationResult(
+            frame_index=int(fields["frame_index"]),
+            timestamp_ns=int(fields["timestamp_ns"]),
+            status=Status(fields["status"]),
+            stage=Stage(fields["stage"]),
+            rounds=int(fields["rounds"]),
+            landmarks_searched=int(fields["landmarks_searched"]),
+            best_landmark_id=fields["best_landmark_id"],
+            inliers=int(fields["inliers"]),
+            matches=int(fields["matches"]),
+            num_features=int(fields["num_features"]),
+            world_from_cam=world_from_cam,
+            pose_source=PoseSource(fields["pose_source"]),
+            timings_ms={str(k): float(v) for k, v in fields["timings_ms"].items()},
+            partial=bool(fields["partial"]),
+            retries=int(fields["retries"]),
+            workers=str(fields["workers"]),
+            message=str(fields["message"]),
+        )
+        return result, int(fields["sent_ns"])
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        raise ProtocolError(f"malformed result ({error})") from None
+
+
+def decode_json(data: bytes, what: str) -> dict:
+    try:
+        fields = json.loads(bytes(data).decode())
+    except (UnicodeDecodeError, ValueError) as error:
+        raise ProtocolError(f"{what} is not UTF-8 JSON ({error})") from None
+    if not isinstance(fields, dict):
+        raise ProtocolError(f"{what} is not a JSON object")
+    return fields
+
+
+def encode_json(fields: dict) -> bytes:
+    return json.dumps(fields, allow_nan=False).encode()
+
+
+def _unpack(layout: struct.Struct, view: memoryview, offset: int, what: str) -> tuple:
+    if offset + layout.size > len(view):
+        raise ProtocolError(f"truncated message: no room for the {what}")
+    return layout.unpack_from(view, offset)
+
+
+# ---- framing over a stream socket ---------------------------------------------------------
+
+
+def parse_address(text: str, default_port: int) -> tuple[str, int]:
+    """``HOST:PORT`` (or ``HOST``) as a (host, port) pair.
+
+    Raises:
+        ConfigError: If the port is not a number in 0..65535.
+    """
+    host, _, port = text.rpartition(":") if ":" in text else (text, "", str(default_port))
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ConfigError(f"{text}: expected HOST:PORT")
+    return host.strip("[]") or "127.0.0.1", int(port)
+
+
+def send_message(connection: socket.socket, kind: int, body: bytes) -> int:
+    """Send one framed message; returns the bytes put on the wire."""
+    head = _HEAD.pack(MAGIC, VERSION, kind, len(body))
+    connection.sendall(head + body if len(body) < 65536 else head)
+    if len(body) >= 65536:
+        connection.sendall(body)
+    return len(head) + len(body)
+
+
+def receive_message(connection: socket.socket) -> tuple[int, bytes] | None:
+    """The next message (kind, body), or None when the peer closed the connection cleanly.
+
+    Raises:
+        ProtocolError: For a foreign or oversized message, or a connection closed mid-message.
+    """
+    head = _receive_exactly(connection, _HEAD.size, allow_eof=True)
+    if head is None:
+        return None
+    magic, version, kind, length = _HEAD.unpack(head)
+    if magic != MAGIC:
+        raise ProtocolError(f"not a cloudvslam peer (magic {magic!r})")
+    if version != VERSION:
+        raise ProtocolError(f"protocol version {version}, this cloudvslam speaks {VERSION}")
+    if kind not in KINDS:
+        raise ProtocolError(f"unknown message kind {kind}")
+    if length > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"a {length}-byte message is larger than {MAX_MESSAGE_BYTES}")
+    body = _receive_exactly(connection, length, allow_eof=False)
+    assert body is not None
+    return kind, body
+
+
+def _receive_exactly(connection: socket.socket, count: int, allow_eof: bool) -> bytes | None:
+    buffer = bytearray(count)
+    view = memoryview(buffer)
+    received = 0
+    while received < count:
+        got = connection.recv_into(view[received:], count - received)
+        if got == 0:
+            if allow_eof and received == 0:
+                return None
+            raise ProtocolError("the connection closed in the middle of a message")
+        received += got
+    return bytes(buffer)

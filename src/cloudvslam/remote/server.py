@@ -1,0 +1,273 @@
+"""``cloudvslam serve``: the master in the cloud, answering robots over TCP.
+
+Each connection is one robot's session (``MasterSession``): the robot says hello, gets the
+map's feature settings (so it can run ORB itself if it wants), then streams frames and gets one
+result per frame. A reader thread queues the frames, a worker thread localizes them in order.
+The robot bounds what it has in flight (its ``in_flight`` window); should it send more than
+``MAX_WAITING`` frames ahead, the oldest waiting one is answered ``dropped``. A malformed
+message ends that robot's session with an error message, never the server.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import socket
+import threading
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from cloudvslam.backends.base import SearchBackend
+from cloudvslam.config import LocalizationConfig
+from cloudvslam.errors import CloudVslamError, ConfigError
+from cloudvslam.pipeline import LoadedMap, load_map, started_backend
+from cloudvslam.remote.master import MasterSession
+from cloudvslam.remote.protocol import (
+    BYE,
+    ERROR,
+    FRAME,
+    HELLO,
+    RESULT,
+    VERSION,
+    WELCOME,
+    FrameMessage,
+    ProtocolError,
+    decode_frame,
+    decode_json,
+    encode_json,
+    encode_result,
+    receive_message,
+    send_message,
+)
+from cloudvslam.types import LocalizationResult, Status
+
+logger = logging.getLogger(__name__)
+
+HELLO_TIMEOUT_S = 10.0
+MAX_WAITING = 8
+
+
+class LocalizationServer:
+    """Serves robots from one map and one backend.
+
+    Args:
+        loaded: The map.
+        config: Localization settings of every session.
+        backend: The started backend (its round engine serves all sessions at once).
+        host, port: Where to listen (port 0 picks a free one; see ``address``).
+    """
+
+    def __init__(
+        self,
+        loaded: LoadedMap,
+        config: LocalizationConfig,
+        backend: SearchBackend,
+        host: str = "127.0.0.1",
+        port: int = 0,
+    ) -> None:
+        self.loaded, self.config, self.backend = loaded, config, backend
+        try:
+            self._listener = socket.create_server((host, port), reuse_port=False)
+        except OSError as error:
+            raise ConfigError(f"cannot listen on {host}:{port} ({error.strerror})") from None
+        self.address = self._listener.getsockname()[:2]
+        self._stopping = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._connections: set[socket.socket] = set()
+        self._lock = threading.Lock()
+        self.sessions: list[MasterSession] = []
+
+    def serve_forever(self) -> None:
+        """Accept robots until ``stop``."""
+        logger.info("serving robots on %s:%d", *self.address)
+        while not self._stopping.is_set():
+            try:
+                connection, peer = self._listener.accept()
+            except OSError:
+                break  # the listener was closed by stop()
+            connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            thread = threading.Thread(
+                target=self._session, args=(connection, peer), name=f"robot-{peer}", daemon=True
+            )
+            with self._lock:
+                self._connections.add(connection)
+                self._threads.append(thread)
+            thread.start()
+
+    def start(self) -> threading.Thread:
+        """Serve in a background thread."""
+        thread = threading.Thread(target=self.serve_forever, name="cloudvslam-serve", daemon=True)
+        thread.start()
+        return thread
+
+    def stop(self) -> None:
+        self._stopping.set()
+        with contextlib.suppress(OSError):
+            self._listener.close()
+        with self._lock:
+            connections, threads = list(self._connections), list(self._threads)
+        for connection in connections:
+            with contextlib.suppress(OSError):
+                connection.shutdown(socket.SHUT_RDWR)
+        for thread in threads:
+            thread.join(timeout=10)
+
+    def _session(self, connection: socket.socket, peer: Any) -> None:
+        sender = _Sender(connection)
+        try:
+            session = self._greet(connection, sender, peer)
+            if session is not None:
+                _Stream(session, connection, sender).run()
+        except (ProtocolError, OSError) as error:
+            logger.warning("robot %s: %s", peer, error)
+            with contextlib.suppress(OSError):
+                sender.send(ERROR, encode_json({"message": str(error)}))
+        finally:
+            with self._lock:
+                self._connections.discard(connection)
+            with contextlib.suppress(OSError):
+                connection.close()
+
+    def _greet(self, connection: socket.socket, sender: _Sender, peer: Any) -> MasterSession | None:
+        connection.settimeout(HELLO_TIMEOUT_S)
+        message = receive_message(connection)
+        connection.settimeout(None)
+        if message is None:
+            return None
+        kind, body = message
+        if kind != HELLO:
+            raise ProtocolError(f"expected a hello, got message kind {kind}")
+        hello = decode_json(body, "hello")
+        robot = str(hello.get("robot") or f"{peer[0]}:{peer[1]}")
+        session = MasterSession(self.loaded, self.config, self.backend, robot)
+        with self._lock:
+            self.sessions.append(session)
+        welcome = {
+            "protocol": VERSION,
+            "session": session.number,
+            "features": self.loaded.feature_settings.model_dump(),
+            "backend": self.backend.name,
+            "workers": self.backend.workers,
+            "landmarks": len(self.loaded.landmark_map),
+            "pose_mode": session.localizer.pose_mode.value,
+        }
+        sender.send(WELCOME, encode_json(welcome))
+        logger.info("robot %s (session %d) from %s:%s", robot, session.number, *peer[:2])
+        return session
+
+
+class _Sender:
+    """Sends from two threads (results and drop notices) without interleaving messages."""
+
+    def __init__(self, connection: socket.socket) -> None:
+        self._connection = connection
+        self._lock = threading.Lock()
+        self.bytes_sent = 0
+
+    def send(self, kind: int, body: bytes) -> None:
+        with self._lock:
+            self.bytes_sent += send_message(self._connection, kind, body)
+
+
+class _Stream:
+    """One robot's frames: a reader that queues them, a worker that localizes them in order."""
+
+    def __init__(self, session: MasterSession, connection: socket.socket, sender: _Sender) -> None:
+        self.session, self.connection, self.sender = session, connection, sender
+        self._condition = threading.Condition()
+        self._waiting: collections.deque[FrameMessage] = collections.deque()
+        self._closed = False
+        self._error: Exception | None = None
+
+    def run(self) -> None:
+        worker = threading.Thread(target=self._work, name=f"{self.session.robot}-work", daemon=True)
+        worker.start()
+        try:
+            self._read()
+        finally:
+            with self._condition:
+                self._closed = True
+                self._condition.notify_all()
+            worker.join()
+            stats = self.session.stats
+            stats.bytes_out = self.sender.bytes_sent
+            logger.info("robot %s: %s", self.session.robot, asdict(stats))
+        if self._error is not None:
+            raise self._error
+
+    def _read(self) -> None:
+        while (message := receive_message(self.connection)) is not None:
+            kind, body = message
+            self.session.stats.bytes_in += len(body) + 10
+            if kind == BYE:
+                return
+            if kind != FRAME:
+                raise ProtocolError(f"expected a frame, got message kind {kind}")
+            frame = decode_frame(body)
+            with self._condition:
+                self._waiting.append(frame)
+                replaced = self._waiting.popleft() if len(self._waiting) > MAX_WAITING else None
+                self._condition.notify_all()
+            if replaced is not None:
+                dropped = LocalizationResult(
+                    replaced.frame_index,
+                    replaced.timestamp_ns,
+                    Status.DROPPED,
+                    message=f"more than {MAX_WAITING} frames waited for the master",
+                )
+                self.sender.send(
+                    RESULT, encode_result(dropped, replaced.sent_ns, self.session.number)
+                )
+
+    def _work(self) -> None:
+        while True:
+            with self._condition:
+                while not self._waiting and not self._closed:
+                    self._condition.wait()
+                if not self._waiting:
+                    return
+                frame = self._waiting.popleft()
+            try:
+                result = self.session.handle(frame)
+            except CloudVslamError as error:  # the backend lost every worker, for example
+                result = LocalizationResult(
+                    frame.frame_index, frame.timestamp_ns, Status.ERROR, message=str(error)
+                )
+            try:
+                self.sender.send(RESULT, encode_result(result, frame.sent_ns, self.session.number))
+            except OSError as error:
+                self._error = error
+                return
+
+
+def serve(
+    database_path: Path,
+    config: LocalizationConfig,
+    host: str,
+    port: int,
+    ready: Callable[[tuple[str, int]], None] | None = None,
+) -> list[MasterSession]:
+    """Load the map, start (and warm) the backend, serve robots until interrupted.
+
+    Args:
+        ready: Called with the (host, port) listened on, once robots can connect.
+
+    Returns:
+        The sessions served.
+
+    Raises:
+        DatabaseError, ConfigError, BackendError: If the map, the address or the backend fail.
+    """
+    loaded = load_map(database_path)
+    with started_backend(config, database_path, loaded) as backend:
+        server = LocalizationServer(loaded, config, backend, host, port)
+        if ready is not None:
+            ready(server.address)
+        try:
+            server.serve_forever()
+        finally:
+            server.stop()
+    return server.sessions
