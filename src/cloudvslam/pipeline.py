@@ -299,6 +299,9 @@ def localize_dataset(
             "wall_s": record.wall_s,
             "throughput_hz": record.throughput_hz,
             "processed": record.processed,
+            # This process's CPU while frames ran (on a robot: what the robot computed).
+            "cpu_s": record.cpu_s,
+            "cpu_ms_per_processed_frame": record.cpu_s * 1e3 / max(1, record.processed),
         },
     }
     with output_folder(out, force, "results") as staging:

@@ -116,6 +116,7 @@ class RunRecord:
     wall_s: float
     realtime: bool
     rate: float
+    cpu_s: float = 0.0  # CPU time of this process (all threads) during the run
 
     @property
     def processed(self) -> int:
@@ -301,18 +302,22 @@ def run_feed(
             progress(len(by_position) + len(feed.dropped_positions()), feed.total, result)
 
     while True:
+        collected = processor.collect()
+        for result in collected:
+            position, arrival = in_flight.pop(result.frame_index)
+            finish(position, result, arrival)
+        submitted = False
         while len(in_flight) < processor.window and (delivery := feed.take()) is not None:
             if isinstance(delivery.item, LocalizationResult):  # unreadable: nothing to send
                 finish(delivery.position, delivery.item, delivery.arrival)
                 continue
             in_flight[delivery.item.index] = (delivery.position, delivery.arrival)
             processor.submit(delivery.item, deadline_s, use_prior)
-        for result in processor.collect():
-            position, arrival = in_flight.pop(result.frame_index)
-            finish(position, result, arrival)
+            submitted = True
         if not in_flight and feed.finished:
             break
-        waker.wait(idle_s)
+        if not collected and not submitted:
+            waker.wait(idle_s)
     return by_position
 
 
@@ -347,6 +352,7 @@ def run_sequence(
     indices = list((selection or FrameSelection()).indices(len(dataset)))
     waker = waker or Waker()
     started = time.perf_counter()
+    cpu_started = time.process_time()
     if feed is None:
         feed = (
             DatasetPlayer(dataset, indices, rate, waker, with_jpeg)
@@ -358,6 +364,7 @@ def run_sequence(
         dropped = feed.dropped_positions()
     finally:
         feed.close()
+    cpu_s = time.process_time() - cpu_started
     wall = time.perf_counter() - (getattr(feed, "started_at", None) or started)
     for position in dropped:
         index = indices[position]
@@ -371,4 +378,4 @@ def run_sequence(
             index, dataset.timestamp_ns(index), Status.DROPPED, message="never delivered"
         )
     results = [by_position[position] for position in range(len(indices))]
-    return RunRecord(results, wall, realtime=realtime, rate=rate)
+    return RunRecord(results, wall, realtime=realtime, rate=rate, cpu_s=cpu_s)

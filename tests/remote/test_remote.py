@@ -1,0 +1,199 @@
+"""The master in the cloud over TCP, and the camera process: same answers as the localizer here."""
+
+from __future__ import annotations
+
+import socket
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from cloudvslam.camera import CameraFeed, CameraPlayer
+from cloudvslam.config import LocalizationConfig, make_settings
+from cloudvslam.datasets import FrameSelection, open_dataset
+from cloudvslam.errors import BackendError
+from cloudvslam.pipeline import load_map, localize_dataset, started_backend
+from cloudvslam.playback import Waker, run_sequence
+from cloudvslam.remote.client import RemoteMaster
+from cloudvslam.remote.protocol import (
+    ERROR,
+    FRAME,
+    HELLO,
+    encode_json,
+    receive_message,
+    send_message,
+)
+from cloudvslam.remote.server import LocalizationServer
+from cloudvslam.types import Status
+
+
+@pytest.fixture(scope="module")
+def master(small_room_db):
+    """``cloudvslam serve`` in a thread: inline backend, a free loopback port."""
+    config = LocalizationConfig()
+    loaded = load_map(small_room_db)
+    with started_backend(config, small_room_db, loaded) as backend:
+        server = LocalizationServer(loaded, config, backend, "127.0.0.1", 0)
+        thread = server.start()
+        yield server
+        server.stop()
+        thread.join(timeout=10)
+
+
+def address_of(server) -> str:
+    return f"{server.address[0]}:{server.address[1]}"
+
+
+def run(small_room, small_room_db, out, selection, **backend):
+    config = make_settings(LocalizationConfig, {"backend": backend} if backend else {})
+    database = None if backend.get("name") == "remote" else small_room_db
+    return localize_dataset(small_room, database, out, config, selection)
+
+
+def test_a_remote_master_gives_the_very_same_trajectory(
+    master, small_room, small_room_db, small_room_lap, tmp_path
+):
+    selection = FrameSelection(small_room_lap, None, 3)
+    here = run(small_room, small_room_db, tmp_path / "here", selection)
+    remote = {"name": "remote", "address": address_of(master)}
+    features = run(small_room, small_room_db, tmp_path / "features", selection, **remote)
+    run(
+        small_room,
+        small_room_db,
+        tmp_path / "png",
+        selection,
+        extract_on="cloud",
+        image_codec="png",
+        **remote,
+    )
+    reference = (tmp_path / "here" / "trajectory.txt").read_bytes()
+    assert here.evaluation.success_of_queries["10cm_10deg"] > 0.9
+    # ORB on the robot or (lossless images) in the cloud: the same features, the same poses.
+    assert (tmp_path / "features" / "trajectory.txt").read_bytes() == reference
+    assert (tmp_path / "png" / "trajectory.txt").read_bytes() == reference
+    described = features.config["run"]["backend"]
+    assert described["backend"] == "remote" and described["bytes_up"] > 0
+    assert described["master"]["landmarks"] == 24
+
+
+def test_several_robots_with_different_cameras_at_once(
+    master, small_room, small_room_lap, tmp_path
+):
+    dataset = open_dataset(small_room)
+    indices = list(range(small_room_lap, small_room_lap + 60, 2))
+
+    def localize(scale: float, results: dict) -> None:
+        waker = Waker()
+        robot = RemoteMaster(address_of(master), f"robot-{scale}", "robot", window=2, waker=waker)
+        try:
+            frames = []
+            for index in indices:
+                frame = dataset.load_frame(index, with_depth=False)
+                if scale != 1.0:  # a smaller camera: image and intrinsics scaled to match
+                    frame.color_bgr = cv2.resize(frame.color_bgr, None, fx=scale, fy=scale)
+                    frame.camera = frame.camera.scaled(scale)
+                frames.append(frame)
+            record = run_sequence(
+                _FramesDataset(dataset, frames), robot, FrameSelection(), waker=waker
+            )
+            results[scale] = record.results
+        finally:
+            robot.close()
+
+    results: dict = {}
+    threads = [threading.Thread(target=localize, args=(s, results)) for s in (1.0, 0.5)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=300)
+    for scale in (1.0, 0.5):
+        assert len(results[scale]) == len(indices)
+        errors = []
+        for index, result in zip(indices, results[scale], strict=True):
+            assert result.frame_index == index
+            truth = dataset.ground_truth(index)
+            if result.status is Status.OK:
+                errors.append(np.linalg.norm(result.world_from_cam[:3, 3] - truth[:3, 3]))
+        assert len(errors) >= 0.9 * len(indices), scale
+        assert np.median(errors) < 0.03, scale
+
+
+class _FramesDataset:
+    """Prepared frames behind the dataset protocol (what a robot's camera would give)."""
+
+    def __init__(self, dataset, frames) -> None:
+        self._frames, self.path, self.camera = frames, dataset.path, frames[0].camera
+        self.format_name, self.has_depth = "frames", False
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def timestamp_ns(self, index: int) -> int:
+        return self._frames[index].timestamp_ns
+
+    def ground_truth(self, index: int):
+        return None
+
+    def load_frame(self, index: int, *, with_depth: bool = True):
+        return self._frames[index]
+
+
+def test_a_malformed_robot_is_told_and_the_master_serves_the_next(master):
+    with socket.create_connection(master.address, timeout=10) as rogue:
+        send_message(rogue, HELLO, encode_json({"robot": "rogue"}))
+        receive_message(rogue)  # the welcome
+        send_message(rogue, FRAME, b"\x00" * 7)  # not a frame
+        kind, body = receive_message(rogue)
+        assert kind == ERROR and b"truncated" in body
+    robot = RemoteMaster(address_of(master), "after-the-rogue", "robot")
+    try:
+        assert robot.welcome["landmarks"] == 24
+    finally:
+        robot.close()
+
+
+def test_no_master_is_a_clear_error():
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    with pytest.raises(BackendError, match="cannot reach the master"):
+        RemoteMaster(f"127.0.0.1:{port}")
+
+
+def test_a_camera_process_feeds_every_frame_in_real_time(
+    small_room, small_room_db, small_room_lap, tmp_path
+):
+    dataset = open_dataset(small_room)
+    indices = list(range(small_room_lap, small_room_lap + 40))
+    socket_path = Path(tmp_path) / "camera.sock"
+    player = CameraPlayer(dataset, indices, 1.0, socket_path)
+    thread = threading.Thread(target=player.play, daemon=True)
+    thread.start()
+    try:
+        config = LocalizationConfig()
+        loaded = load_map(small_room_db)
+        with started_backend(config, small_room_db, loaded) as backend:
+            from cloudvslam.pipeline import make_localizer
+
+            localizer = make_localizer(loaded, config, backend)
+            waker = Waker()
+            feed = CameraFeed(socket_path, waker)
+            record = run_sequence(
+                dataset,
+                localizer,
+                FrameSelection(small_room_lap, small_room_lap + 40),
+                realtime=True,
+                waker=waker,
+                feed=feed,
+            )
+    finally:
+        thread.join(timeout=30)
+        player.close()
+    # 10 Hz frames and a localizer much faster than that: nothing dropped, all answered.
+    assert [result.frame_index for result in record.results] == indices
+    assert player.published == 40
+    assert sum(result.status is Status.OK for result in record.results) >= 36
+    assert all(result.timings_ms["end_to_end"] < 1000 for result in record.results)
+    assert not player.memory_path.exists()  # the ring is removed with the camera
