@@ -670,6 +670,50 @@ def camera(
     error_console.print(f"camera: released {released} of {len(indices)} frames")
 
 
+@app.command()
+def fleet(
+    robots: Annotated[Path, typer.Option(help="TOML file of [[robot]] entries (see docs).")],
+    db: Annotated[Path, typer.Option("--db", help="Landmark database.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the robots' results.")],
+    backend: Annotated[str | None, typer.Option(help="inline, process, ray or ros.")] = None,
+    workers: Annotated[int | None, typer.Option(help="Workers of the backend.")] = None,
+    address: Annotated[str | None, typer.Option(help="ray: the cluster's address.")] = None,
+    config: ConfigOption = None,
+    force: Annotated[bool, typer.Option(help="Replace an earlier fleet's results.")] = False,
+) -> None:
+    """Several robots at once against one map and one backend, each with its own camera,
+    prior, deadline and results; a table of each robot's accuracy, latency and drops."""
+    from cloudvslam.fleet import read_robots, run_fleet
+
+    specs = read_robots(robots)
+    settings = localization_config(
+        config, {"backend.name": backend, "backend.workers": workers, "backend.address": address}
+    )
+    if settings.backend.name == "remote":
+        raise ConfigError("fleet runs the masters itself: --backend inline, process, ray or ros")
+    with _sigterm_as_interrupt():
+        runs = run_fleet(specs, db, settings, out, force)
+    table = Table(title=f"fleet of {len(runs)} robots on the {settings.backend.name} backend")
+    columns = ("robot", "camera", "frames", "dropped", "within 5 cm, 5 deg", "within 10 cm, 10 deg")
+    for column in (*columns, "end-to-end p50 / p95 ms"):
+        table.add_column(column, justify="right")
+    for run in runs:
+        evaluation = run.evaluation
+        table.add_row(
+            run.robot.name,
+            f"x{run.robot.scale:g}",
+            str(evaluation.queries),
+            f"{evaluation.dropped} ({_value(evaluation.dropped_share, '{:.1%}')})",
+            _value(evaluation.success_of_queries["5cm_5deg"], "{:.1%}"),
+            _value(evaluation.success_of_queries["10cm_10deg"], "{:.1%}"),
+            " / ".join(
+                _value(evaluation.end_to_end_ms.get(key), "{:.1f}") for key in ("p50", "p95")
+            ),
+        )
+    console.print(table)
+    console.print(f"results in {out}/<robot>/")
+
+
 @contextmanager
 def _sigterm_as_interrupt():
     """SIGTERM (kill, a service manager) stops a long command as Ctrl-C does: cleanly."""

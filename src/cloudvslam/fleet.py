@@ -1,0 +1,220 @@
+"""Several robots served by one cluster and one map at once (the paper's Fig. 1).
+
+``cloudvslam fleet --robots robots.toml`` replays several datasets (or frame ranges) as
+concurrent robots: each has its own camera (optionally a smaller one: images downscaled and
+intrinsics scaled to match), its own playback rate and deadline, its own localizer (its own
+prior) and its own results folder; all share one backend, whose round engine keeps their rounds
+apart. The robots file::
+
+    [[robot]]
+    name = "kinect"
+    dataset = "../shared/datasets/7scenes_redkitchen"
+    frames = "500:800"
+
+    [[robot]]
+    name = "small-camera"
+    dataset = "../shared/datasets/7scenes_redkitchen"
+    frames = "500:800"
+    scale = 0.5          # a 320 x 240 camera: images resized, intrinsics scaled
+    rate = 1.0
+"""
+
+from __future__ import annotations
+
+import threading
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from cloudvslam.backends.base import deadline_for
+from cloudvslam.config import LocalizationConfig
+from cloudvslam.datasets import Dataset, FrameSelection, open_dataset
+from cloudvslam.errors import ConfigError
+from cloudvslam.evaluation import Evaluation, evaluate
+from cloudvslam.features import FeatureExtractor
+from cloudvslam.outputs import output_folder
+from cloudvslam.pipeline import (
+    frame_period_s,
+    ground_truth_of,
+    load_map,
+    make_localizer,
+    started_backend,
+)
+from cloudvslam.playback import RunRecord, run_sequence
+from cloudvslam.results import localized_trajectory, write_run
+from cloudvslam.types import Frame
+
+
+class RobotSpec(BaseModel):
+    """One robot of a fleet."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="names its results folder")
+    dataset: Path = Field(description="what its camera sees")
+    frames: str | None = Field(None, description="frame range START:STOP[:STEP]")
+    scale: float = Field(1.0, gt=0.0, le=1.0, description="camera downscale (intrinsics too)")
+    rate: float = Field(1.0, gt=0.0, description="playback speed factor")
+    realtime: bool = Field(True, description="frames at their recorded times, with drops")
+    deadline_ms: float | None = Field(None, gt=0.0, description="search deadline per frame")
+
+
+def read_robots(path: Path) -> list[RobotSpec]:
+    """The ``[[robot]]`` tables of a robots file (relative dataset paths: from its folder).
+
+    Raises:
+        ConfigError: If the file is missing, not TOML, or a robot entry is invalid.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
+        raise ConfigError(f"{path}: cannot read the robots file ({error})") from None
+    unknown = set(data) - {"robot"}
+    if unknown:
+        raise ConfigError(f"{path}: unknown section {sorted(unknown)[0]!r}; expected [[robot]]")
+    entries = data.get("robot", [])
+    if not isinstance(entries, list) or not entries:
+        raise ConfigError(f"{path}: no [[robot]] entries")
+    robots = []
+    for number, entry in enumerate(entries, start=1):
+        try:
+            robot = RobotSpec.model_validate(entry)
+        except ValidationError as error:
+            problems = "; ".join(
+                f"{'.'.join(str(part) for part in item['loc'])}: {item['msg']}"
+                for item in error.errors()
+            )
+            raise ConfigError(f"{path}: robot {number}: {problems}") from None
+        if not robot.dataset.is_absolute():
+            robot.dataset = path.parent / robot.dataset
+        robots.append(robot)
+    names = [robot.name for robot in robots]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{path}: robot names must differ ({', '.join(names)})")
+    return robots
+
+
+class ScaledCamera:
+    """A dataset seen through a smaller camera: images resized by ``scale``, intrinsics
+    scaled to match (``Camera.scaled``)."""
+
+    def __init__(self, dataset: Dataset, scale: float) -> None:
+        self._dataset, self._scale = dataset, scale
+        self.path, self.format_name = dataset.path, dataset.format_name
+        self.has_depth = dataset.has_depth
+        self.camera = dataset.camera.scaled(scale)
+
+    def __len__(self) -> int:
+        return len(self._dataset)
+
+    def timestamp_ns(self, index: int) -> int:
+        return self._dataset.timestamp_ns(index)
+
+    def ground_truth(self, index: int):
+        return self._dataset.ground_truth(index)
+
+    def load_frame(self, index: int, *, with_depth: bool = True) -> Frame:
+        frame = self._dataset.load_frame(index, with_depth=with_depth)
+        size = (self.camera.width, self.camera.height)
+        frame.color_bgr = cv2.resize(frame.color_bgr, size, interpolation=cv2.INTER_AREA)
+        if frame.depth_m is not None:
+            frame.depth_m = cv2.resize(frame.depth_m, size, interpolation=cv2.INTER_NEAREST)
+        frame.camera = self.camera
+        frame.color_jpeg = None
+        return frame
+
+
+@dataclass
+class RobotRun:
+    robot: RobotSpec
+    record: RunRecord
+    evaluation: Evaluation
+
+
+def run_fleet(
+    robots: list[RobotSpec],
+    database_path: Path,
+    config: LocalizationConfig,
+    out: Path,
+    force: bool = False,
+) -> list[RobotRun]:
+    """Localize every robot's frames at once against one map and one backend.
+
+    Returns:
+        Each robot's run, in the order of ``robots``; results folders ``out/<name>/``.
+
+    Raises:
+        ConfigError, DatasetError, DatabaseError, BackendError: Before any robot starts.
+    """
+    datasets, selections = {}, {}
+    for robot in robots:  # every input is checked before any robot starts
+        dataset = open_dataset(robot.dataset)
+        datasets[robot.name] = ScaledCamera(dataset, robot.scale) if robot.scale != 1.0 else dataset
+        selections[robot.name] = _selection(robot.frames)
+        if not selections[robot.name].indices(len(dataset)):
+            raise ConfigError(f"robot {robot.name}: frames {robot.frames} select no frame")
+    loaded = load_map(database_path)
+    runs: dict[str, RobotRun] = {}
+    failures: list[BaseException] = []
+    with (
+        output_folder(out, force, "fleet") as staging,
+        started_backend(config, database_path, loaded) as backend,
+    ):
+
+        def drive(robot: RobotSpec) -> None:
+            try:
+                dataset, selection = datasets[robot.name], selections[robot.name]
+                extractor = FeatureExtractor.from_settings(loaded.feature_settings)
+                localizer = make_localizer(loaded, config, backend, extractor)
+                deadline_s = (
+                    robot.deadline_ms / 1e3
+                    if robot.deadline_ms is not None
+                    else deadline_for(
+                        backend.networked,
+                        robot.realtime,
+                        frame_period_s(dataset, selection) / robot.rate,
+                    )
+                )
+                record = run_sequence(
+                    dataset,
+                    localizer,
+                    selection,
+                    realtime=robot.realtime,
+                    rate=robot.rate,
+                    deadline_s=deadline_s,
+                )
+                truth_ns, truth_poses = ground_truth_of(dataset, selection)
+                stamps, poses = localized_trajectory(record.results)
+                evaluation = evaluate(
+                    stamps, poses, truth_ns, truth_poses, record.results, record.wall_s
+                )
+                settings = config.model_dump(mode="json")
+                settings["run"] = {"robot": robot.model_dump(mode="json"), "fleet": len(robots)}
+                metrics = {"evaluation": evaluation.to_dict(), "run": {"wall_s": record.wall_s}}
+                write_run(staging / robot.name, record.results, settings, metrics)
+                runs[robot.name] = RobotRun(robot, record, evaluation)
+            except BaseException as error:  # reported after every robot has stopped
+                failures.append(error)
+
+        threads = [
+            threading.Thread(target=drive, args=(robot,), name=f"robot-{robot.name}")
+            for robot in robots
+        ]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        if failures:
+            raise failures[0]
+    return [runs[robot.name] for robot in robots]
+
+
+def _selection(frames: str | None) -> FrameSelection:
+    try:
+        return FrameSelection.parse(frames)
+    except ValueError as error:
+        raise ConfigError(f"frames: {error}") from None
