@@ -134,8 +134,14 @@ class LoopbackCluster:
             head=True,
         )
 
-    def add_node(self, num_cpus: int = 1, resources: dict | None = None) -> LoopbackNode:
+    def add_node(
+        self, num_cpus: int = 1, resources: dict | None = None, ray_executable: Path | None = None
+    ) -> LoopbackNode:
         """Start one more node joining the head.
+
+        Args:
+            ray_executable: This node's ``ray`` command (another Python environment), if not
+                the cluster's.
 
         Raises:
             BackendError: If it does not come up (its log is quoted).
@@ -144,16 +150,24 @@ class LoopbackCluster:
             raise BackendError("start the head node first")
         used = {node.ip for node in self.nodes}
         ip = next(f"127.0.0.{n}" for n in range(3, 250) if f"127.0.0.{n}" not in used)
-        return self._start_node(ip, [f"--address={self.address}"], num_cpus, resources or {})
+        return self._start_node(
+            ip, [f"--address={self.address}"], num_cpus, resources or {}, ray=ray_executable
+        )
 
     def _start_node(
-        self, ip: str, role: list[str], num_cpus: int, resources: dict, head: bool = False
+        self,
+        ip: str,
+        role: list[str],
+        num_cpus: int,
+        resources: dict,
+        head: bool = False,
+        ray: Path | None = None,
     ) -> LoopbackNode:
         temp_dir = self.root / ip.replace(".", "_")
         temp_dir.mkdir(parents=True, exist_ok=True)
         log = self.root / f"{ip}.log"
         command = [
-            str(self.ray),
+            str(ray or self.ray),
             "start",
             *role,
             "--block",

@@ -572,6 +572,7 @@ class RayTransport:
             "pid": host.info.get("pid"),
             "shared_map": host.info.get("shared_map"),
             "map_source": host.info.get("map_source"),
+            "code": host.info.get("code"),
             "calls": host.calls,
             "late_calls": host.late_calls,
             "round_trip_ms": percentiles(host.round_trips),

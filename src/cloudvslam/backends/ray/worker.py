@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import ray
 
+import cloudvslam as cloudvslam_package
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.search.task import TaskRunner, TaskSettings
 from cloudvslam.types import Camera, Features, QueryFeatures, SearchTask, TaskResult
@@ -126,6 +127,8 @@ class NodeWorker:
             "shared_map": not landmark_map.descriptors.flags.writeable,
             "kernel": self._runner(0).kernel.name,
             "map_source": map_source,
+            # Where this actor's cloudvslam came from: installed, or shipped by Ray.
+            "code": str(Path(cloudvslam_package.__file__).resolve().parent),
             "started_unix": time.time(),
         }
         self._lock = threading.Lock()
