@@ -88,6 +88,8 @@ class LoopbackCluster:
             default. Clients need it in ``RAY_AUTH_TOKEN`` (see ``client_env``).
         ray_executable: The ``ray`` command; by default the one next to this Python.
         object_store_bytes: Object store size per node.
+        command_prefix: Runs every node behind this (e.g. ``emulate_robot.sh run cloud --``:
+            the nodes in the emulated cloud's network namespace).
 
     Use as a context manager, or call ``stop`` (it is safe to call twice).
     """
@@ -98,8 +100,10 @@ class LoopbackCluster:
         token: str | None = None,
         ray_executable: Path | None = None,
         object_store_bytes: int = 512 * 1024**2,
+        command_prefix: list[str] | None = None,
     ) -> None:
         self._own_root = root is None
+        self.command_prefix = list(command_prefix or [])
         self.root = Path(root) if root else Path(tempfile.mkdtemp(prefix="cvr-", dir="/tmp"))
         self.token = token or secrets.token_hex(16)
         self.ray = Path(ray_executable or Path(sys.executable).parent / "ray")
@@ -167,6 +171,7 @@ class LoopbackCluster:
         temp_dir.mkdir(parents=True, exist_ok=True)
         log = self.root / f"{ip}.log"
         command = [
+            *self.command_prefix,
             str(ray or self.ray),
             "start",
             *role,
