@@ -1,4 +1,4 @@
-"""What the localizer calls to run a round: the round engine over a transport, and the registry.
+"""What the localizer calls to run a round: the round engine over a transport.
 
 A backend is the core's one round engine (``search.rounds``) over a transport: ``inline`` runs
 the tasks in the calling thread, ``process`` in worker processes on this machine, ``ray`` on
@@ -9,16 +9,14 @@ plan or compute poses, so every backend gives the same answer for the same input
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
-from pathlib import Path
+from collections.abc import Sequence
 from typing import Protocol
 
-from cloudvslam.config import BackendSettings, FeatureSettings
+from cloudvslam.config import FeatureSettings
 from cloudvslam.database.landmark_map import LandmarkMap
-from cloudvslam.errors import BackendError, ConfigError
+from cloudvslam.errors import BackendError
 from cloudvslam.localization import FeatureExtraction
 from cloudvslam.search.rounds import RoundEngine, RoundSettings, SearchRound, Transport
-from cloudvslam.search.task import TaskSettings
 from cloudvslam.types import QueryFeatures, SearchTask
 
 # A realtime frame waits for networked workers at most this many frame periods, and at least
@@ -119,81 +117,3 @@ def deadline_for(networked: bool, realtime: bool, frame_period_s: float | None) 
         return None
     period = frame_period_s if frame_period_s and frame_period_s > 0 else DEFAULT_FRAME_PERIOD_S
     return max(MIN_NETWORK_DEADLINE_S, NETWORK_DEADLINE_PERIODS * period)
-
-
-BackendFactory = Callable[[BackendSettings, Path, TaskSettings, LandmarkMap], SearchBackend]
-
-
-def _inline(
-    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
-) -> SearchBackend:
-    from cloudvslam.backends.inline import inline_backend
-
-    return inline_backend(landmarks, task_settings)
-
-
-def _process(
-    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
-) -> SearchBackend:
-    from cloudvslam.backends.process import ProcessTransport
-
-    return SearchBackend(ProcessTransport(landmarks, task_settings, settings.workers))
-
-
-def _ray(
-    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
-) -> SearchBackend:
-    from cloudvslam.backends.ray.transport import RayTransport
-
-    transport = RayTransport.from_settings(settings, database, task_settings, landmarks)
-    return SearchBackend(transport, networked=True, cloud_extraction=transport)
-
-
-def _ros(
-    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
-) -> SearchBackend:
-    from cloudvslam.ros.backend import RosTransport
-
-    transport = RosTransport.from_settings(settings, task_settings, landmarks)
-    return SearchBackend(transport, networked=True)
-
-
-# Explicit registry: backend name -> factory. Factories import their transport when called,
-# so that the core never imports Ray or ROS.
-BACKENDS: dict[str, BackendFactory] = {
-    "inline": _inline,
-    "process": _process,
-    "ray": _ray,
-    "ros": _ros,
-}
-
-
-def make_backend(
-    settings: BackendSettings,
-    database_path: Path,
-    task_settings: TaskSettings,
-    landmark_map: LandmarkMap | None = None,
-) -> SearchBackend:
-    """Start the backend named in ``settings``.
-
-    Args:
-        settings: Backend name, worker count, cluster address.
-        database_path: The database the workers load (where they read it themselves).
-        task_settings: Matching and verification settings for the workers.
-        landmark_map: The map, already loaded by the caller (read from the database if None).
-
-    Raises:
-        ConfigError: For an unknown backend name, or one whose optional dependency is missing.
-        BackendError: If the backend cannot start.
-    """
-    factory = BACKENDS.get(settings.name)
-    if factory is None:
-        raise ConfigError(f"unknown backend {settings.name!r}; known: {', '.join(BACKENDS)}")
-    if landmark_map is None:
-        landmark_map = LandmarkMap.load(Path(database_path))
-    try:
-        return factory(settings, Path(database_path), task_settings, landmark_map)
-    except ImportError as error:
-        raise ConfigError(
-            f"backend {settings.name!r} needs a package that is not installed ({error.name})"
-        ) from None
