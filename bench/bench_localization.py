@@ -20,7 +20,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from bench.common import machine, versions, write_json
+from bench.common import provenance, write_json
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import LandmarkMap, build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
@@ -109,8 +109,13 @@ def main() -> None:
             "process-9 realtime",
             {"backend": {"name": "process", "workers": 9}, "playback": {"realtime": True}},
         ),
+        ("inline, landmark pose", {"backend": {"name": "inline"}, "pose": {"mode": "landmark"}}),
         # The paper's search exactly: every landmark of the neighbourhood matched, no retrieval.
         ("inline, paper search", {"backend": {"name": "inline"}, "retrieval": {"mode": "never"}}),
+        (
+            "process-2, paper search",
+            {"backend": {"name": "process", "workers": 2}, "retrieval": {"mode": "never"}},
+        ),
         (
             "process-9 realtime, paper search",
             {
@@ -165,6 +170,19 @@ def main() -> None:
         )
     console.print(table)
 
+    by_name = {result["name"]: result for result in results}
+    inline, process = by_name["inline, paper search"], by_name["process-2, paper search"]
+    speedup = {
+        "search_stage": inline["stage_ms_p50"]["search"] / process["stage_ms_p50"]["search"],
+        "frame_total": inline["latency_ms"]["p50"] / process["latency_ms"]["p50"],
+        "throughput": process["throughput_hz"] / inline["throughput_hz"],
+    }
+    console.print(
+        "process backend, 2 workers, against inline on the paper's exhaustive search: "
+        f"search stage {speedup['search_stage']:.2f}x faster, frame total "
+        f"{speedup['frame_total']:.2f}x, throughput {speedup['throughput']:.2f}x"
+    )
+
     kernels = kernel_rate(database)
     kernel_table = Table(
         title=f"matching kernel on this workload ({kernels['pairs_per_call']:.2e} pairs per call)"
@@ -187,8 +205,9 @@ def main() -> None:
         args.out,
         {
             "benchmark": "localization",
-            "machine": machine(),
-            "versions": versions("faiss-cpu"),
+            **provenance("faiss-cpu"),
+            "repeats": 1,
+            "process_2_over_inline_paper_search": speedup,
             "queries": args.queries,
             "warm_up_frames": 20,
             "configurations": results,
