@@ -30,8 +30,8 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from bench.common import machine, versions, write_json
-from cloudvslam.backends.inline import InlineBackend
+from bench.common import provenance, write_json
+from cloudvslam.backends.inline import inline_backend
 from cloudvslam.config import (
     FeatureSettings,
     KeyframeSettings,
@@ -189,55 +189,59 @@ def part_one(args, console: Console) -> dict:
         )
         for frame in queries
     ]
-    # The exhaustive answers take seconds per query: kept beside the database for --reuse.
+    # The exhaustive answers take seconds per query: their answers (not their timings) are kept
+    # beside the database for --reuse. The brute-force latency is always timed in this run, on
+    # the first --timed-brute-force queries, so cached and fresh timings never mix.
     cache = work / f"brute-force-{args.size}-{args.queries}.json"
     cached = json.loads(cache.read_text()) if args.reuse and cache.is_file() else {}
-    references = []
+    references, brute_times = [], []
     with Progress(console=console) as progress:
         task = progress.add_task("exhaustive brute force", total=len(queries))
-        for query in queries:
+        for position, query in enumerate(queries):
             key = str(query.frame_index)
-            if key not in cached:
+            timed = position < args.timed_brute_force
+            if key not in cached or timed:
                 best, seconds, verified = brute_force_best(
                     reference_runner, kernel, landmark_map, query
                 )
                 cached[key] = {
                     "landmark_id": None if best is None else best.landmark_id,
                     "inliers": 0 if best is None else best.inliers,
-                    "seconds": seconds,
                     "verified": verified,
                 }
+                if timed:
+                    brute_times.append(seconds)
             entry = cached[key]
-            references.append((query, entry["landmark_id"], entry["seconds"], entry["verified"]))
+            references.append((query, entry["landmark_id"], entry["verified"]))
             progress.advance(task)
     cache.write_text(json.dumps(cached))
     for top_k in args.top_k:
         config = make_settings(
             LocalizationConfig, {"retrieval": {"mode": "always", "full_top_k": top_k}}
         )
-        localizer = Localizer(
+        localizer = Localizer.from_config(
             landmark_map,
-            InlineBackend(landmark_map, task_settings_of(config)),
+            inline_backend(landmark_map, task_settings_of(config)),
             extractor,
             config,
             retriever,
         )
-        latencies, retrieval_ms, agree, found = [], [], 0, 0
+        latencies, retrieval_ms, agree = [], [], 0
         localizer.localize_features(references[0][0], use_prior=False)  # warm-up
-        for query, reference, _, _ in references:
+        for query, reference, _ in references:
             started = time.perf_counter()
             result = localizer.localize_features(query, use_prior=False)
             latencies.append((time.perf_counter() - started) * 1e3)  # features excluded
             retrieval_ms.append(result.timings_ms["retrieval"])
             agree += reference is not None and result.best_landmark_id == reference
-            found += reference is not None
+        # Of every query: one brute force could not answer (or retrieval lost) is a miss.
         results[f"top_{top_k}"] = {
             "latency_ms_p50": float(np.median(latencies)),
             "latency_ms_p95": float(np.percentile(latencies, 95)),
             "retrieval_ms_p50": float(np.median(retrieval_ms)),
-            "same_best_as_brute_force": agree / max(found, 1),
+            "same_best_as_brute_force": agree / len(references),
+            "queries": len(references),
         }
-    brute_times = [seconds for _, _, seconds, _ in references]
     return {
         "landmarks": len(landmark_map),
         "queries": len(queries),
@@ -249,8 +253,9 @@ def part_one(args, console: Console) -> dict:
         },
         "brute_force": {
             "latency_ms_p50": 1e3 * float(np.median(brute_times)),
+            "timed_queries": len(brute_times),
             "verified_mean": float(np.mean([verified for *_, verified in references])),
-            "reference_found": sum(reference is not None for _, reference, _, _ in references),
+            "reference_found": sum(reference is not None for _, reference, _ in references),
         },
         "retrieval": results,
     }
@@ -302,6 +307,12 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=None, help="folder for the building database")
     parser.add_argument(
         "--reuse", action="store_true", help="reuse the building database in --work"
+    )
+    parser.add_argument(
+        "--timed-brute-force",
+        type=int,
+        default=10,
+        help="queries whose exhaustive search is timed in this run (answers may be cached)",
     )
     parser.add_argument("--skip-7scenes", action="store_true")
     parser.add_argument("--out", type=Path, default=Path("bench/results/retrieval.json"))
@@ -366,8 +377,7 @@ def main() -> None:
         args.out,
         {
             "benchmark": "retrieval",
-            "machine": machine(),
-            "versions": versions(),
+            **provenance(),
             "arguments": {k: str(v) for k, v in vars(args).items()},
             "building": building,
             "seven_scenes_no_prior": seven_scenes,

@@ -25,7 +25,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from bench.common import machine, versions, write_json
+from bench.common import provenance, write_json
 from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 
@@ -173,8 +173,7 @@ def main() -> None:
         args.out,
         {
             "benchmark": "ros",
-            "machine": machine(),
-            "versions": versions(),
+            **provenance(),
             "frames": args.frames,
             "results": results,
         },
