@@ -51,6 +51,56 @@ class Camera:
         )
 
 
+@dataclass(frozen=True, eq=False)
+class CameraRig:
+    """The cameras of an RGB-D sensor, and which of them a dataset's poses describe.
+
+    A registered sensor (TUM, a synthetic scene, a bag with registered depth) is one camera:
+    ``depth`` None and ``color_from_depth`` None (identity). A Kinect v1 as recorded in
+    7-Scenes has a depth camera of its own beside the colour camera, and its published poses
+    are the depth camera's. Inside cloudvslam every pose is the colour camera's
+    (``color_pose``); files take the dataset's own convention (``dataset_pose``).
+
+    Attributes:
+        color: The colour camera (the images ORB runs on).
+        depth: The depth camera, when the depth images are not registered to colour.
+        color_from_depth: (4, 4) float64 transform from depth to colour camera coordinates,
+            or None for identity.
+        poses_of: ``color`` or ``depth``: which camera the dataset's poses describe.
+    """
+
+    color: Camera
+    depth: Camera | None = None
+    color_from_depth: np.ndarray | None = None
+    poses_of: str = "color"
+
+    @classmethod
+    def registered(cls, camera: Camera) -> CameraRig:
+        """One camera whose depth (if any) is registered to it, poses of that camera."""
+        return cls(camera)
+
+    def _depth_from_color(self) -> np.ndarray:
+        if self.color_from_depth is None:
+            return np.eye(4)
+        rotation, translation = self.color_from_depth[:3, :3], self.color_from_depth[:3, 3]
+        inverse = np.eye(4)
+        inverse[:3, :3] = rotation.T
+        inverse[:3, 3] = -rotation.T @ translation
+        return inverse
+
+    def color_pose(self, world_from_dataset_camera: np.ndarray) -> np.ndarray:
+        """``world_from_color`` of a pose in the dataset's convention."""
+        if self.poses_of == "color" or self.color_from_depth is None:
+            return world_from_dataset_camera
+        return world_from_dataset_camera @ self._depth_from_color()
+
+    def dataset_pose(self, world_from_color: np.ndarray) -> np.ndarray:
+        """A colour-camera pose in the dataset's convention (what its ground truth describes)."""
+        if self.poses_of == "color" or self.color_from_depth is None:
+            return world_from_color
+        return world_from_color @ self.color_from_depth
+
+
 @dataclass
 class Frame:
     """One camera frame of a sequence.
