@@ -328,7 +328,8 @@ def test_cluster_status_shows_nodes_workers_and_latency(ray_cluster, seven_scene
     mine = [worker for worker in status["workers"] if worker["run"] == backend.transport.run_id]
     assert len(mine) == 2 and all(worker["answered"] for worker in mine)  # an actor per node
     assert {worker["node_ip"] for worker in mine} == {"127.0.0.2", "127.0.0.3"}
-    assert sorted(worker["threads"] for worker in mine) == [2, 2]  # 4 workers over 2 nodes
+    # 4 workers over 2 nodes of 1 CPU each: one thread per node (no more threads than cores).
+    assert sorted(worker["threads"] for worker in mine) == [1, 1]
     for worker in mine:
         assert worker["landmarks"] == 34 and worker["kernel"]
         assert worker["tasks_served"] > 0 and worker["task_ms"]["p95"] >= worker["task_ms"]["p50"]

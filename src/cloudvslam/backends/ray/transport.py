@@ -38,7 +38,7 @@ import ray
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from cloudvslam.backends.ray.deploy import job_runtime_env, runtime_env
-from cloudvslam.backends.ray.features import CloudFeatureExtractor, WireStats, wire_bytes
+from cloudvslam.backends.ray.features import CloudFeatureExtractor, WireStats
 from cloudvslam.backends.ray.runtime import (
     ACTOR_PREFIX,
     NAMESPACE,
@@ -333,7 +333,9 @@ class RayTransport:
         if self.wire.last_frame != (query.frame_index, query.timestamp_ns):
             self.wire.last_frame = (query.frame_index, query.timestamp_ns)
             self.wire.frames += 1
-            self.wire.query_bytes += wire_bytes(query)
+            # The arrays, as sent to each busy node (the header is a few bytes more).
+            features = query.features
+            self.wire.query_bytes += features.keypoints_uv.nbytes + features.descriptors.nbytes
 
     # ---- actors -------------------------------------------------------------------------
 
@@ -369,7 +371,7 @@ class RayTransport:
         if self._node_resource:
             options["resources"] = {self._node_resource: 0.001}
         host.handle = NodeWorker.options(**options).remote(
-            node.ip, host.generation, len(host.slots), landmark_map, self._task_settings, source
+            node.ip, host.generation, _threads(host), landmark_map, self._task_settings, source
         )
         host.ready_ref = host.handle.ready.remote()
         host.state, host.info = "starting", {}
@@ -482,7 +484,7 @@ class RayTransport:
             target.slots.extend(host.slots)
             for slot in host.slots:
                 self._host_of[slot] = target
-            target.ready_ref = target.handle.ready.remote(len(target.slots))
+            target.ready_ref = target.handle.ready.remote(_threads(target))
             target.state = "starting"
             del self._hosts[host.node.node_id]
             return
@@ -599,6 +601,13 @@ class RayTransport:
         self._map_ref, self._node_maps = None, {}
         self._connection.disconnect()
         self._connection = None
+
+
+def _threads(host: _Host) -> int:
+    """Parts a node's actor runs at once: one per worker placed there, but no more than the
+    node's CPUs (more threads than cores only add hand-offs, never speed)."""
+    cpus = int(host.node.resources.get("CPU", 1)) or 1
+    return max(1, min(len(host.slots), cpus))
 
 
 def database_path_of(location: Path | str) -> str:

@@ -88,7 +88,7 @@ class NodeWorker:
     Args:
         label: Name recorded in every ``TaskResult`` with the worker's slot (``ray-3``).
         generation: How many actors held this node's place before (0 for the first).
-        threads: Parts run at once (the number of workers placed on this node).
+        threads: Parts run at once (the workers placed on this node, at most its CPUs).
         landmark_map: The map (an object-store reference, resolved by Ray on arrival).
         settings: Matching and verification settings.
         map_source: Where the map came from, for status displays.
@@ -199,7 +199,10 @@ class NodeWorker:
                 self._tasks_served += 1
             return slot, result
 
-        answers = [run(entries[0])] if len(entries) == 1 else list(self._pool.map(run, entries))
+        if self._threads == 1 or len(entries) == 1:
+            answers = [run(entry) for entry in entries]  # no hand-off to a thread
+        else:
+            answers = list(self._pool.map(run, entries))
         with self._lock:
             self._calls_served += 1
             self._call_ms.append((time.perf_counter() - started) * 1e3)
