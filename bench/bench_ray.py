@@ -39,17 +39,17 @@ from rich.table import Table
 from testing.ray_cluster import LoopbackCluster
 
 from bench.common import provenance
+from cloudvslam.assembly import task_settings_of
 from cloudvslam.backends import SearchBackend
 from cloudvslam.backends.inline import inline_backend
 from cloudvslam.backends.process import ProcessTransport
-from cloudvslam.backends.ray.features import wire_bytes
 from cloudvslam.backends.ray.runtime import NAMESPACE
 from cloudvslam.backends.ray.transport import RayTransport
+from cloudvslam.backends.ray.wire_stats import wire_bytes
 from cloudvslam.config import FeatureSettings, LocalizationConfig
 from cloudvslam.database import LandmarkMap
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.image_codec import encode_image
-from cloudvslam.pipeline import task_settings_of
 from cloudvslam.search.planner import split
 from cloudvslam.types import Camera, Features, Landmark, QueryFeatures, SearchTask
 
@@ -139,7 +139,7 @@ def ray_backend(cluster, settings, workers, landmark_map, **options) -> SearchBa
     transport = RayTransport(
         "in-memory", settings, workers, cluster.address, landmark_map=landmark_map, **options
     )
-    return SearchBackend(transport, networked=True, cloud_extraction=transport)
+    return SearchBackend(transport, networked=True)
 
 
 def time_rounds(backend, queries, tasks, repeat_same_frame: bool) -> dict:
@@ -201,7 +201,6 @@ def bench_fanout(cluster, settings, args, console) -> tuple[dict, dict]:
         nodes = sorted({worker["node"] for worker in two_nodes.describe()["workers"]})
         measure("ray", two_nodes, True)
         results["ray"]["nodes"] = nodes
-        split_report = bench_split(two_nodes, console)
     finally:
         two_nodes.close()
     results["ray_over_process_overhead"] = (
@@ -243,7 +242,7 @@ def bench_fanout(cluster, settings, args, console) -> tuple[dict, dict]:
         f"ray / process fan-out overhead: {results['ray_over_process_overhead']:.2f}x "
         f"(ray workers on {', '.join(nodes)})"
     )
-    return results, split_report
+    return results, bench_split(console)
 
 
 # ---- 3. robot/cloud split ------------------------------------------------------------------
@@ -268,10 +267,11 @@ def split_frames() -> tuple[list[np.ndarray], str]:
     return [dataset.load_frame(i, with_depth=False).color_bgr for i in range(0, 60, 2)], "synth"
 
 
-def bench_split(backend: SearchBackend, console) -> dict:
+def bench_split(console) -> dict:
+    """What the robot computes and sends per frame for each split: ORB and the features, or
+    the image encoded (the master in the cloud then decodes and runs ORB)."""
     images, source = split_frames()
-    feature_settings = FeatureSettings()
-    extractor = FeatureExtractor.from_settings(feature_settings)
+    extractor = FeatureExtractor.from_settings(FeatureSettings())
     local_ms, feature_bytes = [], []
     for index, image in enumerate(images):
         started = time.perf_counter()
@@ -283,28 +283,27 @@ def bench_split(backend: SearchBackend, console) -> dict:
         "source": source,
         "image_shape": list(images[0].shape),
         "robot": {
-            "sends": "keypoints + descriptors (QueryFeatures)",
+            "sends": "keypoints + descriptors",
             "bytes_per_frame": statistics.mean(feature_bytes),
-            "extract_ms_median": statistics.median(local_ms),
+            "robot_ms_median": statistics.median(local_ms),
         },
     }
     for codec in ("jpeg", "png", "raw"):
-        cloud = backend.cloud_extraction.cloud_extractor(feature_settings, codec=codec)
-        cloud.extract(images[0])  # warm-up: the service starts on first use
-        sizes, cloud_ms = [], []
+        sizes, encode_ms = [], []
         for image in images:
-            sizes.append(wire_bytes(encode_image(image, codec)))
             started = time.perf_counter()
-            cloud.extract(image)
-            cloud_ms.append((time.perf_counter() - started) * 1e3)
+            encoded = encode_image(image, codec)
+            encode_ms.append((time.perf_counter() - started) * 1e3)
+            sizes.append(encoded.nbytes)
         report[f"cloud_{codec}"] = {
             "sends": f"the image, {codec}" + (" quality 90" if codec == "jpeg" else ""),
             "bytes_per_frame": statistics.mean(sizes),
-            "extract_ms_median": statistics.median(cloud_ms),
-            "features_back_bytes_per_frame": statistics.mean(feature_bytes),
+            "robot_ms_median": statistics.median(encode_ms),
         }
-    table = Table(title=f"robot/cloud split: what leaves the robot per frame ({source})")
-    for column in ("extract on", "sends", "bytes/frame", "vs features", "extraction ms"):
+    table = Table(
+        title=f"robot/cloud split: what the robot computes and sends per frame ({source})"
+    )
+    for column in ("ORB on", "sends", "bytes/frame", "vs features", "robot ms (ORB or encoding)"):
         table.add_column(column, justify="right")
     base = report["robot"]["bytes_per_frame"]
     for key in ("robot", "cloud_jpeg", "cloud_png", "cloud_raw"):
@@ -314,7 +313,7 @@ def bench_split(backend: SearchBackend, console) -> dict:
             entry["sends"],
             f"{entry['bytes_per_frame'] / 1e3:.1f} kB",
             f"{entry['bytes_per_frame'] / base:.2f}x",
-            f"{entry['extract_ms_median']:.1f}",
+            f"{entry['robot_ms_median']:.1f}",
         )
     console.print(table)
     return report

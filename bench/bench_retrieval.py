@@ -31,6 +31,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from bench.common import provenance, write_json
+from cloudvslam.assembly import task_settings_of
 from cloudvslam.backends.inline import inline_backend
 from cloudvslam.config import (
     FeatureSettings,
@@ -45,7 +46,7 @@ from cloudvslam.features import FeatureExtractor
 from cloudvslam.kernels import make_kernel
 from cloudvslam.localization import Localizer
 from cloudvslam.matching import ratio_test
-from cloudvslam.pipeline import localize_dataset, task_settings_of
+from cloudvslam.pipeline import localize_dataset
 from cloudvslam.retrieval.retriever import Retriever
 from cloudvslam.search.task import TaskRunner, TaskSettings
 from cloudvslam.synth import SynthSettings, generate_frames, make_scene, make_trajectory

@@ -2,12 +2,12 @@
 
 import numpy as np
 
+from cloudvslam.assembly import task_settings_of
 from cloudvslam.backends.inline import inline_backend
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import LandmarkMap
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.localization import Localizer
-from cloudvslam.pipeline import task_settings_of
 from cloudvslam.types import Camera, Features, Landmark, QueryFeatures, Stage, Status
 
 CAMERA = Camera(640, 480, 525.0, 525.0, 319.5, 239.5)

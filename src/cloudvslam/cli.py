@@ -445,7 +445,13 @@ def localize(
             camera_socket=camera,
             force=force,
         )
-    print_evaluation(run.evaluation, title=f"{dataset} against {db or settings.backend.address}")
+    if run.evaluation is None:
+        statuses = ", ".join(f"{k} {v}" for k, v in sorted(run.config["run"]["statuses"].items()))
+        console.print(f"{dataset} has no ground truth; {statuses}")
+    else:
+        print_evaluation(
+            run.evaluation, title=f"{dataset} against {db or settings.backend.address}"
+        )
     console.print(f"results in {run.out}; plot {run.plot}")
 
 
@@ -597,7 +603,8 @@ def demo(
             FrameSelection(boundary, None),
             progress=update,
         )
-    print_evaluation(run.evaluation, title=f"demo: {dataset}")
+    if run.evaluation is not None:
+        print_evaluation(run.evaluation, title=f"demo: {dataset}")
     console.print(f"plot: {run.plot}")
     console.print(f"results: {run.out}")
 
@@ -699,6 +706,9 @@ def fleet(
         table.add_column(column, justify="right")
     for run in runs:
         evaluation = run.evaluation
+        if evaluation is None:
+            table.add_row(run.robot.name, f"x{run.robot.scale:g}", str(len(run.record.results)))
+            continue
         table.add_row(
             run.robot.name,
             f"x{run.robot.scale:g}",

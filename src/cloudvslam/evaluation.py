@@ -1,14 +1,21 @@
-"""Honest numbers: pose errors against ground truth, success rates, latency, throughput, drops.
+"""Honest numbers: pose errors against ground truth, success rates, RPE, latency, drops.
 
 The map and the ground truth share a frame (the database was built from ground-truth poses),
 so the headline absolute trajectory error (ATE) is computed without any alignment; the
-SE(3)-aligned ATE (Umeyama, no scale) is reported beside it as the usual SLAM-style number.
-ATE as defined by J. Sturm et al., "A Benchmark for the Evaluation of RGB-D SLAM Systems",
-IROS 2012.
+SE(3)-aligned ATE (Umeyama, no scale) is reported beside it as the usual SLAM-style number,
+and ``align=True`` scores every metric after that one rigid alignment. ATE and RPE as defined
+by J. Sturm et al., "A Benchmark for the Evaluation of RGB-D SLAM Systems", IROS 2012 (RPE:
+the error of the estimated relative motion against the ground truth's, over a fixed interval).
+
+Rotation errors are measured between the nearest rotations of the two matrices (ground truth
+files such as 7-Scenes' store rotations that are orthonormal only to ~4e-4), with an angle
+formula that stays accurate near zero: ``arccos((trace - 1) / 2)`` on such a matrix reads
+about 1 degree where the true angle is 0, because arccos is ill-conditioned at 1.
 """
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -16,22 +23,73 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from cloudvslam.datasets.tum import MAX_ASSOCIATION_NS, associate_nearest
-from cloudvslam.geometry import align_rigid, pose_errors, transform_points
+from cloudvslam.errors import DatasetError
+from cloudvslam.geometry import align_rigid, invert_pose, transform_points
 from cloudvslam.types import TIMING_STAGES, LocalizationResult, Stage, Status
 
 SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.10, 10.0), (0.50, 20.0))
+# RPE over this interval (TUM's evaluate_rpe.py default unit: one second).
+RPE_DELTA_S = 1.0
+# A pair for the per-second RPE is taken when its interval is off the delta by less than this share.
+RPE_DELTA_TOLERANCE = 0.1
 
 
 def threshold_name(metres: float, degrees: float) -> str:
     return f"{round(metres * 100)}cm_{round(degrees)}deg"
 
 
+def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
+    """The rotation closest to a (..., 3, 3) matrix in the Frobenius norm (polar decomposition).
+
+    Args:
+        matrix: (3, 3) or (N, 3, 3), nearly orthonormal.
+
+    Returns:
+        Same shape, orthonormal with determinant +1.
+    """
+    u, _, vt = np.linalg.svd(matrix)
+    sign = np.sign(np.linalg.det(u @ vt))
+    u[..., :, 2] *= sign[..., None]
+    return u @ vt
+
+
+def rotation_errors_deg(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Angles in degrees of ``estimate^T truth`` for (N, 3, 3) rotations, both projected onto
+    SO(3) first.
+
+    ``atan2(|axis|, cos)`` with ``|axis| = |vee(R - R^T)| / 2 = sin(angle)`` is accurate over
+    [0, 180] degrees, unlike arccos of the trace near 0.
+    """
+    relative = np.swapaxes(nearest_rotation(estimate), -1, -2) @ nearest_rotation(truth)
+    sine = 0.5 * np.linalg.norm(
+        np.stack(
+            [
+                relative[..., 2, 1] - relative[..., 1, 2],
+                relative[..., 0, 2] - relative[..., 2, 0],
+                relative[..., 1, 0] - relative[..., 0, 1],
+            ],
+            axis=-1,
+        ),
+        axis=-1,
+    )
+    cosine = 0.5 * (np.trace(relative, axis1=-2, axis2=-1) - 1.0)
+    return np.degrees(np.arctan2(sine, cosine))
+
+
+def pose_errors_of(estimates: np.ndarray, truths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translation (m) and rotation (deg) errors of (N, 4, 4) ``world_from_cam`` poses."""
+    translation = np.linalg.norm(estimates[:, :3, 3] - truths[:, :3, 3], axis=1)
+    return translation, rotation_errors_deg(estimates[:, :3, :3], truths[:, :3, :3])
+
+
 @dataclass
 class ErrorStats:
-    median: float = float("nan")
-    mean: float = float("nan")
-    rmse: float = float("nan")
-    max: float = float("nan")
+    """Statistics of non-negative errors; None where there are no values."""
+
+    median: float | None = None
+    mean: float | None = None
+    rmse: float | None = None
+    max: float | None = None
 
     @classmethod
     def of(cls, values: np.ndarray) -> ErrorStats:
@@ -46,39 +104,67 @@ class ErrorStats:
 
 
 @dataclass
+class RelativePoseError:
+    """RPE over pairs of estimates a fixed interval apart.
+
+    Attributes:
+        pairs: How many pairs were scored.
+        translation_m: Norm of the translation of ``(truth_i^-1 truth_j)^-1 (est_i^-1 est_j)``.
+        rotation_deg: Angle of its rotation.
+    """
+
+    pairs: int = 0
+    translation_m: ErrorStats = field(default_factory=ErrorStats)
+    rotation_deg: ErrorStats = field(default_factory=ErrorStats)
+
+
+@dataclass
 class Evaluation:
     """Everything ``cloudvslam evaluate`` reports.
 
     Shares whose name ends in ``_of_queries`` divide by every query frame of the run (lost,
     dropped and failed frames count against them); ``_of_localized`` divides by the frames
-    that have an estimate.
+    that have an estimate. A value that does not exist (a median of no errors, a throughput
+    without a wall time) is None, never NaN.
+
+    ``rpe_per_frame`` pairs each estimate with the next one (consecutive localized frames,
+    as evo's ``evo_rpe --delta 1 --delta_unit f``); ``rpe_per_second`` pairs each estimate with
+    the one closest to one second later (TUM's evaluate_rpe.py). ``aligned`` says whether all
+    pose errors were computed after one rigid alignment of the estimate onto the ground truth
+    (``truth_from_estimate``, row-major (4, 4), else None).
     """
 
     queries: int
     localized: int
     associated: int
-    localized_share: float
+    localized_share: float | None
     translation_m: ErrorStats
     rotation_deg: ErrorStats
-    ate_rmse_m: float
-    ate_aligned_rmse_m: float
-    success_of_queries: dict[str, float]
-    success_of_localized: dict[str, float]
+    ate_rmse_m: float | None
+    ate_aligned_rmse_m: float | None
+    success_of_queries: dict[str, float | None]
+    success_of_localized: dict[str, float | None]
     frames_over_1m: int
+    frames_over_50cm: int = 0
+    rpe_per_frame: RelativePoseError = field(default_factory=RelativePoseError)
+    rpe_per_second: RelativePoseError = field(default_factory=RelativePoseError)
+    aligned: bool = False
+    truth_from_estimate: list[list[float]] | None = None
     statuses: dict[str, int] = field(default_factory=dict)
-    stages_of_localized: dict[str, float] = field(default_factory=dict)
+    stages_of_localized: dict[str, float | None] = field(default_factory=dict)
     pose_sources: dict[str, int] = field(default_factory=dict)
-    latency_ms: dict[str, float] = field(default_factory=dict)
-    end_to_end_ms: dict[str, float] = field(default_factory=dict)
-    stage_ms: dict[str, float] = field(default_factory=dict)
-    landmarks_searched_mean: float = float("nan")
-    throughput_hz: float = float("nan")
+    latency_ms: dict[str, float | None] = field(default_factory=dict)
+    end_to_end_ms: dict[str, float | None] = field(default_factory=dict)
+    stage_ms: dict[str, float | None] = field(default_factory=dict)
+    landmarks_searched_mean: float | None = None
+    throughput_hz: float | None = None
     dropped: int = 0
     dropped_share: float = 0.0
     partial: int = 0
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """A JSON-safe dict: nested records become dicts, any non-finite number None."""
+        return _json_safe(asdict(self))
 
 
 def evaluate(
@@ -89,32 +175,61 @@ def evaluate(
     frame_log: Sequence[LocalizationResult] | None = None,
     wall_s: float | None = None,
     max_difference_ns: int = MAX_ASSOCIATION_NS,
+    align: bool = False,
+    rpe_delta_s: float = RPE_DELTA_S,
 ) -> Evaluation:
     """Compare an estimated trajectory with ground truth.
 
     Args:
-        estimate_ns, estimate_poses: (N,) timestamps and (N, 4, 4) ``world_from_cam`` estimates.
+        estimate_ns, estimate_poses: (N,) timestamps (ns, increasing) and (N, 4, 4)
+            ``world_from_cam`` estimates.
         truth_ns, truth_poses: (M,) and (M, 4, 4) ground truth.
         frame_log: The per-frame log of the run (statuses, stages, latencies); without it the
             number of queries is taken to be the number of estimates.
         wall_s: Duration of the run, for throughput.
         max_difference_ns: Association tolerance between estimate and truth timestamps.
+        align: Fit one rigid transform of the estimate onto the ground truth (Umeyama, no
+            scale, on the positions) and score every pose error after it.
+        rpe_delta_s: Interval of ``rpe_per_second``, in seconds.
+
+    Raises:
+        DatasetError: If there is no ground truth, nothing to evaluate, or estimates of which
+            none has a ground-truth pose within ``max_difference_ns``.
     """
+    estimate_ns = np.asarray(estimate_ns, dtype=np.int64).reshape(-1)
+    truth_ns = np.asarray(truth_ns, dtype=np.int64).reshape(-1)
+    estimate_poses = np.asarray(estimate_poses, dtype=np.float64).reshape(-1, 4, 4)
+    truth_poses = np.asarray(truth_poses, dtype=np.float64).reshape(-1, 4, 4)
+    if len(truth_ns) == 0:
+        raise DatasetError("no ground-truth poses to evaluate against")
+    if len(estimate_ns) == 0 and frame_log is None:
+        raise DatasetError("no estimated poses to evaluate (an empty trajectory and no frame log)")
     matched = associate_nearest(estimate_ns, truth_ns, max_difference_ns)
     has_truth = matched >= 0
+    if len(estimate_ns) and not has_truth.any():
+        raise DatasetError(
+            f"none of the {len(estimate_ns)} estimates "
+            f"({estimate_ns[0] / 1e9:.3f} s to {estimate_ns[-1] / 1e9:.3f} s) has a "
+            f"ground-truth pose within {max_difference_ns / 1e6:g} ms (ground truth spans "
+            f"{truth_ns.min() / 1e9:.3f} s to {truth_ns.max() / 1e9:.3f} s); "
+            "wrong ground truth or timestamps in another unit?"
+        )
     estimates = estimate_poses[has_truth]
     truths = truth_poses[matched[has_truth]]
-    errors = np.array(
-        [pose_errors(estimate, truth) for estimate, truth in zip(estimates, truths, strict=True)]
-    )
-    errors = errors.reshape(-1, 2)
-    translation, rotation = errors[:, 0], errors[:, 1]
+    stamps = estimate_ns[has_truth]
 
-    aligned_rmse = float("nan")
+    aligned_rmse, truth_from_estimate = None, None
     if len(estimates) >= 3:
         truth_from_estimate = align_rigid(estimates[:, :3, 3], truths[:, :3, 3])
         residual = transform_points(truth_from_estimate, estimates[:, :3, 3]) - truths[:, :3, 3]
         aligned_rmse = float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
+    if align:
+        if truth_from_estimate is None:
+            raise DatasetError(
+                f"alignment needs at least 3 estimates with ground truth, got {len(estimates)}"
+            )
+        estimates = truth_from_estimate @ estimates
+    translation, rotation = pose_errors_of(estimates, truths)
 
     queries = len(frame_log) if frame_log is not None else len(estimate_ns)
     localized = len(estimate_ns)
@@ -124,27 +239,92 @@ def evaluate(
         )
         for metres, degrees in SUCCESS_THRESHOLDS
     }
+    translation_stats = ErrorStats.of(translation)
     evaluation = Evaluation(
         queries=queries,
         localized=localized,
         associated=int(has_truth.sum()),
-        localized_share=localized / queries if queries else float("nan"),
-        translation_m=ErrorStats.of(translation),
+        localized_share=localized / queries if queries else None,
+        translation_m=translation_stats,
         rotation_deg=ErrorStats.of(rotation),
-        ate_rmse_m=ErrorStats.of(translation).rmse,
+        ate_rmse_m=translation_stats.rmse,
         ate_aligned_rmse_m=aligned_rmse,
         success_of_queries={
-            name: count / queries if queries else float("nan") for name, count in successes.items()
+            name: count / queries if queries else None for name, count in successes.items()
         },
         success_of_localized={
-            name: count / len(translation) if len(translation) else float("nan")
+            name: count / len(translation) if len(translation) else None
             for name, count in successes.items()
         },
         frames_over_1m=int(np.sum(translation > 1.0)),
+        frames_over_50cm=int(np.sum(translation > 0.5)),
+        rpe_per_frame=relative_pose_error(estimates, truths, _consecutive_pairs(len(estimates))),
+        rpe_per_second=relative_pose_error(
+            estimates, truths, _pairs_at_interval(stamps, round(rpe_delta_s * 1e9))
+        ),
+        aligned=align,
+        truth_from_estimate=None if truth_from_estimate is None else truth_from_estimate.tolist(),
     )
     if frame_log is not None:
         _add_run_statistics(evaluation, frame_log, wall_s)
     return evaluation
+
+
+def relative_pose_error(
+    estimates: np.ndarray, truths: np.ndarray, pairs: np.ndarray
+) -> RelativePoseError:
+    """RPE of (N, 4, 4) poses over (P, 2) index pairs (i, j): the error of the estimated motion
+    from i to j against the ground truth's, ``(truth_i^-1 truth_j)^-1 (est_i^-1 est_j)``."""
+    if not len(pairs):
+        return RelativePoseError()
+    first, second = pairs[:, 0], pairs[:, 1]
+    estimated = _relative(estimates[first], estimates[second])
+    truth_rotations = nearest_rotation(truths[:, :3, :3])
+    true_motion = _relative(
+        _with_rotation(truths[first], truth_rotations[first]),
+        _with_rotation(truths[second], truth_rotations[second]),
+    )
+    error = np.array([invert_pose(motion) for motion in true_motion]) @ estimated
+    return RelativePoseError(
+        pairs=len(pairs),
+        translation_m=ErrorStats.of(np.linalg.norm(error[:, :3, 3], axis=1)),
+        rotation_deg=ErrorStats.of(
+            rotation_errors_deg(
+                error[:, :3, :3], np.broadcast_to(np.eye(3), error[:, :3, :3].shape)
+            )
+        ),
+    )
+
+
+def _relative(a_from_i: np.ndarray, a_from_j: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) ``i_from_j`` of two pose stacks."""
+    return np.array([invert_pose(first) for first in a_from_i]) @ a_from_j
+
+
+def _with_rotation(poses: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    out = poses.copy()
+    out[:, :3, :3] = rotations
+    return out
+
+
+def _consecutive_pairs(count: int) -> np.ndarray:
+    return np.column_stack([np.arange(count - 1), np.arange(1, count)]).reshape(-1, 2)
+
+
+def _pairs_at_interval(stamps_ns: np.ndarray, delta_ns: int) -> np.ndarray:
+    """(P, 2) pairs (i, j): j is the estimate closest to ``stamps[i] + delta``, kept when the
+    interval differs from ``delta`` by less than ``RPE_DELTA_TOLERANCE`` of it."""
+    if len(stamps_ns) < 2 or delta_ns <= 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    wanted = stamps_ns + delta_ns
+    after = np.clip(np.searchsorted(stamps_ns, wanted), 1, len(stamps_ns) - 1)
+    before = after - 1
+    closer = np.where(
+        np.abs(stamps_ns[after] - wanted) < np.abs(stamps_ns[before] - wanted), after, before
+    )
+    first = np.arange(len(stamps_ns))
+    keep = (closer > first) & (np.abs(stamps_ns[closer] - wanted) < RPE_DELTA_TOLERANCE * delta_ns)
+    return np.column_stack([first[keep], closer[keep]])
 
 
 def _add_run_statistics(
@@ -156,9 +336,7 @@ def _add_run_statistics(
     localized = [result for result in frame_log if result.status is Status.OK]
     stage_counts = Counter(result.stage.value for result in localized)
     evaluation.stages_of_localized = {
-        stage.value: stage_counts.get(stage.value, 0) / len(localized)
-        if localized
-        else float("nan")
+        stage.value: stage_counts.get(stage.value, 0) / len(localized) if localized else None
         for stage in (Stage.NEIGHBOURHOOD, Stage.EXPANDED, Stage.FULL)
     }
     evaluation.pose_sources = dict(Counter(result.pose_source.value for result in localized))
@@ -175,7 +353,7 @@ def _add_run_statistics(
     searched = [
         result.landmarks_searched for result in processed if result.status is not Status.ERROR
     ]
-    evaluation.landmarks_searched_mean = float(np.mean(searched)) if searched else float("nan")
+    evaluation.landmarks_searched_mean = float(np.mean(searched)) if searched else None
     evaluation.dropped = statuses.get(Status.DROPPED.value, 0)
     evaluation.dropped_share = evaluation.dropped / len(frame_log) if frame_log else 0.0
     evaluation.partial = sum(result.partial for result in frame_log)
@@ -183,13 +361,26 @@ def _add_run_statistics(
         evaluation.throughput_hz = len(processed) / wall_s
 
 
-def _percentiles(values: Sequence[float]) -> dict[str, float]:
+def _percentiles(values: Sequence[float]) -> dict[str, float | None]:
     array = np.array([value for value in values if np.isfinite(value)], dtype=np.float64)
     if not len(array):
-        return {"p50": float("nan"), "p95": float("nan"), "max": float("nan"), "mean": float("nan")}
+        return dict.fromkeys(("p50", "p95", "max", "mean"))
     return {
         "p50": float(np.percentile(array, 50)),
         "p95": float(np.percentile(array, 95)),
         "max": float(array.max()),
         "mean": float(array.mean()),
     }
+
+
+def _json_safe(value):
+    """Replace non-finite floats by None and numpy scalars by Python ones, recursively."""
+    if isinstance(value, dict):
+        return {key: _json_safe(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(item) for item in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

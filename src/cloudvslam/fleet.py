@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from cloudvslam.assembly import load_map, make_localizer, started_backend
 from cloudvslam.backends.base import deadline_for
 from cloudvslam.config import LocalizationConfig
 from cloudvslam.datasets import Dataset, FrameSelection, open_dataset
@@ -36,13 +37,7 @@ from cloudvslam.errors import ConfigError
 from cloudvslam.evaluation import Evaluation, evaluate
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.outputs import output_folder
-from cloudvslam.pipeline import (
-    frame_period_s,
-    ground_truth_of,
-    load_map,
-    make_localizer,
-    started_backend,
-)
+from cloudvslam.pipeline import frame_period_s, ground_truth_of
 from cloudvslam.playback import RunRecord, run_sequence
 from cloudvslam.results import localized_trajectory, write_run
 from cloudvslam.types import Frame
@@ -132,7 +127,7 @@ class ScaledCamera:
 class RobotRun:
     robot: RobotSpec
     record: RunRecord
-    evaluation: Evaluation
+    evaluation: Evaluation | None  # None: the robot's dataset has no ground truth
 
 
 def run_fleet(
@@ -189,12 +184,17 @@ def run_fleet(
                 )
                 truth_ns, truth_poses = ground_truth_of(dataset, selection)
                 stamps, poses = localized_trajectory(record.results)
-                evaluation = evaluate(
-                    stamps, poses, truth_ns, truth_poses, record.results, record.wall_s
+                evaluation = (
+                    evaluate(stamps, poses, truth_ns, truth_poses, record.results, record.wall_s)
+                    if len(truth_ns)
+                    else None
                 )
                 settings = config.model_dump(mode="json")
                 settings["run"] = {"robot": robot.model_dump(mode="json"), "fleet": len(robots)}
-                metrics = {"evaluation": evaluation.to_dict(), "run": {"wall_s": record.wall_s}}
+                metrics = {
+                    "evaluation": None if evaluation is None else evaluation.to_dict(),
+                    "run": {"wall_s": record.wall_s, "processed": record.processed},
+                }
                 write_run(staging / robot.name, record.results, settings, metrics)
                 runs[robot.name] = RobotRun(robot, record, evaluation)
             except BaseException as error:  # reported after every robot has stopped

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import platform
+from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,10 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from cloudvslam import __version__
-from cloudvslam.backends import SearchBackend, make_backend
+from cloudvslam.assembly import load_map, make_localizer, started_backend
 from cloudvslam.backends.base import deadline_for
-from cloudvslam.config import FeatureSettings, LocalizationConfig
-from cloudvslam.database import LandmarkDatabase, LandmarkMap
+from cloudvslam.config import LocalizationConfig
 from cloudvslam.datasets import (
     DATASET_FORMATS,
     Dataset,
@@ -30,9 +30,7 @@ from cloudvslam.datasets import (
 from cloudvslam.datasets.tum import read_trajectory
 from cloudvslam.errors import ConfigError, DatasetError
 from cloudvslam.evaluation import Evaluation, evaluate
-from cloudvslam.features import FeatureExtractor
 from cloudvslam.geometry import pose_errors
-from cloudvslam.localization import FeatureExtraction, Localizer
 from cloudvslam.outputs import check_output, output_folder
 from cloudvslam.playback import (
     FrameProcessor,
@@ -43,10 +41,9 @@ from cloudvslam.playback import (
     run_sequence,
 )
 from cloudvslam.plots import plot_trajectories
+from cloudvslam.remote.masters import make_cloud_master, wants_cloud_master
 from cloudvslam.results import PLOT_FILE, localized_trajectory, read_run, write_run
-from cloudvslam.retrieval.retriever import Retriever
 from cloudvslam.search.plane import GroundPlane
-from cloudvslam.search.task import TaskSettings
 from cloudvslam.types import Status
 
 logger = logging.getLogger(__name__)
@@ -55,7 +52,7 @@ logger = logging.getLogger(__name__)
 @dataclass
 class LocalizationRun:
     record: RunRecord
-    evaluation: Evaluation
+    evaluation: Evaluation | None  # None: the dataset has no ground truth to compare with
     out: Path
     plot: Path | None
     config: dict
@@ -83,81 +80,6 @@ def frame_period_s(dataset: Dataset, selection: FrameSelection | None = None) ->
     return float(np.median(np.diff(stamps))) / 1e9
 
 
-def task_settings_of(config: LocalizationConfig) -> TaskSettings:
-    return TaskSettings(match=config.match, verify=config.verify, top_k=config.search.top_k)
-
-
-@dataclass
-class LoadedMap:
-    """What a localizer needs from a database, loaded once."""
-
-    landmark_map: LandmarkMap
-    extractor: FeatureExtractor
-    retriever: Retriever | None
-    feature_settings: FeatureSettings
-
-
-def load_map(database_path: Path) -> LoadedMap:
-    """Landmarks, the feature extractor with the database's settings, and its retriever.
-
-    Raises:
-        DatabaseError: If the file is missing, corrupt or of another version.
-    """
-    with LandmarkDatabase(database_path) as database:
-        feature_settings = database.feature_settings
-        retriever = Retriever.from_database(database)
-    return LoadedMap(
-        LandmarkMap.load(database_path),
-        FeatureExtractor.from_settings(feature_settings),
-        retriever,
-        feature_settings,
-    )
-
-
-@contextlib.contextmanager
-def started_backend(
-    config: LocalizationConfig, database_path: Path, loaded: LoadedMap
-) -> Iterator[SearchBackend]:
-    """The configured backend, every worker warmed by a first task; closed on exit."""
-    backend = make_backend(
-        config.backend, database_path, task_settings_of(config), loaded.landmark_map
-    )
-    try:
-        backend.warm_up(loaded.landmark_map)
-        yield backend
-    finally:
-        backend.close()
-
-
-def extractor_for(
-    config: LocalizationConfig, loaded: LoadedMap, backend: SearchBackend
-) -> FeatureExtraction:
-    """ORB here (``extract_on = robot``), or on the cluster (``cloud``: the image is sent).
-
-    Raises:
-        ConfigError: For cloud extraction on a backend without it.
-    """
-    if config.backend.extract_on == "robot":
-        return loaded.extractor
-    if backend.cloud_extraction is None:
-        raise ConfigError(f"extract_on=cloud: the {backend.name} backend cannot extract features")
-    return backend.cloud_extraction.cloud_extractor(
-        loaded.feature_settings, config.backend.image_codec
-    )
-
-
-def make_localizer(
-    loaded: LoadedMap,
-    config: LocalizationConfig,
-    backend: SearchBackend,
-    extractor: FeatureExtraction | None = None,
-) -> Localizer:
-    """The localizer every front-end (CLI, ROS node, tests) uses, so that they agree."""
-    return Localizer.from_config(
-        loaded.landmark_map, backend, extractor or loaded.extractor, config, loaded.retriever
-    )
-
-
 @dataclass
 class RunTarget:
     """Where a run's frames go, and what the results folder needs to know about it."""
@@ -174,25 +96,17 @@ class RunTarget:
 def started_target(
     config: LocalizationConfig, database_path: Path | None, waker: Waker
 ) -> Iterator[RunTarget]:
-    """A localizer here over the configured backend, or (``remote``) a master in the cloud."""
-    if config.backend.name == "remote":
-        from cloudvslam.remote.client import RemoteMaster
-
-        assert config.backend.address is not None  # checked by BackendSettings
-        master = RemoteMaster(
-            config.backend.address,
-            extract_on=config.backend.extract_on,
-            image_codec=config.backend.image_codec,
-            window=config.backend.in_flight,
-            waker=waker,
-        )
+    """A localizer here over the configured backend, or a master in the cloud (``remote``,
+    or ``ray`` with ``extract_on = cloud``) to which this process only sends frames."""
+    if wants_cloud_master(config):
+        master, feature_settings = make_cloud_master(config, database_path, waker)
         try:
             yield RunTarget(
                 master,
                 networked=True,
                 pose_mode=str(master.welcome.get("pose_mode", "")),
                 landmark_positions=np.zeros((0, 3)),
-                feature_settings=master.feature_settings.model_dump(),
+                feature_settings=feature_settings,
                 describe=master.describe,
             )
         finally:
@@ -202,7 +116,7 @@ def started_target(
         raise ConfigError(f"the {config.backend.name} backend needs --db")
     loaded = load_map(database_path)
     with started_backend(config, database_path, loaded) as backend:
-        localizer = make_localizer(loaded, config, backend, extractor_for(config, loaded, backend))
+        localizer = make_localizer(loaded, config, backend)
         yield RunTarget(
             LocalProcessor(localizer),
             networked=backend.networked,
@@ -276,7 +190,11 @@ def localize_dataset(
         description = target.describe()
     truth_ns, truth_poses = ground_truth_of(dataset, selection)
     stamps, poses = localized_trajectory(record.results)
-    evaluation = evaluate(stamps, poses, truth_ns, truth_poses, record.results, record.wall_s)
+    evaluation = (
+        evaluate(stamps, poses, truth_ns, truth_poses, record.results, record.wall_s)
+        if len(truth_ns)
+        else None  # a robot's own recording: results without scores
+    )
     # config.json: the settings sections, loadable again with --config, and the run's metadata.
     effective = config.model_dump(mode="json")
     effective["run"] = {
@@ -294,8 +212,9 @@ def localize_dataset(
         "backend": description,
     }
     metrics = {
-        "evaluation": evaluation.to_dict(),
+        "evaluation": None if evaluation is None else evaluation.to_dict(),
         "run": {
+            "statuses": dict(Counter(result.status.value for result in record.results)),
             "wall_s": record.wall_s,
             "throughput_hz": record.throughput_hz,
             "processed": record.processed,

@@ -2,13 +2,13 @@
 
 import numpy as np
 
+from cloudvslam.assembly import task_settings_of
 from cloudvslam.backends import make_backend
 from cloudvslam.config import BackendSettings, LocalizationConfig
 from cloudvslam.database import LandmarkDatabase, LandmarkMap
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.localization import Localizer
-from cloudvslam.pipeline import task_settings_of
 from cloudvslam.types import Status
 
 

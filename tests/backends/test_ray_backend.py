@@ -20,6 +20,7 @@ require_ray()
 
 import ray  # noqa: E402
 
+from cloudvslam.assembly import task_settings_of  # noqa: E402
 from cloudvslam.backends import SearchBackend, make_backend  # noqa: E402
 from cloudvslam.backends.inline import inline_backend  # noqa: E402
 from cloudvslam.backends.ray.runtime import NAMESPACE  # noqa: E402
@@ -31,7 +32,7 @@ from cloudvslam.errors import BackendError, ConfigError  # noqa: E402
 from cloudvslam.evaluation import evaluate  # noqa: E402
 from cloudvslam.features import FeatureExtractor  # noqa: E402
 from cloudvslam.localization import Localizer  # noqa: E402
-from cloudvslam.pipeline import ground_truth_of, localize_dataset, task_settings_of  # noqa: E402
+from cloudvslam.pipeline import ground_truth_of, localize_dataset  # noqa: E402
 from cloudvslam.results import localized_trajectory  # noqa: E402
 from cloudvslam.retrieval.retriever import Retriever  # noqa: E402
 from cloudvslam.types import Status  # noqa: E402
@@ -73,7 +74,7 @@ def ray_backend(cluster, database, workers=9, **options) -> SearchBackend:
         landmark_map=LandmarkMap.load(database),
         **options,
     )
-    return SearchBackend(transport, networked=True, cloud_extraction=transport)
+    return SearchBackend(transport, networked=True)
 
 
 def inline_results(database, dataset, selection):
@@ -337,34 +338,35 @@ def test_cluster_status_shows_nodes_workers_and_latency(ray_cluster, seven_scene
     assert "127.0.0.2" in table.stdout and "127.0.0.3" in table.stdout
 
 
-def test_cloud_extraction_ships_images_and_png_gives_the_robot_results(
-    ray_cluster, seven_scenes_db, dataset
+def test_a_master_on_the_cluster_extracts_and_png_gives_the_robot_results(
+    ray_cluster, seven_scenes, seven_scenes_db, tmp_path
 ):
+    """``--extract-on cloud``: the robot sends images to a master actor on the cluster, which
+    extracts ORB, searches on its workers and answers with the pose."""
     selection = FrameSelection(500, 1000, 50)
-    with LandmarkDatabase(seven_scenes_db) as store:
-        feature_settings = store.feature_settings
-    backend = ray_backend(ray_cluster, seven_scenes_db, workers=3)
-    try:
-        robot = run_frames(backend, seven_scenes_db, dataset, selection)
-        robot_wire = backend.describe()["wire"]
-        sent = {}
-        wire = backend.transport.wire
-        for codec in ("png", "jpeg"):
-            extractor = backend.cloud_extraction.cloud_extractor(feature_settings, codec=codec)
-            before = wire.image_bytes
-            cloud = run_frames(backend, seven_scenes_db, dataset, selection, extractor=extractor)
-            sent[codec] = (wire.image_bytes - before) / len(cloud)
-            assert extractor.local_fallbacks == 0
-            if codec == "png":  # lossless: the very same features, so the same answers
-                assert_same_results(robot, cloud)
-            else:
-                assert sum(result.localized for result in cloud) >= 0.8 * len(cloud)
-    finally:
-        backend.close()
-    features_per_frame = robot_wire["query_features_bytes_per_frame"]
-    assert robot_wire["extract_on"] == "robot" and features_per_frame > 0
-    # ORB descriptors hardly compress: a JPEG at quality 90 is about as big as the features.
-    assert features_per_frame < sent["png"] and sent["jpeg"] < sent["png"] < 640 * 480 * 3
+
+    def localize(name: str, backend: dict):
+        config = make_settings(LocalizationConfig, {"backend": backend})
+        return localize_dataset(seven_scenes, seven_scenes_db, tmp_path / name, config, selection)
+
+    cluster = {"name": "ray", "workers": 3, "address": ray_cluster.address}
+    localize("here", {"name": "inline"})
+    png = localize("png", {**cluster, "extract_on": "cloud", "image_codec": "png"})
+    jpeg = localize("jpeg", {**cluster, "extract_on": "cloud", "image_codec": "jpeg"})
+    # Lossless images: the very same features in the cloud, so the very same trajectory.
+    assert (tmp_path / "png" / "trajectory.txt").read_bytes() == (
+        tmp_path / "here" / "trajectory.txt"
+    ).read_bytes()
+    assert jpeg.evaluation.localized >= 0.8 * len(jpeg.record.results)
+    sent = {
+        name: run.config["run"]["backend"]["bytes_up"] / len(run.record.results)
+        for name, run in (("png", png), ("jpeg", jpeg))
+    }
+    assert 20_000 < sent["jpeg"] < sent["png"] < 640 * 480 * 3
+    master = jpeg.config["run"]["backend"]["master"]
+    assert master["backend"] == "ray" and master["landmarks"] == 34
+    assert len(master["search"]["workers"]) == 3
+    assert not ray.is_initialized()
 
 
 def test_connection_problems_are_clear_errors(ray_cluster):

@@ -15,12 +15,12 @@ require_ray()
 
 from testing.ray_cluster import LoopbackCluster  # noqa: E402
 
+from cloudvslam.assembly import task_settings_of  # noqa: E402
 from cloudvslam.backends import SearchBackend  # noqa: E402
 from cloudvslam.backends.inline import inline_backend  # noqa: E402
 from cloudvslam.backends.ray.transport import RayTransport  # noqa: E402
 from cloudvslam.config import LocalizationConfig  # noqa: E402
 from cloudvslam.database import LandmarkMap  # noqa: E402
-from cloudvslam.pipeline import task_settings_of  # noqa: E402
 from cloudvslam.types import QueryFeatures, SearchTask  # noqa: E402
 
 

@@ -10,13 +10,14 @@ from ray_fixtures import require_ray
 
 require_ray()
 
-from cloudvslam.backends.ray.features import WireStats, wire_bytes  # noqa: E402
+from cloudvslam.backends.ray.wire_stats import WireStats, wire_bytes  # noqa: E402
+from testing.ray_cluster import free_port, processes_in_group  # noqa: E402
+
 from cloudvslam.backends.ray.runtime import check_reachable  # noqa: E402
 from cloudvslam.backends.ray.transport import database_path_of  # noqa: E402
 from cloudvslam.backends.ray.worker import memory_of_process, percentiles  # noqa: E402
-from cloudvslam.image_codec import decode_image, encode_image  # noqa: E402
-from testing.ray_cluster import free_port, processes_in_group  # noqa: E402
 from cloudvslam.errors import BackendError, ConfigError, FrameError  # noqa: E402
+from cloudvslam.image_codec import decode_image, encode_image  # noqa: E402
 from cloudvslam.types import Camera, Features, QueryFeatures  # noqa: E402
 
 
@@ -62,13 +63,8 @@ def test_wire_bytes_counts_the_arrays_once():
 
 
 def test_wire_stats_per_frame():
-    robot = WireStats(frames=4, query_bytes=400)
-    assert robot.to_dict()["master_to_cloud_bytes_per_frame"] == 100
-    cloud = WireStats("cloud", frames=2, query_bytes=200, image_bytes=1000, features_back_bytes=200)
-    summary = cloud.to_dict()
-    assert summary["image_bytes_per_frame"] == 500
-    assert summary["master_to_cloud_bytes_per_frame"] == 600
-    assert summary["cloud_to_master_bytes_per_frame"] == 100
+    stats = WireStats(frames=4, query_bytes=400)
+    assert stats.to_dict() == {"frames": 4, "query_features_bytes_per_frame": 100}
 
 
 def test_database_locations():

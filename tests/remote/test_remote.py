@@ -10,11 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
+from cloudvslam.assembly import load_map, started_backend
 from cloudvslam.camera import CameraFeed, CameraPlayer
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.errors import BackendError
-from cloudvslam.pipeline import load_map, localize_dataset, started_backend
+from cloudvslam.pipeline import localize_dataset
 from cloudvslam.playback import Waker, run_sequence
 from cloudvslam.remote.client import RemoteMaster
 from cloudvslam.remote.protocol import (
@@ -175,7 +176,7 @@ def test_a_camera_process_feeds_every_frame_in_real_time(
         config = LocalizationConfig()
         loaded = load_map(small_room_db)
         with started_backend(config, small_room_db, loaded) as backend:
-            from cloudvslam.pipeline import make_localizer
+            from cloudvslam.assembly import make_localizer
 
             localizer = make_localizer(loaded, config, backend)
             waker = Waker()

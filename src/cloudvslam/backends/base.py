@@ -10,12 +10,9 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from typing import Protocol
 
-from cloudvslam.config import FeatureSettings
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import BackendError
-from cloudvslam.localization import FeatureExtraction
 from cloudvslam.search.rounds import RoundEngine, RoundSettings, SearchRound, Transport
 from cloudvslam.types import QueryFeatures, SearchTask
 
@@ -28,14 +25,6 @@ DEFAULT_FRAME_PERIOD_S = 1.0 / 30.0
 WARM_UP_TIMEOUT_S = 120.0
 
 
-class CloudExtraction(Protocol):
-    """An optional capability of a transport: ORB on the cluster (the robot sends images)."""
-
-    def cloud_extractor(
-        self, feature_settings: FeatureSettings, codec: str
-    ) -> FeatureExtraction: ...
-
-
 class SearchBackend:
     """The round engine over one transport.
 
@@ -44,7 +33,6 @@ class SearchBackend:
         round_settings: Hedging and waiting of the engine.
         networked: Whether the workers sit behind a network (then realtime frames get a
             deadline by default, see ``deadline_for``).
-        cloud_extraction: The transport's cloud-side feature extraction, if it has one.
     """
 
     def __init__(
@@ -52,12 +40,10 @@ class SearchBackend:
         transport: Transport,
         round_settings: RoundSettings | None = None,
         networked: bool = False,
-        cloud_extraction: CloudExtraction | None = None,
     ) -> None:
         self.transport = transport
         self.engine = RoundEngine(transport, round_settings)
         self.networked = networked
-        self.cloud_extraction = cloud_extraction
 
     @property
     def name(self) -> str:

@@ -1,4 +1,4 @@
-"""The explicit registry of backends: name -> factory, and ``make_backend``.
+"""The explicit registry of backends (where the search rounds run): name -> factory.
 
 Each factory imports its transport when called, so that importing the registry imports
 neither Ray nor ROS; transports import ``backends.base``, never this module.
@@ -40,7 +40,7 @@ def _ray(
     from cloudvslam.backends.ray.transport import RayTransport
 
     transport = RayTransport.from_settings(settings, database, task_settings, landmarks)
-    return SearchBackend(transport, networked=True, cloud_extraction=transport)
+    return SearchBackend(transport, networked=True)
 
 
 def _ros(

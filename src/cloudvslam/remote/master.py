@@ -16,13 +16,13 @@ import threading
 import time
 from dataclasses import dataclass
 
+from cloudvslam.assembly import LoadedMap, make_localizer
 from cloudvslam.backends.base import SearchBackend
 from cloudvslam.config import LocalizationConfig
 from cloudvslam.errors import FrameError
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.image_codec import decode_image
 from cloudvslam.localization import Localizer
-from cloudvslam.pipeline import LoadedMap, make_localizer
 from cloudvslam.remote.protocol import FrameMessage
 from cloudvslam.types import Frame, LocalizationResult, QueryFeatures, Status
 

@@ -20,10 +20,10 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from cloudvslam.assembly import LoadedMap, load_map, started_backend
 from cloudvslam.backends.base import SearchBackend
 from cloudvslam.config import LocalizationConfig
 from cloudvslam.errors import CloudVslamError, ConfigError
-from cloudvslam.pipeline import LoadedMap, load_map, started_backend
 from cloudvslam.remote.master import MasterSession
 from cloudvslam.remote.protocol import (
     BYE,

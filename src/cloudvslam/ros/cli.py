@@ -206,7 +206,7 @@ def localize(
     import rospy
 
     from cloudvslam import config as settings_module
-    from cloudvslam.pipeline import load_map, make_localizer, task_settings_of
+    from cloudvslam.assembly import load_map, make_localizer, task_settings_of
     from cloudvslam.ros.backend import HEARTBEAT_TIMEOUT_S, STARTUP_TIMEOUT_S
     from cloudvslam.ros.localizer_node import LocalizerNode, LocalizerNodeOptions
     from cloudvslam.ros.node import init_node, parameter, remapping_arguments

@@ -25,6 +25,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import threading
 import time
 import uuid
 from collections.abc import Collection, Mapping
@@ -38,7 +39,6 @@ import ray
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from cloudvslam.backends.ray.deploy import job_runtime_env, runtime_env
-from cloudvslam.backends.ray.features import CloudFeatureExtractor, WireStats
 from cloudvslam.backends.ray.runtime import (
     ACTOR_PREFIX,
     NAMESPACE,
@@ -48,8 +48,9 @@ from cloudvslam.backends.ray.runtime import (
     eligible_nodes,
     list_nodes,
 )
+from cloudvslam.backends.ray.wire_stats import WireStats
 from cloudvslam.backends.ray.worker import NodeWorker, load_map_on_node, percentiles
-from cloudvslam.config import BackendSettings, FeatureSettings
+from cloudvslam.config import BackendSettings
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import BackendError, ConfigError
 from cloudvslam.search.rounds import Answer, RoundKey, TransportEvent, WorkerKey, WorkerLost
@@ -161,9 +162,11 @@ class RayTransport:
         self._map_bytes = 0
         self._node_maps: dict[str, Any] = {}
         self._suspect_nodes: dict[str, float] = {}
-        self._feature_service: Any = None
         self.wire = WireStats()
         self._counts: collections.Counter = collections.Counter()
+        # Several robots' rounds may use one transport from their threads; Ray calls are
+        # made and collected under this lock, waited for without it.
+        self._lock = threading.RLock()
         self._connection: RayConnection | None = connect(address, runtime_env=job_runtime_env())
         try:
             if map_mode == "object_store":
@@ -216,9 +219,16 @@ class RayTransport:
     # ---- the transport ------------------------------------------------------------------
 
     def workers(self) -> list[WorkerKey]:
-        return sorted(slot for slot, host in self._host_of.items() if host.usable)
+        with self._lock:
+            return sorted(slot for slot, host in self._host_of.items() if host.usable)
 
     def send(
+        self, round_key: RoundKey, query: QueryFeatures, work: Mapping[WorkerKey, list[SearchTask]]
+    ) -> None:
+        with self._lock:
+            self._send(round_key, query, work)
+
+    def _send(
         self, round_key: RoundKey, query: QueryFeatures, work: Mapping[WorkerKey, list[SearchTask]]
     ) -> None:
         by_host: dict[int, tuple[_Host, list]] = {}
@@ -246,36 +256,48 @@ class RayTransport:
             host.calls += 1
 
     def poll(self, timeout_s: float) -> list[TransportEvent]:
-        self._housekeeping()
-        if not self._events and self._calls:
-            refs = list(self._calls)
+        with self._lock:
+            self._housekeeping()
+            refs = list(self._calls) if not self._events else []
+        if refs:  # waited for without the lock: other robots' rounds may send meanwhile
             done, _ = ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
+        else:
+            done = []
+            with self._lock:
+                idle = not self._events
+            if idle:
+                time.sleep(min(timeout_s, 0.01))
+        with self._lock:
             for ref in done:
                 call = self._calls.pop(ref, None)
                 if call is not None:  # else dropped with an actor replaced meanwhile
                     self._collect(ref, call)
-        elif not self._events:
-            time.sleep(min(timeout_s, 0.01))
-        events, self._events = self._events, []
+            events, self._events = self._events, []
         return events
 
     def wait_for_workers(self, timeout_s: float) -> list[WorkerKey]:
         give_up = time.perf_counter() + timeout_s
         while True:
-            self._housekeeping()
+            with self._lock:
+                self._housekeeping()
+                hosts = list(self._hosts.values())
             usable = self.workers()
             remaining = give_up - time.perf_counter()
             if usable or remaining <= 0:
                 return usable
-            watched = [host.ready_ref for host in self._hosts.values() if host.state == "starting"]
-            watched += [ref for host in self._hosts.values() for ref in host.late]
-            watched += [h.probe_ref for h in self._hosts.values() if h.probe_ref is not None]
+            watched = [host.ready_ref for host in hosts if host.state == "starting"]
+            watched += [ref for host in hosts for ref in list(host.late)]
+            watched += [host.probe_ref for host in hosts if host.probe_ref is not None]
             if watched:
                 ray.wait(watched, num_returns=1, timeout=min(remaining, RETRY_START_S))
             else:
                 time.sleep(min(remaining, 0.05))
 
     def abandon(self, round_key: RoundKey, workers: Collection[WorkerKey]) -> None:
+        with self._lock:
+            self._abandon(round_key, workers)
+
+    def _abandon(self, round_key: RoundKey, workers: Collection[WorkerKey]) -> None:
         hosts = {id(self._host_of[int(slot)]): self._host_of[int(slot)] for slot in workers}
         key = (round_key.engine, round_key.number)
         for host in hosts.values():
@@ -514,20 +536,12 @@ class RayTransport:
 
     # ---- the rest -----------------------------------------------------------------------
 
-    def cloud_extractor(
-        self, feature_settings: FeatureSettings, codec: str
-    ) -> CloudFeatureExtractor:
-        """A feature extractor that ships images to a cloud actor running ORB (the paper's
-        split), for the localizer's ``extractor``; see ``ray.features``."""
-        from cloudvslam.backends.ray.features import start_feature_service
-
-        if self._feature_service is None:
-            self._feature_service = start_feature_service(feature_settings, self._run_id)
-        self.wire.extract_on = "cloud"
-        return CloudFeatureExtractor(self._feature_service, codec, self.wire, feature_settings)
-
     def describe(self) -> dict:
         nodes = list_nodes() if ray.is_initialized() else []
+        with self._lock:
+            return self._describe(nodes)
+
+    def _describe(self, nodes: list[NodeInfo]) -> dict:
         return {
             "backend": self.name,
             "address": self._address,
@@ -593,11 +607,7 @@ class RayTransport:
                 if host.handle is not None:
                     with contextlib.suppress(Exception):
                         ray.kill(host.handle, no_restart=True)
-            if self._feature_service is not None:
-                with contextlib.suppress(Exception):
-                    ray.kill(self._feature_service, no_restart=True)
         self._hosts, self._host_of, self._calls = {}, {}, {}
-        self._feature_service = None
         self._map_ref, self._node_maps = None, {}
         self._connection.disconnect()
         self._connection = None

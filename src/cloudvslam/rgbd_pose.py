@@ -1,0 +1,301 @@
+"""The pose of an RGB-D query against map points, using the query's own (registered) depth.
+
+A colour-only query gives 2D-3D correspondences (PnP); with depth registered to the colour
+image, each matched keypoint with a valid depth is also a 3D point in the query camera, so the
+pose can be found from 3D-3D correspondences (three-point RANSAC with the closed-form rigid
+fit of Umeyama / Kabsch) and refined on both kinds of residual at once: reprojection error in
+pixels for every match, and depth error for the matches that have a depth, each divided by its
+expected noise. The Kinect's depth noise grows with the square of the distance (K. Khoshelham
+and S. O. Elberink, "Accuracy and Resolution of Kinect Depth Data for Indoor Mapping
+Applications", Sensors 12(2), 2012: about 1.5 mm at 1 m, 4 cm at 5 m), so a far point's
+depth counts less than a near one's. The refinement is Gauss-Newton with Huber weights
+(iteratively reweighted least squares), the usual robust choice in RGB-D odometry (e.g.
+C. Kerl et al., "Robust Odometry Estimation for RGB-D Cameras", ICRA 2013).
+
+All functions are pure: arrays in, arrays out; poses are ``cam_from_world`` (4, 4) float64.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from cloudvslam.geometry import align_rigid, invert_pose, pose_from_rt
+from cloudvslam.types import Camera
+
+# Depth noise model sigma(z) = DEPTH_SIGMA_BASE_M + DEPTH_SIGMA_QUADRATIC * z**2 (metres):
+# Khoshelham and Elberink (2012) for the Kinect v1, plus a floor for quantisation and for the
+# registration of depth into the colour image.
+DEPTH_SIGMA_BASE_M = 0.002
+DEPTH_SIGMA_QUADRATIC = 0.0015
+
+
+def depth_sigma_m(depth_m: np.ndarray) -> np.ndarray:
+    """Expected standard deviation (m) of a depth measurement at ``depth_m`` (m)."""
+    return DEPTH_SIGMA_BASE_M + DEPTH_SIGMA_QUADRATIC * np.square(depth_m)
+
+
+def keypoint_depths(keypoints_uv: np.ndarray, depth_m: np.ndarray, camera: Camera) -> np.ndarray:
+    """Depth at each keypoint's nearest pixel of a depth map registered to the colour image.
+
+    Args:
+        keypoints_uv: (N, 2) colour pixel coordinates.
+        depth_m: (H, W) metres, NaN or <= 0 where invalid; if its size differs from the
+            camera's, coordinates are scaled to it.
+        camera: The colour camera.
+
+    Returns:
+        (N,) float64 metres, NaN where invalid.
+    """
+    height, width = depth_m.shape
+    columns = np.round((keypoints_uv[:, 0] + 0.5) * width / camera.width - 0.5).astype(int)
+    rows = np.round((keypoints_uv[:, 1] + 0.5) * height / camera.height - 0.5).astype(int)
+    inside = (columns >= 0) & (columns < width) & (rows >= 0) & (rows < height)
+    depth = np.full(len(keypoints_uv), np.nan)
+    depth[inside] = depth_m[rows[inside], columns[inside]]
+    with np.errstate(invalid="ignore"):
+        depth[~(depth > 0)] = np.nan
+    return depth
+
+
+def back_project(keypoints_uv: np.ndarray, depth_m: np.ndarray, camera: Camera) -> np.ndarray:
+    """(N, 3) camera-frame points of (N, 2) pixels at (N,) depths (NaN rows stay NaN)."""
+    return np.column_stack(
+        [
+            (keypoints_uv[:, 0] - camera.cx) / camera.fx * depth_m,
+            (keypoints_uv[:, 1] - camera.cy) / camera.fy * depth_m,
+            depth_m,
+        ]
+    )
+
+
+@dataclass
+class RigidEstimate:
+    """A pose from 3D-3D correspondences.
+
+    Attributes:
+        cam_from_world: (4, 4) pose.
+        inliers: (N,) bool over the correspondences given.
+    """
+
+    cam_from_world: np.ndarray
+    inliers: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return int(self.inliers.sum())
+
+
+def rigid_ransac(
+    points_cam: np.ndarray,
+    points_world: np.ndarray,
+    threshold_m: float = 0.02,
+    sigmas: float = 3.0,
+    iterations: int = 200,
+    confidence: float = 0.999,
+    seed: int = 0,
+) -> RigidEstimate | None:
+    """Three-point RANSAC for ``cam_from_world`` from 3D-3D correspondences, refit on inliers.
+
+    A correspondence is an inlier when its residual is below ``threshold_m`` or ``sigmas``
+    times the depth noise at its distance, whichever is larger, so far points (noisier) are
+    not rejected for noise alone.
+
+    Args:
+        points_cam: (N, 3) query points in the camera frame (metres).
+        points_world: (N, 3) map points in the world frame; rows with NaN are never used.
+        threshold_m: Smallest inlier distance, metres.
+        sigmas: Inlier distance in multiples of ``depth_sigma_m`` of the camera point's depth.
+        iterations: At most this many minimal samples.
+        confidence: Stop early once a sample without outliers was drawn with this probability.
+        seed: Seed of the sampling.
+
+    Returns:
+        The estimate with most inliers (at least 3), or None.
+    """
+    count = len(points_cam)
+    usable = np.isfinite(points_cam).all(axis=1) & np.isfinite(points_world).all(axis=1)
+    rows = np.nonzero(usable)[0]
+    if len(rows) < 3:
+        return None
+    cam, world = points_cam[rows], points_world[rows]
+    limit = np.maximum(threshold_m, sigmas * depth_sigma_m(cam[:, 2]))
+    rng = np.random.default_rng(seed)
+    best_inliers = np.zeros(len(rows), dtype=bool)
+    needed, drawn = iterations, 0
+    while drawn < min(iterations, needed):
+        drawn += 1
+        sample = rng.choice(len(rows), 3, replace=False)
+        # Degenerate (near-collinear) samples give no rotation.
+        a, b, c = cam[sample]
+        if np.linalg.norm(np.cross(b - a, c - a)) < 1e-6:
+            continue
+        cam_from_world = align_rigid(world[sample], cam[sample])
+        residual = np.linalg.norm(
+            world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3] - cam, axis=1
+        )
+        inliers = residual < limit
+        if inliers.sum() > best_inliers.sum():
+            best_inliers = inliers
+            share = inliers.mean()
+            if share >= 1.0:
+                needed = drawn
+            elif share > 0:
+                needed = int(np.ceil(np.log(1 - confidence) / np.log(1 - share**3)))
+    if best_inliers.sum() < 3:
+        return None
+    # Refit on the inliers, then recount once with the refined pose.
+    cam_from_world = align_rigid(world[best_inliers], cam[best_inliers])
+    residual = np.linalg.norm(
+        world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3] - cam, axis=1
+    )
+    inliers = residual < limit
+    if inliers.sum() >= 3:
+        cam_from_world = align_rigid(world[inliers], cam[inliers])
+    else:
+        inliers = best_inliers
+    mask = np.zeros(count, dtype=bool)
+    mask[rows[inliers]] = True
+    return RigidEstimate(cam_from_world, mask)
+
+
+@dataclass
+class RefinedPose:
+    """The outcome of ``refine_rgbd``.
+
+    Attributes:
+        cam_from_world: (4, 4) refined pose.
+        reprojection_inliers: (N,) bool: matches reprojecting within ``inlier_px``.
+        depth_inliers: (N,) bool: matches with a depth whose depth error is within
+            ``inlier_sigmas`` of the noise model.
+        iterations: Gauss-Newton steps taken.
+    """
+
+    cam_from_world: np.ndarray
+    reprojection_inliers: np.ndarray
+    depth_inliers: np.ndarray
+    iterations: int
+
+
+def refine_rgbd(
+    cam_from_world: np.ndarray,
+    points_world: np.ndarray,
+    keypoints_uv: np.ndarray,
+    keypoint_depth_m: np.ndarray,
+    camera: Camera,
+    pixel_sigma: float = 1.0,
+    depth_weight: float = 1.0,
+    huber: float = 2.0,
+    iterations: int = 10,
+    inlier_px: float = 4.0,
+    inlier_sigmas: float = 3.0,
+) -> RefinedPose:
+    """Refine a pose on reprojection and depth residuals jointly (robust Gauss-Newton).
+
+    Residuals, each divided by its expected noise: ``(u, v)`` reprojection error over
+    ``pixel_sigma`` for every correspondence, and ``z_predicted - z_measured`` over
+    ``depth_sigma_m(z_measured)`` (times ``depth_weight``) where the keypoint has a depth.
+    Huber weights (threshold ``huber`` in those units) keep outliers from pulling.
+
+    Args:
+        cam_from_world: (4, 4) initial pose.
+        points_world: (N, 3) map points (world frame, metres).
+        keypoints_uv: (N, 2) matched query keypoints (pixels).
+        keypoint_depth_m: (N,) query depth at the keypoints (metres), NaN where there is none.
+        camera: The query camera.
+        pixel_sigma: Keypoint noise, pixels.
+        depth_weight: Scale of the depth residuals' weight; 0 gives plain (robust) PnP
+            refinement.
+        huber: Huber threshold in standard deviations.
+        iterations: At most this many Gauss-Newton steps.
+        inlier_px: Reprojection error of an inlier (for the returned masks).
+        inlier_sigmas: Depth error of a depth inlier, in standard deviations.
+
+    Returns:
+        The refined pose and its inlier masks. The initial pose is returned unchanged when
+        fewer than 6 correspondences lie in front of the camera.
+    """
+    points_world = np.asarray(points_world, dtype=np.float64)
+    keypoints_uv = np.asarray(keypoints_uv, dtype=np.float64)
+    measured = np.asarray(keypoint_depth_m, dtype=np.float64)
+    usable = np.isfinite(points_world).all(axis=1)
+    has_depth = usable & np.isfinite(measured) & (depth_weight > 0)
+    depth_scale = np.where(has_depth, depth_weight / depth_sigma_m(np.nan_to_num(measured)), 0.0)
+    pose = np.array(cam_from_world, dtype=np.float64)
+    steps = 0
+    for _ in range(iterations):
+        points_cam = points_world @ pose[:3, :3].T + pose[:3, 3]
+        front = usable & (points_cam[:, 2] > 1e-3)
+        if front.sum() < 6:
+            break
+        x, y, z = points_cam[front].T
+        inverse = 1.0 / z
+        u = camera.fx * x * inverse + camera.cx
+        v = camera.fy * y * inverse + camera.cy
+        # Jacobians of (u, v, z) with respect to a left perturbation
+        # exp([omega, t]) of cam_from_world: d point = -[point]x omega + t.
+        zeros = np.zeros_like(z)
+        du_dp = np.stack([camera.fx * inverse, zeros, -camera.fx * x * inverse**2], axis=1)
+        dv_dp = np.stack([zeros, camera.fy * inverse, -camera.fy * y * inverse**2], axis=1)
+        dz_dp = np.stack([zeros, zeros, np.ones_like(z)], axis=1)
+        point = np.stack([x, y, z], axis=1)
+
+        def twist_jacobian(d_dp: np.ndarray, point: np.ndarray = point) -> np.ndarray:
+            # d/d omega of (d_dp . (omega x p)) = p x d_dp; d/dt = d_dp.
+            return np.hstack([np.cross(point, d_dp), d_dp])
+
+        rows_uv = keypoints_uv[front]
+        residual_u = (u - rows_uv[:, 0]) / pixel_sigma
+        residual_v = (v - rows_uv[:, 1]) / pixel_sigma
+        scale_z = depth_scale[front]
+        residual_z = np.where(scale_z > 0, (z - np.nan_to_num(measured[front])) * scale_z, 0.0)
+        jacobian = np.vstack(
+            [
+                twist_jacobian(du_dp) / pixel_sigma,
+                twist_jacobian(dv_dp) / pixel_sigma,
+                twist_jacobian(dz_dp) * scale_z[:, None],
+            ]
+        )
+        residual = np.concatenate([residual_u, residual_v, residual_z])
+        # Huber weights: a match is downweighted by its reprojection error as a whole.
+        pixel_error = np.hypot(residual_u, residual_v)
+        weight_uv = np.where(pixel_error <= huber, 1.0, huber / np.maximum(pixel_error, 1e-12))
+        magnitude_z = np.abs(residual_z)
+        weight_z = np.where(magnitude_z <= huber, 1.0, huber / np.maximum(magnitude_z, 1e-12))
+        weight = np.concatenate([weight_uv, weight_uv, weight_z])
+        weighted = jacobian * weight[:, None]
+        normal = weighted.T @ jacobian
+        gradient = weighted.T @ residual
+        try:
+            step = -np.linalg.solve(normal + 1e-9 * np.eye(6), gradient)
+        except np.linalg.LinAlgError:
+            break
+        update = pose_from_rt(cv2.Rodrigues(step[:3].reshape(3, 1))[0], step[3:])
+        pose = update @ pose
+        steps += 1
+        if np.linalg.norm(step[:3]) < 1e-7 and np.linalg.norm(step[3:]) < 1e-7:
+            break
+    points_cam = points_world @ pose[:3, :3].T + pose[:3, 3]
+    front = usable & (points_cam[:, 2] > 1e-3)
+    safe = np.where(front, points_cam[:, 2], 1.0)
+    projected = np.column_stack(
+        [
+            camera.fx * points_cam[:, 0] / safe + camera.cx,
+            camera.fy * points_cam[:, 1] / safe + camera.cy,
+        ]
+    )
+    reprojection = front & (np.linalg.norm(projected - keypoints_uv, axis=1) < inlier_px)
+    with np.errstate(invalid="ignore"):
+        depth_ok = (
+            front
+            & np.isfinite(measured)
+            & (np.abs(points_cam[:, 2] - measured) < inlier_sigmas * depth_sigma_m(measured))
+        )
+    return RefinedPose(pose, reprojection, depth_ok, steps)
+
+
+def world_from_cam_of(cam_from_world: np.ndarray) -> np.ndarray:
+    """``world_from_cam`` of a ``cam_from_world`` pose (for callers that report the former)."""
+    return invert_pose(cam_from_world)
