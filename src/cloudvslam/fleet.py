@@ -25,6 +25,7 @@ import threading
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import cv2
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -145,10 +146,13 @@ def run_fleet(
     Raises:
         ConfigError, DatasetError, DatabaseError, BackendError: Before any robot starts.
     """
-    datasets, selections = {}, {}
+    datasets: dict[str, Dataset] = {}
+    selections: dict[str, FrameSelection] = {}
     for robot in robots:  # every input is checked before any robot starts
         dataset = open_dataset(robot.dataset)
-        datasets[robot.name] = ScaledCamera(dataset, robot.scale) if robot.scale != 1.0 else dataset
+        if robot.scale != 1.0:  # the protocol, for a smaller camera
+            dataset = cast(Dataset, ScaledCamera(dataset, robot.scale))
+        datasets[robot.name] = dataset
         selections[robot.name] = _selection(robot.frames)
         if not selections[robot.name].indices(len(dataset)):
             raise ConfigError(f"robot {robot.name}: frames {robot.frames} select no frame")

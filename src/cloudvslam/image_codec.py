@@ -77,6 +77,7 @@ def decode_image(encoded: EncodedImage) -> np.ndarray:
     Raises:
         FrameError: If the payload does not decode, or not to the announced shape.
     """
+    image: np.ndarray | None
     if encoded.codec == "raw":
         image = np.asarray(encoded.payload)
     else:

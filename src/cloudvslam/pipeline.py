@@ -21,10 +21,10 @@ from cloudvslam.assembly import load_map, make_localizer, started_backend
 from cloudvslam.backends.base import deadline_for
 from cloudvslam.config import LocalizationConfig
 from cloudvslam.datasets import (
-    DATASET_FORMATS,
     Dataset,
     FrameSelection,
     Intrinsics,
+    detect_format,
     open_dataset,
 )
 from cloudvslam.datasets.tum import read_trajectory
@@ -283,9 +283,18 @@ def evaluate_path(
     truth_path = Path(truth_path)
     if not truth_path.exists():
         raise DatasetError(f"{truth_path}: no such dataset or ground-truth file")
-    if truth_path.is_dir() or any(reader.detect(truth_path) for reader in DATASET_FORMATS.values()):
+    if truth_path.is_dir() or _is_dataset(truth_path):
         truth_ns, truth_poses = ground_truth_of(open_dataset(truth_path, intrinsics))
     else:
         truth_ns, truth_poses = read_trajectory(truth_path)
     wall_s = metrics.get("run", {}).get("wall_s")
     return evaluate(stamps, poses, truth_ns, truth_poses, log, wall_s)
+
+
+def _is_dataset(path: Path) -> bool:
+    """Whether a file is a dataset (a bag) rather than a trajectory."""
+    try:
+        detect_format(path)
+    except DatasetError:
+        return False
+    return True

@@ -238,11 +238,12 @@ class ProcessTransport:
 
     def _collect(self, timeout_s: float) -> None:
         """Receive what the workers sent within ``timeout_s`` (receive lock held)."""
-        by_connection = {worker.connection: worker for worker in self._workers}
-        for connection in wait(list(by_connection), timeout=timeout_s):
-            worker = by_connection[connection]
+        by_connection = {id(worker.connection): worker for worker in self._workers}
+        connections = [worker.connection for worker in self._workers]
+        for connection in wait(connections, timeout=timeout_s):
+            worker = by_connection[id(connection)]
             try:
-                message = connection.recv()
+                message = worker.connection.recv()
             except (EOFError, OSError):
                 self._events.append(
                     WorkerLost(worker.index, f"exited (exit code {worker.process.exitcode})")

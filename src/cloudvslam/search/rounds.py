@@ -27,7 +27,7 @@ import random
 import threading
 import time
 from collections import Counter
-from collections.abc import Collection, Hashable, Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -36,7 +36,7 @@ from cloudvslam.types import QueryFeatures, SearchTask, TaskResult
 
 logger = logging.getLogger(__name__)
 
-WorkerKey = Hashable
+WorkerKey = int
 """How a transport names one of its workers (a slot index, a ROS worker id)."""
 
 
@@ -145,7 +145,7 @@ class _Round:
     pending: dict[int, SearchTask]
     owner: dict[int, WorkerKey] = field(default_factory=dict)
     results: dict[int, TaskResult] = field(default_factory=dict)
-    retries: Counter = field(default_factory=Counter)
+    retries: Counter[int] = field(default_factory=Counter)
     lost: list[WorkerKey] = field(default_factory=list)
 
 
@@ -166,7 +166,7 @@ class RoundEngine:
         self._arrived = threading.Condition(self._lock)
         self._polling = False
         self._active: dict[RoundKey, _Round] = {}
-        self._counts: Counter = Counter()
+        self._counts: Counter[str] = Counter()
 
     @property
     def counts(self) -> dict[str, int]:

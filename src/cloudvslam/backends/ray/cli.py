@@ -7,7 +7,7 @@ inside the commands only.
 from __future__ import annotations
 
 import json
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 from rich.console import Console
@@ -73,7 +73,7 @@ def status(
         console.print("no cloudvslam workers are running on this cluster")
         return
     workers = Table(title="cloudvslam search actors, one per node (latency over their last tasks)")
-    columns = (
+    columns: tuple[tuple[str, Literal["left", "right"]], ...] = (
         ("run", "left"),
         ("actor on", "left"),
         ("threads", "right"),

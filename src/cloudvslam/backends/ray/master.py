@@ -18,6 +18,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import ray
@@ -66,7 +67,7 @@ class CloudMaster:
         )
         # The search workers: a transport of the master's own, on this same cluster.
         self._backend = make_backend(
-            settings.backend, "in-memory", task_settings_of(settings), loaded.landmark_map
+            settings.backend, Path("in-memory"), task_settings_of(settings), loaded.landmark_map
         )
         self._backend.warm_up(loaded.landmark_map)
         self._session = MasterSession(loaded, settings, self._backend, robot)
@@ -120,7 +121,7 @@ class RayCloudMaster:
         self.bytes_up = 0
         self.bytes_down = 0
         try:
-            self._master = CloudMaster.options(
+            self._master = CloudMaster.options(  # type: ignore[attr-defined]
                 name=f"{ACTOR_PREFIX}-master-{time.time_ns()}",
                 namespace=NAMESPACE,
                 runtime_env=runtime_env(),

@@ -11,6 +11,7 @@ import logging
 import os
 import socket
 from dataclasses import dataclass
+from typing import Any
 
 from cloudvslam.errors import BackendError, ConfigError
 
@@ -76,7 +77,7 @@ def connect(
             ) from None
     if address and address not in ("auto", "local") and not address.startswith("ray://"):
         check_reachable(address)
-    options = {
+    options: dict[str, Any] = {
         "namespace": NAMESPACE,
         "runtime_env": runtime_env,
         "logging_level": logging.WARNING,

@@ -123,7 +123,7 @@ def _ask_workers(names: list[str], timeout_s: float) -> list[WorkerStatus]:
     import ray
 
     statuses: dict[str, WorkerStatus] = {}
-    refs = {}
+    refs: dict = {}
     for name in names:
         run = name[len(ACTOR_PREFIX) + 1 :].split("-node-")[0]
         statuses[name] = WorkerStatus(name=name, run=run, answered=False)

@@ -392,7 +392,7 @@ class RayTransport:
         }
         if self._node_resource:
             options["resources"] = {self._node_resource: 0.001}
-        host.handle = NodeWorker.options(**options).remote(
+        host.handle = NodeWorker.options(**options).remote(  # type: ignore[attr-defined]
             node.ip, host.generation, _threads(host), landmark_map, self._task_settings, source
         )
         host.ready_ref = host.handle.ready.remote()

@@ -76,7 +76,7 @@ def percentiles(values: Iterable[float]) -> dict[str, float | None]:
     return {"p50": float(np.percentile(array, 50)), "p95": float(np.percentile(array, 95))}
 
 
-@ray.remote(
+@ray.remote(  # type: ignore[call-overload]  # Ray's stubs lack concurrency_groups
     num_cpus=0,
     max_restarts=0,
     max_task_retries=0,
