@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
 from cloudvslam.config import FeatureSettings
-from cloudvslam.errors import FrameError
+from cloudvslam.errors import ConfigError, FrameError
 from cloudvslam.geometry import transform_points
 from cloudvslam.types import DESCRIPTOR_BYTES, Camera, Features
+
+_MAX_FEATURES = 1_000_000
+_MIN_DOWNSCALE = 1e-3  # smaller leaves no image to extract from (and overflows sizes)
 
 
 def empty_features() -> Features:
@@ -25,6 +30,9 @@ class FeatureExtractor:
         n_features, scale_factor, n_levels, fast_threshold, edge_threshold: ORB parameters.
         downscale: Resize factor applied before extraction (<= 1); keypoints are returned in
             full-resolution pixel coordinates.
+
+    Raises:
+        ConfigError: If a setting is out of range (OpenCV would fail or allocate wildly).
     """
 
     def __init__(
@@ -36,42 +44,95 @@ class FeatureExtractor:
         edge_threshold: int = 31,
         downscale: float = 1.0,
     ) -> None:
-        self.downscale = downscale
+        problems = [
+            f"{name} {value!r}"
+            for name, value, valid in (
+                ("n_features", n_features, 0 < n_features <= _MAX_FEATURES),
+                ("scale_factor", scale_factor, 1.0 < scale_factor <= 4.0),
+                ("n_levels", n_levels, 0 < n_levels <= 32),
+                ("fast_threshold", fast_threshold, 0 < fast_threshold < 255),
+                ("edge_threshold", edge_threshold, 0 < edge_threshold <= 1000),
+                ("downscale", downscale, _MIN_DOWNSCALE <= downscale <= 1.0),
+            )
+            if not valid
+        ]
+        if problems:
+            raise ConfigError(f"ORB settings out of range: {', '.join(problems)}")
+        self.downscale = float(downscale)
+        self.scale_factor = float(scale_factor)
+        self.n_levels = int(n_levels)
         self._orb = cv2.ORB_create(
-            nfeatures=n_features,
-            scaleFactor=scale_factor,
-            nlevels=n_levels,
-            edgeThreshold=edge_threshold,
+            nfeatures=int(n_features),
+            scaleFactor=self.scale_factor,
+            nlevels=self.n_levels,
+            edgeThreshold=int(edge_threshold),
             patchSize=31,
-            fastThreshold=fast_threshold,
+            fastThreshold=int(fast_threshold),
         )
 
     @classmethod
     def from_settings(cls, settings: FeatureSettings) -> FeatureExtractor:
         return cls(**settings.model_dump())
 
+    def min_image_side(self) -> int:
+        """The smallest image side (pixels, before ``downscale``) this ORB can take: every
+        pyramid level must keep at least one pixel (OpenCV fails on empty levels)."""
+        smallest_level = self.scale_factor ** (self.n_levels - 1)
+        return math.ceil(smallest_level / self.downscale)
+
     def extract(self, image: np.ndarray, source: str = "image") -> Features:
-        """ORB keypoints and descriptors of a BGR or grey image.
+        """ORB keypoints and descriptors of a BGR, BGRA or grey image.
 
         Args:
-            image: (H, W, 3) uint8 BGR or (H, W) uint8 grey.
+            image: (H, W, 3) uint8 BGR, (H, W, 4) BGRA, (H, W, 1) or (H, W) uint8 grey.
             source: Name used in error messages.
 
         Returns:
             Features; empty (0 rows) when the image has no corners.
 
         Raises:
-            FrameError: If the image is not a uint8 image of a usable size.
+            FrameError: If the image is not a uint8 image, or is too small for the ORB
+                pyramid (any image OpenCV's ORB cannot take); never ``cv2.error``.
         """
-        if image is None or image.dtype != np.uint8 or image.ndim not in (2, 3) or image.size == 0:
-            shape = None if image is None else (image.dtype, image.shape)
-            raise FrameError(f"{source}: not a uint8 grey or BGR image ({shape})")
-        grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-        if self.downscale != 1.0:
-            grey = cv2.resize(
-                grey, None, fx=self.downscale, fy=self.downscale, interpolation=cv2.INTER_AREA
+        if (
+            not isinstance(image, np.ndarray)
+            or image.dtype != np.uint8
+            or image.ndim not in (2, 3)
+            or (image.ndim == 3 and image.shape[2] not in (1, 3, 4))
+            or image.size == 0
+        ):
+            shape = (image.dtype, image.shape) if isinstance(image, np.ndarray) else type(image)
+            raise FrameError(f"{source}: not a uint8 grey, BGR or BGRA image ({shape})")
+        height, width = image.shape[:2]
+        smallest = self.min_image_side()
+        if min(height, width) < smallest:
+            raise FrameError(
+                f"{source}: a {width}x{height} image is too small for ORB with "
+                f"{self.n_levels} levels at scale {self.scale_factor:g}"
+                + (f" after downscale {self.downscale:g}" if self.downscale != 1.0 else "")
+                + f" (needs at least {smallest} pixels on each side)"
             )
-        keypoints, descriptors = self._orb.detectAndCompute(grey, None)
+        try:
+            if image.ndim == 2:
+                grey = image
+            elif image.shape[2] == 1:
+                grey = image[:, :, 0]
+            else:
+                code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+                grey = cv2.cvtColor(image, code)
+            grey = np.ascontiguousarray(grey)
+            if self.downscale != 1.0:
+                size = (
+                    max(1, round(width * self.downscale)),
+                    max(1, round(height * self.downscale)),
+                )
+                grey = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+            keypoints, descriptors = self._orb.detectAndCompute(grey, None)
+        except cv2.error as error:
+            message = str(error).strip().splitlines()[-1] if str(error).strip() else "cv2.error"
+            raise FrameError(
+                f"{source}: OpenCV's ORB cannot take this {width}x{height} image ({message})"
+            ) from None
         if descriptors is None or len(keypoints) == 0:
             return empty_features()
         keypoints_uv = np.array([keypoint.pt for keypoint in keypoints], dtype=np.float32)

@@ -13,12 +13,13 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from cloudvslam.datasets.base import format_timestamp, parse_timestamp_ns
+from cloudvslam.datasets.base import format_timestamp, parse_timestamp_ns, read_text_file
 from cloudvslam.datasets.tum import read_trajectory, write_trajectory
 from cloudvslam.errors import DatasetError
 from cloudvslam.geometry import pose_from_tum, tum_from_pose
@@ -29,6 +30,7 @@ FRAME_LOG_FILE = "frames.csv"
 METRICS_FILE = "metrics.json"
 CONFIG_FILE = "config.json"
 PLOT_FILE = "trajectory.png"
+_MAX_VALUE = 1e12  # pose values and timings beyond this are corruption
 
 TIMING_COLUMNS = (*TIMING_STAGES, "end_to_end")
 POSE_COLUMNS = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
@@ -93,50 +95,82 @@ def read_frame_log(path: Path) -> list[LocalizationResult]:
     """Read a per-frame log written by ``write_frame_log``.
 
     Raises:
-        DatasetError: If the file is missing, lacks columns, or a row is malformed.
+        DatasetError: If the file is missing, not UTF-8, lacks columns, or a row is malformed
+            (naming the line).
     """
-    try:
-        text = Path(path).read_text()
-    except OSError as error:
-        raise DatasetError(f"{path}: cannot read frame log ({error.strerror})") from None
+    text = read_text_file(Path(path), "frame log")
     results = []
     reader = csv.DictReader(io.StringIO(text, newline=""))
-    missing = set(FRAME_LOG_COLUMNS) - set(reader.fieldnames or ())
+    try:
+        fieldnames = reader.fieldnames or ()
+    except csv.Error as error:
+        raise DatasetError(f"{path}:1: not a CSV header ({error})") from None
+    missing = set(FRAME_LOG_COLUMNS) - set(fieldnames)
     if missing:
         raise DatasetError(
             f"{path}: not a cloudvslam frame log (missing {', '.join(sorted(missing))})"
         )
-    for number, row in enumerate(reader, start=2):
-        try:
+    number = 1
+    try:
+        for row in reader:
+            number = reader.line_num
             results.append(_parse_row(row))
-        except (ValueError, KeyError) as error:
-            raise DatasetError(f"{path}:{number}: malformed row ({error})") from None
+    except csv.Error as error:
+        # The line being read when csv gave up is the one after those it counted.
+        raise DatasetError(f"{path}:{reader.line_num + 1}: not CSV ({error})") from None
+    except (ValueError, KeyError, TypeError) as error:
+        raise DatasetError(f"{path}:{number}: malformed row ({str(error)[:200]})") from None
     return results
 
 
-def _parse_row(row: dict[str, str]) -> LocalizationResult:
+def _parse_row(row: dict[str, str | None]) -> LocalizationResult:
+    if None in row or any(value is None for value in row.values()):
+        raise ValueError(f"expected {len(FRAME_LOG_COLUMNS)} columns")
     pose = None
     if row["tx"]:
-        pose = pose_from_tum(np.array([float(row[name]) for name in POSE_COLUMNS]))
+        values = np.array([_finite(row[name], name) for name in POSE_COLUMNS])
+        pose = pose_from_tum(values)
     return LocalizationResult(
-        frame_index=int(row["frame_index"]),
+        frame_index=_integer(row["frame_index"], "frame_index"),
         timestamp_ns=parse_timestamp_ns(row["timestamp"]),
         status=Status(row["status"]),
         stage=Stage(row["stage"]),
-        rounds=int(row["rounds"]),
-        landmarks_searched=int(row["landmarks_searched"]),
-        best_landmark_id=int(row["best_landmark"]) if row["best_landmark"] else None,
-        inliers=int(row["inliers"]),
-        matches=int(row["matches"]),
-        num_features=int(row["features"]),
+        rounds=_integer(row["rounds"], "rounds"),
+        landmarks_searched=_integer(row["landmarks_searched"], "landmarks_searched"),
+        best_landmark_id=_integer(row["best_landmark"], "best_landmark")
+        if row["best_landmark"]
+        else None,
+        inliers=_integer(row["inliers"], "inliers"),
+        matches=_integer(row["matches"], "matches"),
+        num_features=_integer(row["features"], "features"),
         world_from_cam=pose,
         pose_source=PoseSource(row["pose_source"]),
-        timings_ms={name: float(row[f"{name}_ms"]) for name in TIMING_COLUMNS if row[f"{name}_ms"]},
+        timings_ms={
+            name: _finite(row[f"{name}_ms"], f"{name}_ms")
+            for name in TIMING_COLUMNS
+            if row[f"{name}_ms"]
+        },
         partial=row["partial"] == "1",
-        retries=int(row["retries"]),
+        retries=_integer(row["retries"], "retries"),
         workers=row["workers"],
         message=row["message"],
     )
+
+
+def _integer(text: str, name: str) -> int:
+    if len(text) > 24:
+        raise ValueError(f"{name} {text[:24]!r}... is not an integer of int64")
+    value = int(text)
+    if not abs(value) < 2**63:
+        raise ValueError(f"{name} {text!r} is not an integer of int64")
+    return value
+
+
+def _finite(text: str, name: str) -> float:
+    value = float(text)
+    if not abs(value) <= _MAX_VALUE:
+        raise ValueError(f"{name} {text[:40]!r} is not a finite number within +-{_MAX_VALUE:.0e}")
+    return value
 
 
 def _format_ms(value: float | None) -> str:
@@ -171,7 +205,28 @@ def write_run(
 
 
 def write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=2, default=_json_default, allow_nan=True) + "\n")
+    """Write ``data`` as JSON; non-finite floats (NaN, infinities) become ``null``.
+
+    Python's ``json`` would write bare ``NaN`` / ``Infinity``, which no other JSON reader
+    accepts; a missing value is ``null`` in JSON.
+    """
+    text = json.dumps(_finite_json(data), indent=2, default=_json_default, allow_nan=False)
+    path.write_text(text + "\n")
+
+
+def _finite_json(value: object) -> object:
+    """``value`` with numpy values, arrays and paths converted and non-finite floats None."""
+    if isinstance(value, dict):
+        return {key: _finite_json(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_json(item) for item in value]
+    if isinstance(value, np.ndarray):
+        return _finite_json(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def _json_default(value: object) -> object:
@@ -189,16 +244,36 @@ def read_run(path: Path) -> tuple[np.ndarray, np.ndarray, list[LocalizationResul
 
     Returns:
         Timestamps, poses, the frame log (None for a bare trajectory) and the saved metrics.
+
+    Raises:
+        DatasetError: If a file is missing, not UTF-8, or malformed (``metrics.json`` not a
+            JSON object included).
     """
     path = Path(path)
     if path.is_dir():
         stamps, poses = read_trajectory(path / TRAJECTORY_FILE)
         log = read_frame_log(path / FRAME_LOG_FILE) if (path / FRAME_LOG_FILE).is_file() else None
-        metrics = (
-            json.loads((path / METRICS_FILE).read_text()) if (path / METRICS_FILE).is_file() else {}
-        )
+        metrics = read_json(path / METRICS_FILE) if (path / METRICS_FILE).is_file() else {}
         return stamps, poses, log, metrics
     if not path.is_file():
         raise DatasetError(f"{path}: no such results folder or trajectory file")
     stamps, poses = read_trajectory(path)
     return stamps, poses, None, {}
+
+
+def read_json(path: Path) -> dict:
+    """A JSON object written by ``write_json`` (``metrics.json``, ``config.json``).
+
+    Raises:
+        DatasetError: If the file cannot be read, is not UTF-8, or is not a JSON object.
+    """
+    text = read_text_file(Path(path), "JSON file")
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise DatasetError(f"{path}:{error.lineno}: not JSON ({error.msg})") from None
+    except (ValueError, RecursionError) as error:
+        raise DatasetError(f"{path}: not JSON ({str(error)[:200]})") from None
+    if not isinstance(data, dict):
+        raise DatasetError(f"{path}: expected a JSON object, got a {type(data).__name__}")
+    return data

@@ -8,9 +8,12 @@ through fixtures, which works whatever pytest import mode is configured.
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
+
+from cloudvslam.kernels import KERNELS
 
 NO_DISTANCE = 257
 
@@ -139,3 +142,28 @@ def check_result() -> Callable[..., None]:
 @pytest.fixture
 def reference() -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]:
     return reference_knn2
+
+
+def skip_or_fail(config: pytest.Config, reason: str) -> None:
+    """tests/conftest.py's ``skip_or_fail`` (skip, or fail under CI=true), found among the
+    loaded conftest plugins since every conftest module is named ``conftest``."""
+    root = Path(__file__).resolve().parents[1] / "conftest.py"
+    for plugin in config.pluginmanager.get_plugins():
+        path = getattr(plugin, "__file__", None)
+        if path and Path(path).resolve() == root:
+            plugin.skip_or_fail(reason)
+    raise RuntimeError(f"{root} is not loaded")
+
+
+def require_kernel(config: pytest.Config, name: str) -> None:
+    """Skip a test of a kernel that cannot run here; under CI=true, fail instead: CI builds
+    the native extension (CLOUDVSLAM_REQUIRE_NATIVE=1) and installs faiss and OpenCV."""
+    if not KERNELS[name].is_available():
+        hint = " (build it: a C compiler and the Python headers)" if name == "native" else ""
+        skip_or_fail(config, f"the {name} Hamming kernel is not available here{hint}")
+
+
+@pytest.fixture
+def kernel_available(request) -> Callable[[str], None]:
+    """``kernel_available(name)``: skip (or under CI fail) unless that kernel can run."""
+    return lambda name: require_kernel(request.config, name)

@@ -30,8 +30,9 @@ CASES = [
 
 
 @pytest.mark.parametrize("case", CASES)
-@pytest.mark.parametrize("name", available_kernels())
-def test_kernel_equals_reference(name, case, make_problem, check_result):
+@pytest.mark.parametrize("name", list(KERNELS))
+def test_kernel_equals_reference(name, case, make_problem, check_result, kernel_available):
+    kernel_available(name)
     query, train, offsets = make_problem(case)
     check_result(make_kernel(name).knn2(query, train, offsets), query, train, offsets)
 
@@ -62,8 +63,9 @@ def test_extremes_have_distance_256(make_problem):
     assert result.second_distance[1, 0] == 257
 
 
-@pytest.mark.parametrize("name", available_kernels())
-def test_non_contiguous_inputs(name, make_problem, check_result):
+@pytest.mark.parametrize("name", list(KERNELS))
+def test_non_contiguous_inputs(name, make_problem, check_result, kernel_available):
+    kernel_available(name)
     query, train, offsets = make_problem("odd_sizes")
     strided_query = np.repeat(query, 2, axis=0)[::2]
     fortran_train = np.asfortranarray(train)
@@ -91,8 +93,9 @@ def _bad_inputs():
 
 
 @pytest.mark.parametrize(("label", "query", "train", "offsets"), _bad_inputs())
-@pytest.mark.parametrize("name", available_kernels())
-def test_bad_input_raises_value_error(name, label, query, train, offsets):
+@pytest.mark.parametrize("name", list(KERNELS))
+def test_bad_input_raises_value_error(name, label, query, train, offsets, kernel_available):
+    kernel_available(name)
     with pytest.raises(ValueError):
         make_kernel(name).knn2(query, train, offsets)
 
@@ -118,15 +121,16 @@ def test_registry_and_auto():
         assert auto.name == "faiss"
 
 
-@pytest.mark.skipif("opencv" not in available_kernels(), reason="OpenCV is not installed")
-def test_opencv_splits_long_segments(make_problem, check_result):
+def test_opencv_splits_long_segments(make_problem, check_result, kernel_available):
+    kernel_available("opencv")
     query, train, offsets = make_problem("odd_sizes")
     kernel = OpencvKernel(max_train_rows=7)
     check_result(kernel.knn2(query, train, offsets), query, train, offsets)
 
 
-@pytest.mark.parametrize("name", available_kernels())
-def test_threads_do_not_change_results(name, make_problem):
+@pytest.mark.parametrize("name", list(KERNELS))
+def test_threads_do_not_change_results(name, make_problem, kernel_available):
+    kernel_available(name)
     query, train, offsets = make_problem("odd_sizes")
     one = make_kernel(name, threads=1).knn2(query, train, offsets)
     two = make_kernel(name, threads=2).knn2(query, train, offsets)

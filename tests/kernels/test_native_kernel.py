@@ -7,9 +7,12 @@ from cloudvslam.errors import ConfigError
 from cloudvslam.kernels import NativeKernel, supported_paths
 from cloudvslam.kernels import native as native_module
 
-pytestmark = pytest.mark.skipif(
-    not NativeKernel.is_available(), reason="the native extension is not built"
-)
+
+@pytest.fixture(autouse=True)
+def native_built(kernel_available):
+    """Every test here needs the extension: skip without it, fail under CI=true."""
+    kernel_available("native")
+
 
 PATH_CASES = [
     "no_queries",
@@ -51,7 +54,7 @@ def test_unknown_path_is_a_config_error():
         NativeKernel(path="sse9")
 
 
-@pytest.mark.parametrize("path", supported_paths())
+@pytest.mark.parametrize("path", ["avx512", "popcnt", "scalar"])
 @pytest.mark.parametrize(
     "sizes",
     [
@@ -60,6 +63,8 @@ def test_unknown_path_is_a_config_error():
     ],
 )
 def test_two_threads_equal_one(path, sizes):
+    if path not in supported_paths():
+        pytest.skip(f"this CPU has no {path} path")
     rng = np.random.default_rng(30)
     query = rng.integers(0, 256, size=(150, 32), dtype=np.uint8)
     train = rng.integers(0, 256, size=(sum(sizes), 32), dtype=np.uint8)

@@ -167,3 +167,40 @@ def test_unsupported_or_broken_compressed_data_is_reported():
         image_from_compressed(SimpleNamespace(format="jpeg", data=b"not a jpeg"))
     with pytest.raises(ImageMessageError, match="cannot hold"):
         fill_compressed_message(SimpleNamespace(), SAMPLES["16UC1"], "jpeg")
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("height", None),
+        ("height", "7"),
+        ("width", float("nan")),
+        ("width", 2**63),
+        ("step", -1),
+        ("encoding", None),
+        ("is_bigendian", "yes"),
+        ("data", "text"),
+        ("data", [1, 2, 300]),
+        ("data", None),
+    ],
+)
+def test_fake_messages_with_bad_fields_are_image_message_errors(field, value):
+    message = fill_image_message(blank_image(), SAMPLES["mono16"], "mono16")
+    setattr(message, field, value)
+    with pytest.raises(ImageMessageError):
+        image_from_message(message, "camera/image at 5 ns")
+
+
+def test_a_compressed_image_declaring_a_huge_size_is_refused_before_decoding():
+    message = fill_compressed_message(SimpleNamespace(format="", data=b""), SAMPLES["bgr8"], "png")
+    data = bytearray(message.data)
+    data[16:24] = (20_000).to_bytes(4, "big") * 2  # IHDR: 20000 x 20000 pixels
+    message.data = bytes(data)
+    with pytest.raises(ImageMessageError, match="declares 20000x20000 pixels"):
+        image_from_compressed(message, "camera/image/compressed")
+
+
+def test_compressed_messages_with_bad_fields_are_image_message_errors():
+    for format_text, data in ((None, b"x"), ("png", "text"), ("jpeg", [1, 999]), ("png", b"")):
+        with pytest.raises(ImageMessageError):
+            image_from_compressed(SimpleNamespace(format=format_text, data=data), "compressed")

@@ -132,3 +132,68 @@ def test_heartbeats_are_json_and_keep_unknown_fields():
     assert decoded == beat
     with pytest.raises(WireError):
         Heartbeat.from_json("[1, 2]")
+
+
+def test_an_error_text_that_is_not_utf8_is_kept_not_a_crash():
+    failed = TaskResult(part=1, candidates=[], node="n", error="x")
+    data = bytearray(encode_result(RoundId(1, 1), 0, 0, failed))
+    position = data.index(b"x")
+    data[position : position + 1] = b"\xff"
+    assert decode_result(bytes(data)).result.error == "\ufffd"
+
+
+def test_data_that_is_not_bytes_is_a_wire_error():
+    with pytest.raises(WireError, match="must be bytes"):
+        decode_features([67, 86, 81, 70, 300])
+    with pytest.raises(WireError, match="must be bytes"):
+        decode_assignment(None)
+
+
+@pytest.mark.parametrize(
+    "camera",
+    [
+        Camera(640, 480, float("nan"), 585.0, 320.0, 240.0),
+        Camera(640, 480, 585.0, -1.0, 320.0, 240.0),
+        Camera(640, 480, 585.0, 585.0, float("inf"), 240.0),
+        Camera(0, 480, 585.0, 585.0, 320.0, 240.0),
+    ],
+)
+def test_features_with_an_unusable_camera_are_rejected(camera):
+    query = make_query(3)
+    query.camera = camera
+    with pytest.raises(WireError, match="frame 512"):
+        decode_features(encode_features(RoundId(1, 1), query))
+
+
+def test_features_with_non_finite_keypoints_are_rejected():
+    query = make_query(3)
+    query.features.keypoints_uv[1, 0] = np.nan
+    with pytest.raises(WireError, match="non-finite"):
+        decode_features(encode_features(RoundId(1, 1), query))
+
+
+def test_candidates_with_negative_indices_or_a_non_finite_pose_are_rejected():
+    bad_index = Candidate(3, 1, 1, np.array([-1], np.int32), np.array([0], np.int32), None)
+    bad_pose = Candidate(
+        4, 1, 1, np.array([0], np.int32), np.array([0], np.int32), np.full((4, 4), np.nan)
+    )
+    for candidate, message in ((bad_index, "negative"), (bad_pose, "not finite")):
+        data = encode_result(RoundId(1, 1), 0, 0, TaskResult(part=0, candidates=[candidate]))
+        with pytest.raises(WireError, match=message):
+            decode_result(data)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "[" * 100_000,
+        '{"worker": "three"}',
+        '{"worker": 1, "pid": "x"}',
+        '{"worker": true}',
+        "7",
+        "{}",
+    ],
+)
+def test_malformed_heartbeats_are_wire_errors(text):
+    with pytest.raises(WireError, match="not a worker heartbeat"):
+        Heartbeat.from_json(text)

@@ -1,4 +1,7 @@
-"""The landmark database: SQLite store, in-memory map for workers, and building from a sequence."""
+"""The landmark database: SQLite store, in-memory map for workers, and building from a sequence.
+
+The store depends on ``cloudvslam.retrieval`` (indexing), never the other way round.
+"""
 
 from cloudvslam.database.build import (
     BuildSummary,
@@ -8,6 +11,7 @@ from cloudvslam.database.build import (
     describe_database,
     landmark_from_frame,
 )
+from cloudvslam.database.interrupts import terminate_as_interrupt
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.database.store import (
     DatabaseAppender,
@@ -28,4 +32,5 @@ __all__ = [
     "describe_database",
     "landmark_from_frame",
     "reindex_database",
+    "terminate_as_interrupt",
 ]

@@ -8,17 +8,26 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cloudvslam.config import BuildConfig, KeyframeSettings
 from cloudvslam.database.store import DatabaseAppender, DatabaseWriter, LandmarkDatabase
 from cloudvslam.datasets import Dataset, FrameSelection
-from cloudvslam.errors import FrameError
+from cloudvslam.errors import ConfigError, DatasetError, FrameError
 from cloudvslam.features import FeatureExtractor, points_from_depth
 from cloudvslam.types import Frame, Landmark
 
+if TYPE_CHECKING:
+    from cloudvslam.mapping import MappingSettings, MapResult
+
 logger = logging.getLogger(__name__)
+
+# Where keyframe poses come from: the dataset's ground truth, the robot's own RGB-D mapping
+# (cloudvslam.mapping), or a bag's /tf chain; ``auto`` is ground truth where the dataset has
+# it and mapping otherwise.
+POSE_SOURCES = ("auto", "gt", "slam", "tf")
 
 # A keyframe is due when this close to its period, so that 30 Hz data gives every 15th frame
 # at 2 Hz despite timestamps rounded to the nanosecond.
@@ -47,9 +56,61 @@ class BuildSummary:
     skipped: list[str] = field(default_factory=list)
     seconds: float = 0.0
     vocabulary_words: int = 0
+    pose_source: str = "gt"
+    mapping: MapResult | None = None
 
 
 BuildProgress = Callable[[str, int, int], None]
+
+
+def resolve_pose_source(dataset: Dataset, selection: FrameSelection | None, requested: str) -> str:
+    """The pose source to use: ``requested``, with ``auto`` decided by one ground-truth probe.
+
+    ``auto`` asks the dataset for the first selected frame's ground truth and chooses ``gt``
+    if it has one, ``slam`` otherwise; ``slam`` never asks.
+
+    Raises:
+        ConfigError: If the source is unknown, or ``tf`` is asked of a dataset that is not a bag.
+    """
+    if requested not in POSE_SOURCES:
+        raise ConfigError(f"--poses {requested!r} is unknown; known: {', '.join(POSE_SOURCES)}")
+    if requested == "tf":
+        from cloudvslam.datasets import RosbagDataset
+
+        if not isinstance(dataset, RosbagDataset):
+            raise ConfigError(
+                f"--poses tf reads a ROS bag's /tf chain; {dataset.path} is a "
+                f"{dataset.format_name} dataset"
+            )
+    if requested != "auto":
+        return requested
+    indices = (selection or FrameSelection()).indices(len(dataset))
+    if not len(indices):
+        return "gt"
+    return "gt" if dataset.ground_truth(indices[0]) is not None else "slam"
+
+
+def _tf_dataset(dataset: Dataset, mapping: MappingSettings | None) -> Dataset:
+    """The bag again, with its ground truth taken from the /tf chain only (no pose topic)."""
+    from cloudvslam.datasets import Intrinsics, RosbagDataset
+    from cloudvslam.mapping import MappingSettings
+
+    settings = mapping or MappingSettings()
+    camera = dataset.camera
+    reader = RosbagDataset(
+        dataset.path,
+        Intrinsics(camera.fx, camera.fy, camera.cx, camera.cy),
+        pose_topic="",  # no such topic: the reader falls back to the /tf chain
+        tf_parent=settings.tf_parent,
+        tf_child=settings.tf_child,
+    )
+    indices = range(len(reader))
+    if not any(reader.ground_truth(index) is not None for index in indices):
+        reader.close()
+        raise DatasetError(
+            f"{dataset.path}: no /tf chain from {settings.tf_parent} to {settings.tf_child}"
+        )
+    return reader
 
 
 def build_database(
@@ -59,35 +120,79 @@ def build_database(
     selection: FrameSelection | None = None,
     overwrite: bool = False,
     progress: BuildProgress | None = None,
+    poses: str = "gt",
+    mapping: MappingSettings | None = None,
 ) -> BuildSummary:
     """Build a landmark database from the selected frames of a dataset.
 
-    Keyframes are chosen by timestamp at ``config.keyframes.rate_hz``. Each keyframe needs a
-    ground-truth (or recorded) pose; frames without one, with an unreadable image, or without
-    features are skipped and listed in the summary. Then, unless disabled, a vocabulary is
-    trained on the landmarks' descriptors and every landmark is indexed for retrieval.
+    With ``poses="gt"`` keyframes are chosen by timestamp at ``config.keyframes.rate_hz`` and
+    each needs a ground-truth (or recorded) pose; frames without one, with an unreadable
+    image, or without features are skipped and listed in the summary. ``"tf"`` takes the
+    poses from a bag's /tf chain; ``"slam"`` maps the sequence from its own images and depth
+    (``cloudvslam.mapping``: odometry at the same keyframe rate plus keyframes on motion, loop
+    closure, pose-graph optimization) before the database is opened, so an interrupted build
+    leaves nothing behind; ``"auto"`` is ``gt`` where the dataset has ground truth, else
+    ``slam`` (the summary's ``pose_source`` says which). Then, unless disabled, a vocabulary
+    is trained on the landmarks' descriptors and every landmark is indexed for retrieval.
 
     Args:
         progress: Called with (phase, done, total).
+        poses: auto, gt, slam or tf.
+        mapping: Settings of the ``slam`` (and ``tf``) pose sources.
 
     Raises:
         DatabaseError: If ``out`` exists and ``overwrite`` is false.
+        ConfigError: If ``poses`` is unknown or ``tf`` is asked of a dataset that is no bag.
+        DatasetError: If ``slam`` finds no depth, or ``tf`` no /tf chain.
     """
     config = config or BuildConfig()
     started = time.perf_counter()
-    keyframes, considered = _keyframes(dataset, selection, config.keyframes.rate_hz)
-    extractor = FeatureExtractor.from_settings(config.features)
+    source = resolve_pose_source(dataset, selection, poses)
+    if source == "tf":
+        dataset = _tf_dataset(dataset, mapping)
     metadata = {
         "source": json.dumps(
             {
                 "dataset": str(Path(dataset.path).resolve()),
                 "format": dataset.format_name,
                 "frames": str(selection or FrameSelection()),
+                "poses": source,
             }
         ),
         "created_unix": str(int(time.time())),
     }
-    summary = BuildSummary(Path(out), 0, considered, len(keyframes))
+    if source == "slam":
+        from cloudvslam.mapping import landmarks_of, map_sequence
+
+        # All mapping happens before the writer opens: an interrupted run writes nothing.
+        result = map_sequence(
+            dataset,
+            selection,
+            mapping,
+            config.features,
+            config.keyframes,
+            config.vocabulary,
+            progress=progress,
+        )
+        summary = BuildSummary(
+            Path(out), 0, result.summary.frames, result.summary.keyframes, pose_source=source
+        )
+        summary.mapping = result
+        summary.skipped = list(result.summary.unreadable)
+        landmarks = landmarks_of(result, 0)
+        with DatabaseWriter(out, config.features, config.keyframes, metadata, overwrite) as writer:
+            for done, landmark in enumerate(landmarks, start=1):
+                writer.add(landmark, _slam_source(dataset, result, done - 1))
+                summary.landmarks += 1
+                if progress:
+                    progress("keyframes", done, len(landmarks))
+            if config.vocabulary.enabled and summary.landmarks:
+                summary.vocabulary_words = writer.index(config.vocabulary, progress).num_words
+        summary.seconds = time.perf_counter() - started
+        return summary
+    keyframes, considered = _keyframes(dataset, selection, config.keyframes.rate_hz)
+    extractor = FeatureExtractor.from_settings(config.features)
+    summary = BuildSummary(Path(out), 0, considered, len(keyframes), pose_source=source)
     with DatabaseWriter(out, config.features, config.keyframes, metadata, overwrite) as writer:
         _add_keyframes(dataset, keyframes, 0, extractor, config, writer.add, summary, progress)
         if config.vocabulary.enabled and summary.landmarks:
@@ -96,29 +201,72 @@ def build_database(
     return summary
 
 
+def _slam_source(dataset: Dataset, result: MapResult, position: int) -> str:
+    return f"{Path(dataset.path).name} frame {result.keyframes[position].observation.frame_index}"
+
+
 def add_to_database(
     dataset: Dataset,
     path: Path,
     selection: FrameSelection | None = None,
     rate_hz: float | None = None,
     progress: BuildProgress | None = None,
+    poses: str = "gt",
+    mapping: MappingSettings | None = None,
 ) -> BuildSummary:
     """Add the keyframes of another pass to an existing database, in one transaction.
 
     Features are extracted with the database's own settings and indexed with its stored
-    vocabulary (no retraining), so retrieval covers the new landmarks at once.
+    vocabulary (no retraining), so retrieval covers the new landmarks at once. ``poses`` is
+    as for ``build_database``; with ``slam`` the pass is first relocalized in the existing
+    map (whose poses stay as they are), then tracked, with loops closed against the old and
+    the new keyframes, so both passes share one frame. The mapping runs before the
+    transaction opens; an interrupted run leaves the database as it was.
 
     Raises:
         DatabaseError: If the file is not a database of this version.
+        ConfigError, DatasetError: As for ``build_database``.
     """
     started = time.perf_counter()
     appender = DatabaseAppender(path)
     with LandmarkDatabase(path) as database:
         keyframe_settings = database.keyframe_settings
+    if rate_hz:
+        keyframe_settings = keyframe_settings.model_copy(update={"rate_hz": rate_hz})
     config = BuildConfig(features=appender.feature_settings, keyframes=keyframe_settings)
-    keyframes, considered = _keyframes(dataset, selection, rate_hz or keyframe_settings.rate_hz)
+    source = resolve_pose_source(dataset, selection, poses)
+    if source == "tf":
+        dataset = _tf_dataset(dataset, mapping)
+    if source == "slam":
+        from cloudvslam.mapping import landmarks_of, load_prior_map, map_sequence
+
+        result = map_sequence(
+            dataset,
+            selection,
+            mapping,
+            config.features,
+            config.keyframes,
+            config.vocabulary,
+            prior=load_prior_map(path),
+            progress=progress,
+        )
+        summary = BuildSummary(
+            Path(path), 0, result.summary.frames, result.summary.keyframes, pose_source=source
+        )
+        summary.mapping = result
+        summary.skipped = list(result.summary.unreadable)
+        with appender:
+            landmarks = landmarks_of(result, appender.next_id)
+            for done, landmark in enumerate(landmarks, start=1):
+                appender.add(landmark, _slam_source(dataset, result, done - 1))
+                summary.landmarks += 1
+                if progress:
+                    progress("keyframes", done, len(landmarks))
+        summary.seconds = time.perf_counter() - started
+        return summary
+    keyframes, considered = _keyframes(dataset, selection, keyframe_settings.rate_hz)
     extractor = FeatureExtractor.from_settings(appender.feature_settings)
-    summary = BuildSummary(Path(path), 0, considered, len(keyframes))
+    summary = BuildSummary(Path(path), 0, considered, len(keyframes), pose_source=source)
     with appender:
         first_id = appender.next_id
         _add_keyframes(

@@ -56,3 +56,13 @@ CREATE_STATEMENTS = (
         counts      BLOB NOT NULL
     )""",
 )
+
+# Bounds checked when a database is read (anything beyond is corruption, not a map): they keep
+# a corrupt row from allocating more than its blobs hold or from overflowing int64 later.
+MAX_LANDMARK_ID = 2**62
+MAX_KEYPOINTS = 1_000_000  # per landmark
+MAX_IMAGE_SIDE = 100_000  # pixels; also bounds keypoint coordinates
+MAX_COORDINATE = 1e9  # metres (poses, points) and pixels (principal point)
+MAX_BRANCHING = 1024
+MAX_DEPTH = 32
+MAX_VALUE_BYTES = 256 * 2**20  # longest BLOB or text SQLite may return (corrupt lengths)

@@ -97,20 +97,36 @@ def iter_frames(
         yield dataset.load_frame(index, with_depth=with_depth)
 
 
+# Timestamps must fit int64 nanoseconds with room for association windows: |t| <= 9e9 s
+# (about the year 2255). Longer texts are not timestamps; checking both before any arithmetic
+# keeps a line like 1e999999999 from building a billion-digit integer.
+MAX_TIMESTAMP_S = 9_000_000_000
+_MAX_TIMESTAMP_TEXT = 64
+
+
 def parse_timestamp_ns(text: str) -> int:
     """Seconds as written in dataset files (``1305031102.175304``) to integer nanoseconds.
 
-    Decimal arithmetic keeps all digits, so that timestamps survive a round trip exactly.
+    Decimal arithmetic keeps all digits, so that timestamps survive a round trip exactly;
+    digits beyond the nanosecond are rounded (half to even).
 
     Raises:
-        ValueError: If the text is not a finite number.
+        ValueError: If the text is not a finite number of seconds within +-9e9 (int64 ns).
     """
+    if len(text) > _MAX_TIMESTAMP_TEXT:
+        raise ValueError(f"{text[:20]!r}... ({len(text)} characters) is not a timestamp in seconds")
     try:
         seconds = Decimal(text)
-    except InvalidOperation:
+    except (InvalidOperation, ValueError):
         raise ValueError(f"{text!r} is not a timestamp") from None
     if not seconds.is_finite():
         raise ValueError(f"{text!r} is not a finite timestamp")
+    if seconds.is_zero() or seconds.adjusted() < -10:
+        return 0  # below half a nanosecond (and the sign of zero does not matter)
+    if seconds.adjusted() > 10 or abs(seconds) > MAX_TIMESTAMP_S:
+        raise ValueError(
+            f"{text!r} is out of range: timestamps are seconds within +-{MAX_TIMESTAMP_S:.0e}"
+        )
     return int((seconds * 1_000_000_000).to_integral_value())
 
 
@@ -119,6 +135,44 @@ def format_timestamp(timestamp_ns: int) -> str:
     sign = "-" if timestamp_ns < 0 else ""
     whole, fraction = divmod(abs(timestamp_ns), 1_000_000_000)
     return f"{sign}{whole}.{fraction:09d}"
+
+
+def read_text_file(path: Path, what: str = "file") -> str:
+    """A UTF-8 text file of a dataset.
+
+    Raises:
+        DatasetError: If it cannot be read or is not UTF-8, naming the file and the byte.
+    """
+    try:
+        data = Path(path).read_bytes()
+    except OSError as error:
+        raise DatasetError(f"{path}: cannot read {what} ({error.strerror or error})") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        line = data[: error.start].count(b"\n") + 1
+        raise DatasetError(
+            f"{path}:{line}: not UTF-8 text (byte {data[error.start]:#04x} at offset "
+            f"{error.start}); expected a text {what}"
+        ) from None
+
+
+def check_frame_size(image: np.ndarray, camera: Camera, source: str) -> None:
+    """The rule for every reader: a frame must have its sequence camera's size.
+
+    Intrinsics are only valid at the image size they were calibrated for; a frame of another
+    size (a stray 1280x960 image in a 640x480 sequence) would be localized with the wrong
+    intrinsics, so it is rejected rather than guessed at.
+
+    Raises:
+        FrameError: Naming the frame and both sizes.
+    """
+    height, width = image.shape[:2]
+    if (width, height) != (camera.width, camera.height):
+        raise FrameError(
+            f"{source}: image is {width}x{height}, but the camera of this sequence is "
+            f"{camera.width}x{camera.height}; every frame must have the camera's size"
+        )
 
 
 def read_color(path: Path) -> np.ndarray:

@@ -23,9 +23,11 @@ from typing import ClassVar
 
 import numpy as np
 
-from cloudvslam.datasets.intrinsics import Intrinsics
+from cloudvslam.datasets.base import check_frame_size
+from cloudvslam.datasets.intrinsics import MAX_SIDE, Intrinsics, intrinsics_problem
 from cloudvslam.datasets.tum import (
     MAX_ASSOCIATION_NS,
+    MAX_POSE_VALUE,
     PUBLISHED_INTRINSICS,
     associate_nearest,
     associate_one_to_one,
@@ -153,6 +155,7 @@ class RosbagDataset:
             color = image_from_compressed(message, source)
         else:
             color = bgr_or_grey_from_message(message, source)
+        check_frame_size(color, self.camera, source)
         depth = None
         if with_depth and self._depth_of[index] >= 0:
             stored = self._depths[self._depth_of[index]]
@@ -191,6 +194,7 @@ class RosbagDataset:
                 f"{self.path}: {color_topic} is {self._color_type}, expected an Image or "
                 "CompressedImage"
             )
+        self._camera_info_topic = camera_info_topic
         wanted = {color_topic: "color"}
         if depth_topic in topics:
             wanted[depth_topic] = "depth"
@@ -224,7 +228,8 @@ class RosbagDataset:
                 self._first_info = self._deserialize(raw, CAMERA_INFO_TYPE, connection.topic)
             elif role == "pose":
                 message = self._deserialize(raw, POSE_TYPE, connection.topic)
-                poses.append(_pose_of(message.pose.position, message.pose.orientation))
+                where = f"{self.path}: {connection.topic} message at {bag_time} ns"
+                poses.append(_pose_of(message.pose.position, message.pose.orientation, where))
 
         order = np.argsort(np.array(stamps["color"], dtype=np.int64), kind="stable")
         if len(order) == 0:
@@ -252,7 +257,12 @@ class RosbagDataset:
             for transform in message.transforms:
                 key = (_frame(transform.header.frame_id), _frame(transform.child_frame_id))
                 stamp = transform.header.stamp.sec * 1_000_000_000 + transform.header.stamp.nanosec
-                pose = _pose_of(transform.transform.translation, transform.transform.rotation)
+                where = (
+                    f"{self.path}: {connection.topic} transform {key[0]} -> {key[1]} at {stamp} ns"
+                )
+                pose = _pose_of(
+                    transform.transform.translation, transform.transform.rotation, where
+                )
                 edges.setdefault(key, []).append((stamp, pose))
                 if connection.topic == "/tf_static":
                     static.add(key)
@@ -304,12 +314,21 @@ class RosbagDataset:
             height, width = image_from_compressed(first, str(self.path)).shape[:2]
         else:
             height, width = int(first.height), int(first.width)
+        if not (1 <= width <= MAX_SIDE and 1 <= height <= MAX_SIDE):
+            raise DatasetError(f"{self.path}: first colour image is {width}x{height} pixels")
         if intrinsics is not None:
             return intrinsics.camera(width, height)
         info = self._first_info
-        if info is not None and float(info.K[0]) > 0 and float(info.K[4]) > 0:
-            k = [float(value) for value in info.K]
-            return Camera(width, height, k[0], k[4], k[2], k[5])
+        # An all-zero K is ROS's "uncalibrated"; any other K must be a usable camera.
+        if info is not None and any(float(value) != 0.0 for value in info.K):
+            fx, fy, cx, cy = (float(info.K[i]) for i in (0, 4, 2, 5))
+            problem = intrinsics_problem(fx, fy, cx, cy)
+            if problem:
+                raise DatasetError(
+                    f"{self.path}: {self._camera_info_topic} CameraInfo K gives fx, fy, cx, cy = "
+                    f"{fx}, {fy}, {cx}, {cy}: {problem}; pass --intrinsics fx,fy,cx,cy"
+                )
+            return Camera(width, height, fx, fy, cx, cy)
         match = _FREIBURG.search(self.path.name.lower())
         if match:
             return PUBLISHED_INTRINSICS[f"freiburg{match.group(1)}"].camera(width, height)
@@ -355,8 +374,17 @@ def _frame(name: str) -> str:
     return name.lstrip("/")
 
 
-def _pose_of(translation: object, rotation: object) -> np.ndarray:
-    return pose_from_rt(
-        rotation_from_quat_xyzw(np.array([rotation.x, rotation.y, rotation.z, rotation.w])),
-        np.array([translation.x, translation.y, translation.z]),
-    )
+def _pose_of(translation: object, rotation: object, where: str) -> np.ndarray:
+    """A pose from a message's translation and rotation quaternion.
+
+    Raises:
+        DatasetError: Naming the message, if a value is not finite or the quaternion is zero.
+    """
+    position = np.array([translation.x, translation.y, translation.z], dtype=np.float64)
+    quaternion = np.array([rotation.x, rotation.y, rotation.z, rotation.w], dtype=np.float64)
+    if not np.all(np.abs(np.concatenate([position, quaternion])) <= MAX_POSE_VALUE):
+        raise DatasetError(f"{where}: pose values are not finite (or beyond {MAX_POSE_VALUE:.0e})")
+    try:
+        return pose_from_rt(rotation_from_quat_xyzw(quaternion), position)
+    except ValueError as error:
+        raise DatasetError(f"{where}: {error}") from None

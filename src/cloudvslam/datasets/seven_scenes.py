@@ -15,7 +15,13 @@ from typing import ClassVar
 
 import numpy as np
 
-from cloudvslam.datasets.base import image_size, read_color, read_depth
+from cloudvslam.datasets.base import (
+    check_frame_size,
+    image_size,
+    read_color,
+    read_depth,
+    read_text_file,
+)
 from cloudvslam.datasets.intrinsics import Intrinsics
 from cloudvslam.errors import DatasetError
 from cloudvslam.geometry import is_rigid
@@ -25,6 +31,7 @@ DEPTH_UNITS_PER_METRE = 1000.0
 INVALID_DEPTH = (0, 65535)
 FRAME_RATE_HZ = 30
 DEFAULT_INTRINSICS = Intrinsics(585.0, 585.0, 320.0, 240.0)
+MAX_POSE_VALUE = 1e9  # metres; beyond is corruption
 _COLOR_PATTERN = re.compile(r"^frame-(\d{6})\.color\.(png|jpg)$")
 
 
@@ -80,10 +87,12 @@ class SevenScenesDataset:
         depth = None
         if with_depth and self._depth_path(index).is_file():
             depth = read_depth(self._depth_path(index), DEPTH_UNITS_PER_METRE, INVALID_DEPTH)
+        color = read_color(self._colors[index])
+        check_frame_size(color, self.camera, str(self._colors[index]))
         return Frame(
             index=index,
             timestamp_ns=self.timestamp_ns(index),
-            color_bgr=read_color(self._colors[index]),
+            color_bgr=color,
             camera=self.camera,
             depth_m=depth,
             world_from_cam=self.ground_truth(index),
@@ -98,24 +107,39 @@ class SevenScenesDataset:
 
     def _read_pose(self, index: int) -> np.ndarray | None:
         path = self._stem(index).with_name(self._stem(index).name + ".pose.txt")
-        if not path.is_file():
-            return None
-        rows = []
-        for number, line in enumerate(path.read_text().splitlines(), start=1):
-            if not line.strip():
-                continue
-            try:
-                values = [float(value) for value in line.split()]
-            except ValueError:
-                raise DatasetError(
-                    f"{path}:{number}: expected 4 numbers, got {line.strip()!r}"
-                ) from None
-            if len(values) != 4:
-                raise DatasetError(f"{path}:{number}: expected 4 numbers, got {len(values)}")
-            rows.append(values)
-        if len(rows) != 4:
-            raise DatasetError(f"{path}: expected a 4x4 matrix, got {len(rows)} rows")
-        pose = np.array(rows, dtype=np.float64)
-        if not is_rigid(pose):
-            raise DatasetError(f"{path}: not a rigid camera-to-world transform")
-        return pose
+        return read_pose_file(path) if path.is_file() else None
+
+
+def read_pose_file(path: Path) -> np.ndarray:
+    """A 7-Scenes ``frame-XXXXXX.pose.txt``: a 4x4 camera-to-world matrix, one row per line.
+
+    Raises:
+        DatasetError: Naming the file and the line, if it is not UTF-8 text of four rows of
+            four finite numbers (within +-1e9) forming a rigid transform.
+    """
+    rows = []
+    for number, line in enumerate(read_text_file(path, "pose file").splitlines(), start=1):
+        if not line.strip():
+            continue
+        fields = line.split()
+        try:
+            values = [float(value) for value in fields]
+        except ValueError:
+            raise DatasetError(
+                f"{path}:{number}: expected 4 numbers, got {line.strip()[:80]!r}"
+            ) from None
+        if len(values) != 4:
+            raise DatasetError(f"{path}:{number}: expected 4 numbers, got {len(values)}")
+        if not all(abs(value) <= MAX_POSE_VALUE for value in values):
+            raise DatasetError(
+                f"{path}:{number}: values must be finite numbers within +-{MAX_POSE_VALUE:.0e}"
+            )
+        rows.append(values)
+        if len(rows) > 4:
+            break
+    if len(rows) != 4:
+        raise DatasetError(f"{path}: expected a 4x4 matrix, got {len(rows)} rows")
+    pose = np.array(rows, dtype=np.float64)
+    if not is_rigid(pose):
+        raise DatasetError(f"{path}: not a rigid camera-to-world transform")
+    return pose

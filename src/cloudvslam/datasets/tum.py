@@ -19,11 +19,13 @@ import cv2
 import numpy as np
 
 from cloudvslam.datasets.base import (
+    check_frame_size,
     format_timestamp,
     image_size,
     parse_timestamp_ns,
     read_color,
     read_depth,
+    read_text_file,
 )
 from cloudvslam.datasets.intrinsics import (
     CAMERA_FILE,
@@ -38,6 +40,8 @@ from cloudvslam.types import Camera, Frame
 DEPTH_UNITS_PER_METRE = 5000.0
 # The convention of TUM's associate.py: pairs further apart than this are not associated.
 MAX_ASSOCIATION_NS = 20_000_000
+# Pose values beyond this (metres, quaternion components) are corruption, not a trajectory.
+MAX_POSE_VALUE = 1e9
 
 # Published colour-camera calibration of the three Kinects of the benchmark
 # (https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats, "Intrinsic Camera
@@ -89,11 +93,13 @@ def read_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
         timestamp = _timestamp(path, number, fields[0])
         try:
             values = np.array([float(value) for value in fields[1:]])
-            if not np.all(np.isfinite(values)):
-                raise ValueError("a value is not finite")
+            if not np.all(np.abs(values) <= MAX_POSE_VALUE):
+                raise ValueError(
+                    f"tx ty tz qx qy qz qw must be finite numbers within +-{MAX_POSE_VALUE:.0e}"
+                )
             pose = pose_from_tum(values)
         except ValueError as error:
-            raise DatasetError(f"{path}:{number}: {error}") from None
+            raise DatasetError(f"{path}:{number}: {str(error)[:200]}") from None
         timestamps.append(timestamp)
         poses.append(pose)
     return np.array(timestamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4)
@@ -211,10 +217,12 @@ class TumDataset:
         if with_depth and self._depth_of[index] >= 0:
             depth_file = self.path / self._depths[self._depth_of[index]].relative_path
             depth = read_depth(depth_file, DEPTH_UNITS_PER_METRE, invalid=(0,))
+        color = read_color(self.path / entry.relative_path)
+        check_frame_size(color, self.camera, str(self.path / entry.relative_path))
         return Frame(
             index=index,
             timestamp_ns=entry.timestamp_ns,
-            color_bgr=read_color(self.path / entry.relative_path),
+            color_bgr=color,
             camera=self.camera,
             depth_m=depth,
             world_from_cam=self.ground_truth(index),
@@ -289,12 +297,7 @@ def write_tum_sequence(folder: Path, frames: Iterable[Frame], *, source: str = "
 
 
 def _data_lines(path: Path) -> Iterable[tuple[int, list[str]]]:
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise DatasetError(f"{path}: cannot read ({error.strerror})") from None
-    except UnicodeDecodeError:
-        raise DatasetError(f"{path}: not a text file") from None
+    text = read_text_file(path, "list")
     for number, line in enumerate(text.splitlines(), start=1):
         stripped = line.strip()
         if stripped and not stripped.startswith("#"):

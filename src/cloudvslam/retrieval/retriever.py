@@ -3,12 +3,21 @@
 from __future__ import annotations
 
 from collections.abc import Collection
+from typing import Protocol
 
 import numpy as np
 
-from cloudvslam.database.store import LandmarkDatabase
 from cloudvslam.retrieval.index import BowIndex, WordHistogram
 from cloudvslam.retrieval.vocabulary import Vocabulary
+
+
+class IndexedMap(Protocol):
+    """What a retriever loads from: a map's vocabulary and word histograms
+    (``cloudvslam.database.LandmarkDatabase`` is one; retrieval does not import the store)."""
+
+    def vocabulary(self) -> Vocabulary | None: ...
+
+    def word_histograms(self) -> tuple[np.ndarray, list[WordHistogram]]: ...
 
 
 class Retriever:
@@ -24,7 +33,7 @@ class Retriever:
         self.index = index
 
     @classmethod
-    def from_database(cls, database: LandmarkDatabase) -> Retriever | None:
+    def from_database(cls, database: IndexedMap) -> Retriever | None:
         """The database's retriever, or None when it has no vocabulary."""
         vocabulary = database.vocabulary()
         if vocabulary is None:

@@ -14,6 +14,7 @@ and the encoded file in ``data``.
 
 from __future__ import annotations
 
+import struct
 import sys
 from dataclasses import dataclass
 
@@ -45,6 +46,9 @@ ENCODINGS: dict[str, PixelLayout] = {
     "32FC1": PixelLayout(1, np.dtype(np.float32)),
 }
 COMPRESSED_FORMATS = ("jpeg", "png")
+MAX_PIXELS = 1 << 28  # 268 megapixels: larger images are refused, not allocated
+# JPEG start-of-frame markers (SOF0..SOF15 without DHT 0xC4, JPG 0xC8, DAC 0xCC).
+_JPEG_FRAME_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 _HOST_BIG_ENDIAN = sys.byteorder == "big"
 
 
@@ -64,13 +68,15 @@ def image_from_message(message: object, source: str = "image message") -> np.nda
         ImageMessageError: For an unknown encoding, a zero size, a ``step`` shorter than a
             row, or ``data`` whose length is not ``step * height``.
     """
-    encoding = str(message.encoding)
+    encoding = _text_field(message, "encoding", source)
     if encoding not in ENCODINGS:
         raise ImageMessageError(
-            f"{source}: unsupported encoding {encoding!r}; supported: {', '.join(ENCODINGS)}"
+            f"{source}: unsupported encoding {encoding[:40]!r}; supported: {', '.join(ENCODINGS)}"
         )
     layout = ENCODINGS[encoding]
-    height, width, step = int(message.height), int(message.width), int(message.step)
+    height, width, step = (
+        _size_field(message, name, source) for name in ("height", "width", "step")
+    )
     row_bytes = width * layout.channels * layout.dtype.itemsize
     if height <= 0 or width <= 0:
         raise ImageMessageError(f"{source}: empty image ({width}x{height})")
@@ -79,7 +85,7 @@ def image_from_message(message: object, source: str = "image message") -> np.nda
             f"{source}: step {step} is shorter than a row of {width} {encoding} pixels "
             f"({row_bytes} bytes)"
         )
-    raw = _bytes_of(message.data)
+    raw = _bytes_of(getattr(message, "data", None), source)
     if raw.size != step * height:
         raise ImageMessageError(
             f"{source}: {raw.size} data bytes, expected step * height = {step} * {height} = "
@@ -88,7 +94,10 @@ def image_from_message(message: object, source: str = "image message") -> np.nda
     rows = raw.reshape(height, step)[:, :row_bytes]
     dtype = layout.dtype
     if dtype.itemsize > 1:
-        dtype = dtype.newbyteorder(">" if message.is_bigendian else "<")
+        big_endian = getattr(message, "is_bigendian", 0)
+        if not isinstance(big_endian, int | np.integer):
+            raise ImageMessageError(f"{source}: is_bigendian {str(big_endian)[:40]!r} is not 0/1")
+        dtype = dtype.newbyteorder(">" if big_endian else "<")
     pixels = np.ascontiguousarray(rows).view(dtype).reshape(height, width, layout.channels)
     pixels = pixels.astype(layout.dtype, copy=True)  # native byte order, own memory
     return pixels[:, :, 0] if layout.channels == 1 else pixels
@@ -183,18 +192,65 @@ def image_from_compressed(message: object, source: str = "compressed image") -> 
     Raises:
         ImageMessageError: If the format is not JPEG or PNG, or the data does not decode.
     """
-    kind = compressed_kind(str(message.format))
+    format_text = _text_field(message, "format", source)
+    kind = compressed_kind(format_text)
     if kind is None:
         raise ImageMessageError(
-            f"{source}: unsupported compressed format {message.format!r}; supported: jpeg, png"
+            f"{source}: unsupported compressed format {format_text[:40]!r}; supported: jpeg, png"
         )
-    raw = _bytes_of(message.data)
-    image = cv2.imdecode(raw, cv2.IMREAD_UNCHANGED) if raw.size else None
-    if image is None:
+    raw = _bytes_of(getattr(message, "data", None), source)
+    size = encoded_image_size(raw)
+    if size is not None and (size[0] * size[1] > MAX_PIXELS or 0 in size):
+        raise ImageMessageError(
+            f"{source}: the {kind} data declares {size[0]}x{size[1]} pixels (at most "
+            f"{MAX_PIXELS} decoded)"
+        )
+    try:
+        image = cv2.imdecode(raw, cv2.IMREAD_UNCHANGED) if raw.size else None
+    except cv2.error:
+        image = None
+    if image is None or image.size == 0:
         raise ImageMessageError(f"{source}: {len(raw)} bytes do not decode as {kind}")
     if image.ndim == 3 and image.shape[2] == 4:
         image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    elif image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 3 and image.shape[2] != 3:
+        raise ImageMessageError(f"{source}: decoded {kind} has {image.shape[2]} channels")
+    if image.dtype not in (np.uint8, np.uint16):
+        raise ImageMessageError(f"{source}: decoded {kind} is {image.dtype}, not 8 or 16 bit")
     return image
+
+
+def encoded_image_size(data: np.ndarray) -> tuple[int, int] | None:
+    """(width, height) declared by a PNG or baseline/progressive JPEG header, or None.
+
+    Read before decoding, so that a small message declaring a huge image (a decompression
+    bomb) is refused instead of allocated.
+    """
+    header = data[:8].tobytes()
+    if header == b"\x89PNG\r\n\x1a\n" and data.size >= 24:
+        width, height = struct.unpack(">II", data[16:24].tobytes())
+        return width, height
+    if header[:2] != b"\xff\xd8":
+        return None
+    position, end = 2, int(data.size)
+    while position + 4 <= end:
+        if data[position] != 0xFF:
+            return None
+        marker = int(data[position + 1])
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            position += 2
+            continue
+        length = int(data[position + 2]) << 8 | int(data[position + 3])
+        if marker in _JPEG_FRAME_MARKERS and position + 9 <= end:
+            height = int(data[position + 5]) << 8 | int(data[position + 6])
+            width = int(data[position + 7]) << 8 | int(data[position + 8])
+            return width, height
+        if length < 2:
+            return None
+        position += 2 + length
+    return None
 
 
 def compressed_kind(format_text: str) -> str | None:
@@ -243,8 +299,39 @@ def fill_compressed_message(
     return message
 
 
-def _bytes_of(data: object) -> np.ndarray:
-    """``data`` of a message as a flat uint8 array: bytes (rospy), an array (rosbags) or a list."""
-    if isinstance(data, list | tuple):
-        return np.asarray(data, dtype=np.uint8)
-    return np.frombuffer(data, dtype=np.uint8)
+def _bytes_of(data: object, source: str) -> np.ndarray:
+    """``data`` of a message as a flat uint8 array: bytes (rospy), an array (rosbags) or a list.
+
+    Raises:
+        ImageMessageError: If it is none of these (or a list holds values outside 0..255).
+    """
+    try:
+        if isinstance(data, list | tuple):
+            array = np.array(data)
+            if array.ndim != 1 or (array.size and not np.issubdtype(array.dtype, np.integer)):
+                raise TypeError("a list of non-integers")
+            if array.size and (array.min() < 0 or array.max() > 255):
+                raise ValueError("values outside 0..255")
+            return array.astype(np.uint8)
+        if isinstance(data, np.ndarray):
+            return np.ascontiguousarray(data).reshape(-1).view(np.uint8)
+        return np.frombuffer(data, dtype=np.uint8)
+    except (TypeError, ValueError, OverflowError) as error:
+        raise ImageMessageError(f"{source}: data is not bytes ({error})") from None
+
+
+def _size_field(message: object, name: str, source: str) -> int:
+    """A non-negative integer field (``height``, ``width``, ``step``)."""
+    value = getattr(message, name, None)
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ImageMessageError(f"{source}: {name} {str(value)[:40]!r} is not an integer")
+    if not 0 <= value <= MAX_PIXELS:
+        raise ImageMessageError(f"{source}: {name} {value} is out of range (0..{MAX_PIXELS})")
+    return int(value)
+
+
+def _text_field(message: object, name: str, source: str) -> str:
+    value = getattr(message, name, None)
+    if not isinstance(value, str):
+        raise ImageMessageError(f"{source}: {name} {str(value)[:40]!r} is not text")
+    return value

@@ -31,6 +31,7 @@ Result (``CVQR``, one worker to the master, one message per task)::
 from __future__ import annotations
 
 import json
+import math
 import struct
 from dataclasses import dataclass, field
 
@@ -132,23 +133,33 @@ class Heartbeat:
         """Raises WireError if the text is not a heartbeat."""
         try:
             fields = json.loads(text)
-            known = {name: fields.pop(name) for name in list(fields) if name in _HEARTBEAT_FIELDS}
-            return cls(**known, extra=fields)
-        except (ValueError, TypeError, AttributeError) as error:
-            raise WireError(f"not a worker heartbeat: {error}") from None
+        except (ValueError, TypeError, RecursionError) as error:
+            raise WireError(f"not a worker heartbeat: {str(error)[:200]}") from None
+        if not isinstance(fields, dict):
+            raise WireError(f"not a worker heartbeat: a JSON {type(fields).__name__}")
+        known = {name: fields.pop(name) for name in list(fields) if name in _HEARTBEAT_FIELDS}
+        if "worker" not in known:
+            raise WireError("not a worker heartbeat: no worker id")
+        for name, value in known.items():
+            kind = _HEARTBEAT_FIELDS[name]
+            if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+                raise WireError(
+                    f"not a worker heartbeat: {name} {str(value)[:40]!r} is not {kind.__name__}"
+                )
+        return cls(**known, extra=fields)
 
 
-_HEARTBEAT_FIELDS = (
-    "worker",
-    "node",
-    "pid",
-    "landmarks",
-    "fingerprint",
-    "connected",
-    "kernel",
-    "tasks_done",
-    "ros_name",
-)
+_HEARTBEAT_FIELDS = {
+    "worker": int,
+    "node": str,
+    "pid": int,
+    "landmarks": int,
+    "fingerprint": str,
+    "connected": bool,
+    "kernel": str,
+    "tasks_done": int,
+    "ros_name": str,
+}
 
 
 def encode_features(round_id: RoundId, query: QueryFeatures) -> bytes:
@@ -189,6 +200,13 @@ def decode_features(data: bytes) -> tuple[RoundId, QueryFeatures]:
     keypoints = reader.array("<f4", count * 2).reshape(count, 2).astype(np.float32)
     descriptors = reader.array(np.uint8, count * DESCRIPTOR_BYTES).reshape(count, DESCRIPTOR_BYTES)
     reader.finish()
+    if width == 0 or height == 0 or not (0 < fx < math.inf and 0 < fy < math.inf):
+        raise WireError(
+            f"features of frame {frame_index}: camera {width}x{height} fx {fx} fy {fy} is not "
+            "a camera (positive size and focal lengths)"
+        )
+    if not (math.isfinite(cx) and math.isfinite(cy)) or not np.all(np.isfinite(keypoints)):
+        raise WireError(f"features of frame {frame_index}: non-finite principal point or keypoints")
     query = QueryFeatures(
         frame_index,
         stamp,
@@ -279,7 +297,9 @@ def decode_result(data: bytes, worker_label: str = "") -> WorkerResult:
     )
     node = reader.text()
     (error_length,) = reader.unpack(_LENGTH)
-    error = None if error_length == _NO_ERROR else reader.take(error_length).decode()
+    error = (
+        None if error_length == _NO_ERROR else reader.take(error_length).decode(errors="replace")
+    )
     (count,) = reader.unpack(_COUNT)
     candidates = []
     for _ in range(count):
@@ -287,6 +307,12 @@ def decode_result(data: bytes, worker_label: str = "") -> WorkerResult:
         query_indices = reader.array("<i4", k).astype(np.int32)
         landmark_indices = reader.array("<i4", k).astype(np.int32)
         pose = reader.array("<f8", 16).reshape(4, 4).astype(np.float64) if has_pose else None
+        if has_pose > 1 or (k > 0 and (query_indices.min() < 0 or landmark_indices.min() < 0)):
+            raise WireError(
+                f"result candidate {landmark_id}: has_pose {has_pose} or negative indices"
+            )
+        if pose is not None and not np.all(np.isfinite(pose)):
+            raise WireError(f"result candidate {landmark_id}: the pose is not finite")
         candidates.append(
             Candidate(landmark_id, inliers, matches, query_indices, landmark_indices, pose)
         )
@@ -318,7 +344,10 @@ class _Reader:
     """Reads a record front to back; every shortfall becomes a WireError naming the record."""
 
     def __init__(self, data: bytes, magic: bytes, kind: str) -> None:
-        self._view = memoryview(bytes(data) if not isinstance(data, bytes) else data)
+        try:
+            self._view = memoryview(bytes(data) if not isinstance(data, bytes) else data)
+        except (TypeError, ValueError) as error:
+            raise WireError(f"a {kind} record must be bytes ({error})") from None
         self._position = 0
         self._kind = kind
         if bytes(self._view[:4]) != magic:
