@@ -166,11 +166,19 @@ def build_db(
     config: ConfigOption = None,
     intrinsics: IntrinsicsOption = None,
     force: Annotated[bool, typer.Option(help="Overwrite an existing database.")] = False,
+    poses: Annotated[
+        str,
+        typer.Option(
+            help="Keyframe poses: auto (gt where the dataset has ground truth, else slam), gt, "
+            "slam (mapped from the images and depth) or tf (a bag's /tf chain)."
+        ),
+    ] = "auto",
 ) -> None:
     """Phase 1: build the landmark database from keyframes of the first pass."""
     from cloudvslam import config as settings_module
     from cloudvslam.database import build_database
     from cloudvslam.datasets import open_dataset
+    from cloudvslam.mapping.report import settings_from_file, write_mapping_report
 
     flags: dict = {"features": {}, "keyframes": {}}
     for section, key, value in (
@@ -189,14 +197,23 @@ def build_db(
         flags,
     )
     selection = parse_selection(frames)  # flags are checked before any work
+    mapping = settings_from_file(config)
     source = open_dataset(dataset, parse_intrinsics(intrinsics))
     with _phase_progress() as update:
-        summary = build_database(source, out, build_config, selection, force, progress=update)
+        summary = build_database(
+            source, out, build_config, selection, force, update, poses=poses, mapping=mapping
+        )
+    console.print(
+        f"poses: {summary.pose_source}" + (" (chosen by auto)" if poses == "auto" else "")
+    )
     console.print(
         f"wrote {summary.landmarks} landmarks from {summary.keyframes} keyframes "
         f"({summary.frames_considered} frames considered, vocabulary of "
         f"{summary.vocabulary_words} words) to {summary.path} in {summary.seconds:.1f} s"
     )
+    if summary.mapping is not None:
+        for line in write_mapping_report(summary.mapping, out.with_suffix(".map.png")):
+            console.print(line)
     _report_skipped(summary.skipped)
 
 
@@ -214,19 +231,36 @@ def db_add(
         float | None, typer.Option(help="Keyframes per second (the database's).")
     ] = None,
     intrinsics: IntrinsicsOption = None,
+    poses: Annotated[
+        str,
+        typer.Option(
+            help="Keyframe poses: auto, gt, slam (relocalized in the map, then mapped) or tf."
+        ),
+    ] = "auto",
+    config: ConfigOption = None,
 ) -> None:
     """Add keyframes of another pass; the retrieval index is updated, not rebuilt."""
     from cloudvslam.database import add_to_database
     from cloudvslam.datasets import open_dataset
+    from cloudvslam.mapping.report import settings_from_file, write_mapping_report
 
     selection = parse_selection(frames)
+    mapping = settings_from_file(config)
     source = open_dataset(dataset, parse_intrinsics(intrinsics))
     with _phase_progress() as update:
-        summary = add_to_database(source, database, selection, rate, progress=update)
+        summary = add_to_database(
+            source, database, selection, rate, update, poses=poses, mapping=mapping
+        )
+    console.print(
+        f"poses: {summary.pose_source}" + (" (chosen by auto)" if poses == "auto" else "")
+    )
     console.print(
         f"added {summary.landmarks} landmarks from {summary.keyframes} keyframes to "
         f"{summary.path} in {summary.seconds:.1f} s"
     )
+    if summary.mapping is not None:
+        for line in write_mapping_report(summary.mapping, database.with_suffix(".add.map.png")):
+            console.print(line)
     _report_skipped(summary.skipped)
 
 
@@ -297,6 +331,18 @@ def db_info(
     for name, value in rows:
         table.add_row(name, value)
     console.print(table)
+
+
+@db_app.command("export-poses")
+def db_export_poses(
+    database: Annotated[Path, typer.Argument(help="Database file.")],
+    out: Annotated[Path, typer.Argument(help="Trajectory file to write (TUM format).")],
+) -> None:
+    """Write the keyframe poses of a database as a TUM trajectory."""
+    from cloudvslam.mapping.export import export_poses
+
+    count = export_poses(database, out)
+    console.print(f"wrote {count} keyframe poses to {out}")
 
 
 def localization_config(config_file: Path | None, overrides: dict[str, Any] | None = None):

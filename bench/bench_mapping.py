@@ -1,0 +1,476 @@
+"""Mapping without ground truth on 7-Scenes: runtime, keyframe ATE, localization against the
+map, a second session; and the short measurement that chose the pose-graph solver.
+
+Map: frames 0:500 with ``--poses slam`` (the mapper never reads ground truth; the benchmark
+reads it afterwards to score). Keyframe ATE after one rigid alignment (Umeyama, no scale)
+fitted between the optimized keyframes and ground truth, beside the odometry-only ATE.
+Localization of 500:1000 against that map (inline backend), scored after the same alignment,
+beside the map built from ground truth. Second session: ``db add --poses slam`` of 500:1000,
+the added keyframes scored after the same alignment.
+
+    python -m bench.bench_mapping --out bench/results/mapping.json
+    python -m bench.bench_mapping --solvers-only       # gtsam vs pyceres vs symforce
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from bench.common import machine, versions, write_json
+from cloudvslam.config import LocalizationConfig
+from cloudvslam.database import add_to_database, build_database
+from cloudvslam.datasets import FrameSelection, Intrinsics, open_dataset
+from cloudvslam.evaluation import evaluate
+from cloudvslam.geometry import align_rigid, transform_points
+from cloudvslam.pipeline import ground_truth_of, localize_dataset
+from cloudvslam.results import localized_trajectory
+
+DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+
+
+def keyframe_truth(dataset, result) -> np.ndarray:
+    return np.array([dataset.ground_truth(k.observation.frame_index) for k in result.keyframes])
+
+
+def rmse(residual: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
+
+
+def aligned(poses: np.ndarray, truth_from_map: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,njk->nik", truth_from_map, poses)
+
+
+def map_run(dataset_path: Path, database: Path, frames: str, intrinsics: Intrinsics | None):
+    dataset = open_dataset(dataset_path, intrinsics)
+    started = time.perf_counter()
+    summary = build_database(
+        dataset, database, selection=FrameSelection.parse(frames), poses="slam"
+    )
+    wall = time.perf_counter() - started
+    result = summary.mapping
+    truth = keyframe_truth(dataset, result)
+    truth_from_map = align_rigid(result.world_from_cam[:, :3, 3], truth[:, :3, 3])
+    odometry_alignment = align_rigid(result.odometry_world_from_cam[:, :3, 3], truth[:, :3, 3])
+    return {
+        "frames": frames,
+        "intrinsics": None if intrinsics is None else vars(intrinsics),
+        "wall_s": wall,
+        "mapping_s": result.summary.seconds,
+        "keyframes": result.summary.keyframes,
+        "edges": result.summary.edges,
+        "loops_accepted": result.summary.loops_accepted,
+        "loops_down_weighted": result.summary.loops_down_weighted,
+        "tracking_failures": result.summary.tracking.failures,
+        "lost": result.summary.tracking.lost,
+        "ate_odometry_m": rmse(
+            transform_points(odometry_alignment, result.odometry_world_from_cam[:, :3, 3])
+            - truth[:, :3, 3]
+        ),
+        "ate_m": rmse(
+            transform_points(truth_from_map, result.world_from_cam[:, :3, 3]) - truth[:, :3, 3]
+        ),
+    }, truth_from_map
+
+
+def localization_share(dataset_path, database, out, queries, truth_from_map=None) -> dict:
+    config = LocalizationConfig()
+    run = localize_dataset(dataset_path, database, out, config, FrameSelection.parse(queries))
+    stamps, poses = localized_trajectory(run.record.results)
+    if truth_from_map is not None:
+        poses = aligned(poses, truth_from_map)
+    truth_ns, truth_poses = ground_truth_of(
+        open_dataset(dataset_path), FrameSelection.parse(queries)
+    )
+    evaluation = evaluate(stamps, poses, truth_ns, truth_poses, run.record.results)
+    return {
+        "within_10cm_10deg": evaluation.success_of_queries["10cm_10deg"],
+        "within_5cm_5deg": evaluation.success_of_queries["5cm_5deg"],
+        "median_error_m": evaluation.translation_m.median,
+        "localized_share": evaluation.localized_share,
+    }
+
+
+def second_session(dataset_path, database, frames, truth_from_map) -> dict:
+    dataset = open_dataset(dataset_path)
+    started = time.perf_counter()
+    summary = add_to_database(dataset, database, FrameSelection.parse(frames), poses="slam")
+    result = summary.mapping
+    truth = keyframe_truth(dataset, result)
+    return {
+        "frames": frames,
+        "wall_s": time.perf_counter() - started,
+        "keyframes": result.summary.keyframes,
+        "edges": result.summary.edges,
+        "not_relocalized_frames": result.summary.tracking.not_relocalized,
+        "ate_m": rmse(
+            transform_points(truth_from_map, result.world_from_cam[:, :3, 3]) - truth[:, :3, 3]
+        ),
+    }
+
+
+# The solver measurement: one synthetic loop (poses on a circle, noisy odometry, true loops
+# between its ends, one false loop across it), solved by each candidate with a Cauchy loss.
+SOLVER_POSES = 200
+SIGMA_RAD, SIGMA_M = 0.003, 0.01
+
+
+def solver_problem(seed: int = 0) -> dict:
+    import gtsam
+
+    rng = np.random.default_rng(seed)
+    angles = np.linspace(0, 2 * np.pi, SOLVER_POSES, endpoint=False)
+    truth = []
+    for angle in angles:
+        pose = np.eye(4)
+        pose[:3, :3] = gtsam.Rot3.Rz(angle + np.pi / 2).matrix()
+        pose[:3, 3] = [5 * np.cos(angle), 5 * np.sin(angle), 0.0]
+        truth.append(pose)
+    truth = np.array(truth)
+
+    def measure(a: int, b: int) -> np.ndarray:
+        noise = np.concatenate([rng.normal(0, SIGMA_RAD, 3), rng.normal(0, SIGMA_M, 3)])
+        return np.linalg.inv(truth[a]) @ truth[b] @ gtsam.Pose3.Expmap(noise).matrix()
+
+    edges = [("odometry", i, i + 1, measure(i, i + 1)) for i in range(SOLVER_POSES - 1)]
+    edges += [("loop", i, SOLVER_POSES - 5 + i, measure(i, SOLVER_POSES - 5 + i)) for i in range(5)]
+    edges.append(("loop", 40, 140, np.eye(4)))  # false: 10 m apart
+    initial = [truth[0]]
+    for _, _, _, measured in edges[: SOLVER_POSES - 1]:
+        initial.append(initial[-1] @ measured)
+    information = np.diag([1 / SIGMA_RAD**2] * 3 + [1 / SIGMA_M**2] * 3)
+    return {
+        "truth": truth,
+        "initial": np.array(initial),
+        "edges": edges,
+        "information": information,
+    }
+
+
+def _ate(poses: np.ndarray, truth: np.ndarray) -> float:
+    alignment = align_rigid(poses[:, :3, 3], truth[:, :3, 3])
+    return rmse(transform_points(alignment, poses[:, :3, 3]) - truth[:, :3, 3])
+
+
+def solve_gtsam(problem: dict) -> dict:
+    import gtsam
+
+    started = time.perf_counter()
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(
+        gtsam.PriorFactorPose3(
+            0, gtsam.Pose3(problem["initial"][0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+        )
+    )
+    gaussian = gtsam.noiseModel.Gaussian.Information(problem["information"])
+    robust = gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Cauchy.Create(3.0), gaussian
+    )
+    for kind, a, b, measured in problem["edges"]:
+        noise = robust if kind == "loop" else gaussian
+        graph.add(gtsam.BetweenFactorPose3(a, b, gtsam.Pose3(measured), noise))
+    values = gtsam.Values()
+    for i, pose in enumerate(problem["initial"]):
+        values.insert(i, gtsam.Pose3(pose))
+    setup = time.perf_counter() - started
+    started = time.perf_counter()
+    result = gtsam.LevenbergMarquardtOptimizer(
+        graph, values, gtsam.LevenbergMarquardtParams()
+    ).optimize()
+    solve = time.perf_counter() - started
+    poses = np.array([result.atPose3(i).matrix() for i in range(SOLVER_POSES)])
+    factor = graph.at(graph.size() - 1)
+    whitened = np.linalg.cholesky(problem["information"]).T @ factor.unwhitenedError(result)
+    weight = float(robust.robust().weight(np.linalg.norm(whitened)))
+    return {
+        "solver": f"gtsam {versions('gtsam')['gtsam']} (LM, Cauchy)",
+        "setup_s": setup,
+        "solve_s": solve,
+        "ate_m": _ate(poses, problem["truth"]),
+        "false_loop_weight": weight,
+    }
+
+
+def _log_se3(pose: np.ndarray) -> np.ndarray:
+    import gtsam
+
+    return gtsam.Pose3.Logmap(gtsam.Pose3(pose))
+
+
+def _exp_se3(xi: np.ndarray) -> np.ndarray:
+    import gtsam
+
+    return gtsam.Pose3.Expmap(xi).matrix()
+
+
+def solve_pyceres(problem: dict) -> dict:
+    """Ceres through pyceres: SE(3) has no built-in between-cost there, so the cost is Python
+    (a 6-vector per pose, numeric derivatives) and runs in the interpreter for every residual."""
+    import pyceres
+
+    sqrt_information = np.linalg.cholesky(problem["information"]).T
+
+    class Between(pyceres.CostFunction):
+        def __init__(self, measured: np.ndarray) -> None:
+            super().__init__()
+            self.inverse = np.linalg.inv(measured)
+            self.set_num_residuals(6)
+            self.set_parameter_block_sizes([6, 6])
+
+        def residual(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            relative = np.linalg.inv(_exp_se3(a)) @ _exp_se3(b)
+            return sqrt_information @ _log_se3(self.inverse @ relative)
+
+        def Evaluate(self, parameters, residuals, jacobians):  # noqa: N802 (ceres' name)
+            a, b = np.array(parameters[0]), np.array(parameters[1])
+            residuals[:] = self.residual(a, b)
+            if jacobians is not None:
+                for block, (x, other) in enumerate(((a, b), (b, a))):
+                    if jacobians[block] is None:
+                        continue
+                    columns = []
+                    for k in range(6):
+                        step = np.zeros(6)
+                        step[k] = 1e-6
+                        if block == 0:
+                            plus, minus = (
+                                self.residual(x + step, other),
+                                self.residual(x - step, other),
+                            )
+                        else:
+                            plus, minus = (
+                                self.residual(other, x + step),
+                                self.residual(other, x - step),
+                            )
+                        columns.append((plus - minus) / 2e-6)
+                    jacobians[block][:] = np.column_stack(columns).ravel()
+            return True
+
+    started = time.perf_counter()
+    blocks = [_log_se3(pose).copy() for pose in problem["initial"]]
+    ceres_problem = pyceres.Problem()
+    costs = []
+    for kind, a, b, measured in problem["edges"]:
+        cost = Between(measured)
+        costs.append(cost)
+        loss = pyceres.CauchyLoss(3.0) if kind == "loop" else None
+        ceres_problem.add_residual_block(cost, loss, [blocks[a], blocks[b]])
+    ceres_problem.set_parameter_block_constant(blocks[0])
+    options = pyceres.SolverOptions()
+    options.linear_solver_type = pyceres.LinearSolverType.SPARSE_NORMAL_CHOLESKY
+    options.max_num_iterations = 100
+    setup = time.perf_counter() - started
+    started = time.perf_counter()
+    summary = pyceres.SolverSummary()
+    pyceres.solve(options, ceres_problem, summary)
+    solve = time.perf_counter() - started
+    poses = np.array([_exp_se3(block) for block in blocks])
+    whitened = costs[-1].residual(blocks[40], blocks[140])
+    weight = 1.0 / (1.0 + float(whitened @ whitened) / 9.0)
+    return {
+        "solver": f"pyceres {versions('pyceres')['pyceres']} (LM, Cauchy, Python cost)",
+        "setup_s": setup,
+        "solve_s": solve,
+        "ate_m": _ate(poses, problem["truth"]),
+        "false_loop_weight": weight,
+    }
+
+
+def solve_symforce(problem: dict) -> dict:
+    """symforce's Python optimizer: the residual is symbolic and generated once (counted in
+    setup); it has no robust loss in the factor, so a Cauchy weight is written into it."""
+    global sf  # symforce reads the residuals' type hints, which name sf, from this module
+    import symforce
+
+    symforce.set_epsilon_to_symbol()
+    import symforce.symbolic as sf
+    from symforce.opt.factor import Factor
+    from symforce.opt.optimizer import Optimizer
+    from symforce.values import Values
+
+    sqrt_information = np.linalg.cholesky(problem["information"]).T
+
+    def between(
+        a: sf.Pose3, b: sf.Pose3, measured: sf.Pose3, sqrt_info: sf.M66, epsilon: sf.Scalar
+    ) -> sf.V6:
+        return sqrt_info * sf.V6(measured.local_coordinates(a.inverse() * b, epsilon=epsilon))
+
+    def robust_between(
+        a: sf.Pose3, b: sf.Pose3, measured: sf.Pose3, sqrt_info: sf.M66, epsilon: sf.Scalar
+    ) -> sf.V6:
+        r = between(a, b, measured, sqrt_info, epsilon)
+        return r * sf.sqrt(sf.log(1 + r.squared_norm() / 9) * 9 / (r.squared_norm() + epsilon))
+
+    def pose_of(matrix: np.ndarray):
+        import sym
+
+        return sym.Pose3(R=sym.Rot3.from_rotation_matrix(matrix[:3, :3]), t=matrix[:3, 3].tolist())
+
+    started = time.perf_counter()
+    values = Values(epsilon=sf.numeric_epsilon, sqrt_info=sqrt_information)
+    factors = []
+    for i, pose in enumerate(problem["initial"]):
+        values[f"pose{i}"] = pose_of(pose)
+    for index, (kind, a, b, measured) in enumerate(problem["edges"]):
+        values[f"measured{index}"] = pose_of(measured)
+        factors.append(
+            Factor(
+                residual=robust_between if kind == "loop" else between,
+                keys=[f"pose{a}", f"pose{b}", f"measured{index}", "sqrt_info", "epsilon"],
+            )
+        )
+    optimizer = Optimizer(
+        factors=factors, optimized_keys=[f"pose{i}" for i in range(1, SOLVER_POSES)]
+    )
+    setup = time.perf_counter() - started
+    started = time.perf_counter()
+    result = optimizer.optimize(values)
+    solve = time.perf_counter() - started
+    poses = []
+    for i in range(SOLVER_POSES):
+        pose = result.optimized_values[f"pose{i}"]
+        matrix = np.eye(4)
+        matrix[:3, :3] = pose.rotation().to_rotation_matrix()
+        matrix[:3, 3] = pose.position()
+        poses.append(matrix)
+    return {
+        "solver": f"symforce {versions('symforce')['symforce']} (LM, Cauchy in residual)",
+        "setup_s": setup,
+        "solve_s": solve,
+        "ate_m": _ate(np.array(poses), problem["truth"]),
+        "false_loop_weight": float("nan"),
+    }
+
+
+def compare_solvers() -> list[dict]:
+    problem = solver_problem()
+    rows = [
+        {
+            "solver": "odometry only",
+            "setup_s": 0.0,
+            "solve_s": 0.0,
+            "ate_m": _ate(problem["initial"], problem["truth"]),
+            "false_loop_weight": float("nan"),
+        }
+    ]
+    for solve in (solve_gtsam, solve_pyceres, solve_symforce):
+        try:
+            rows.append(solve(problem))
+        except Exception as error:  # a solver that cannot run here is reported, not fatal
+            rows.append({"solver": solve.__name__.removeprefix("solve_"), "error": repr(error)})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", type=Path, default=DEFAULT_DATASET)
+    parser.add_argument("--out", type=Path, default=Path("bench/results/mapping.json"))
+    parser.add_argument("--solvers-only", action="store_true", help="only the solver comparison")
+    parser.add_argument("--no-solvers", action="store_true", help="skip the solver comparison")
+    args = parser.parse_args()
+    console = Console(width=160)
+    report: dict = {"machine": machine(), "versions": versions("gtsam", "pyceres", "symforce")}
+    report["git_commit"] = git_commit()
+    if not args.no_solvers:
+        report["solvers"] = compare_solvers()
+        table = Table(title="pose-graph solvers: the same graph (loop of 200 poses, 1 false loop)")
+        for column in ("solver", "setup s", "solve s", "ATE m", "false loop weight"):
+            table.add_column(column, justify="right")
+        for row in report["solvers"]:
+            table.add_row(
+                row["solver"],
+                f"{row.get('setup_s', float('nan')):.3f}",
+                f"{row.get('solve_s', float('nan')):.3f}",
+                f"{row.get('ate_m', float('nan')):.4f}",
+                f"{row.get('false_loop_weight', float('nan')):.3f}"
+                if "error" not in row
+                else row["error"][:40],
+            )
+        console.print(table)
+    if not args.solvers_only:
+        work = Path(tempfile.mkdtemp(prefix="cloudvslam-bench-mapping-"))
+        slam_db, gt_db = work / "slam.db", work / "gt.db"
+        mapped, truth_from_map = map_run(args.dataset, slam_db, "0:500", None)
+        mapped_525, _ = map_run(
+            args.dataset, work / "slam525.db", "0:500", Intrinsics(525, 525, 320, 240)
+        )
+        build_database(open_dataset(args.dataset), gt_db, selection=FrameSelection(0, 500))
+        against_gt = localization_share(args.dataset, gt_db, work / "run-gt", "500:1000")
+        against_slam = localization_share(
+            args.dataset, slam_db, work / "run-slam", "500:1000", truth_from_map
+        )
+        shutil.copy(slam_db, work / "two.db")
+        session = second_session(args.dataset, work / "two.db", "500:1000", truth_from_map)
+        report.update(
+            mapping=mapped,
+            mapping_intrinsics_525=mapped_525,
+            localization_gt_map=against_gt,
+            localization_slam_map=against_slam,
+            second_session=session,
+        )
+        table = Table(title="7-Scenes redkitchen, --poses slam (ground truth only to score)")
+        for column in (
+            "run",
+            "frames",
+            "keyframes",
+            "loops (down-weighted)",
+            "ATE odometry",
+            "ATE optimized",
+            "wall s",
+        ):
+            table.add_column(column, justify="right")
+        for name, row in (("map f=585", mapped), ("map f=525", mapped_525)):
+            table.add_row(
+                name,
+                row["frames"],
+                str(row["keyframes"]),
+                f"{row['loops_accepted']} ({row['loops_down_weighted']})",
+                f"{row['ate_odometry_m'] * 100:.2f} cm",
+                f"{row['ate_m'] * 100:.2f} cm",
+                f"{row['wall_s']:.1f}",
+            )
+        table.add_row(
+            "db add (same alignment)",
+            session["frames"],
+            str(session["keyframes"]),
+            "",
+            "",
+            f"{session['ate_m'] * 100:.2f} cm",
+            f"{session['wall_s']:.1f}",
+        )
+        console.print(table)
+        table = Table(title="localization of 500:1000 (inline), after the map's alignment")
+        for column in ("map", "within 10 cm, 10 deg", "within 5 cm, 5 deg", "median error"):
+            table.add_column(column, justify="right")
+        for name, row in (("ground truth", against_gt), ("slam", against_slam)):
+            table.add_row(
+                name,
+                f"{row['within_10cm_10deg']:.1%}",
+                f"{row['within_5cm_5deg']:.1%}",
+                f"{row['median_error_m'] * 100:.1f} cm",
+            )
+        console.print(table)
+        console.print(f"mapping phases (s): {mapped['mapping_s']}")
+    write_json(args.out, report)
+    console.print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

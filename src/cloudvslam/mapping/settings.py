@@ -1,0 +1,128 @@
+"""Typed settings of mapping without ground truth; every default of the package lives here.
+
+The models follow ``cloudvslam.config``: unknown keys are errors and every field says what it
+does, so a bad value in a file or flag fails with a message naming it.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Settings(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+class RelativePoseSettings(_Settings):
+    """Matching and PnP between a keyframe's 3D points and another image's keypoints."""
+
+    ratio: float = Field(0.8, gt=0.0, le=1.0, description="Lowe's ratio test threshold")
+    max_distance: int = Field(64, gt=0, le=256, description="largest Hamming distance accepted")
+    kernel: str = Field("auto", description="Hamming kernel: auto, native, faiss, opencv, numpy")
+    # Measured on 7-Scenes 0:500 (odometry-only keyframe ATE): 3 px 4.6 cm, 4 px 3.8 cm,
+    # 5 px 3.2 cm, 6 px 3.1 cm, 8 px 3.4 cm; its depth is not registered to colour, so
+    # correct matches reproject a few pixels off.
+    reprojection_px: float = Field(5.0, gt=0.0, description="RANSAC PnP inlier threshold, pixels")
+    iterations: int = Field(300, gt=0, description="RANSAC iterations (at most)")
+    confidence: float = Field(0.999, gt=0.0, lt=1.0, description="RANSAC confidence")
+    pnp_solver: str = Field("ap3p", description="minimal solver inside RANSAC PnP")
+    min_matches: int = Field(12, ge=6, description="fewer ratio-test matches: no pose")
+    max_depth_m: float = Field(
+        6.0, gt=0.0, description="farther 3D points are not used for poses (the map keeps them)"
+    )
+
+
+class TrackingSettings(_Settings):
+    """Frame-to-keyframe visual odometry and when a frame becomes a keyframe."""
+
+    min_inliers: int = Field(40, ge=6, description="a frame is tracked with at least this many")
+    min_inlier_cells: int = Field(
+        8, ge=0, le=64, description="inliers must cover this many cells of an 8 x 8 grid"
+    )
+    keyframe_rate_hz: float | None = Field(
+        None, gt=0.0, description="keyframes per second; None: the database's rate (2 Hz)"
+    )
+    keyframe_distance_m: float = Field(
+        0.25, gt=0.0, description="a keyframe also when the camera moved this far since the last"
+    )
+    keyframe_angle_deg: float = Field(
+        15.0, gt=0.0, description="a keyframe also when the camera turned this much since the last"
+    )
+    weak_inliers: int = Field(
+        80,
+        ge=0,
+        description="a tracked frame with fewer inliers becomes a keyframe, so that the next "
+        "frames have a closer reference before tracking breaks",
+    )
+    # On the synthetic corridor 4 local edges per keyframe lower the ATE (1.0 -> 0.6 cm); on
+    # 7-Scenes 0:500 they raise it against the published poses (3.0 -> 4.6 cm), as loops
+    # weighted by the calibrated information do (see docs/mapping.md), so they are off.
+    local_window: int = Field(
+        0, ge=0, description="a new keyframe is also matched to this many earlier keyframes"
+    )
+    relocalization_candidates: int = Field(
+        5, ge=1, description="keyframes verified when relocalizing a lost frame"
+    )
+    max_lost_frames: int = Field(
+        30,
+        ge=1,
+        description="after this many frames neither tracked nor relocalized, a new keyframe "
+        "starts at the last pose with a weak edge, for loop closure to correct",
+    )
+
+
+class LoopSettings(_Settings):
+    """Loop candidates from bag-of-words retrieval, verified geometrically."""
+
+    enabled: bool = Field(True, description="detect loops at all")
+    min_age_s: float = Field(
+        3.0, ge=0.0, description="candidates are keyframes at least this much older"
+    )
+    candidates: int = Field(5, ge=1, description="best-scoring candidates verified per keyframe")
+    min_inliers: int = Field(40, ge=6, description="an accepted loop has at least this many")
+    min_inlier_cells: int = Field(
+        10, ge=0, le=64, description="its inliers cover this many cells of an 8 x 8 grid"
+    )
+    min_inlier_ratio: float = Field(
+        0.3, ge=0.0, le=1.0, description="and this share of its ratio-test matches"
+    )
+
+
+class PoseGraphSettings(_Settings):
+    """Pose-graph optimization (gtsam's Levenberg-Marquardt) with a robust loss."""
+
+    robust_loss: str = Field(
+        "gnc_tls",
+        description="loss on loop, local and relocalization edges: gnc_tls, gnc_gm (graduated "
+        "non-convexity), cauchy, huber, geman_mcclure (M-estimators) or none",
+    )
+    robust_scale: float = Field(
+        3.0, gt=0.0, description="whitened error (standard deviations) where the loss bends"
+    )
+    effective_points: int = Field(
+        0,
+        ge=0,
+        description="cap on the points a PnP fit's information counts (its errors are "
+        "correlated); 0 scales the information from the graph's own residuals instead",
+    )
+    max_iterations: int = Field(100, gt=0, description="Levenberg-Marquardt iterations (at most)")
+    relative_tolerance: float = Field(1e-6, gt=0.0, description="stop when the error changes less")
+
+
+class MappingSettings(_Settings):
+    """Everything ``build-db --poses slam`` and ``db add --poses slam`` use besides ORB."""
+
+    relative: RelativePoseSettings = Field(default_factory=RelativePoseSettings)
+    tracking: TrackingSettings = Field(default_factory=TrackingSettings)
+    loops: LoopSettings = Field(default_factory=LoopSettings)
+    pose_graph: PoseGraphSettings = Field(default_factory=PoseGraphSettings)
+    tf_parent: str = Field("world", description="--poses tf: the /tf chain's fixed frame")
+    tf_child: str = Field(
+        "openni_rgb_optical_frame", description="--poses tf: the camera's optical frame"
+    )
+
+
+class MappingConfig(_Settings):
+    """The ``[mapping]`` section of a settings file (other sections belong to other commands)."""
+
+    mapping: MappingSettings = Field(default_factory=MappingSettings)
