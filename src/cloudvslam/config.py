@@ -166,7 +166,11 @@ class BackendSettings(_Settings):
         None, description="ray: cluster address; ros: master URI; remote: HOST:PORT of the master"
     )
     deadline_ms: float | None = Field(
-        None, gt=0.0, description="per-frame search deadline; None derives it from the frame rate"
+        None,
+        gt=0.0,
+        le=3_600_000.0,
+        description="per-frame search deadline; None: none offline, derived from the frame rate "
+        "for realtime frames on networked workers",
     )
     map_mode: Literal["object_store", "path"] = Field(
         "object_store",
@@ -205,7 +209,7 @@ class PlaybackSettings(_Settings):
     """Real-time playback of a recorded sequence (the paper's ROS playback node)."""
 
     realtime: bool = Field(False, description="frames arrive at their recorded times")
-    rate: float = Field(1.0, gt=0.0, description="playback speed factor")
+    rate: float = Field(1.0, gt=0.0, le=1000.0, description="playback speed factor")
 
 
 class LocalizationConfig(_Settings):

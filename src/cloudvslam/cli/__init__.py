@@ -1,0 +1,64 @@
+"""The ``cloudvslam`` command line: one typer app; heavy imports happen inside the commands.
+
+Library code raises ``CloudVslamError`` subclasses; ``main`` turns them into one red line and
+exit code 1 (evo's ``launch()`` pattern). The commands live in ``data`` (scenes, databases),
+``run`` (localize, evaluate, demo, fleet) and ``cloud`` (serve, camera); ``ros`` and
+``cluster`` are the ROS and Ray groups of their own packages.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import Annotated
+
+import typer
+
+from cloudvslam.backends.ray.cli import app as cluster_app
+from cloudvslam.cli import cloud, data, run
+from cloudvslam.cli.apps import app, db_app
+from cloudvslam.cli.common import error_console
+from cloudvslam.errors import CloudVslamError
+from cloudvslam.ros.cli import app as ros_app
+
+# The commands, in the order of the data flow: data and maps, localization, the cloud side.
+app.command()(data.synth)
+app.command("build-db")(data.build_db)
+db_app.command("add")(data.db_add)
+db_app.command("index")(data.db_index)
+db_app.command("info")(data.db_info)
+db_app.command("export-poses")(data.db_export_poses)
+app.command()(run.localize)
+app.command()(run.evaluate)
+app.command()(run.demo)
+app.command()(run.fleet)
+app.command()(cloud.serve)
+app.command()(cloud.camera)
+# Front-ends in their own modules; importing them imports neither rospy nor ray.
+app.add_typer(ros_app, name="ros")
+app.add_typer(cluster_app, name="cluster")
+
+
+@app.callback()
+def _configure(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress details.")] = False,
+) -> None:
+    from rich.logging import RichHandler
+
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="%(message)s",
+        handlers=[RichHandler(console=error_console, show_path=False)],
+    )
+
+
+def main() -> None:
+    """Console entry point."""
+    try:
+        app()
+    except CloudVslamError as error:
+        error_console.print(f"[bold red]error:[/] {error}")
+        sys.exit(1)
+    except KeyboardInterrupt:
+        error_console.print("[yellow]interrupted[/]")
+        sys.exit(130)

@@ -1,0 +1,5 @@
+"""``python -m cloudvslam.cli``."""
+
+from cloudvslam.cli import main
+
+main()

@@ -1,0 +1,92 @@
+"""The cloud side and the camera: the master robots send frames to, a camera process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from cloudvslam.cli.common import (
+    console,
+    error_console,
+    localization_config,
+    sigterm_as_interrupt,
+)
+from cloudvslam.errors import ConfigError
+from cloudvslam.flags import (
+    ConfigOption,
+    FramesOption,
+    IntrinsicsOption,
+    parse_intrinsics,
+    parse_selection,
+)
+
+if TYPE_CHECKING:
+    pass
+
+
+def serve(
+    db: Annotated[Path, typer.Option("--db", help="Landmark database.")],
+    listen: Annotated[
+        str, typer.Option(help="HOST:PORT to listen on (0.0.0.0 opens it to the network).")
+    ] = "127.0.0.1:7447",
+    backend: Annotated[
+        str | None, typer.Option(help="Where the search runs: inline, process, ray, ros.")
+    ] = None,
+    workers: Annotated[int | None, typer.Option(help="Workers of the backend.")] = None,
+    address: Annotated[str | None, typer.Option(help="ray: the cluster's address.")] = None,
+    config: ConfigOption = None,
+) -> None:
+    """The master in the cloud: robots send frames (`localize --backend remote`), get poses."""
+    from cloudvslam.remote.client import DEFAULT_PORT
+    from cloudvslam.remote.protocol import parse_address
+    from cloudvslam.remote.server import serve as serve_robots
+
+    settings = localization_config(
+        config, {"backend.name": backend, "backend.workers": workers, "backend.address": address}
+    )
+    if settings.backend.name == "remote":
+        raise ConfigError("serve runs the search itself: --backend inline, process, ray or ros")
+    host, port = parse_address(listen, DEFAULT_PORT)
+
+    def ready(where: tuple[str, int]) -> None:
+        error_console.print(
+            f"ready: serving robots on {where[0]}:{where[1]} with the {settings.backend.name} "
+            f"backend ({settings.backend.workers} workers); Ctrl-C stops"
+        )
+
+    with sigterm_as_interrupt():
+        try:
+            sessions = serve_robots(db, settings, host, port, ready)
+        except KeyboardInterrupt:
+            sessions = []
+    for session in sessions:
+        console.print(f"robot {session.robot}: {session.stats}")
+
+
+def camera(
+    dataset: Annotated[Path, typer.Argument(help="Dataset to play.")],
+    socket_path: Annotated[
+        Path, typer.Option("--socket", help="Unix socket the robot connects to.")
+    ],
+    frames: FramesOption = None,
+    rate: Annotated[float, typer.Option(help="Speed factor of the recorded times.")] = 1.0,
+    jpeg: Annotated[
+        bool, typer.Option(help="Deliver the colour files' JPEG bytes too, as a JPEG camera.")
+    ] = False,
+    wait: Annotated[float, typer.Option(help="Seconds to wait for the robot.")] = 60.0,
+    intrinsics: IntrinsicsOption = None,
+) -> None:
+    """A camera in a process of its own: plays a dataset at its rate into shared memory for
+    `localize --camera SOCKET` (so that a robot's CPU budget does not pay for decoding)."""
+    from cloudvslam.camera import play_camera
+    from cloudvslam.datasets import open_dataset
+
+    if rate <= 0:
+        raise ConfigError(f"--rate must be positive, got {rate}")
+    selection = parse_selection(frames)
+    source = open_dataset(dataset, parse_intrinsics(intrinsics))
+    indices = list(selection.indices(len(source)))
+    released = play_camera(source, indices, rate, socket_path, jpeg, wait)
+    error_console.print(f"camera: released {released} of {len(indices)} frames")

@@ -1,0 +1,100 @@
+"""What every command of the CLI shares: consoles, progress bars, layered settings, numbers."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+console = Console()
+error_console = Console(stderr=True)
+
+
+@contextmanager
+def frame_progress(description: str, total: int | None = None):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[status]}"),
+        console=error_console,
+        transient=False,
+    ) as progress:
+        task = progress.add_task(description, total=total, status="")
+
+        def update(done: int, total: int, *extra: Any) -> None:
+            status = ""
+            if extra and hasattr(extra[0], "status"):
+                result = extra[0]
+                status = f"{result.status.value} {result.stage.value} {result.inliers} inliers"
+            progress.update(task, completed=done, total=total, status=status)
+
+        yield update
+
+
+@contextmanager
+def phase_progress():
+    """A progress display for work in phases, updated as ``update(phase, done, total)``."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=error_console,
+    ) as progress:
+        tasks: dict[str, Any] = {}
+
+        def update(phase: str, done: int, total: int) -> None:
+            if phase not in tasks:
+                tasks[phase] = progress.add_task(phase, total=total)
+            progress.update(tasks[phase], completed=done, total=total)
+
+        yield update
+
+
+def localization_config(config_file: Path | None, overrides: dict[str, Any] | None = None):
+    """Defaults < config file < flags, as one validated ``LocalizationConfig``.
+
+    Args:
+        config_file: TOML or JSON with sections as in ``config.json``.
+        overrides: Flag values by dotted setting name (``"backend.name"``); None values are
+            flags the user did not give.
+    """
+    from cloudvslam import config as settings_module
+
+    flags: dict = {}
+    for dotted, value in (overrides or {}).items():
+        if value is not None:
+            section, key = dotted.split(".")
+            flags.setdefault(section, {})[key] = value
+    file_layer = settings_module.load_config_file(config_file) if config_file else {}
+    return settings_module.make_settings(settings_module.LocalizationConfig, file_layer, flags)
+
+
+def value_text(value: float | None, fmt: str) -> str:
+    """A number as ``fmt``; ``-`` where there is none (no frame had that value)."""
+    if value is None or (isinstance(value, float) and value != value):
+        return "-"
+    return fmt.format(value)
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """SIGTERM (kill, a service manager) stops a long command as Ctrl-C does: cleanly."""
+    import signal
+
+    def interrupt(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -1,0 +1,276 @@
+"""Commands that make and inspect data: synthetic scenes, databases (build, add, index, info,
+export)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+from rich.table import Table
+
+from cloudvslam.cli.common import (
+    console,
+    error_console,
+    frame_progress,
+    phase_progress,
+)
+from cloudvslam.flags import (
+    ConfigOption,
+    FramesOption,
+    IntrinsicsOption,
+    parse_intrinsics,
+    parse_selection,
+)
+
+if TYPE_CHECKING:
+    pass
+
+
+def synth(
+    out: Annotated[Path, typer.Argument(help="Folder to write the sequence to (TUM layout).")],
+    scene: Annotated[str, typer.Option(help="room, corridor or building.")] = "room",
+    seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same files.")] = 0,
+    laps: Annotated[int, typer.Option(help="Times the path passes the same places.")] = 2,
+    width: Annotated[int, typer.Option(help="Image width in pixels.")] = 640,
+    height: Annotated[int, typer.Option(help="Image height in pixels.")] = 480,
+    fps: Annotated[float, typer.Option(help="Frames per second.")] = 30.0,
+    lap_seconds: Annotated[
+        float | None, typer.Option(help="Duration of one lap (scene default if unset).")
+    ] = None,
+    size: Annotated[int, typer.Option(help="Scale of the building scene (segments).")] = 1,
+    force: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
+) -> None:
+    """Render a synthetic indoor RGB-D sequence with ground truth (TUM layout)."""
+    from cloudvslam.outputs import output_folder
+    from cloudvslam.synth import SynthSettings, synthesize
+
+    settings = SynthSettings(
+        scene=scene,
+        seed=seed,
+        laps=laps,
+        width=width,
+        height=height,
+        fps=fps,
+        lap_seconds=lap_seconds,
+        size=size,
+    )
+    with (
+        output_folder(out, force, "synthetic scene") as staging,
+        frame_progress("rendering") as update,
+    ):
+        summary = synthesize(staging, settings, progress=update)
+    console.print(
+        f"wrote {summary.frames} frames ({summary.duration_s:.1f} s, "
+        f"{summary.path_length_m:.1f} m path, "
+        f"laps start at frames {list(summary.lap_start_indices)}) to {out}"
+    )
+
+
+def build_db(
+    dataset: Annotated[Path, typer.Argument(help="Dataset folder (TUM RGB-D or 7-Scenes layout).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Database file to write.")],
+    frames: FramesOption = None,
+    rate: Annotated[
+        float | None, typer.Option(help="Keyframes per second (default 2, the paper's).")
+    ] = None,
+    features: Annotated[int | None, typer.Option(help="ORB features per image.")] = None,
+    scale_factor: Annotated[float | None, typer.Option(help="ORB pyramid scale factor.")] = None,
+    levels: Annotated[int | None, typer.Option(help="ORB pyramid levels.")] = None,
+    downscale: Annotated[
+        float | None, typer.Option(help="Resize images by this factor first.")
+    ] = None,
+    preset: Annotated[
+        str, typer.Option(help="Named settings preset: default, fast, accurate.")
+    ] = "default",
+    config: ConfigOption = None,
+    intrinsics: IntrinsicsOption = None,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing database.")] = False,
+    poses: Annotated[
+        str,
+        typer.Option(
+            help="Keyframe poses: auto (gt where the dataset has ground truth, else slam), gt, "
+            "slam (mapped from the images and depth) or tf (a bag's /tf chain)."
+        ),
+    ] = "auto",
+) -> None:
+    """Phase 1: build the landmark database from keyframes of the first pass."""
+    from cloudvslam import config as settings_module
+    from cloudvslam.database import build_database
+    from cloudvslam.datasets import open_dataset
+    from cloudvslam.mapping.report import settings_from_file, write_mapping_report
+
+    flags: dict = {"features": {}, "keyframes": {}}
+    for section, key, value in (
+        ("features", "n_features", features),
+        ("features", "scale_factor", scale_factor),
+        ("features", "n_levels", levels),
+        ("features", "downscale", downscale),
+        ("keyframes", "rate_hz", rate),
+    ):
+        if value is not None:
+            flags[section][key] = value
+    build_config = settings_module.make_settings(
+        settings_module.BuildConfig,
+        settings_module.preset(preset),
+        settings_module.load_config_file(config) if config else {},
+        flags,
+    )
+    selection = parse_selection(frames)  # flags are checked before any work
+    mapping = settings_from_file(config)
+    source = open_dataset(dataset, parse_intrinsics(intrinsics))
+    with phase_progress() as update:
+        summary = build_database(
+            source, out, build_config, selection, force, update, poses=poses, mapping=mapping
+        )
+    console.print(
+        f"poses: {summary.pose_source}" + (" (chosen by auto)" if poses == "auto" else "")
+    )
+    console.print(
+        f"wrote {summary.landmarks} landmarks from {summary.keyframes} keyframes "
+        f"({summary.frames_considered} frames considered, vocabulary of "
+        f"{summary.vocabulary_words} words) to {summary.path} in {summary.seconds:.1f} s"
+    )
+    if summary.mapping is not None:
+        for line in write_mapping_report(summary.mapping, out.with_suffix(".map.png")):
+            console.print(line)
+    _report_skipped(summary.skipped)
+
+
+def _report_skipped(skipped: list[str]) -> None:
+    for reason in skipped:
+        error_console.print(f"[yellow]skipped[/] {reason}")
+
+
+def db_add(
+    database: Annotated[Path, typer.Argument(help="Existing database file.")],
+    dataset: Annotated[Path, typer.Argument(help="Dataset with the new pass.")],
+    frames: FramesOption = None,
+    rate: Annotated[
+        float | None, typer.Option(help="Keyframes per second (the database's).")
+    ] = None,
+    intrinsics: IntrinsicsOption = None,
+    poses: Annotated[
+        str,
+        typer.Option(
+            help="Keyframe poses: auto, gt, slam (relocalized in the map, then mapped) or tf."
+        ),
+    ] = "auto",
+    config: ConfigOption = None,
+) -> None:
+    """Add keyframes of another pass; the retrieval index is updated, not rebuilt."""
+    from cloudvslam.database import add_to_database
+    from cloudvslam.datasets import open_dataset
+    from cloudvslam.mapping.report import settings_from_file, write_mapping_report
+
+    selection = parse_selection(frames)
+    mapping = settings_from_file(config)
+    source = open_dataset(dataset, parse_intrinsics(intrinsics))
+    with phase_progress() as update:
+        summary = add_to_database(
+            source, database, selection, rate, update, poses=poses, mapping=mapping
+        )
+    console.print(
+        f"poses: {summary.pose_source}" + (" (chosen by auto)" if poses == "auto" else "")
+    )
+    console.print(
+        f"added {summary.landmarks} landmarks from {summary.keyframes} keyframes to "
+        f"{summary.path} in {summary.seconds:.1f} s"
+    )
+    if summary.mapping is not None:
+        for line in write_mapping_report(summary.mapping, database.with_suffix(".add.map.png")):
+            console.print(line)
+    _report_skipped(summary.skipped)
+
+
+def db_index(
+    database: Annotated[Path, typer.Argument(help="Database file.")],
+    branching: Annotated[
+        int | None, typer.Option(help="Children per vocabulary node [vocabulary.branching].")
+    ] = None,
+    depth: Annotated[
+        int | None, typer.Option(help="Vocabulary levels, 0: from the map size [vocabulary.depth].")
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the training sample.")] = None,
+    config: ConfigOption = None,
+) -> None:
+    """Retrain the vocabulary on the database's own descriptors and re-index every landmark."""
+    from cloudvslam import config as settings_module
+    from cloudvslam.database import reindex_database
+
+    flags = {
+        key: value
+        for key, value in (("branching", branching), ("depth", depth), ("seed", seed))
+        if value is not None
+    }
+    settings = settings_module.make_settings(
+        settings_module.BuildConfig,
+        settings_module.load_config_file(config) if config else {},
+        {"vocabulary": flags},
+    ).vocabulary
+    with phase_progress() as update:
+        vocabulary = reindex_database(database, settings, progress=update)
+    console.print(
+        f"{database}: vocabulary of {vocabulary.num_words} words "
+        f"(k={vocabulary.branching}, L={vocabulary.depth}); all landmarks indexed"
+    )
+
+
+def db_info(
+    database: Annotated[Path, typer.Argument(help="Database file.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+) -> None:
+    """Counts, spatial extent and settings of a database."""
+    from dataclasses import asdict
+
+    from cloudvslam.database import describe_database
+
+    info = describe_database(database)
+    if as_json:
+        console.print_json(json.dumps(asdict(info), default=str))
+        return
+    table = Table(title=str(info.path), show_header=False)
+    rows = [
+        ("schema version", info.schema_version),
+        ("landmarks", str(info.landmarks)),
+        ("keypoints", f"{info.keypoints_total} ({info.keypoints_mean:.0f} per landmark)"),
+        ("landmarks with depth", f"{info.with_depth_share:.0%}"),
+        ("keypoints with a 3D point", f"{info.points_share:.0%}"),
+        ("extent min x y z (m)", " ".join(f"{v:.3f}" for v in info.extent_min_xyz)),
+        ("extent max x y z (m)", " ".join(f"{v:.3f}" for v in info.extent_max_xyz)),
+        ("time span (s)", f"{info.time_span_s:.1f}"),
+        (
+            "cameras",
+            "; ".join(
+                f"{c['width']}x{c['height']} f={c['fx']:.1f},{c['fy']:.1f} "
+                f"c={c['cx']:.1f},{c['cy']:.1f}"
+                for c in info.cameras
+            ),
+        ),
+        ("features", ", ".join(f"{k}={v}" for k, v in info.features.items())),
+        ("keyframes", ", ".join(f"{k}={v}" for k, v in info.keyframes.items())),
+        ("source", ", ".join(f"{k}={v}" for k, v in info.source.items())),
+        ("file size", f"{info.file_bytes / 1e6:.1f} MB"),
+        (
+            "retrieval vocabulary",
+            f"{info.vocabulary_words} words ({info.vocabulary_shape}), "
+            f"{info.indexed_landmarks} landmarks indexed"
+            if info.vocabulary_words
+            else "none (cloudvslam db index builds one)",
+        ),
+    ]
+    for name, value in rows:
+        table.add_row(name, value)
+    console.print(table)
+
+
+def db_export_poses(
+    database: Annotated[Path, typer.Argument(help="Database file.")],
+    out: Annotated[Path, typer.Argument(help="Trajectory file to write (TUM format).")],
+) -> None:
+    """Write the keyframe poses of a database as a TUM trajectory."""
+    from cloudvslam.mapping.export import export_poses
+
+    count = export_poses(database, out)
+    console.print(f"wrote {count} keyframe poses to {out}")

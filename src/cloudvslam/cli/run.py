@@ -1,0 +1,357 @@
+"""Commands that localize and score: localize, evaluate, demo, fleet."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+from rich.table import Table
+
+from cloudvslam.cli.common import (
+    console,
+    frame_progress,
+    localization_config,
+    phase_progress,
+    sigterm_as_interrupt,
+    value_text,
+)
+from cloudvslam.errors import ConfigError
+from cloudvslam.flags import (
+    ConfigOption,
+    FramesOption,
+    IntrinsicsOption,
+    parse_intrinsics,
+    parse_selection,
+)
+
+if TYPE_CHECKING:
+    from cloudvslam.evaluation import Evaluation
+
+
+def localize(
+    dataset: Annotated[
+        Path, typer.Argument(help="Dataset with the query frames (and their ground truth).")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Results folder.")],
+    db: Annotated[
+        Path | None, typer.Option("--db", help="Landmark database (not needed with remote).")
+    ] = None,
+    backend: Annotated[
+        str | None,
+        typer.Option(
+            help="inline, process, ray, ros; remote: send frames to `cloudvslam serve` at "
+            "--address."
+        ),
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option(help="Parallel workers of the backend (default 9).")
+    ] = None,
+    frames: FramesOption = None,
+    realtime: Annotated[
+        bool | None,
+        typer.Option(
+            "--realtime/--no-realtime",
+            help="Play frames at their recorded times; drop frames that arrive while busy.",
+        ),
+    ] = None,
+    rate: Annotated[
+        float | None, typer.Option(help="Playback speed factor for --realtime.")
+    ] = None,
+    pose: Annotated[
+        str | None, typer.Option(help="auto, pnp (6-DoF) or landmark (the paper's).")
+    ] = None,
+    radius: Annotated[
+        float | None, typer.Option(help="Half-size of the first neighbourhood, metres.")
+    ] = None,
+    max_failures: Annotated[
+        int | None, typer.Option(help="Neighbourhood rounds before the full search.")
+    ] = None,
+    min_inliers: Annotated[
+        int | None, typer.Option(help="Inliers the best candidate needs.")
+    ] = None,
+    deadline_ms: Annotated[float | None, typer.Option(help="Per-frame search deadline.")] = None,
+    address: Annotated[
+        str | None,
+        typer.Option(help="ray: cluster address; remote: HOST:PORT of `cloudvslam serve`."),
+    ] = None,
+    retrieval: Annotated[
+        str | None,
+        typer.Option(help="Bag-of-words retrieval before matching: auto, always or never."),
+    ] = None,
+    retrieval_top_k: Annotated[
+        int | None, typer.Option(help="Landmarks retrieval keeps in a neighbourhood round.")
+    ] = None,
+    relocalization_top_k: Annotated[
+        int | None, typer.Option(help="Landmarks retrieval keeps in a whole-database round.")
+    ] = None,
+    extract_on: Annotated[
+        str | None,
+        typer.Option(help="ray, remote: ORB here (send features) or in the cloud (send images)."),
+    ] = None,
+    image_codec: Annotated[
+        str | None, typer.Option(help="--extract-on cloud: jpeg, png or raw images.")
+    ] = None,
+    in_flight: Annotated[
+        int | None, typer.Option(help="remote: frames sent before their results are back.")
+    ] = None,
+    camera: Annotated[
+        Path | None,
+        typer.Option(help="Take frames from `cloudvslam camera --socket PATH` (real time)."),
+    ] = None,
+    force: Annotated[
+        bool, typer.Option(help="Replace an existing results folder cloudvslam wrote.")
+    ] = False,
+    map_mode: Annotated[
+        str | None,
+        typer.Option(help="ray: ship the map through the object store, or read --db per node."),
+    ] = None,
+    node_resource: Annotated[
+        str | None, typer.Option(help="ray: only nodes with this custom resource get workers.")
+    ] = None,
+    no_prior: Annotated[
+        bool, typer.Option("--no-prior", help="Search every frame as if just switched on.")
+    ] = False,
+    config: ConfigOption = None,
+    intrinsics: IntrinsicsOption = None,
+) -> None:
+    """Phase 2: localize each frame against the database; write trajectory, log, metrics, plot."""
+    from cloudvslam.pipeline import localize_dataset
+
+    settings = localization_config(
+        config,
+        {
+            "backend.name": backend,
+            "backend.workers": workers,
+            "backend.deadline_ms": deadline_ms,
+            "backend.address": address,
+            "playback.realtime": realtime,
+            "playback.rate": rate,
+            "pose.mode": pose,
+            "search.radius_m": radius,
+            "search.max_failures": max_failures,
+            "search.min_inliers": min_inliers,
+            "retrieval.mode": retrieval,
+            "retrieval.top_k": retrieval_top_k,
+            "retrieval.full_top_k": relocalization_top_k,
+            "backend.extract_on": extract_on,
+            "backend.image_codec": image_codec,
+            "backend.map_mode": map_mode,
+            "backend.node_resource": node_resource,
+            "backend.in_flight": in_flight,
+        },
+    )
+    selection, cameras = parse_selection(frames), parse_intrinsics(intrinsics)
+    with frame_progress("localizing") as update:
+        run = localize_dataset(
+            dataset,
+            db,
+            out,
+            settings,
+            selection,
+            cameras,
+            not no_prior,
+            update,
+            camera_socket=camera,
+            force=force,
+        )
+    if run.evaluation is None:
+        statuses = ", ".join(f"{k} {v}" for k, v in sorted(run.config["run"]["statuses"].items()))
+        console.print(f"{dataset} has no ground truth; {statuses}")
+    else:
+        print_evaluation(
+            run.evaluation, title=f"{dataset} against {db or settings.backend.address}"
+        )
+    console.print(f"results in {run.out}; plot {run.plot}")
+
+
+def evaluate(
+    run: Annotated[
+        Path, typer.Argument(help="Results folder of `localize`, or a TUM trajectory file.")
+    ],
+    gt: Annotated[Path, typer.Option("--gt", help="Dataset folder or TUM ground-truth file.")],
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Also write the metrics as JSON here.")
+    ] = None,
+    intrinsics: IntrinsicsOption = None,
+) -> None:
+    """Compare a run with ground truth: errors, success rates, latency, throughput, drops."""
+    from cloudvslam.pipeline import evaluate_path
+    from cloudvslam.results import write_json
+
+    evaluation = evaluate_path(run, gt, parse_intrinsics(intrinsics))
+    print_evaluation(evaluation, title=f"{run} against {gt}")
+    if json_out:
+        write_json(json_out, evaluation.to_dict())
+        console.print(f"metrics written to {json_out}")
+
+
+def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
+    """The evaluation as one table on stdout."""
+    table = Table(title=title or "evaluation", show_header=True)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+
+    def add(name: str, value: str) -> None:
+        table.add_row(name, value)
+
+    add("query frames", str(evaluation.queries))
+    add("localized", f"{evaluation.localized} ({value_text(evaluation.localized_share, '{:.1%}')})")
+    add("translation error median / mean / RMSE (m)", _triple(evaluation.translation_m, "{:.3f}"))
+    add("rotation error median / mean / RMSE (deg)", _triple(evaluation.rotation_deg, "{:.2f}"))
+    add("ATE RMSE, no alignment (m)", value_text(evaluation.ate_rmse_m, "{:.3f}"))
+    add("ATE RMSE, SE(3)-aligned (m)", value_text(evaluation.ate_aligned_rmse_m, "{:.3f}"))
+    for name, share in evaluation.success_of_queries.items():
+        add(f"within {name.replace('_', ', ')} (of queries)", value_text(share, "{:.1%}"))
+    add("localized frames with error > 1 m", str(evaluation.frames_over_1m))
+    if evaluation.statuses:
+        add("statuses", ", ".join(f"{k} {v}" for k, v in sorted(evaluation.statuses.items())))
+        add(
+            "resolved in neighbourhood / expanded / full",
+            " / ".join(value_text(v, "{:.1%}") for v in evaluation.stages_of_localized.values()),
+        )
+        add("pose source", ", ".join(f"{k} {v}" for k, v in evaluation.pose_sources.items()))
+        add("latency p50 / p95 / max (ms)", _percentile_text(evaluation.latency_ms))
+        add("end-to-end p50 / p95 / max (ms)", _percentile_text(evaluation.end_to_end_ms))
+        add(
+            "median ms: features / planning / search",
+            " / ".join(
+                value_text(evaluation.stage_ms[k], "{:.1f}")
+                for k in ("features", "planning", "search")
+            ),
+        )
+        add(
+            "median ms: matching / verification / pose (worker sums)",
+            " / ".join(
+                value_text(evaluation.stage_ms[k], "{:.1f}")
+                for k in ("matching", "verification", "pose")
+            ),
+        )
+        add(
+            "landmarks searched per frame (mean)",
+            value_text(evaluation.landmarks_searched_mean, "{:.1f}"),
+        )
+        add("throughput (frames/s)", value_text(evaluation.throughput_hz, "{:.1f}"))
+        add("dropped", f"{evaluation.dropped} ({evaluation.dropped_share:.1%})")
+        add("partial answers", str(evaluation.partial))
+    console.print(table)
+
+
+def _triple(stats: Any, fmt: str) -> str:
+    return " / ".join(value_text(value, fmt) for value in (stats.median, stats.mean, stats.rmse))
+
+
+def _percentile_text(values: dict[str, float | None]) -> str:
+    return " / ".join(value_text(values.get(key), "{:.1f}") for key in ("p50", "p95", "max"))
+
+
+def demo(
+    dataset: Annotated[
+        Path | None, typer.Option(help="Use this real dataset instead of a synthetic scene.")
+    ] = None,
+    split: Annotated[
+        float, typer.Option(help="With --dataset: share of frames that builds the database.")
+    ] = 0.5,
+    out: Annotated[
+        Path, typer.Option(help="Working folder (an earlier demo's folder is replaced).")
+    ] = Path("cloudvslam-demo"),
+    workers: Annotated[int, typer.Option(help="Worker processes (the paper's 9 parts).")] = 9,
+    backend: Annotated[str, typer.Option(help="Backend for the search tasks.")] = "process",
+    realtime: Annotated[
+        bool, typer.Option("--realtime/--no-realtime", help="Real-time playback of the queries.")
+    ] = True,
+    seed: Annotated[int, typer.Option(help="Seed of the synthetic scene.")] = 0,
+) -> None:
+    """Synthesize a scene (or take --dataset), build the database from the first pass at 2 Hz,
+    localize the second pass with 9 workers in real-time playback, print the evaluation."""
+    from cloudvslam.database import build_database
+    from cloudvslam.datasets import FrameSelection, open_dataset
+    from cloudvslam.outputs import fresh_folder
+    from cloudvslam.pipeline import localize_dataset
+
+    if not 0.0 < split < 1.0:
+        raise ConfigError(f"--split must be between 0 and 1, got {split}")
+    settings = localization_config(
+        None, {"backend.name": backend, "backend.workers": workers, "playback.realtime": realtime}
+    )
+    if dataset is not None:
+        real = open_dataset(dataset)  # every input is checked before the folder is touched
+        if Path(out).resolve() in (Path(dataset).resolve(), *Path(dataset).resolve().parents):
+            raise ConfigError(f"--out {out} would hold the dataset {dataset}; choose another")
+    fresh_folder(out, True, "demo")  # replaces only an earlier demo's folder
+    if dataset is None:
+        from cloudvslam.synth import SynthSettings, synthesize
+
+        scene = out / "scene"
+        with frame_progress("rendering the synthetic scene") as update:
+            summary = synthesize(scene, SynthSettings(scene="room", seed=seed), progress=update)
+        boundary = summary.lap_start_indices[1]
+        dataset = scene
+    else:
+        boundary = round(len(real) * split)
+    source = open_dataset(dataset)
+    database_path = out / "map.db"
+    with phase_progress() as update:
+        built = build_database(
+            source, database_path, selection=FrameSelection(0, boundary), progress=update
+        )
+    console.print(f"database: {built.landmarks} landmarks from frames 0:{boundary}")
+    with frame_progress(f"localizing frames {boundary}:{len(source)}") as update:
+        run = localize_dataset(
+            dataset,
+            database_path,
+            out / "run",
+            settings,
+            FrameSelection(boundary, None),
+            progress=update,
+        )
+    if run.evaluation is not None:
+        print_evaluation(run.evaluation, title=f"demo: {dataset}")
+    console.print(f"plot: {run.plot}")
+    console.print(f"results: {run.out}")
+
+
+def fleet(
+    robots: Annotated[Path, typer.Option(help="TOML file of [[robot]] entries (see docs).")],
+    db: Annotated[Path, typer.Option("--db", help="Landmark database.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the robots' results.")],
+    backend: Annotated[str | None, typer.Option(help="inline, process, ray or ros.")] = None,
+    workers: Annotated[int | None, typer.Option(help="Workers of the backend.")] = None,
+    address: Annotated[str | None, typer.Option(help="ray: the cluster's address.")] = None,
+    config: ConfigOption = None,
+    force: Annotated[bool, typer.Option(help="Replace an earlier fleet's results.")] = False,
+) -> None:
+    """Several robots at once against one map and one backend, each with its own camera,
+    prior, deadline and results; a table of each robot's accuracy, latency and drops."""
+    from cloudvslam.fleet import read_robots, run_fleet
+
+    specs = read_robots(robots)
+    settings = localization_config(
+        config, {"backend.name": backend, "backend.workers": workers, "backend.address": address}
+    )
+    if settings.backend.name == "remote":
+        raise ConfigError("fleet runs the masters itself: --backend inline, process, ray or ros")
+    with sigterm_as_interrupt():
+        runs = run_fleet(specs, db, settings, out, force)
+    table = Table(title=f"fleet of {len(runs)} robots on the {settings.backend.name} backend")
+    columns = ("robot", "camera", "frames", "dropped", "within 5 cm, 5 deg", "within 10 cm, 10 deg")
+    for column in (*columns, "end-to-end p50 / p95 ms"):
+        table.add_column(column, justify="right")
+    for run in runs:
+        evaluation = run.evaluation
+        if evaluation is None:
+            table.add_row(run.robot.name, f"x{run.robot.scale:g}", str(len(run.record.results)))
+            continue
+        table.add_row(
+            run.robot.name,
+            f"x{run.robot.scale:g}",
+            str(evaluation.queries),
+            f"{evaluation.dropped} ({value_text(evaluation.dropped_share, '{:.1%}')})",
+            value_text(evaluation.success_of_queries["5cm_5deg"], "{:.1%}"),
+            value_text(evaluation.success_of_queries["10cm_10deg"], "{:.1%}"),
+            " / ".join(
+                value_text(evaluation.end_to_end_ms.get(key), "{:.1f}") for key in ("p50", "p95")
+            ),
+        )
+    console.print(table)
+    console.print(f"results in {out}/<robot>/")
