@@ -30,4 +30,20 @@ if [ "$want_test" = 1 ] && [ -x scripts/setup_ros.sh ]; then
   # ROS 1 from Debian's packages, made importable from the venv (tests against a real roscore).
   scripts/setup_ros.sh
 fi
+if [ "$want_test" = 1 ]; then
+  # The robot emulation (scripts/emulate_robot.sh): iproute2 for namespaces and tc, iptables
+  # for the packet-delay queue where the kernel has no netem, util-linux for nsenter.
+  tools=()
+  command -v ip >/dev/null || tools+=(iproute2)
+  command -v iptables >/dev/null || tools+=(iptables)
+  command -v nsenter >/dev/null || tools+=(util-linux)
+  if [ "${#tools[@]}" -gt 0 ]; then
+    if [ "$(id -u)" = 0 ]; then
+      apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+        --no-install-recommends "${tools[@]}" >/dev/null
+    else
+      echo "the robot emulation tests need: sudo apt-get install ${tools[*]}"
+    fi
+  fi
+fi
 echo "cloudvslam installed in $(pwd)/.venv"
