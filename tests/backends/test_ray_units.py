@@ -10,11 +10,11 @@ from ray_fixtures import require_ray
 
 require_ray()
 
-from cloudvslam.backends.ray.wire_stats import WireStats, wire_bytes  # noqa: E402
 from testing.ray_cluster import free_port, processes_in_group  # noqa: E402
 
 from cloudvslam.backends.ray.runtime import check_reachable  # noqa: E402
 from cloudvslam.backends.ray.transport import database_path_of  # noqa: E402
+from cloudvslam.backends.ray.wire_stats import WireStats, wire_bytes  # noqa: E402
 from cloudvslam.backends.ray.worker import memory_of_process, percentiles  # noqa: E402
 from cloudvslam.errors import BackendError, ConfigError, FrameError  # noqa: E402
 from cloudvslam.image_codec import decode_image, encode_image  # noqa: E402
@@ -79,6 +79,33 @@ def test_unreachable_and_malformed_addresses():
         check_reachable("head-without-port")
     with pytest.raises(BackendError, match="cannot connect"):
         check_reachable(f"127.0.0.1:{free_port()}", timeout_s=2.0)
+
+
+def test_an_address_that_is_not_a_ray_head_fails_fast():
+    """Something else listening there (a web server, a silent port): a clear error, no hang."""
+    import socket
+    import threading
+
+    def serve(listener: socket.socket, reply: bytes) -> None:
+        connection, _ = listener.accept()
+        with connection:
+            connection.recv(64)
+            if reply:
+                connection.sendall(reply)
+            threading.Event().wait(3)
+
+    for reply, message in (
+        (b"HTTP/1.0 505 Invalid\r\n\r\n", "not as a Ray cluster"),
+        (b"", "does not answer"),
+    ):
+        with socket.socket() as listener:
+            listener.bind(("127.0.0.1", 0))
+            listener.listen()
+            thread = threading.Thread(target=serve, args=(listener, reply), daemon=True)
+            thread.start()
+            port = listener.getsockname()[1]
+            with pytest.raises(BackendError, match=message):
+                check_reachable(f"127.0.0.1:{port}", timeout_s=1.0)
 
 
 def test_percentiles_and_memory():

@@ -112,7 +112,7 @@ def check_reachable(address: str, timeout_s: float = REACH_TIMEOUT_S) -> None:
 
     Raises:
         ConfigError: If the address is not HOST:PORT.
-        BackendError: If nothing accepts a TCP connection there.
+        BackendError: If nothing accepts a TCP connection there, or what does is not a Ray head.
     """
     host, _, port = address.rpartition(":")
     if not host or not port.isdigit():
@@ -120,13 +120,33 @@ def check_reachable(address: str, timeout_s: float = REACH_TIMEOUT_S) -> None:
             f"{address}: not a Ray address; expected auto, HOST:PORT or ray://HOST:10001"
         )
     try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
-            pass
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s) as probe:
+            # A Ray head's GCS is a gRPC server: it answers HTTP/2's connection preface with a
+            # SETTINGS frame (type 4, RFC 9113 section 3.4). Anything else is not a Ray head,
+            # and ray.init would retry against it for minutes.
+            probe.sendall(_HTTP2_PREFACE + _HTTP2_EMPTY_SETTINGS)
+            probe.settimeout(timeout_s)
+            answer = probe.recv(9)
+    except TimeoutError:
+        raise BackendError(
+            f"{address} accepts connections but does not answer as a Ray cluster within "
+            f"{timeout_s:.0f} s; is it the head's GCS port (see docs/cluster.md)?"
+        ) from None
     except OSError as error:
         raise BackendError(
             f"cannot connect to the Ray cluster at {address}: {error.strerror or error}; is "
             "`ray start --head` running there, and is the port open (see docs/cluster.md)?"
         ) from None
+    if len(answer) < 4 or answer[3] != _HTTP2_SETTINGS:
+        raise BackendError(
+            f"{address} answers, but not as a Ray cluster (no gRPC); is it the head's GCS "
+            "port (6379 by default)?"
+        )
+
+
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n"
+_HTTP2_EMPTY_SETTINGS = b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+_HTTP2_SETTINGS = 0x04
 
 
 @dataclass(frozen=True)
