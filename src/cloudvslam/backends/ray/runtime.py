@@ -13,6 +13,8 @@ import socket
 from dataclasses import dataclass
 from typing import Any
 
+from cloudvslam.backends.ray import private_network
+from cloudvslam.backends.ray.private_network import PrivateNetwork
 from cloudvslam.errors import BackendError, ConfigError
 
 logger = logging.getLogger(__name__)
@@ -36,6 +38,7 @@ class RayConnection:
     address: str | None
     started_local: bool
     owns_connection: bool
+    network: PrivateNetwork | None = None
 
     def disconnect(self) -> None:
         """Leave the cluster; a local Ray started by ``connect`` stops with it."""
@@ -44,6 +47,9 @@ class RayConnection:
         if self.owns_connection and ray.is_initialized():
             ray.shutdown()
         self.owns_connection = False
+        if self.network is not None:
+            self.network.leave()
+            self.network = None
 
 
 def connect(
@@ -83,9 +89,18 @@ def connect(
         "logging_level": logging.WARNING,
         "log_to_driver": False,
     }
+    network = None
     try:
         if address is None:
-            # A Ray started here serves only this process: its services listen on loopback.
+            # A Ray started here serves only this process: in a network namespace of its own
+            # where this process may make one (Ray's servers listen on every interface).
+            network = private_network.enter()
+            if network is None:
+                logger.warning(
+                    "the local Ray listens on every interface of this machine (Ray offers no "
+                    "loopback-only option; run as root for a private network namespace, or "
+                    "see docs/cluster.md); its token authenticates clients"
+                )
             ray.init(
                 address="local",
                 num_cpus=num_cpus or os.cpu_count(),
@@ -101,10 +116,12 @@ def connect(
             "in ~/.ray/auth_token or RAY_AUTH_TOKEN (see docs/cluster.md)"
         ) from None
     except (ConnectionError, TimeoutError, RuntimeError, ValueError) as error:
+        if network is not None:
+            network.leave()
         target = address or "a local Ray"
         raise BackendError(f"cannot connect to {target}: {error}") from None
     logger.info("connected to Ray at %s", address or "a new local instance")
-    return RayConnection(address, started_local=address is None, owns_connection=True)
+    return RayConnection(address, address is None, owns_connection=True, network=network)
 
 
 def check_reachable(address: str, timeout_s: float = REACH_TIMEOUT_S) -> None:
