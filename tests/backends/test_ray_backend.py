@@ -470,3 +470,68 @@ def test_a_lost_node_is_survived_and_its_workers_move(
     assert victim.ip in nodes_used(results[:60])
     assert victim.ip not in nodes_used(results[-60:])
     assert_accuracy_kept("killed node", results, inline_every_second, dataset)
+
+
+def listening_processes() -> dict[str, set[str]]:
+    """Addresses the machine's network namespace (init's) has listening TCP sockets on, by
+    process name."""
+    inodes: dict[str, str] = {}
+    for table in ("/proc/1/net/tcp", "/proc/1/net/tcp6"):
+        with open(table) as lines:
+            next(lines)
+            for line in lines:
+                fields = line.split()
+                if fields[3] == "0A":  # LISTEN
+                    inodes[fields[9]] = fields[1]
+    found: dict[str, set[str]] = {}
+    for process in os.listdir("/proc"):
+        if not process.isdigit():
+            continue
+        try:
+            with open(f"/proc/{process}/comm") as comm:
+                name = comm.read().strip()
+            for fd in os.listdir(f"/proc/{process}/fd"):
+                target = os.readlink(f"/proc/{process}/fd/{fd}")
+                if target.startswith("socket:[") and target[8:-1] in inodes:
+                    found.setdefault(name, set()).add(inodes[target[8:-1]])
+        except OSError:
+            continue
+    return found
+
+
+def test_a_local_ray_listens_on_nothing_outside(monkeypatch):
+    """A Ray started by the backend serves this process only: none of its servers listens in
+    the machine's network namespace (Ray itself binds every interface)."""
+    if os.geteuid() != 0:
+        pytest.skip("a private network namespace needs root (the backend warns instead)")
+    monkeypatch.setenv("RAY_AUTH_TOKEN", SESSION_TOKEN)
+    landmark_map = LandmarkMap.from_landmarks([])
+    from cloudvslam.types import Camera, Features, Landmark
+
+    camera = Camera(64, 48, 50.0, 50.0, 32.0, 24.0)
+    rng = np.random.default_rng(0)
+    landmark_map = LandmarkMap.from_landmarks(
+        [
+            Landmark(
+                0,
+                0,
+                np.eye(4),
+                camera,
+                Features(
+                    rng.uniform(0, 60, (50, 2)).astype(np.float32),
+                    rng.integers(0, 256, (50, 32), dtype=np.uint8),
+                ),
+            )
+        ]
+    )
+    transport = RayTransport(
+        "in-memory", task_settings_of(LocalizationConfig()), 1, landmark_map=landmark_map
+    )
+    try:
+        listeners = listening_processes()
+        ray_names = {"gcs_server", "raylet"} | {
+            name for name in listeners if name.startswith("ray::")
+        }
+        assert not ray_names & set(listeners), listeners
+    finally:
+        transport.close()
