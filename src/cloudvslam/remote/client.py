@@ -19,7 +19,7 @@ import time
 from cloudvslam.config import FeatureSettings
 from cloudvslam.errors import BackendError, FrameError
 from cloudvslam.features import FeatureExtractor
-from cloudvslam.image_codec import EncodedImage, check_codec, encode_image
+from cloudvslam.image_codec import check_codec
 from cloudvslam.playback import Waker
 from cloudvslam.remote.protocol import (
     BYE,
@@ -28,12 +28,12 @@ from cloudvslam.remote.protocol import (
     HELLO,
     RESULT,
     WELCOME,
-    FrameMessage,
     ProtocolError,
     decode_json,
     decode_result,
     encode_frame,
     encode_json,
+    frame_message,
     parse_address,
     receive_message,
     send_message,
@@ -119,21 +119,8 @@ class RemoteMaster:
     def submit(self, frame: Frame, deadline_s: float | None, use_prior: bool) -> None:
         """Send one frame (features extracted here, or the encoded image)."""
         started = time.perf_counter()
-        message = FrameMessage(
-            frame.index,
-            frame.timestamp_ns,
-            time.time_ns(),
-            frame.camera,
-            use_prior,
-            None if deadline_s is None else deadline_s * 1e3,
-        )
         try:
-            if self._extractor is not None:
-                message.features = self._extractor.extract(frame.color_bgr, frame.source)
-            elif self.codec == "jpeg" and frame.color_jpeg is not None:
-                message.image = EncodedImage("jpeg", frame.color_jpeg, frame.color_bgr.shape)
-            else:
-                message.image = encode_image(frame.color_bgr, self.codec)
+            message = frame_message(frame, deadline_s, use_prior, self.codec, self._extractor)
         except FrameError as error:
             self._finish(self._lost(frame, str(error)))
             return

@@ -23,17 +23,20 @@ import json
 import math
 import socket
 import struct
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from cloudvslam.errors import CloudVslamError, ConfigError
+from cloudvslam.features import FeatureExtractor
 from cloudvslam.geometry import is_rigid
-from cloudvslam.image_codec import EncodedImage
+from cloudvslam.image_codec import EncodedImage, encode_image
 from cloudvslam.types import (
     DESCRIPTOR_BYTES,
     Camera,
     Features,
+    Frame,
     LocalizationResult,
     PoseSource,
     Stage,
@@ -86,6 +89,36 @@ class FrameMessage:
     @property
     def payload(self) -> str:
         return "features" if self.image is None else self.image.codec
+
+
+def frame_message(
+    frame: Frame,
+    deadline_s: float | None,
+    use_prior: bool,
+    codec: str,
+    extractor: FeatureExtractor | None = None,
+) -> FrameMessage:
+    """What a robot sends for one frame: its features (ORB here, with ``extractor``), or its
+    image (the camera's own JPEG as it is when it delivered one, else encoded with ``codec``).
+
+    Raises:
+        FrameError: If the image cannot be used.
+    """
+    message = FrameMessage(
+        frame.index,
+        frame.timestamp_ns,
+        time.time_ns(),
+        frame.camera,
+        use_prior,
+        None if deadline_s is None else deadline_s * 1e3,
+    )
+    if extractor is not None:
+        message.features = extractor.extract(frame.color_bgr, frame.source)
+    elif codec == "jpeg" and frame.color_jpeg is not None:
+        message.image = EncodedImage("jpeg", frame.color_jpeg, frame.color_bgr.shape)
+    else:
+        message.image = encode_image(frame.color_bgr, codec)
+    return message
 
 
 def encode_frame(message: FrameMessage) -> bytes:

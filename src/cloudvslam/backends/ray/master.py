@@ -28,9 +28,9 @@ from cloudvslam.backends.ray.runtime import ACTOR_PREFIX, NAMESPACE, RayConnecti
 from cloudvslam.config import FeatureSettings, LocalizationConfig
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import BackendError, FrameError
-from cloudvslam.image_codec import EncodedImage, check_codec, encode_image
+from cloudvslam.image_codec import check_codec
 from cloudvslam.playback import Waker
-from cloudvslam.remote.protocol import FrameMessage, decode_result, encode_frame, encode_result
+from cloudvslam.remote.protocol import decode_result, encode_frame, encode_result, frame_message
 from cloudvslam.retrieval.retriever import Retriever
 from cloudvslam.types import Frame, LocalizationResult, Status
 
@@ -135,19 +135,8 @@ class RayCloudMaster:
 
     def submit(self, frame: Frame, deadline_s: float | None, use_prior: bool) -> None:
         started = time.perf_counter()
-        message = FrameMessage(
-            frame.index,
-            frame.timestamp_ns,
-            time.time_ns(),
-            frame.camera,
-            use_prior,
-            None if deadline_s is None else deadline_s * 1e3,
-        )
         try:
-            if self.codec == "jpeg" and frame.color_jpeg is not None:
-                message.image = EncodedImage("jpeg", frame.color_jpeg, frame.color_bgr.shape)
-            else:
-                message.image = encode_image(frame.color_bgr, self.codec)
+            message = frame_message(frame, deadline_s, use_prior, self.codec)
         except FrameError as error:
             with self._lock:
                 self._failed.append(
