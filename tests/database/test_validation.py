@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import sqlite3
 import struct
-import time
 
 import numpy as np
 import pytest
@@ -159,10 +158,8 @@ MUTATIONS = {
 def test_a_corrupt_row_names_file_table_and_row(database, name):
     sql, expected, *parameters = MUTATIONS[name]
     corrupt(database, sql, *parameters)
-    started = time.perf_counter()
     with pytest.raises(DatabaseError, match=rf"map\.db.*{expected}"):
         read_everything(database)
-    assert time.perf_counter() - started < 5
 
 
 def vocabulary_arrays(path):

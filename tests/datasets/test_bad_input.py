@@ -6,7 +6,6 @@ Also the frame-size rule every reader applies: a frame must have its camera's si
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import cv2
@@ -35,10 +34,9 @@ EDGE_TIMESTAMPS = [
 
 
 def assert_quick_dataset_error(function, pattern: str) -> None:
-    started = time.perf_counter()
+    """A one-line DatasetError (how long it takes is bench_fuzz's business, not a test's)."""
     with pytest.raises(DatasetError, match=pattern) as caught:
         function()
-    assert time.perf_counter() - started < 1.0
     assert "\n" not in str(caught.value)
 
 

@@ -132,7 +132,6 @@ def test_a_corrupt_page_that_repeats_rows_ends_the_read_instead_of_filling_memor
     again, and iter_landmarks read the same batch forever (16 GB in a minute)."""
     import importlib.util
     import sys
-    import time
     from pathlib import Path
 
     name = "cloudvslam_fuzz_targets"
@@ -142,7 +141,6 @@ def test_a_corrupt_page_that_repeats_rows_ends_the_read_instead_of_filling_memor
         spec.loader.exec_module(sys.modules[name])
     targets = sys.modules[name]
     patch = b"\xeb\xc8\x9c\x148\x14\x0e\xce#^\x8f\xa0\x9d;\x08\x91S]\xcc\xac$\x86"
-    started = time.perf_counter()
+    # Once an endless read (16 GB a minute); now an error (bench_fuzz times every input).
     with pytest.raises(DatabaseError, match=r"map\.db: table landmarks: row \d+ returned again"):
         targets.check_database_file([("overwrite", 131071, patch)])
-    assert time.perf_counter() - started < 5
