@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from cloudvslam.database.schema import SCHEMA_VERSION
+
 CLI = [sys.executable, "-m", "cloudvslam.cli"]
 
 
@@ -26,7 +28,9 @@ def test_build_info_localize_evaluate(small_room, small_room_lap, tmp_path):
     assert "wrote 24 landmarks" in built.stdout
     info = json.loads(run("db", "info", database, "--json").stdout)
     assert (
-        info["landmarks"] == 24 and info["schema_version"] == "2" and info["vocabulary_words"] > 0
+        info["landmarks"] == 24
+        and info["schema_version"] == str(SCHEMA_VERSION)
+        and info["vocabulary_words"] > 0
     )
     run("build-db", small_room, "--out", database, expect=1)  # refuses to overwrite
 

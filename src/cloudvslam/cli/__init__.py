@@ -9,6 +9,7 @@ exit code 1 (evo's ``launch()`` pattern). The commands live in ``data`` (scenes,
 from __future__ import annotations
 
 import logging
+import signal
 import sys
 from typing import Annotated
 
@@ -17,7 +18,7 @@ import typer
 from cloudvslam.backends.ray.cli import app as cluster_app
 from cloudvslam.cli import cloud, data, run
 from cloudvslam.cli.apps import app, db_app
-from cloudvslam.cli.common import error_console
+from cloudvslam.cli.common import error_console, say
 from cloudvslam.errors import CloudVslamError
 from cloudvslam.ros.cli import app as ros_app
 
@@ -52,13 +53,25 @@ def _configure(
     )
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C would be, so that every command cleans up the same way."""
+
+
+def _terminate(*_: object) -> None:
+    raise _Terminated
+
+
 def main() -> None:
-    """Console entry point."""
+    """Console entry point: errors as one line and exit code 1; Ctrl-C 130, SIGTERM 143."""
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         app()
     except CloudVslamError as error:
-        error_console.print(f"[bold red]error:[/] {error}")
+        say(error_console, "error:", "bold red", str(error))
         sys.exit(1)
+    except _Terminated:
+        say(error_console, "terminated", "yellow", "")
+        sys.exit(143)
     except KeyboardInterrupt:
-        error_console.print("[yellow]interrupted[/]")
+        say(error_console, "interrupted", "yellow", "")
         sys.exit(130)

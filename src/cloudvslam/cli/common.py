@@ -7,9 +7,16 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.text import Text
 
-console = Console()
-error_console = Console(stderr=True)
+# Markup off: messages hold paths, topics and settings with square brackets ("[search]").
+console = Console(markup=False, highlight=False)
+error_console = Console(stderr=True, markup=False, highlight=False)
+
+
+def say(console_: Console, label: str, style: str, text: str) -> None:
+    """``label`` in ``style``, then ``text`` as it is."""
+    console_.print(Text.assemble((label, style), " ", text))
 
 
 @contextmanager

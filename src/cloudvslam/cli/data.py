@@ -15,6 +15,7 @@ from cloudvslam.cli.common import (
     error_console,
     frame_progress,
     phase_progress,
+    say,
 )
 from cloudvslam.flags import (
     ConfigOption,
@@ -140,7 +141,7 @@ def build_db(
 
 def _report_skipped(skipped: list[str]) -> None:
     for reason in skipped:
-        error_console.print(f"[yellow]skipped[/] {reason}")
+        say(error_console, "skipped", "yellow", reason)
 
 
 def db_add(
