@@ -45,6 +45,24 @@ def test_build_info_localize_evaluate(small_room, small_room_lap, tmp_path):
     assert metrics["queries"] == len(range(small_room_lap, 2 * small_room_lap, 3))
     assert metrics["success_of_queries"]["10cm_10deg"] > 0.9
     assert json.loads((out / "config.json").read_text())["run"]["backend"]["backend"] == "inline"
+    # The config a run writes loads back as --config, and gives the same run.
+    replayed = tmp_path / "replayed"
+    run(
+        "localize",
+        small_room,
+        "--db",
+        database,
+        "--out",
+        replayed,
+        "--frames",
+        f"{small_room_lap}::3",
+        "--config",
+        out / "config.json",
+    )
+    assert (replayed / "trajectory.txt").read_bytes() == (out / "trajectory.txt").read_bytes()
+    # One rule for every command that writes: an existing results folder needs --force.
+    refused = run("localize", small_room, "--db", database, "--out", out, expect=1)
+    assert "pass --force" in refused.stderr
 
     evaluated = run("evaluate", out, "--gt", small_room, "--json", tmp_path / "metrics.json")
     again = json.loads((tmp_path / "metrics.json").read_text())
