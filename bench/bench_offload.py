@@ -73,7 +73,11 @@ def main() -> None:
     parser.add_argument("--fleet-robots", type=int, nargs="+", default=[1, 2, 3, 4])
     parser.add_argument("--fleet-workers", type=int, nargs="+", default=[2, 9])
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "offload")
-    parser.add_argument("--skip", nargs="*", default=[], help="sections: paper, fleet")
+    parser.add_argument("--skip", nargs="*", default=[], help="sections: paper, building, fleet")
+    parser.add_argument(
+        "--building-size", type=int, default=54, help="synthetic building (54: ~20,000 landmarks)"
+    )
+    parser.add_argument("--building-frames", type=int, default=300, help="queries at 30 Hz")
     args = parser.parse_args()
     if os.geteuid() != 0:
         sys.exit("bench_offload emulates a robot with cgroups and namespaces: run it as root")
@@ -88,7 +92,8 @@ def main() -> None:
     with RobotEmulation(settings) as emulation:
         report["link"] = emulation.status()["link"]
         cloud = [str(emulation.script), "run", "--prefix", settings.prefix, "cloud", "--"]
-        with LoopbackCluster(command_prefix=cloud) as cluster:
+        # 2 GB object stores: the 20,000-landmark building map is about 1 GB.
+        with LoopbackCluster(command_prefix=cloud, object_store_bytes=2 * 1024**3) as cluster:
             cluster.start(num_cpus=1, resources={"head": 1})
             cluster.add_node(num_cpus=1)
             os.environ.update(cluster.client_env())
@@ -118,6 +123,8 @@ def main() -> None:
                             )
             if "paper" not in args.skip:
                 rows += paper_rows(args, maps, emulation, cluster, console)
+            if "building" not in args.skip:
+                rows += building_rows(args, emulation, cluster, console)
             report["rows"] = rows
             if "fleet" not in args.skip:
                 report["fleet"] = fleet_rows(args, maps, cluster, console)
@@ -230,6 +237,55 @@ def paper_rows(args, maps, emulation, cluster, console) -> list[dict]:
                 )
             )
     return rows
+
+
+def building_rows(args, emulation, cluster, console) -> list[dict]:
+    """The synthetic building, where the search itself is heavy: robot only and offloaded."""
+    database, queries = building_inputs(args, console)
+    budget = min(args.budgets)
+    set_budget(emulation, budget)
+    row_args = argparse.Namespace(**{**vars(args), "dataset": queries, "frames": "0:"})
+    rows = [
+        run_row(
+            row_args, emulation, "robot only, building", budget, ["--db", str(database)], console
+        )
+    ]
+    for workers in (2, 9):
+        with serving(cluster, emulation, database, workers, args) as address:
+            rows.append(
+                run_row(
+                    row_args,
+                    emulation,
+                    "offloaded JPEG, building",
+                    budget,
+                    ["--backend", "remote", "--address", address, "--extract-on", "cloud"],
+                    console,
+                    workers=workers,
+                )
+            )
+    return rows
+
+
+def building_inputs(args, console) -> tuple[Path, Path]:
+    """The building's map (its first lap at 2 Hz, as bench_retrieval builds it) and a query
+    sequence of its second lap at 30 Hz, both kept in --work for later runs."""
+    from bench.bench_retrieval import build_building_database
+    from cloudvslam.datasets.tum import write_tum_sequence
+    from cloudvslam.synth import SynthSettings, generate_frames
+    from cloudvslam.synth.generate import make_scene, make_trajectory
+
+    database = args.work / f"building-{args.building_size}.db"
+    if not database.is_file():
+        build_building_database(database, args.building_size, 1000, 2, console)
+    queries = args.work / f"building-{args.building_size}-queries"
+    if not (queries / "rgb.txt").is_file():
+        settings = SynthSettings(
+            scene="building", size=args.building_size, fps=30.0, laps=2, seed=7
+        )
+        start = make_trajectory(settings, make_scene(settings)).lap_start_indices[1]
+        frames = generate_frames(settings, range(start, start + args.building_frames))
+        write_tum_sequence(queries, frames)
+    return database, queries
 
 
 def run_row(args, emulation, mode, budget, options, console, workers=None) -> dict:
