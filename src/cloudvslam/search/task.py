@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cloudvslam.config import MatchSettings, VerifySettings
+from cloudvslam.config import MatchSettings, SearchSettings, VerifySettings
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import CloudVslamError
 from cloudvslam.kernels import HammingKernel, make_kernel
@@ -26,11 +26,16 @@ from cloudvslam.types import Candidate, QueryFeatures, SearchTask, TaskResult
 
 @dataclass(frozen=True)
 class TaskSettings:
-    """What a worker needs to know to run tasks; sent to every worker once."""
+    """What a worker needs to know to run tasks; sent to every worker once.
+
+    Attributes:
+        match, verify: Matching and verification settings.
+        top_k: Candidates a task returns (``SearchSettings.top_k``, its one home).
+    """
 
     match: MatchSettings = field(default_factory=MatchSettings)
     verify: VerifySettings = field(default_factory=VerifySettings)
-    top_k: int = 3
+    top_k: int = SearchSettings.model_fields["top_k"].default
 
 
 class TaskRunner:
