@@ -209,58 +209,34 @@ def robot_only_rows(args, maps, emulation, console) -> list[dict]:
 
 def paper_rows(args, maps, emulation, cluster, console) -> list[dict]:
     """The paper's exhaustive neighbourhood search (no retrieval), robot only and offloaded."""
-    budget = min(args.budgets)
-    set_budget(emulation, budget)
-    rows = [
-        run_row(
-            args,
-            emulation,
-            "robot only, exhaustive search",
-            budget,
-            ["--db", str(maps["full"]), "--retrieval", "never"],
-            console,
-        )
-    ]
-    for workers in (2, 9):
-        with serving(
-            cluster, emulation, maps["full"], workers, args, ["--retrieval", "never"]
-        ) as address:
-            rows.append(
-                run_row(
-                    args,
-                    emulation,
-                    "offloaded JPEG, exhaustive search",
-                    budget,
-                    ["--backend", "remote", "--address", address, "--extract-on", "cloud"],
-                    console,
-                    workers=workers,
-                )
-            )
-    return rows
+    exhaustive = ["--retrieval", "never"]
+    return robot_and_cloud_rows(
+        args, emulation, cluster, console, maps["full"], "exhaustive search", exhaustive
+    )
 
 
 def building_rows(args, emulation, cluster, console) -> list[dict]:
     """The synthetic building, where the search itself is heavy: robot only and offloaded."""
     database, queries = building_inputs(args, console)
+    row_args = argparse.Namespace(**{**vars(args), "dataset": queries, "frames": "0:"})
+    return robot_and_cloud_rows(row_args, emulation, cluster, console, database, "building", [])
+
+
+def robot_and_cloud_rows(args, emulation, cluster, console, database, name, extra) -> list[dict]:
+    """At the smallest budget: robot only, and images offloaded to 2 and 9 cloud workers."""
     budget = min(args.budgets)
     set_budget(emulation, budget)
-    row_args = argparse.Namespace(**{**vars(args), "dataset": queries, "frames": "0:"})
     rows = [
         run_row(
-            row_args, emulation, "robot only, building", budget, ["--db", str(database)], console
+            args, emulation, f"robot only, {name}", budget, ["--db", str(database), *extra], console
         )
     ]
     for workers in (2, 9):
-        with serving(cluster, emulation, database, workers, args) as address:
+        with serving(cluster, emulation, database, workers, args, extra) as address:
+            remote = ["--backend", "remote", "--address", address, "--extract-on", "cloud"]
             rows.append(
                 run_row(
-                    row_args,
-                    emulation,
-                    "offloaded JPEG, building",
-                    budget,
-                    ["--backend", "remote", "--address", address, "--extract-on", "cloud"],
-                    console,
-                    workers=workers,
+                    args, emulation, f"offloaded JPEG, {name}", budget, remote, console, workers
                 )
             )
     return rows
