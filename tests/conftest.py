@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+from testing.requirements import skip_or_fail
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 SEVEN_SCENES = Path(
@@ -13,17 +14,6 @@ SEVEN_SCENES = Path(
         "CLOUDVSLAM_7SCENES", REPOSITORY.parent / "shared" / "datasets" / "7scenes_redkitchen"
     )
 )
-
-
-def running_in_ci() -> bool:
-    """`.ci/run` sets CI=true: then missing data or system parts fail instead of skipping."""
-    return os.environ.get("CI", "").lower() in ("1", "true", "yes")
-
-
-def skip_or_fail(reason: str) -> None:
-    if running_in_ci():
-        pytest.fail(f"{reason} (CI=true: optional parts must be present)")
-    pytest.skip(reason)
 
 
 @pytest.fixture(scope="session")

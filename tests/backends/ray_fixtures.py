@@ -14,6 +14,7 @@ import os
 import secrets
 
 import pytest
+from testing.requirements import skip_or_fail
 
 # One token for the whole test session: Ray's client caches the token it first read.
 SESSION_TOKEN = secrets.token_hex(16)
@@ -26,9 +27,7 @@ def require_ray() -> None:
         import ray  # noqa: F401
     except ImportError as error:
         reason = f"ray is not importable ({error}); pip install 'cloudvslam[ray]'"
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            pytest.fail(f"{reason} (CI=true: optional parts must be present)", pytrace=False)
-        pytest.skip(reason, allow_module_level=True)
+        skip_or_fail(reason)
 
 
 @pytest.fixture(scope="module")

@@ -22,6 +22,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import pytest
+from testing.requirements import skip_or_fail
 
 from cloudvslam.emulation import SCRIPT, EmulationSettings, RobotEmulation
 from cloudvslam.errors import BackendError, ConfigError
@@ -105,17 +106,6 @@ sys.exit(2)
 # --- fixtures and helpers --------------------------------------------------------------------
 
 
-def skip_or_fail(config: pytest.Config, reason: str) -> None:
-    """tests/conftest.py's ``skip_or_fail`` (skip, or fail under CI=true), found among the
-    loaded conftest plugins since every conftest module is named ``conftest``."""
-    root = Path(__file__).resolve().parents[1] / "conftest.py"
-    for plugin in config.pluginmanager.get_plugins():
-        path = getattr(plugin, "__file__", None)
-        if path and Path(path).resolve() == root:
-            plugin.skip_or_fail(reason)
-    raise RuntimeError(f"{root} is not loaded")
-
-
 def missing_system_part() -> str | None:
     """Why the emulation cannot run here, or None."""
     if os.geteuid() != 0:
@@ -138,7 +128,7 @@ def system(request) -> None:
     """Skip (or under CI fail) unless root, cgroup v1 and `ip netns` are there."""
     reason = missing_system_part()
     if reason:
-        skip_or_fail(request.config, reason)
+        skip_or_fail(reason)
 
 
 @pytest.fixture(scope="session")
@@ -146,14 +136,14 @@ def emulation(request) -> Iterator[RobotEmulation]:
     """The default robot (a quarter core; 30 Mbit/s, 3 ms +- 1 ms, 0.1 % loss) for the session."""
     reason = missing_system_part()
     if reason:
-        skip_or_fail(request.config, reason)
+        skip_or_fail(reason)
     robot = RobotEmulation(EmulationSettings(prefix=SESSION_PREFIX))
     try:
         try:
             robot.up()
         except BackendError as error:
             if "needs iptables" in str(error):  # neither netem nor the fallback here
-                skip_or_fail(request.config, str(error))
+                skip_or_fail(str(error))
             raise
         yield robot
     finally:

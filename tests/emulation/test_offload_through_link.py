@@ -12,7 +12,8 @@ import time
 from pathlib import Path
 
 import pytest
-from test_emulate_robot import missing_system_part, skip_or_fail
+from test_emulate_robot import missing_system_part
+from testing.requirements import skip_or_fail
 
 from cloudvslam.emulation import EmulationSettings, RobotEmulation
 
@@ -23,7 +24,7 @@ CLI = [sys.executable, "-m", "cloudvslam.cli"]
 def emulation(request):
     reason = missing_system_part()
     if reason:
-        skip_or_fail(request.config, reason)
+        skip_or_fail(reason)
     settings = EmulationSettings(budget=0.5, prefix=f"cvo{os.getpid()}{secrets.token_hex(2)}")
     with RobotEmulation(settings) as emulated:
         yield emulated

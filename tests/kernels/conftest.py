@@ -8,10 +8,10 @@ through fixtures, which works whatever pytest import mode is configured.
 from __future__ import annotations
 
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import pytest
+from testing.requirements import skip_or_fail
 
 from cloudvslam.kernels import KERNELS
 
@@ -144,23 +144,12 @@ def reference() -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]:
     return reference_knn2
 
 
-def skip_or_fail(config: pytest.Config, reason: str) -> None:
-    """tests/conftest.py's ``skip_or_fail`` (skip, or fail under CI=true), found among the
-    loaded conftest plugins since every conftest module is named ``conftest``."""
-    root = Path(__file__).resolve().parents[1] / "conftest.py"
-    for plugin in config.pluginmanager.get_plugins():
-        path = getattr(plugin, "__file__", None)
-        if path and Path(path).resolve() == root:
-            plugin.skip_or_fail(reason)
-    raise RuntimeError(f"{root} is not loaded")
-
-
 def require_kernel(config: pytest.Config, name: str) -> None:
     """Skip a test of a kernel that cannot run here; under CI=true, fail instead: CI builds
     the native extension (CLOUDVSLAM_REQUIRE_NATIVE=1) and installs faiss and OpenCV."""
     if not KERNELS[name].is_available():
         hint = " (build it: a C compiler and the Python headers)" if name == "native" else ""
-        skip_or_fail(config, f"the {name} Hamming kernel is not available here{hint}")
+        skip_or_fail(f"the {name} Hamming kernel is not available here{hint}")
 
 
 @pytest.fixture
