@@ -1,12 +1,16 @@
 """ROS end to end on one machine: `ros play` of the 7-Scenes query frames at rate 1.0 into
 `ros localize`, watched by `ros monitor`; publish stamp -> answer latency and drops, with the
-inline backend, the process backend, and `--backend ros` with 3 worker nodes.
+inline backend, the process backend, and `--backend ros` with 3 worker nodes; then the same
+over ROS 2 (`ros2 play | localize | monitor`, rclpy from the wheels): inline with the
+sensor-data image QoS (the default) and with a reliable image subscription, and
+`--backend ros2` with 3 worker nodes.
 
 Database: frames 0:500 at 2 Hz; queries: frames 500:1000 at their recorded 30 Hz, stamped with
 the time of publishing (`--stamp now`), so that stamp -> answer is the latency a robot sees.
-Needs ROS 1 (scripts/setup_ros.sh); starts its own roscore on a free port and stops it.
+Needs ROS 1 (scripts/setup_ros.sh) and ROS 2 (scripts/setup_ros2.sh); starts its own roscore
+on a free port and stops it; ROS 2 runs on a random ROS_DOMAIN_ID, discovery on this machine.
 
-    python -m bench.bench_ros --out bench/results/ros.json
+    python -m bench.bench_ros --out bench/results/ros.json [--only ros|ros2]
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -30,11 +35,22 @@ from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
-ROS = [sys.executable, "-m", "cloudvslam.ros.cli"]
+CLIS = {
+    "ros": [sys.executable, "-m", "cloudvslam.ros.cli"],
+    "ros2": [sys.executable, "-m", "cloudvslam.ros2.cli"],
+}
+# name -> (front-end, localize arguments, worker nodes)
 CONFIGURATIONS = {
-    "inline": ["--backend", "inline"],
-    "process, 3 workers": ["--backend", "process", "--workers", "3"],
-    "ros, 3 worker nodes": ["--backend", "ros", "--workers", "3"],
+    "ROS 1 inline": ("ros", ["--backend", "inline"], 0),
+    "ROS 1 process, 3 workers": ("ros", ["--backend", "process", "--workers", "3"], 0),
+    "ROS 1 ros, 3 worker nodes": ("ros", ["--backend", "ros", "--workers", "3"], 3),
+    "ROS 2 inline, sensor QoS": ("ros2", ["--backend", "inline", "--image-qos", "sensor"], 0),
+    "ROS 2 inline, reliable": ("ros2", ["--backend", "inline", "--image-qos", "reliable"], 0),
+    "ROS 2 ros2, 3 worker nodes, reliable": (
+        "ros2",
+        ["--backend", "ros2", "--workers", "3", "--image-qos", "reliable"],
+        3,
+    ),
 }
 
 
@@ -61,32 +77,41 @@ def stop(process: subprocess.Popen) -> None:
 
 
 def run_configuration(
-    name: str, backend: list[str], database: Path, dataset: Path, frames: str, env: dict, work: Path
+    name: str,
+    configuration: tuple[str, list[str], int],
+    database: Path,
+    dataset: Path,
+    frames: str,
+    env: dict,
+    work: Path,
 ) -> dict:
+    front, backend, worker_nodes = configuration
+    ros = CLIS[front]
     processes = []
+    slug = "".join(character if character.isalnum() else "_" for character in name)
     try:
-        if "ros" in backend:
-            for worker in range(3):
-                processes.append(
-                    start(
-                        [*ROS, "worker", "--id", str(worker), "--db", str(database)],
-                        env,
-                        work / f"worker{worker}.log",
-                    )
+        for worker in range(worker_nodes):
+            processes.append(
+                start(
+                    [*ros, "worker", "--id", str(worker), "--db", str(database)],
+                    env,
+                    work / f"{slug}_worker{worker}.log",
                 )
+            )
         localizer = start(
-            [*ROS, "localize", "--db", str(database), *backend], env, work / "localize.log"
+            [*ros, "localize", "--db", str(database), *backend], env, work / f"{slug}_localize.log"
         )
         processes.append(localizer)
-        summary_file = work / f"{name.split(',')[0]}.json"
+        wait_for_ready(work / f"{slug}_localize.log", localizer)
+        summary_file = work / f"{slug}.json"
         monitor = start(
-            [*ROS, "monitor", "--idle-exit", "3", "--json", str(summary_file)],
+            [*ros, "monitor", "--idle-exit", "3", "--json", str(summary_file)],
             env,
-            work / "monitor.log",
+            work / f"{slug}_monitor.log",
         )
         player = subprocess.run(
             [
-                *ROS,
+                *ros,
                 "play",
                 str(dataset),
                 "--frames",
@@ -114,11 +139,21 @@ def run_configuration(
             stop(process)
 
 
+def wait_for_ready(log: Path, process: subprocess.Popen, timeout_s: float = 240) -> None:
+    """The docs' recipe: the localizer prints a line starting with "ready:" once subscribed."""
+    give_up = time.monotonic() + timeout_s
+    while "\nready: " not in "\n" + log.read_text():
+        if process.poll() is not None or time.monotonic() > give_up:
+            raise RuntimeError(f"the localizer did not get ready:\n{log.read_text()[-2000:]}")
+        time.sleep(0.2)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path, default=DEFAULT_DATASET)
     parser.add_argument("--frames", default="500:1000")
     parser.add_argument("--out", type=Path, default=Path("bench/results/ros.json"))
+    parser.add_argument("--only", choices=("ros", "ros2"), help="Run one ROS version only.")
     args = parser.parse_args()
     console = Console(width=160)
     work = Path(tempfile.mkdtemp(prefix="cloudvslam-ros-"))
@@ -131,26 +166,31 @@ def main() -> None:
         "ROS_IP": "127.0.0.1",
         "ROS_HOME": str(work / "ros"),
         "ROS_LOG_DIR": str(work / "ros" / "log"),
+        "ROS_DOMAIN_ID": str(random.Random(os.getpid()).randint(1, 100)),
     }
+    for variable in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOCALHOST_ONLY", "ROS_STATIC_PEERS"):
+        env.pop(variable, None)  # the nodes' default: discovery on this machine
     roscore = start(["roscore", "-p", str(port)], env, work / "roscore.log")
     results = {}
     try:
         time.sleep(3)
-        for name, backend in CONFIGURATIONS.items():
+        for name, configuration in CONFIGURATIONS.items():
+            if args.only and configuration[0] != args.only:
+                continue
             console.print(f"running {name} ...")
             results[name] = run_configuration(
-                name, backend, database, args.dataset, args.frames, env, work
+                name, configuration, database, args.dataset, args.frames, env, work
             )
     finally:
         stop(roscore)
     frames = len(FrameSelection.parse(args.frames).indices(len(open_dataset(args.dataset))))
     table = Table(
-        title=f"ros play {args.frames} at rate 1.0 -> ros localize ({frames} frames, one machine)"
+        title=f"play {args.frames} at rate 1.0 -> localize ({frames} frames, one machine)"
     )
     for column in (
-        "backend",
+        "front-end, backend",
         "answered",
-        "dropped",
+        "not answered (dropped)",
         "stamp -> answer p50 / p95 / max (ms)",
         "in the node p50 / p95 (ms)",
         "partial",
@@ -159,10 +199,16 @@ def main() -> None:
         table.add_column(column, justify="right")
     for name, summary in results.items():
         latency, node = summary["stamp_to_answer_ms"], summary["node_latency_ms"]
+        answered = sum(
+            count for status, count in summary["statuses"].items() if status != "dropped"
+        )
+        # Not answered: dropped by the node, or lost before it (best-effort DDS transport).
+        missing = frames - answered
+        summary["not_answered"] = missing
         table.add_row(
             name,
-            str(sum(count for status, count in summary["statuses"].items() if status != "dropped")),
-            f"{summary['dropped']} ({summary['dropped'] / frames:.1%})",
+            str(answered),
+            f"{missing} ({missing / frames:.1%}); node counted {summary['dropped']}",
             f"{latency['p50']:.1f} / {latency['p95']:.1f} / {latency['max']:.1f}",
             f"{node['p50']:.1f} / {node['p95']:.1f}",
             str(summary["partial"]),
@@ -173,7 +219,7 @@ def main() -> None:
         args.out,
         {
             "benchmark": "ros",
-            **provenance(),
+            **provenance("ros-rclpy", "ros-rmw-fastrtps-cpp", "rospy"),
             "frames": args.frames,
             "results": results,
         },

@@ -6,10 +6,12 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 want_test=0
+want_ros2=0
 for argument in "$@"; do
   case "$argument" in
     --test) want_test=1 ;;
-    *) echo "usage: scripts/setup.sh [--test]" >&2; exit 2 ;;
+    --ros2) want_ros2=1 ;;
+    *) echo "usage: scripts/setup.sh [--test] [--ros2]" >&2; exit 2 ;;
   esac
 done
 
@@ -29,6 +31,10 @@ extras=""
 if [ "$want_test" = 1 ] && [ -x scripts/setup_ros.sh ]; then
   # ROS 1 from Debian's packages, made importable from the venv (tests against a real roscore).
   scripts/setup_ros.sh
+fi
+if [ "$want_test" = 1 ] || [ "$want_ros2" = 1 ]; then
+  # ROS 2 Kilted from PyPI wheels in the same venv, beside ROS 1 (the test extra has them).
+  scripts/setup_ros2.sh
 fi
 if [ "$want_test" = 1 ]; then
   # The robot emulation (scripts/emulate_robot.sh): iproute2 for namespaces and tc, iptables

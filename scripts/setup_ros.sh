@@ -3,7 +3,9 @@
 #
 # Idempotent: installs the Debian packages when missing (as root, or through sudo), then makes
 # them importable from the project's venv with a .pth file that APPENDS Debian's dist-packages
-# to sys.path, so that the venv's numpy and OpenCV stay in front of Debian's. Without root or
+# to sys.path, so that the venv's numpy and OpenCV stay in front of Debian's. The ROS 1 message
+# packages are imported from Debian's folder explicitly (cloudvslam.ros.ros1), so the ROS 2
+# wheels of the same names (scripts/setup_ros2.sh) can sit in the same venv. Without root or
 # sudo it prints what to install and exits 0, so that non-ROS users can still set up.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -56,10 +58,9 @@ venv = sys.prefix
 for module in (numpy, cv2):
     if not module.__file__.startswith(venv):
         sys.exit(f"{module.__name__} comes from {module.__file__}, not the venv: check the .pth")
-import geometry_msgs.msg  # noqa: F401
-import nav_msgs.msg  # noqa: F401
-import rospy  # noqa: F401
-import sensor_msgs.msg  # noqa: F401
+# rospy and the message packages as the nodes import them: from Debian's folder, in front of
+# any ROS 2 wheel of the same name (cloudvslam.ros.ros1).
+from cloudvslam.ros import ros1  # noqa: F401
 
 print(f"ROS 1 importable from the venv (numpy {numpy.__version__}, OpenCV {cv2.__version__})")
 PY

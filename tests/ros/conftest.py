@@ -36,10 +36,12 @@ def skip_or_fail(config, reason: str) -> None:
 
 
 def _require_ros(config) -> None:
+    from cloudvslam.errors import ConfigError
+
     try:
-        import rospy  # noqa: F401
-        import sensor_msgs.msg  # noqa: F401
-    except ImportError as error:
+        # rospy and the message packages from Debian's folder, in front of ROS 2's wheels.
+        from cloudvslam.ros import ros1  # noqa: F401
+    except (ImportError, ConfigError) as error:
         skip_or_fail(config, f"rospy is not importable ({error}); run scripts/setup_ros.sh")
     if shutil.which("roscore") is None:
         skip_or_fail(config, "roscore is not installed; run scripts/setup_ros.sh")
@@ -75,7 +77,7 @@ def _stop_group(process: subprocess.Popen, first: int = signal.SIGINT, wait_s: f
 def roscore(request, tmp_path_factory) -> RosCore:
     """roscore on a free port; the test process's environment points at it for the session."""
     _require_ros(request.config)
-    import rosgraph.masterapi
+    from cloudvslam.ros.ros1 import rosgraph
 
     home = tmp_path_factory.mktemp("ros_home")
     port = _free_port()
@@ -113,7 +115,7 @@ def roscore(request, tmp_path_factory) -> RosCore:
     finally:
         with contextlib.suppress(Exception), warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # rospy's notifyAll()
-            import rospy
+            from cloudvslam.ros.ros1 import rospy
 
             rospy.signal_shutdown("tests finished")
         _stop_group(process)
@@ -128,7 +130,7 @@ def roscore(request, tmp_path_factory) -> RosCore:
 @pytest.fixture(scope="session")
 def test_node(roscore):
     """A rospy node in the test process, for test publishers and subscribers."""
-    import rospy
+    from cloudvslam.ros.ros1 import rospy
 
     if not rospy.core.is_initialized():
         rospy.init_node("cloudvslam_test", anonymous=True, disable_signals=True)
@@ -143,11 +145,13 @@ class Nodes:
     logs: Path
     processes: list[subprocess.Popen] = field(default_factory=list)
 
-    def start(self, name: str, *arguments: str, command: list[str] | None = None):
+    def start(
+        self, name: str, *arguments: str, command: list[str] | None = None, env: dict | None = None
+    ):
         log = open(self.logs / f"{name}.log", "w")  # noqa: SIM115 (the process owns it)
         process = subprocess.Popen(
             [*(command or ROS_CLI), *arguments],
-            env=self.roscore.env,
+            env=env or self.roscore.env,
             stdout=log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -171,5 +175,13 @@ class Nodes:
 @pytest.fixture
 def nodes(roscore, tmp_path):
     started = Nodes(roscore, tmp_path)
+    yield started
+    started.stop_all()
+
+
+@pytest.fixture(scope="module")
+def module_nodes(roscore, tmp_path_factory):
+    """Node processes of a module's fixture, stopped after the module's tests."""
+    started = Nodes(roscore, tmp_path_factory.mktemp("nodes"))
     yield started
     started.stop_all()

@@ -42,7 +42,7 @@ class Collector:
 
 def wait_for_subscribers(topic: str, count: int, timeout_s: float = 60.0, process=None) -> None:
     """Wait until ``topic`` has ``count`` subscribers registered with the master."""
-    import rosgraph.masterapi
+    from cloudvslam.ros.ros1 import rosgraph
 
     master = rosgraph.masterapi.Master("/cloudvslam_test_probe")
     give_up = time.monotonic() + timeout_s

@@ -12,7 +12,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from cloudvslam.ros.image import (
+from cloudvslam.images import (
     ENCODINGS,
     ImageMessageError,
     bgr_or_grey_from_message,

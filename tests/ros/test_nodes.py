@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from ros_helpers import Collector, wait_for_subscribers
 
-from cloudvslam.config import LocalizationConfig
+from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.geometry import quat_xyzw_from_rotation
@@ -38,9 +38,11 @@ def kitchen_map(seven_scenes, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def reference(seven_scenes, kitchen_map, tmp_path_factory):
-    """What `cloudvslam localize` computes for the query frames (inline backend)."""
+    """What `cloudvslam localize --pose pnp` computes for the query frames (inline backend):
+    the localizer node subscribes to colour images only, so its pose is the RGB one."""
     out = tmp_path_factory.mktemp("reference")
-    run = localize_dataset(seven_scenes, kitchen_map, out, LocalizationConfig(), QUERIES)
+    config = make_settings(LocalizationConfig, {"pose": {"mode": "pnp"}})
+    run = localize_dataset(seven_scenes, kitchen_map, out, config, QUERIES)
     return {result.timestamp_ns: result for result in run.record.results}
 
 
@@ -48,9 +50,7 @@ def localize_over_ros(
     nodes, test_node, seven_scenes, localize_arguments, rate, on_image=None, frames=QUERIES
 ):
     """Start the localizer node, `rostopic echo` its poses, play the frames; return what came."""
-    from geometry_msgs.msg import PoseStamped
-    from sensor_msgs.msg import Image
-    from std_msgs.msg import String
+    from cloudvslam.ros.ros1 import Image, PoseStamped, String
 
     statuses = Collector(test_node, f"{NODE}/status", String)
     poses = Collector(test_node, f"{NODE}/pose", PoseStamped)
@@ -159,10 +159,8 @@ def test_play_into_localize_gives_the_poses_of_cloudvslam_localize(
 def test_malformed_images_are_reported_and_skipped(
     nodes, test_node, seven_scenes, kitchen_map, reference
 ):
-    from sensor_msgs.msg import Image
-    from std_msgs.msg import String
-
     from cloudvslam.ros.messages import image_message
+    from cloudvslam.ros.ros1 import Image, String
 
     statuses = Collector(test_node, f"{NODE}/status", String)
     localizer = nodes.start("localize", "localize", "--db", str(kitchen_map))

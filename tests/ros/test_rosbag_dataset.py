@@ -13,7 +13,7 @@ from cloudvslam.datasets.rosbag import RosbagDataset, make_typestore
 from cloudvslam.datasets.tum import write_tum_sequence
 from cloudvslam.errors import DatasetError
 from cloudvslam.geometry import invert_pose, quat_xyzw_from_rotation
-from cloudvslam.ros.image import fill_compressed_message, fill_image_message
+from cloudvslam.images import fill_compressed_message, fill_image_message
 from cloudvslam.synth import SynthSettings, generate_frames
 
 START_NS = 1_305_031_102_175_304_000  # a TUM-like epoch stamp
@@ -235,3 +235,45 @@ def test_missing_topics_and_camera_are_reported(tmp_path, frames):
     broken.write_bytes(b"#ROSBAG V2.0\nnot really")
     with pytest.raises(DatasetError, match="not a readable ROS 1 bag"):
         open_dataset(broken)
+
+
+def test_bag_topics_and_pose_source_are_flags_of_build_db(tmp_path, frames):
+    from typer.testing import CliRunner
+
+    from cloudvslam.cli import app
+
+    bag = write_bag(tmp_path / "posed.bag", frames[:30], truth="pose")
+    runner = CliRunner()
+
+    def build(*flags: str):
+        out = tmp_path / f"map{len(list(tmp_path.glob('map*.db')))}.db"
+        return out, runner.invoke(app, ["build-db", str(bag), "--out", str(out), *flags])
+
+    # The pose topic named by flag, and required: a topic the bag lacks is an error.
+    _, result = build("--bag-poses", "topic", "--pose-topic", "/elsewhere")
+    assert isinstance(result.exception, DatasetError) and "no pose topic /elsewhere" in str(
+        result.exception
+    )
+    out, result = build("--bag-poses", "topic", "--pose-topic", "/ground_truth/pose")
+    assert result.exit_code == 0, result.output
+    assert "poses: gt" in result.output
+    with LandmarkDatabase(out) as database:
+        _ids, poses = database.poses()
+    np.testing.assert_allclose(poses[0], frames[0].world_from_cam, atol=1e-6)
+    # The TF chain asked of a bag that has only the pose topic.
+    _, result = build("--bag-poses", "tf")
+    assert isinstance(result.exception, DatasetError) and "no /tf chain from world to" in str(
+        result.exception
+    )
+    _, result = build("--color-topic", "/camera/image_raw")
+    assert isinstance(
+        result.exception, DatasetError
+    ) and "no colour topic /camera/image_raw" in str(result.exception)
+    # Bag options on a folder dataset are an error, not ignored.
+    write_tum_sequence(tmp_path / "tum", frames[:5])
+    result = runner.invoke(
+        app,
+        ["build-db", str(tmp_path / "tum"), "--out", str(tmp_path / "t.db"), "--tf-child", "x"],
+    )
+    assert isinstance(result.exception, DatasetError)
+    assert "bag options (tf_child) apply to bags" in str(result.exception)

@@ -1,9 +1,11 @@
-"""ROS 1 front-end: dataset playback, the localizer node, and the paper's master/worker search.
+"""ROS 1 front-end: dataset playback, the localizer node, the paper's master/worker search, a
+monitor; and, in ``common``, what it shares with the ROS 2 front-end (``cloudvslam.ros2``).
 
-Importing this package does not import rospy: ``image`` and ``wire`` are pure numpy (the
-rosbag dataset reader uses ``image`` without ROS installed); ``messages``, ``node``,
-``player``, ``localizer_node``, ``worker`` and ``backend`` import rospy and the message
-packages. ``cli`` is the ``cloudvslam ros`` command group (``play``, ``localize``, ``worker``).
+Importing this package does not import rospy: ``wire`` and ``common`` are ROS-version free
+(the ROS 2 nodes import them too); ``ros1`` imports rospy and the ROS 1 message packages from
+Debian's folder, and the node modules (``node``, ``player``, ``localizer_node``, ``worker``,
+``backend``, ``monitor``, ``messages``) import them from there. ``cli`` is the ``cloudvslam
+ros`` command group (``play``, ``localize``, ``worker``, ``monitor``).
 """
 
 # Topic names of the TUM RGB-D bags (https://cvg.cit.tum.de/data/datasets/rgbd-dataset).

@@ -1,22 +1,32 @@
-"""cloudvslam records to and from ROS messages (poses, paths, TF, camera info, images).
+"""cloudvslam records to and from ROS 1 messages (poses, TF, camera info, images).
 
 Message definitions as in ROS 1 common_msgs: ``geometry_msgs/PoseStamped`` (header, pose with
-position and orientation quaternion x y z w), ``nav_msgs/Path`` (header, PoseStamped[]),
-``tf2_msgs/TFMessage`` (geometry_msgs/TransformStamped[]), ``sensor_msgs/CameraInfo`` (K is
-the row-major 3x3 intrinsic matrix, P the 3x4 projection, D distortion with
-``distortion_model``).
+position and orientation quaternion x y z w), ``tf2_msgs/TFMessage``
+(geometry_msgs/TransformStamped[]), ``sensor_msgs/CameraInfo`` (K is the row-major 3x3
+intrinsic matrix, P the 3x4 projection, D distortion with ``distortion_model``). The fields
+both ROS versions share are filled by ``cloudvslam.ros.common.messages``.
 """
 
 from __future__ import annotations
 
-import genpy
 import numpy as np
-from geometry_msgs.msg import PoseStamped, TransformStamped
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
-from tf2_msgs.msg import TFMessage
 
-from cloudvslam.geometry import pose_from_rt, quat_xyzw_from_rotation, rotation_from_quat_xyzw
-from cloudvslam.ros.image import fill_compressed_message, fill_image_message
+from cloudvslam.images import fill_compressed_message, fill_image_message
+from cloudvslam.ros.common.messages import (
+    camera_info_matrices,
+    fill_pose,
+    fill_transform,
+)
+from cloudvslam.ros.common.messages import pose_of as _pose_of
+from cloudvslam.ros.ros1 import (
+    CameraInfo,
+    CompressedImage,
+    Image,
+    PoseStamped,
+    TFMessage,
+    TransformStamped,
+    genpy,
+)
 from cloudvslam.types import Camera
 
 
@@ -35,23 +45,13 @@ def pose_stamped(world_from_cam: np.ndarray, timestamp_ns: int, frame_id: str) -
     message = PoseStamped()
     message.header.stamp = ros_time(timestamp_ns)
     message.header.frame_id = frame_id
-    x, y, z = (float(value) for value in world_from_cam[:3, 3])
-    message.pose.position.x, message.pose.position.y, message.pose.position.z = x, y, z
-    qx, qy, qz, qw = (float(value) for value in quat_xyzw_from_rotation(world_from_cam[:3, :3]))
-    orientation = message.pose.orientation
-    orientation.x, orientation.y, orientation.z, orientation.w = qx, qy, qz, qw
+    fill_pose(message.pose, world_from_cam)
     return message
 
 
 def pose_of(message: PoseStamped) -> np.ndarray:
     """The (4, 4) pose of a PoseStamped."""
-    position, orientation = message.pose.position, message.pose.orientation
-    return pose_from_rt(
-        rotation_from_quat_xyzw(
-            np.array([orientation.x, orientation.y, orientation.z, orientation.w])
-        ),
-        np.array([position.x, position.y, position.z]),
-    )
+    return _pose_of(message.pose)
 
 
 def transform_message(
@@ -62,35 +62,20 @@ def transform_message(
     transform.header.stamp = ros_time(timestamp_ns)
     transform.header.frame_id = parent
     transform.child_frame_id = child
-    t = transform.transform
-    t.translation.x, t.translation.y, t.translation.z = (
-        float(value) for value in parent_from_child[:3, 3]
-    )
-    quat = quat_xyzw_from_rotation(parent_from_child[:3, :3])
-    t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w = (float(value) for value in quat)
+    fill_transform(transform.transform, parent_from_child)
     return TFMessage(transforms=[transform])
 
 
 def camera_info_message(camera: Camera, timestamp_ns: int, frame_id: str) -> CameraInfo:
-    """A pinhole CameraInfo without distortion."""
+    """A pinhole CameraInfo (plumb_bob distortion of the camera, if it has any)."""
     message = CameraInfo()
     message.header.stamp = ros_time(timestamp_ns)
     message.header.frame_id = frame_id
     message.width, message.height = camera.width, camera.height
     message.distortion_model = "plumb_bob"
-    message.D = [0.0] * 5
-    message.K = [camera.fx, 0.0, camera.cx, 0.0, camera.fy, camera.cy, 0.0, 0.0, 1.0]
-    message.R = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
-    message.P = [camera.fx, 0.0, camera.cx, 0.0, 0.0, camera.fy, camera.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    matrices = camera_info_matrices(camera)
+    message.K, message.R, message.P, message.D = (matrices[name] for name in ("K", "R", "P", "D"))
     return message
-
-
-def camera_of(message: CameraInfo) -> Camera | None:
-    """The camera of a CameraInfo's K, or None when K is unset (all zeros)."""
-    k = [float(value) for value in message.K]
-    if k[0] <= 0 or k[4] <= 0 or message.width <= 0 or message.height <= 0:
-        return None
-    return Camera(int(message.width), int(message.height), k[0], k[4], k[2], k[5])
 
 
 def image_message(

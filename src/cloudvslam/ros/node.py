@@ -1,16 +1,52 @@
-"""Starting a rospy node from cloudvslam, and ROS parameters that mirror command-line options."""
+"""Starting a rospy node from cloudvslam, on loopback unless told otherwise, and the node's
+private ROS parameters that mirror command-line options.
+
+ROS 1 has no authentication: anyone who reaches a node's ports can publish to it, and rospy
+binds its servers to every interface unless ``ROS_IP`` or ``ROS_HOSTNAME`` names a loopback
+address. So a node whose ROS master is on this machine (``localhost``/127.x in
+``ROS_MASTER_URI``) and that is given neither variable binds to 127.0.0.1; a node whose master
+is elsewhere needs ``ROS_IP``/``ROS_HOSTNAME`` (docs/ros.md, "Several machines") and gets a
+loud warning without them.
+"""
 
 from __future__ import annotations
 
 import logging
 import os
+from collections.abc import MutableMapping
 from typing import Any
-
-import rospy
+from urllib.parse import urlparse
 
 from cloudvslam.errors import ConfigError
+from cloudvslam.ros.ros1 import rosgraph, rospy
 
 logger = logging.getLogger(__name__)
+
+PARAMETER_SOURCE = "parameter server"
+
+
+def _is_loopback(host: str) -> bool:
+    return host in ("localhost", "::1", "ip6-localhost") or host.startswith("127.")
+
+
+def bind_to_loopback_by_default(environ: MutableMapping[str, str] | None = None) -> str:
+    """Set ``ROS_IP=127.0.0.1`` when the master is local and neither ROS_IP nor ROS_HOSTNAME
+    is set; return what this node will bind to (for the log)."""
+    environ = os.environ if environ is None else environ
+    chosen = environ.get("ROS_IP") or environ.get("ROS_HOSTNAME")
+    if chosen:
+        return chosen
+    master_host = urlparse(environ.get("ROS_MASTER_URI", "")).hostname or ""
+    if _is_loopback(master_host):
+        environ["ROS_IP"] = "127.0.0.1"
+        return "127.0.0.1"
+    logger.warning(
+        "ROS_MASTER_URI points at %s and neither ROS_IP nor ROS_HOSTNAME is set: this node "
+        "listens on every network interface, and ROS 1 has no authentication. Set ROS_IP "
+        "to this machine's address on the robots' network (docs/ros.md)",
+        master_host or "?",
+    )
+    return "0.0.0.0"
 
 
 def init_node(name: str, argv: list[str] | None = None, anonymous: bool = False) -> None:
@@ -32,10 +68,9 @@ def init_node(name: str, argv: list[str] | None = None, anonymous: bool = False)
             "ROS_MASTER_URI is not set; start roscore and export ROS_MASTER_URI "
             "(and ROS_IP or ROS_HOSTNAME), see docs/ros.md"
         )
-    import rosgraph.masterapi
-
     if not rosgraph.masterapi.is_online(uri):
         raise ConfigError(f"no ROS master answers at ROS_MASTER_URI={uri}; is roscore running?")
+    bound = bind_to_loopback_by_default()
     # rospy's logging setup replaces the root logger's handlers and level (its log file):
     # put back what the CLI configured, so that warnings still reach the terminal.
     root = logging.getLogger()
@@ -48,7 +83,7 @@ def init_node(name: str, argv: list[str] | None = None, anonymous: bool = False)
         if handler not in root.handlers:
             root.addHandler(handler)
     root.setLevel(level)
-    logger.info("ROS node %s on %s", rospy.get_name(), uri)
+    logger.info("ROS node %s on %s, bound to %s", rospy.get_name(), uri, bound)
 
 
 def remapping_arguments(arguments: list[str]) -> list[str]:
@@ -63,9 +98,24 @@ def remapping_arguments(arguments: list[str]) -> list[str]:
     return list(arguments)
 
 
-def parameter(name: str, cli_value: Any, default: Any) -> Any:
-    """A node setting: the command-line value if given, else the private ROS parameter
-    ``~name`` (set by a launch file), else ``default``."""
-    if cli_value is not None:
-        return cli_value
-    return rospy.get_param(f"~{name}", default)
+class NodeParameters:
+    """The node's private parameters (``~name``) on the parameter server."""
+
+    label = PARAMETER_SOURCE
+
+    def lookup(self, name: str) -> tuple[bool, Any]:
+        key = f"~{name}"
+        if rospy.has_param(key):
+            return True, rospy.get_param(key)
+        return False, None
+
+    def where(self, name: str) -> str:
+        return rospy.resolve_name(f"~{name}")
+
+
+def shutdown(reason: str) -> None:
+    rospy.signal_shutdown(reason)
+
+
+def running() -> bool:
+    return not rospy.is_shutdown()

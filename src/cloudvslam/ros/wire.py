@@ -36,6 +36,7 @@ import struct
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import DTypeLike
 
 from cloudvslam.errors import CloudVslamError
 from cloudvslam.types import (
@@ -370,9 +371,9 @@ class _Reader:
     def unpack(self, layout: struct.Struct) -> tuple:
         return layout.unpack(self.take(layout.size))
 
-    def array(self, dtype: object, count: int) -> np.ndarray:
-        dtype = np.dtype(dtype)
-        return np.frombuffer(self.take(count * dtype.itemsize), dtype=dtype)
+    def array(self, dtype: DTypeLike, count: int) -> np.ndarray:
+        element = np.dtype(dtype)
+        return np.frombuffer(self.take(count * element.itemsize), dtype=element)
 
     def text(self) -> str:
         (length,) = self.unpack(_LENGTH)

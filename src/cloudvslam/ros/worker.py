@@ -1,256 +1,74 @@
-"""A search worker node of ``--backend ros``: the paper's cloud node.
-
-It loads the landmark database from its own path, announces itself on the workers topic a
-few times a second, takes the task settings the master publishes (latched), and for every
-assignment entry with its id runs the task with ``TaskRunner`` (the code every backend runs)
-and publishes one result per task. Callbacks only queue work: the tasks run in ``run``.
-Tasks of a round older than the newest one seen from the same master are skipped, since
-the master has stopped waiting for them.
-"""
+"""A search worker node of ``--backend ros``: ``cloudvslam.ros.common.worker.SearchWorker``
+(shared with ROS 2) over rospy publishers and subscribers."""
 
 from __future__ import annotations
 
-import json
-import logging
-import os
-import socket
-import threading
-import time
-from collections import OrderedDict, deque
-from dataclasses import dataclass
-
-import rospy
-from std_msgs.msg import String, UInt8MultiArray
-
-from cloudvslam.config import MatchSettings, VerifySettings
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.ros import SEARCH_NAMESPACE
-from cloudvslam.ros.wire import (
-    Assignment,
-    Heartbeat,
-    RoundId,
-    WireError,
-    decode_assignment,
-    decode_features,
-    encode_result,
-    map_fingerprint,
-)
-from cloudvslam.search.task import TaskRunner, TaskSettings
-from cloudvslam.types import QueryFeatures
-
-logger = logging.getLogger(__name__)
-
-BUFFER_BYTES = 1 << 24
-_KEPT_ROUNDS = 16
+from cloudvslam.ros.common.worker import BUFFER_BYTES, SearchWorker, topic_names
+from cloudvslam.ros.ros1 import String, UInt8MultiArray, rospy
 
 
-def topic_names(namespace: str) -> dict[str, str]:
-    """The topics of the search under ``namespace``."""
-    namespace = namespace.rstrip("/")
-    return {
-        name: f"{namespace}/{name}"
-        for name in ("features", "assignments", "results", "workers", "settings")
-    }
+class _Ros1WorkerLinks:
+    def __init__(self, namespace: str) -> None:
+        self.topics = topic_names(namespace)
+        self.name = rospy.get_name()
+        self.results = rospy.Publisher(self.topics["results"], UInt8MultiArray, queue_size=100)
+        self.heartbeats = rospy.Publisher(self.topics["workers"], String, queue_size=10)
+        self.subscribers: list = []
 
-
-def settings_to_json(settings: TaskSettings) -> dict:
-    return {
-        "match": settings.match.model_dump(),
-        "verify": settings.verify.model_dump(),
-        "top_k": settings.top_k,
-    }
-
-
-def settings_from_json(fields: dict) -> TaskSettings:
-    return TaskSettings(
-        match=MatchSettings.model_validate(fields["match"]),
-        verify=VerifySettings.model_validate(fields["verify"]),
-        top_k=int(fields["top_k"]),
-    )
-
-
-@dataclass
-class _Pending:
-    round_id: RoundId
-    assignment: Assignment
-
-
-class SearchWorker:
-    """One worker node.
-
-    Args:
-        worker_id: This worker's id (unique among the workers of one master).
-        landmark_map: The map it searches (loaded from its own ``--db``).
-        namespace: Where the search topics are.
-        heartbeat_period_s: Time between heartbeats.
-    """
-
-    def __init__(
-        self,
-        worker_id: int,
-        landmark_map: LandmarkMap,
-        namespace: str = SEARCH_NAMESPACE,
-        heartbeat_period_s: float = 0.1,
-    ) -> None:
-        self.worker_id = worker_id
-        self.map = landmark_map
-        self.fingerprint = map_fingerprint(
-            landmark_map.ids, landmark_map.world_from_cam, landmark_map.descriptors
-        )
-        self.heartbeat_period_s = heartbeat_period_s
-        self.node = socket.gethostname()
-        self.tasks_done = 0
-        self._runner: TaskRunner | None = None
-        self._settings_text = ""
-        self._condition = threading.Condition()
-        self._features: OrderedDict[RoundId, QueryFeatures] = OrderedDict()
-        self._newest_round: dict[int, int] = {}
-        self._pending: deque[_Pending] = deque()
-        topics = topic_names(namespace)
-        self._results = rospy.Publisher(topics["results"], UInt8MultiArray, queue_size=100)
-        self._heartbeats = rospy.Publisher(topics["workers"], String, queue_size=10)
-        self._subscribers = [
+    def subscribe(self, worker: SearchWorker) -> None:
+        self.subscribers = [
             rospy.Subscriber(
-                topics["features"],
+                self.topics["features"],
                 UInt8MultiArray,
-                self._on_features,
+                lambda message: worker.on_features(message.data),
                 queue_size=100,
                 buff_size=BUFFER_BYTES,
                 tcp_nodelay=True,
             ),
             rospy.Subscriber(
-                topics["assignments"],
+                self.topics["assignments"],
                 UInt8MultiArray,
-                self._on_assignment,
+                lambda message: worker.on_assignment(message.data),
                 queue_size=100,
                 tcp_nodelay=True,
             ),
         ]
-        self._settings_subscriber = rospy.Subscriber(topics["settings"], String, self._on_settings)
-
-    # Callbacks: decode and queue, nothing slow.
-
-    def _on_settings(self, message: String) -> None:
-        try:
-            fields = json.loads(message.data)
-            settings = settings_from_json(fields["task_settings"])
-        except (ValueError, KeyError, TypeError) as error:
-            logger.error("ignoring malformed task settings: %s", error)
-            return
-        if fields.get("fingerprint") and fields["fingerprint"] != self.fingerprint:
-            logger.error(
-                "the master's database (%s) differs from this worker's (%s): check --db",
-                fields["fingerprint"],
-                self.fingerprint,
-            )
-        with self._condition:
-            self._runner = TaskRunner(
-                self.map, settings, worker=f"ros-{self.worker_id}", node=self.node
-            )
-            self._settings_text = fields.get("hash", "")
-        logger.info("task settings %s received", self._settings_text)
-
-    def _on_features(self, message: UInt8MultiArray) -> None:
-        try:
-            round_id, query = decode_features(message.data)
-        except WireError as error:
-            logger.warning("ignoring a features message: %s", error)
-            return
-        with self._condition:
-            self._features[round_id] = query
-            while len(self._features) > _KEPT_ROUNDS:
-                self._features.popitem(last=False)
-            self._see(round_id)
-            self._condition.notify_all()
-
-    def _on_assignment(self, message: UInt8MultiArray) -> None:
-        try:
-            round_id, assignments = decode_assignment(message.data)
-        except WireError as error:
-            logger.warning("ignoring an assignment message: %s", error)
-            return
-        mine = [entry for entry in assignments if entry.worker == self.worker_id]
-        with self._condition:
-            self._see(round_id)
-            self._pending.extend(_Pending(round_id, entry) for entry in mine)
-            self._condition.notify_all()
-
-    def _see(self, round_id: RoundId) -> None:
-        newest = self._newest_round.get(round_id.session, -1)
-        self._newest_round[round_id.session] = max(newest, round_id.round)
-
-    # The work loop.
-
-    def run(self) -> None:
-        """Answer tasks until the node shuts down."""
-        beat = threading.Thread(target=self._beat, name="cloudvslam-heartbeat", daemon=True)
-        beat.start()
-        while not rospy.is_shutdown():
-            job = self._next_job(timeout_s=0.1)
-            if job is None:
-                continue
-            pending, query, runner = job
-            result = runner.run(query, pending.assignment.task)
-            self._results.publish(
-                UInt8MultiArray(
-                    data=encode_result(
-                        pending.round_id, self.worker_id, pending.assignment.attempt, result
-                    )
-                )
-            )
-            self.tasks_done += 1
-
-    def _next_job(self, timeout_s: float) -> tuple[_Pending, QueryFeatures, TaskRunner] | None:
-        with self._condition:
-            give_up = time.monotonic() + timeout_s
-            while True:
-                self._drop_stale()
-                for pending in list(self._pending):
-                    query = self._features.get(pending.round_id)
-                    if query is not None and self._runner is not None:
-                        self._pending.remove(pending)
-                        return pending, query, self._runner
-                remaining = give_up - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self._condition.wait(remaining)
-
-    def _drop_stale(self) -> None:
-        kept = deque(
-            pending
-            for pending in self._pending
-            if pending.round_id.round >= self._newest_round.get(pending.round_id.session, -1)
+        self.settings = rospy.Subscriber(
+            self.topics["settings"], String, lambda message: worker.on_settings(message.data)
         )
-        if len(kept) != len(self._pending):
-            logger.info("skipping %d tasks of earlier rounds", len(self._pending) - len(kept))
-        self._pending = kept
 
-    def _beat(self) -> None:
-        while not rospy.is_shutdown():
-            self._heartbeats.publish(String(data=self.heartbeat().to_json()))
-            time.sleep(self.heartbeat_period_s)
+    def publish_result(self, data: bytes) -> None:
+        self.results.publish(UInt8MultiArray(data=data))
 
-    def heartbeat(self) -> Heartbeat:
-        connected = (
-            self._runner is not None
-            and all(subscriber.get_num_connections() > 0 for subscriber in self._subscribers)
-            and self._results.get_num_connections() > 0
+    def publish_heartbeat(self, text: str) -> None:
+        self.heartbeats.publish(String(data=text))
+
+    def connected(self) -> bool:
+        return (
+            all(subscriber.get_num_connections() > 0 for subscriber in self.subscribers)
+            and self.results.get_num_connections() > 0
         )
-        return Heartbeat(
-            worker=self.worker_id,
-            node=self.node,
-            pid=os.getpid(),
-            landmarks=len(self.map),
-            fingerprint=self.fingerprint,
-            connected=connected,
-            kernel=self._runner.kernel.name if self._runner else "",
-            tasks_done=self.tasks_done,
-            ros_name=rospy.get_name(),
-            extra={"settings": self._settings_text},
-        )
+
+    def running(self) -> bool:
+        return not rospy.is_shutdown()
 
     def close(self) -> None:
-        for subscriber in [*self._subscribers, self._settings_subscriber]:
+        for subscriber in [*self.subscribers, self.settings]:
             subscriber.unregister()
-        self._results.unregister()
-        self._heartbeats.unregister()
+        self.results.unregister()
+        self.heartbeats.unregister()
+
+
+def start_worker(
+    worker_id: int,
+    landmark_map: LandmarkMap,
+    namespace: str = SEARCH_NAMESPACE,
+    heartbeat_period_s: float = 0.1,
+) -> tuple[SearchWorker, _Ros1WorkerLinks]:
+    """A worker on this process's rospy node; ``run()`` it, then ``close()`` the links."""
+    links = _Ros1WorkerLinks(namespace)
+    worker = SearchWorker(worker_id, landmark_map, links, heartbeat_period_s, label="ros")
+    links.subscribe(worker)
+    return worker, links

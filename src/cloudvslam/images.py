@@ -1,10 +1,11 @@
 """Conversion between ``sensor_msgs/Image`` / ``sensor_msgs/CompressedImage`` and numpy.
 
-Pure numpy and OpenCV, no rospy: the functions read and fill the message fields by name, so
-they work on rospy messages, on messages deserialized by ``rosbags`` and on any object with
-the same fields. (Debian's ``cv_bridge`` does not work with numpy 2 or OpenCV 5.)
+Pure numpy and OpenCV, no ROS: the functions read and fill the message fields by name, so
+they work on rospy (ROS 1) and rclpy (ROS 2) messages, on messages deserialized by ``rosbags``
+and on any object with the same fields; the bag readers and both ROS front-ends share them.
+(Debian's ``cv_bridge`` does not work with numpy 2 or OpenCV 5; ROS 2's is not a wheel.)
 
-Field meanings, from the message definition (``sensor_msgs/Image``, ROS 1 common_msgs):
+Field meanings, from the message definition (``sensor_msgs/Image``, the same in ROS 1 and 2):
 ``height`` rows, ``width`` columns, ``encoding`` the pixel layout, ``is_bigendian`` the byte
 order of multi-byte pixels, ``step`` the length of one row in bytes (at least ``width`` times
 the pixel size; rows may be padded), ``data`` ``step * height`` bytes. ``CompressedImage``
@@ -17,6 +18,7 @@ from __future__ import annotations
 import struct
 import sys
 from dataclasses import dataclass
+from typing import Any, Protocol, TypeVar, cast
 
 import cv2
 import numpy as np
@@ -26,6 +28,28 @@ from cloudvslam.errors import FrameError
 
 class ImageMessageError(FrameError):
     """An image message that cannot be converted (wrong size, unknown encoding, bad data)."""
+
+
+class ImageFields(Protocol):
+    """The ``sensor_msgs/Image`` fields that ``fill_image_message`` writes."""
+
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: Any  # bytes (rospy), a uint8 array (rosbags), an array.array (rclpy)
+
+
+class CompressedImageFields(Protocol):
+    """The ``sensor_msgs/CompressedImage`` fields that ``fill_compressed_message`` writes."""
+
+    format: str
+    data: Any  # as in ImageFields
+
+
+ImageT = TypeVar("ImageT", bound=ImageFields)
+CompressedImageT = TypeVar("CompressedImageT", bound=CompressedImageFields)
 
 
 @dataclass(frozen=True)
@@ -57,7 +81,8 @@ def image_from_message(message: object, source: str = "image message") -> np.nda
 
     Args:
         message: An object with ``height``, ``width``, ``encoding``, ``is_bigendian``, ``step``
-            and ``data`` (bytes, or a uint8 array as rosbags gives).
+            and ``data`` (bytes as rospy gives, a uint8 array as rosbags gives, or an
+            ``array.array('B')`` as rclpy gives).
         source: Names the message in error messages (topic and stamp).
 
     Returns:
@@ -104,8 +129,8 @@ def image_from_message(message: object, source: str = "image message") -> np.nda
 
 
 def fill_image_message(
-    message: object, image: np.ndarray, encoding: str, row_padding: int = 0
-) -> object:
+    message: ImageT, image: np.ndarray, encoding: str, row_padding: int = 0
+) -> ImageT:
     """Fill a ``sensor_msgs/Image`` (or any object with its fields) with ``image``.
 
     Args:
@@ -155,10 +180,11 @@ def bgr_or_grey_from_message(message: object, source: str = "image message") -> 
         ImageMessageError: If the message cannot be converted or is not an 8-bit image.
     """
     pixels = image_from_message(message, source)
-    if message.encoding == "rgb8":
+    encoding = _text_field(message, "encoding", source)  # checked by image_from_message
+    if encoding == "rgb8":
         return cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)
     if pixels.dtype != np.uint8:
-        raise ImageMessageError(f"{source}: {message.encoding} is not a colour or grey image")
+        raise ImageMessageError(f"{source}: {encoding} is not a colour or grey image")
     return pixels
 
 
@@ -180,7 +206,8 @@ def depth_from_message(message: object, source: str = "depth message") -> np.nda
         depth = pixels.astype(np.float32) / np.float32(1000.0)
         depth[pixels == 0] = np.nan
         return depth
-    raise ImageMessageError(f"{source}: {message.encoding} is not a depth encoding")
+    encoding = _text_field(message, "encoding", source)  # checked by image_from_message
+    raise ImageMessageError(f"{source}: {encoding} is not a depth encoding")
 
 
 def image_from_compressed(message: object, source: str = "compressed image") -> np.ndarray:
@@ -265,8 +292,8 @@ def compressed_kind(format_text: str) -> str | None:
 
 
 def fill_compressed_message(
-    message: object, image: np.ndarray, kind: str = "jpeg", quality: int = 90
-) -> object:
+    message: CompressedImageT, image: np.ndarray, kind: str = "jpeg", quality: int = 90
+) -> CompressedImageT:
     """Fill a ``sensor_msgs/CompressedImage`` with ``image`` encoded as JPEG or PNG.
 
     Args:
@@ -300,7 +327,8 @@ def fill_compressed_message(
 
 
 def _bytes_of(data: object, source: str) -> np.ndarray:
-    """``data`` of a message as a flat uint8 array: bytes (rospy), an array (rosbags) or a list.
+    """``data`` of a message as a flat uint8 array: bytes (rospy), a numpy array (rosbags), an
+    ``array.array`` (rclpy; any buffer) or a list.
 
     Raises:
         ImageMessageError: If it is none of these (or a list holds values outside 0..255).
@@ -315,7 +343,8 @@ def _bytes_of(data: object, source: str) -> np.ndarray:
             return array.astype(np.uint8)
         if isinstance(data, np.ndarray):
             return np.ascontiguousarray(data).reshape(-1).view(np.uint8)
-        return np.frombuffer(data, dtype=np.uint8)
+        # Any buffer; frombuffer raises TypeError for anything else.
+        return np.frombuffer(cast(bytes, data), dtype=np.uint8)
     except (TypeError, ValueError, OverflowError) as error:
         raise ImageMessageError(f"{source}: data is not bytes ({error})") from None
 

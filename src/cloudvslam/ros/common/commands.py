@@ -1,0 +1,394 @@
+"""The commands of ``cloudvslam ros`` and ``cloudvslam ros2``, defined once.
+
+``register_commands(app, front)`` adds ``play``, ``localize``, ``worker`` and ``monitor`` to a
+typer app, over a front-end (``Ros1Front`` in ``cloudvslam.ros.cli``, ``Ros2Front`` in
+``cloudvslam.ros2.cli``) that starts the node and gives the node layer. Every option can also
+come from the node's ROS parameter of the same name with underscores (``--deadline-ms`` is
+``deadline_ms``); a flag wins, and the node logs where each setting came from. Help texts hold
+no square brackets (rich reads them as markup). The annotations are evaluated where the
+commands are defined (no ``from __future__ import annotations``): they use the front-end.
+"""
+
+import json
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from cloudvslam.errors import ConfigError
+from cloudvslam.flags import (
+    FramesOption,
+    IntrinsicsOption,
+    LocalizationFlags,
+    localization_options,
+    parse_intrinsics,
+    parse_selection,
+)
+from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, GROUND_TRUTH_TOPIC
+from cloudvslam.ros import SEARCH_NAMESPACE as NAMESPACE
+
+logger = logging.getLogger(__name__)
+
+EXTRA_ARGUMENTS = {"allow_extra_args": True, "ignore_unknown_options": True}
+STATUS_TOPIC = "/cloudvslam_localizer/status"
+
+NamespaceOption = Annotated[
+    str | None,
+    typer.Option("--namespace", help=f"Topics of the search backend (default {NAMESPACE})."),
+]
+
+
+def say(text: str) -> None:
+    """A line for the person at the terminal (stderr, at every log level)."""
+    typer.echo(text, err=True)
+
+
+def register_commands(app: typer.Typer, front: Any) -> None:
+    """Add ``play``, ``localize``, ``worker`` and ``monitor`` over ``front`` to ``app``."""
+    ros = front.name  # "ros" or "ros2"
+
+    @app.command(context_settings=EXTRA_ARGUMENTS)
+    def play(
+        context: typer.Context,
+        dataset: Annotated[
+            Path, typer.Argument(help="Dataset (TUM, 7-Scenes, or a ROS 1 or ROS 2 bag).")
+        ],
+        rate: Annotated[
+            float | None, typer.Option(help="Speed factor of the recorded times.")
+        ] = None,
+        loop: Annotated[
+            bool | None, typer.Option("--loop/--once", help="Play again and again.")
+        ] = None,
+        frames: FramesOption = None,
+        intrinsics: IntrinsicsOption = None,
+        raw: Annotated[
+            bool | None, typer.Option("--raw/--no-raw", help="Publish the raw colour image.")
+        ] = None,
+        encoding: Annotated[
+            str | None, typer.Option(help="Raw colour encoding: rgb8 (TUM bags), bgr8, mono8.")
+        ] = None,
+        compressed: Annotated[
+            str | None, typer.Option(help="Also publish IMAGE_TOPIC/compressed: jpeg or png.")
+        ] = None,
+        depth: Annotated[
+            bool | None, typer.Option("--depth/--no-depth", help="Publish depth (32FC1 metres).")
+        ] = None,
+        tf: Annotated[
+            bool | None, typer.Option("--tf/--no-tf", help="Also publish ground truth on /tf.")
+        ] = None,
+        stamp: Annotated[
+            str | None, typer.Option(help="dataset: the recorded times; now: the publish time.")
+        ] = None,
+        frame_info: Annotated[
+            bool | None,
+            typer.Option(
+                "--frame-info/--no-frame-info",
+                help="Put the dataset's frame index and stamp in the colour frame_id.",
+            ),
+        ] = None,
+        image_topic: Annotated[str | None, typer.Option(help=f"Default {COLOR_TOPIC}.")] = None,
+        depth_topic: Annotated[str | None, typer.Option(help=f"Default {DEPTH_TOPIC}.")] = None,
+        camera_info_topic: Annotated[
+            str | None, typer.Option(help=f"Default {CAMERA_INFO_TOPIC}.")
+        ] = None,
+        pose_topic: Annotated[
+            str | None, typer.Option(help=f"Ground truth PoseStamped ({GROUND_TRUTH_TOPIC}).")
+        ] = None,
+        camera_frame: Annotated[
+            str | None, typer.Option(help="Frame id of the images (openni_rgb_optical_frame).")
+        ] = None,
+        world_frame: Annotated[
+            str | None, typer.Option(help="Frame of ground truth (world).")
+        ] = None,
+        wait_subscribers: Annotated[
+            int | None, typer.Option(help="Wait for this many image subscribers first (0).")
+        ] = None,
+        wait_timeout: Annotated[
+            float | None, typer.Option(help="... for at most this many seconds (60).")
+        ] = None,
+    ) -> None:
+        """Publish a dataset at its recorded rate (colour, depth, camera info, ground truth)."""
+        from cloudvslam.datasets import open_dataset
+        from cloudvslam.ros.common.player import PlayOptions
+
+        settings = front.start_settings("cloudvslam_player", context.args)
+        value = settings.value
+        defaults = PlayOptions()
+        options = PlayOptions(
+            rate=value("rate", rate, defaults.rate, float),
+            loop=value("loop", loop, defaults.loop, bool),
+            selection=parse_selection(value("frames", frames, None)),
+            color_topic=value("image_topic", image_topic, defaults.color_topic),
+            depth_topic=value("depth_topic", depth_topic, defaults.depth_topic),
+            camera_info_topic=value(
+                "camera_info_topic", camera_info_topic, defaults.camera_info_topic
+            ),
+            pose_topic=value("pose_topic", pose_topic, defaults.pose_topic),
+            raw=value("raw", raw, defaults.raw, bool),
+            color_encoding=value("encoding", encoding, defaults.color_encoding),
+            compressed=value("compressed", compressed, defaults.compressed) or None,
+            depth=value("depth", depth, defaults.depth, bool),
+            publish_tf=value("tf", tf, defaults.publish_tf, bool),
+            stamp=value("stamp", stamp, defaults.stamp),
+            camera_frame=value("camera_frame", camera_frame, defaults.camera_frame),
+            world_frame=value("world_frame", world_frame, defaults.world_frame),
+            frame_info=value("frame_info", frame_info, defaults.frame_info, bool),
+            wait_subscribers=value("wait_subscribers", wait_subscribers, 0, int),
+            wait_timeout_s=value("wait_timeout", wait_timeout, defaults.wait_timeout_s, float),
+        )
+        source = open_dataset(
+            Path(value("dataset", str(dataset), str(dataset))),
+            parse_intrinsics(value("intrinsics", intrinsics, None)),
+        )
+        settings.log(f"{ros} play")
+        player, links = front.start_player(source, options)
+        try:
+            player.wait_for_subscribers()
+            stats = player.play()
+        except KeyboardInterrupt:
+            front.shutdown("interrupted")
+            return
+        finally:
+            links.close()
+        say(
+            f"published {stats.published} frames in {stats.seconds:.1f} s "
+            f"({stats.late} late, {stats.unreadable} unreadable, {stats.loops} pass(es))"
+        )
+        front.shutdown("done")
+
+    image_qos_help = "ROS 2: sensor (best effort, newest only) or reliable image subscription."
+
+    @app.command(context_settings=EXTRA_ARGUMENTS)
+    @localization_options
+    def localize(
+        context: typer.Context,
+        localization: LocalizationFlags,
+        db: Annotated[
+            Path | None, typer.Option("--db", help="Landmark database (or the db parameter).")
+        ] = None,
+        image_topic: Annotated[str | None, typer.Option(help=f"Default {COLOR_TOPIC}.")] = None,
+        compressed: Annotated[
+            bool | None,
+            typer.Option("--compressed/--raw", help="Subscribe to IMAGE_TOPIC/compressed."),
+        ] = None,
+        image_qos: Annotated[
+            str | None, typer.Option(help=image_qos_help, hidden=ros != "ros2")
+        ] = None,
+        camera_info_topic: Annotated[
+            str | None, typer.Option(help=f"Default {CAMERA_INFO_TOPIC}.")
+        ] = None,
+        intrinsics: IntrinsicsOption = None,
+        no_prior: Annotated[
+            bool | None,
+            typer.Option("--no-prior", help="Search every frame as if just switched on."),
+        ] = None,
+        tf: Annotated[
+            bool | None,
+            typer.Option("--tf/--no-tf", help="Publish TF map_frame -> camera_frame."),
+        ] = None,
+        map_frame: Annotated[str | None, typer.Option(help="Default map.")] = None,
+        camera_frame: Annotated[str | None, typer.Option(help="Default camera.")] = None,
+        namespace: NamespaceOption = None,
+        heartbeat_timeout: Annotated[
+            float | None,
+            typer.Option(help=f"{ros} backend: a silent worker is dead after this, s (0.5)."),
+        ] = None,
+        startup_timeout: Annotated[
+            float | None,
+            typer.Option(help=f"{ros} backend: wait for the workers this long, s (60)."),
+        ] = None,
+        stats_period: Annotated[
+            float | None, typer.Option(help="Print statistics every this many seconds (10).")
+        ] = None,
+        out: Annotated[
+            Path | None,
+            typer.Option("--out", "-o", help="Write a results folder at shutdown (SIGTERM too)."),
+        ] = None,
+    ) -> None:
+        """Localize the images of a topic; publish the pose, path, status (and TF)."""
+        from cloudvslam.ros.common.localizer import LocalizerNodeOptions
+        from cloudvslam.ros.common.master import HEARTBEAT_TIMEOUT_S, STARTUP_TIMEOUT_S
+        from cloudvslam.ros.common.run import NodeSettings, run_localizer
+
+        settings = front.start_settings("cloudvslam_localizer", context.args)
+        value = settings.value
+        database = value("db", db and str(db), None)
+        if not database:
+            raise ConfigError("--db (or the db parameter) is required")
+        defaults = LocalizerNodeOptions()
+        options = LocalizerNodeOptions(
+            image_topic=value("image_topic", image_topic, defaults.image_topic),
+            compressed=value("compressed", compressed, defaults.compressed, bool),
+            camera_info_topic=value(
+                "camera_info_topic", camera_info_topic, defaults.camera_info_topic
+            ),
+            use_prior=not value("no_prior", no_prior, False, bool),
+            publish_tf=value("tf", tf, defaults.publish_tf, bool),
+            map_frame=value("map_frame", map_frame, defaults.map_frame),
+            camera_frame=value("camera_frame", camera_frame, defaults.camera_frame),
+        )
+        if ros == "ros2":
+            options.image_qos = value("image_qos", image_qos, defaults.image_qos)
+        node_settings = NodeSettings(
+            database=Path(database),
+            options=options,
+            intrinsics=parse_intrinsics(value("intrinsics", intrinsics, None)),
+            namespace=value("namespace", namespace, NAMESPACE),
+            heartbeat_timeout_s=value(
+                "heartbeat_timeout", heartbeat_timeout, HEARTBEAT_TIMEOUT_S, float
+            ),
+            startup_timeout_s=value("startup_timeout", startup_timeout, STARTUP_TIMEOUT_S, float),
+            out=value("out", out and str(out), None, Path),
+            stats_period_s=value("stats_period", stats_period, 10.0, float),
+        )
+        localization_settings, backend_name = settings.localization(localization)
+        settings.log(f"{ros} localize")
+        run = run_localizer(
+            front, node_settings, localization_settings, backend_name, settings, say
+        )
+        node = run.node
+        say(
+            f"{node.processed} frames localized of {node.frames_received} received, "
+            f"{node.dropped_total} dropped, {node.malformed_total} malformed"
+        )
+        front.shutdown("done")
+
+    @app.command(context_settings=EXTRA_ARGUMENTS)
+    def worker(
+        context: typer.Context,
+        worker_id: Annotated[
+            int | None, typer.Option("--id", help="This worker's id, unique per master.")
+        ] = None,
+        db: Annotated[
+            Path | None, typer.Option("--db", help="Landmark database: the master's.")
+        ] = None,
+        namespace: NamespaceOption = None,
+        heartbeat_period: Annotated[
+            float | None, typer.Option(help="Seconds between heartbeats (0.1).")
+        ] = None,
+    ) -> None:
+        """A search worker of the ros/ros2 backend: answers the parts the master assigns it."""
+        from cloudvslam.database import LandmarkMap
+
+        _single_threaded()
+        name = f"cloudvslam_worker_{worker_id if worker_id is not None else 0}"
+        settings = front.start_settings(name, context.args)
+        identity = settings.value("id", worker_id, None)
+        database = settings.value("db", db and str(db), None)
+        if identity is None or not database:
+            raise ConfigError("--id and --db (or the id and db parameters) are required")
+        space = settings.value("namespace", namespace, NAMESPACE)
+        period = settings.value("heartbeat_period", heartbeat_period, 0.1, float)
+        settings.log(f"{ros} worker")
+        landmark_map = LandmarkMap.load(Path(database))
+        search_worker, links = front.start_worker(int(identity), landmark_map, space, period)
+        say(f"worker {identity} ready with {len(landmark_map)} landmarks on {space}")
+        try:
+            search_worker.run()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            links.close()
+            front.shutdown("done")
+
+    @app.command(context_settings=EXTRA_ARGUMENTS)
+    def monitor(
+        context: typer.Context,
+        image_topic: Annotated[str, typer.Option(help="Images the node localizes.")] = COLOR_TOPIC,
+        status_topic: Annotated[str, typer.Option(help="The node's status topic.")] = STATUS_TOPIC,
+        frames: Annotated[
+            int | None, typer.Option(help="Stop after this many statuses (dropped included).")
+        ] = None,
+        idle_exit: Annotated[
+            float, typer.Option(help="Stop after this many seconds without a message.")
+        ] = 5.0,
+        every: Annotated[
+            float, typer.Option(help="Print a summary line every this many seconds.")
+        ] = 2.0,
+        json_out: Annotated[
+            Path | None, typer.Option("--json", help="Also write the summary as JSON here.")
+        ] = None,
+    ) -> None:
+        """Watch a localizer node: a live summary, then latency (image -> answer) and drops."""
+        front.start_settings("cloudvslam_monitor", context.args, anonymous=True)
+        watcher, stop_watching = front.start_monitor(image_topic, status_topic)
+        watch(watcher, front.running, frames, idle_exit, every, json_out)
+        stop_watching()
+        front.shutdown("done")
+
+
+def register_record(app: typer.Typer, front: Any) -> None:
+    """``record`` (ROS 2 only: ROS 1 has ``rosbag record``)."""
+
+    @app.command(context_settings=EXTRA_ARGUMENTS)
+    def record(
+        context: typer.Context,
+        out: Annotated[Path, typer.Option("--out", "-o", help="The bag folder to write (new).")],
+        topics: Annotated[
+            list[str] | None,
+            typer.Option("--topic", "-t", help="A topic to record (repeat); default: a run's."),
+        ] = None,
+        storage: Annotated[str, typer.Option(help="mcap or sqlite3.")] = "mcap",
+        duration: Annotated[
+            float | None, typer.Option(help="Stop after this many seconds (default: Ctrl-C).")
+        ] = None,
+    ) -> None:
+        """Record topics into a ROS 2 bag (what `ros2 bag record` does, without ros2cli)."""
+        from cloudvslam.ros2.recorder import DEFAULT_TOPICS, Recorder
+
+        front.start_settings("cloudvslam_recorder", context.args, anonymous=True)
+        recorder = Recorder(front.node, out, list(topics or DEFAULT_TOPICS), storage)
+        started = time.monotonic()
+        try:
+            while front.running() and (duration is None or time.monotonic() - started < duration):
+                for topic in recorder.subscribe_found():
+                    say(f"recording {topic}")
+                time.sleep(0.1)
+        except KeyboardInterrupt:
+            pass
+        recorder.close()
+        counts = ", ".join(f"{topic} {count}" for topic, count in sorted(recorder.counts.items()))
+        say(f"wrote {out}: {counts or 'no message'}")
+        front.shutdown("done")
+
+
+def stop_on_sigterm(front: Any) -> None:
+    """SIGTERM (roslaunch, ros2 launch, kill) stops a node's loop as a shutdown does."""
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda *_: front.shutdown("SIGTERM"))
+
+
+def _single_threaded() -> None:
+    """One thread per worker: the workers are the parallelism (as in the process backend)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+def watch(watcher, running, frames, idle_exit: float, every: float, json_out) -> None:
+    """The monitor's loop: live summary lines on stderr, then the summary on stdout."""
+    seen_any = False
+    next_line = time.monotonic() + every
+    try:
+        while running():
+            time.sleep(0.05)
+            count = watcher.count
+            seen_any = seen_any or count > 0 or watcher.summary().images > 0
+            if seen_any and time.monotonic() >= next_line:
+                next_line = time.monotonic() + every
+                say(watcher.live_line())
+            if frames is not None and count >= frames:
+                break
+            if seen_any and time.monotonic() - watcher.last_message > idle_exit:
+                break
+    except KeyboardInterrupt:
+        pass
+    summary = watcher.summary()
+    typer.echo(summary.text())
+    if json_out:
+        Path(json_out).write_text(json.dumps(summary.to_dict(), indent=2) + "\n")

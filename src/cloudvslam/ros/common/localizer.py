@@ -1,0 +1,357 @@
+"""The localizer node's logic, shared by ROS 1 and ROS 2: images in, poses out, any backend.
+
+The node layer's image callback hands each message here (``on_image``), which only converts it
+and puts the frame into the one-frame slot of ``playback.LatestFrameSlot``; the loop
+(``spin``) always takes the newest frame, and a frame replaced in the slot before the loop took
+it is dropped (counted, and reported on the status topic). Gaps in a ROS 1 publisher's header
+``seq`` (frames lost before this node) count as drops too. Every per-frame problem (an image
+that does not convert, a size that is not the camera's, an image too small for ORB, any error
+while localizing) becomes that frame's status ``error``; the node keeps running.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from cloudvslam.backends.base import SearchBackend, deadline_for
+from cloudvslam.errors import FrameError
+from cloudvslam.images import bgr_or_grey_from_message, image_from_compressed
+from cloudvslam.localization import Localizer
+from cloudvslam.playback import Delivery, LatestFrameSlot, Waker
+from cloudvslam.ros.common.messages import camera_from_info, split_frame_id
+from cloudvslam.ros.common.options import STATUS_FIELDS, ImageHeader, LocalizerNodeOptions
+from cloudvslam.types import Camera, Frame, LocalizationResult, Status
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "STATUS_FIELDS",
+    "ImageHeader",
+    "LocalizerLinks",
+    "LocalizerNode",
+    "LocalizerNodeOptions",
+]
+
+_PERIOD_WINDOW = 30
+_LATENCY_WINDOW = 300
+
+
+class LocalizerLinks(Protocol):
+    """What the localizer needs from its node layer."""
+
+    def publish_localized(self, world_from_cam: np.ndarray, stamp_ns: int) -> None:
+        """Publish the pose, the path so far and (if asked) TF of a localized frame."""
+        ...
+
+    def publish_status(self, text: str) -> None: ...
+
+    def running(self) -> bool: ...
+
+
+@dataclass
+class _Arrival:
+    frame: Frame
+    header: ImageHeader
+    dataset_stamp_ns: int | None
+    position: int  # images received before this one
+
+
+class LocalizerNode:
+    """Localizes the newest image, publishes the results; ROS-version free.
+
+    Args:
+        localizer: The localizer (its backend is any of the registry's, or ros/ros2).
+        backend: The localizer's backend (networked ones get a deadline by default).
+        options: Topics and frames.
+        links: Publishing, from the node layer.
+    """
+
+    def __init__(
+        self,
+        localizer: Localizer,
+        backend: SearchBackend,
+        options: LocalizerNodeOptions,
+        links: LocalizerLinks,
+    ) -> None:
+        self.localizer = localizer
+        self.backend = backend
+        self.options = options
+        self.links = links
+        self.image_topic = options.subscribed_topic
+        self.frames_received = 0
+        self.processed = 0
+        self.dropped_total = 0
+        self.malformed_total = 0
+        self.tagged_frames = 0  # images whose frame_id carried the player's frame info
+        self.statuses: dict[str, int] = {}
+        self.on_result: Callable[[LocalizationResult], None] | None = None
+        self.results: list[LocalizationResult] = []
+        self._dropped_since = 0
+        self._lock = threading.Lock()
+        self._waker = Waker()
+        self._slot = LatestFrameSlot(self._waker)
+        self._pending: dict[int, _Arrival] = {}
+        self._stamps: deque[int] = deque(maxlen=_PERIOD_WINDOW)
+        self._latencies: deque[float] = deque(maxlen=_LATENCY_WINDOW)
+        self._last_seq: dict[str, int] = {}
+        self._info_camera: Camera | None = None
+        self._info_problem = ""
+
+    # Callbacks of the node layer (its threads): convert and hand over, nothing slow.
+
+    def on_camera_info(
+        self, k: object, width: int, height: int, d: object = (), model: str = "plumb_bob"
+    ) -> None:
+        """A CameraInfo: an all-zero K (uncalibrated) and invalid ones are ignored, logged."""
+        source = f"{self.options.camera_info_topic} CameraInfo"
+        try:
+            camera = camera_from_info(k, width, height, source, d, model)
+        except FrameError as error:
+            if str(error) != self._info_problem:
+                logger.error("ignoring an invalid camera: %s", error)
+                self._info_problem = str(error)
+            return
+        if camera is None:
+            if self._info_problem != "uncalibrated":
+                logger.warning("%s: K is all zero (uncalibrated); ignored", source)
+                self._info_problem = "uncalibrated"
+            return
+        if camera != self._info_camera:
+            logger.info("camera from %s: %s", source, camera)
+        self._info_camera, self._info_problem = camera, ""
+
+    def on_image(self, message: object, header: ImageHeader, compressed: bool) -> None:
+        arrival = time.perf_counter()
+        tag = split_frame_id(header.frame_id)
+        with self._lock:
+            position = self.frames_received
+            self.frames_received += 1
+            self.tagged_frames += tag.dataset_index is not None
+            self._count_seq_gap(header)
+        index = tag.dataset_index if tag.dataset_index is not None else position
+        seq_text = "" if header.seq is None else f" seq {header.seq}"
+        source = f"{self.image_topic}{seq_text} stamp {header.stamp_ns}"
+        try:
+            if compressed:
+                image = image_from_compressed(message, source)
+                if image.dtype != np.uint8:
+                    raise FrameError(f"{source}: a {image.dtype} image is not a colour image")
+            else:
+                image = bgr_or_grey_from_message(message, source)
+            camera = self._camera_for(image, source)
+        except FrameError as error:
+            with self._lock:
+                self.malformed_total += 1
+            logger.warning("skipping a malformed image: %s", error)
+            result = LocalizationResult(
+                index, header.stamp_ns, Status.ERROR, message=str(error)[:500]
+            )
+            stub = _Arrival(_stub(index, header), header, tag.dataset_stamp_ns, position)
+            self._finish(result, stub, None)
+            return
+        frame = Frame(index, header.stamp_ns, image, camera, source=source)
+        with self._lock:
+            self._pending[position] = _Arrival(frame, header, tag.dataset_stamp_ns, position)
+        before = len(self._slot.dropped)
+        self._slot.put(Delivery(position, frame, arrival))
+        # Only this thread appends to ``dropped``: read the new entries and clear them.
+        replaced = self._slot.dropped[before:]
+        del self._slot.dropped[:]
+        for old in replaced:
+            with self._lock:
+                gone = self._pending.pop(old, None)
+                self.dropped_total += 1
+                self._dropped_since += 1
+            if gone is not None:
+                result = LocalizationResult(
+                    gone.frame.index, gone.frame.timestamp_ns, Status.DROPPED
+                )
+                self._finish(result, gone, None)
+
+    def on_lost(self, count: int) -> None:
+        """Images the transport lost before this node (ROS 2's message-lost event)."""
+        with self._lock:
+            self.dropped_total += count
+            self._dropped_since += count
+
+    def _count_seq_gap(self, header: ImageHeader) -> None:
+        if header.seq is None:
+            return
+        last = self._last_seq.get(header.publisher)
+        if last is not None and header.seq > last + 1:
+            self.dropped_total += header.seq - last - 1
+            self._dropped_since += header.seq - last - 1
+        self._last_seq[header.publisher] = header.seq
+
+    def _camera_for(self, image: np.ndarray, source: str) -> Camera:
+        """The camera of the frame; a frame of another size than the camera is rejected."""
+        if self._info_camera is not None:
+            camera, where = self._info_camera, f"the camera of {self.options.camera_info_topic}"
+        elif self.options.camera is not None:
+            camera, where = self.options.camera, "the camera (--intrinsics or the database's)"
+        else:
+            camera, where = self.localizer.map.cameras[0], "the database's camera"
+        height, width = image.shape[:2]
+        if (width, height) != (camera.width, camera.height):
+            raise FrameError(
+                f"{source}: image is {width}x{height}, but {where} is "
+                f"{camera.width}x{camera.height}; every frame must have the camera's size"
+            )
+        return camera
+
+    # The loop (the caller's thread).
+
+    def spin(
+        self,
+        stop: threading.Event | None = None,
+        idle_exit_s: float | None = None,
+        tick: Callable[[], None] | None = None,
+        tick_period_s: float = 10.0,
+    ) -> None:
+        """Localize frames until the node shuts down, ``stop`` is set, or ``idle_exit_s``
+        passes without a frame; call ``tick`` every ``tick_period_s`` (statistics)."""
+        last_frame = next_tick = time.monotonic()
+        next_tick += tick_period_s
+        while self.links.running() and not (stop is not None and stop.is_set()):
+            if tick is not None and time.monotonic() >= next_tick:
+                next_tick = time.monotonic() + tick_period_s
+                tick()
+            delivery = self._slot.take()
+            if delivery is None:
+                if idle_exit_s is not None and time.monotonic() - last_frame > idle_exit_s:
+                    return
+                self._waker.wait(0.1)
+                continue
+            last_frame = time.monotonic()
+            self.process(delivery)
+
+    def process(self, delivery: Delivery) -> LocalizationResult:
+        with self._lock:
+            taken = self._pending.pop(delivery.position)
+        frame = taken.frame
+        self._stamps.append(frame.timestamp_ns)
+        try:
+            result = self.localizer.localize(frame, self._deadline_s(), self.options.use_prior)
+        except FrameError as error:  # too small for ORB, and the like: this frame only
+            result = LocalizationResult(frame.index, frame.timestamp_ns, Status.ERROR)
+            result.message = str(error)[:500]
+        except Exception as error:  # a bug must not stop the node; the status says what
+            logger.exception("frame %s failed", frame.source)
+            result = LocalizationResult(frame.index, frame.timestamp_ns, Status.ERROR)
+            result.message = f"{type(error).__name__}: {error}"[:500]
+        self.processed += 1
+        if result.status is Status.OK and result.world_from_cam is not None:
+            self.links.publish_localized(result.world_from_cam, frame.timestamp_ns)
+        self._finish(result, taken, delivery.arrival)
+        return result
+
+    def _deadline_s(self) -> float | None:
+        if self.options.deadline_ms is not None:
+            return self.options.deadline_ms / 1e3
+        period = None
+        if len(self._stamps) >= 2:
+            period = float(np.median(np.diff(np.array(self._stamps, dtype=np.int64)))) / 1e9
+        # A live image stream is realtime by nature.
+        return deadline_for(self.backend.networked, True, period)
+
+    def _finish(self, result: LocalizationResult, taken: _Arrival, arrival: float | None) -> None:
+        """Publish the status of a frame and keep its result for the results folder."""
+        latency_ms = None if arrival is None else (time.perf_counter() - arrival) * 1e3
+        if latency_ms is not None:
+            result.timings_ms["end_to_end"] = latency_ms
+        with self._lock:
+            dropped = 0 if result.status is Status.DROPPED else self._dropped_since
+            if result.status is not Status.DROPPED:
+                self._dropped_since = 0
+            totals = (self.dropped_total, self.malformed_total)
+            self.statuses[result.status.value] = self.statuses.get(result.status.value, 0) + 1
+            if latency_ms is not None:
+                self._latencies.append(latency_ms)
+        status = {
+            "stamp_ns": result.timestamp_ns,
+            "seq": taken.header.seq,
+            "frame": taken.position,
+            "index": result.frame_index,
+            "status": result.status.value,
+            "stage": result.stage.value,
+            "rounds": result.rounds,
+            "best_landmark": result.best_landmark_id,
+            "inliers": result.inliers,
+            "matches": result.matches,
+            "features": result.num_features,
+            "partial": result.partial,
+            "retries": result.retries,
+            "latency_ms": latency_ms,
+            "processing_ms": result.timings_ms.get("total"),
+            "age_ms": (time.time_ns() - result.timestamp_ns) / 1e6,
+            "dropped": dropped,
+            "dropped_total": totals[0],
+            "malformed_total": totals[1],
+            "workers": result.workers,
+            "message": result.message,
+        }
+        self.links.publish_status(json.dumps(status))
+        # The results folder names the dataset's stamp when the player sent it, so that
+        # `cloudvslam evaluate` compares it with the dataset even for `play --stamp now`.
+        kept = result
+        if taken.dataset_stamp_ns is not None:
+            kept = dataclasses.replace(result, timestamp_ns=taken.dataset_stamp_ns)
+        with self._lock:
+            self.results.append(kept)
+        if self.on_result is not None:
+            self.on_result(kept)
+
+    # Reports.
+
+    def statistics(self) -> dict:
+        """Counts so far and the node's latency over the last frames."""
+        with self._lock:
+            latencies = np.array(self._latencies) if self._latencies else None
+            counts = dict(self.statuses)
+            received, dropped, malformed = (
+                self.frames_received,
+                self.dropped_total,
+                self.malformed_total,
+            )
+        return {
+            "received": received,
+            "processed": self.processed,
+            "statuses": counts,
+            "dropped": dropped,
+            "malformed": malformed,
+            "latency_p50_ms": None if latencies is None else float(np.median(latencies)),
+            "latency_p95_ms": None if latencies is None else float(np.percentile(latencies, 95)),
+        }
+
+    def statistics_line(self) -> str:
+        stats = self.statistics()
+        statuses = ", ".join(
+            f"{name} {count}"
+            for name, count in sorted(stats["statuses"].items())
+            if name != Status.DROPPED.value
+        )
+        latency = (
+            "no frame yet"
+            if stats["latency_p50_ms"] is None
+            else f"latency p50 {stats['latency_p50_ms']:.1f} ms, p95 "
+            f"{stats['latency_p95_ms']:.1f} ms (last {_LATENCY_WINDOW})"
+        )
+        return (
+            f"{stats['received']} images received, {stats['processed']} localized "
+            f"({statuses or 'none'}), {stats['dropped']} dropped, {stats['malformed']} "
+            f"malformed; {latency}"
+        )
+
+
+def _stub(index: int, header: ImageHeader) -> Frame:
+    return Frame(index, header.stamp_ns, np.zeros((1, 1), np.uint8), Camera(1, 1, 1, 1, 0, 0))

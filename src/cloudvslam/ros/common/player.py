@@ -1,0 +1,196 @@
+"""The paper's playback node, shared by ROS 1 and ROS 2: a dataset published at its recorded
+rate.
+
+Per frame, in this order: camera info, depth, ground truth (PoseStamped, and TF if asked),
+then colour (raw, compressed, or both), so that a localizer has the camera before the image.
+Each frame is decoded before its release time; ``late`` counts frames published after it. The
+colour image's ``frame_id`` carries the dataset's frame index and recorded stamp
+(``ros.common.messages.tagged_frame_id``) unless ``frame_info`` is off.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from cloudvslam.datasets import Dataset, FrameSelection
+from cloudvslam.errors import ConfigError, FrameError
+from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, GROUND_TRUTH_TOPIC
+from cloudvslam.ros.common.messages import tagged_frame_id
+from cloudvslam.types import Camera, Frame
+
+logger = logging.getLogger(__name__)
+
+COLOR_ENCODINGS = ("rgb8", "bgr8", "mono8")
+
+
+@dataclass
+class PlayOptions:
+    """What ``ros play`` / ``ros2 play`` publishes, and how fast.
+
+    Attributes:
+        rate: Speed factor of the recorded times (2.0 plays twice as fast).
+        loop: Start again after the last frame (stamps keep increasing).
+        selection: Frames to play.
+        color_topic, depth_topic, camera_info_topic, pose_topic: Topic names; the compressed
+            image goes to ``color_topic + "/compressed"`` (image_transport's convention).
+        raw: Publish the raw colour image.
+        color_encoding: rgb8 (as the TUM bags), bgr8 or mono8.
+        compressed: Also publish a CompressedImage, "jpeg" or "png"; None for none.
+        depth: Publish depth (32FC1 metres) when the dataset has it.
+        publish_tf: Also publish ground truth as TF ``world_frame -> camera_frame``.
+        stamp: "dataset" stamps messages with the dataset's times, "now" with the time of
+            publishing (as a live camera does; then latency is now - stamp).
+        camera_frame, world_frame: Frame ids.
+        frame_info: Put the dataset's frame index and stamp into the colour ``frame_id``.
+        wait_subscribers: Wait until the colour topic has this many subscribers.
+        wait_timeout_s: ... for at most this long.
+    """
+
+    rate: float = 1.0
+    loop: bool = False
+    selection: FrameSelection | None = None
+    color_topic: str = COLOR_TOPIC
+    depth_topic: str = DEPTH_TOPIC
+    camera_info_topic: str = CAMERA_INFO_TOPIC
+    pose_topic: str = GROUND_TRUTH_TOPIC
+    raw: bool = True
+    color_encoding: str = "rgb8"
+    compressed: str | None = None
+    depth: bool = True
+    publish_tf: bool = False
+    stamp: str = "dataset"
+    camera_frame: str = "openni_rgb_optical_frame"
+    world_frame: str = "world"
+    frame_info: bool = True
+    wait_subscribers: int = 0
+    wait_timeout_s: float = 60.0
+
+    def __post_init__(self) -> None:
+        if not self.rate > 0:
+            raise ConfigError(f"--rate must be positive, got {self.rate}")
+        if self.color_encoding not in COLOR_ENCODINGS:
+            raise ConfigError(f"--encoding must be one of {', '.join(COLOR_ENCODINGS)}")
+        if self.compressed not in (None, "jpeg", "png"):
+            raise ConfigError(f"--compressed must be jpeg or png, got {self.compressed!r}")
+        if self.stamp not in ("dataset", "now"):
+            raise ConfigError(f"--stamp must be dataset or now, got {self.stamp!r}")
+        if not self.raw and self.compressed is None:
+            raise ConfigError("--no-raw needs --compressed: nothing would be published")
+
+
+@dataclass
+class PlayStats:
+    published: int = 0
+    late: int = 0
+    unreadable: int = 0
+    loops: int = 0
+    seconds: float = 0.0
+
+
+class PlayerLinks(Protocol):
+    """What the player needs from its node layer."""
+
+    def publish_camera_info(self, camera: Camera, stamp_ns: int) -> None: ...
+
+    def publish_frame(self, frame: Frame, stamp_ns: int, color_frame_id: str) -> None:
+        """Camera info, depth, ground truth (and TF), then colour, as the options say."""
+        ...
+
+    def image_subscribers(self) -> int:
+        """Subscribers of the colour topic (raw, else compressed)."""
+        ...
+
+    def running(self) -> bool: ...
+
+
+def encode_color(color_bgr: np.ndarray, encoding: str) -> np.ndarray:
+    """A BGR frame in the channel order of ``encoding`` (rgb8, bgr8, mono8)."""
+    if encoding == "rgb8":
+        return cv2.cvtColor(color_bgr, cv2.COLOR_BGR2RGB)
+    if encoding == "mono8":
+        return cv2.cvtColor(color_bgr, cv2.COLOR_BGR2GRAY)
+    return color_bgr
+
+
+class Player:
+    """The schedule of one dataset; the node layer publishes.
+
+    Args:
+        dataset: The sequence.
+        options: Topics, rate and what to publish.
+        links: Publishing, from the node layer.
+    """
+
+    def __init__(self, dataset: Dataset, options: PlayOptions, links: PlayerLinks) -> None:
+        self.dataset = dataset
+        self.options = options
+        self.links = links
+
+    def wait_for_subscribers(self) -> int:
+        """Wait for ``wait_subscribers`` subscribers of the colour topic; return how many came."""
+        wanted = self.options.wait_subscribers
+        give_up = time.monotonic() + self.options.wait_timeout_s
+        while self.links.image_subscribers() < wanted and time.monotonic() < give_up:
+            if not self.links.running():
+                break
+            time.sleep(0.02)
+        count = self.links.image_subscribers()
+        if count < wanted:
+            logger.warning(
+                "only %d of %d subscribers after %.0f s", count, wanted, self.options.wait_timeout_s
+            )
+        return count
+
+    def play(self, progress: Callable[[int, int], None] | None = None) -> PlayStats:
+        """Publish the selected frames at their recorded times (divided by ``rate``)."""
+        options, dataset = self.options, self.dataset
+        indices = list((options.selection or FrameSelection()).indices(len(dataset)))
+        stats = PlayStats()
+        if not indices:
+            return stats
+        self.links.publish_camera_info(dataset.camera, 0)
+        stamps = np.array([dataset.timestamp_ns(index) for index in indices], dtype=np.int64)
+        period_ns = int(np.median(np.diff(stamps))) if len(stamps) > 1 else 33_333_333
+        lap_ns = int(stamps[-1] - stamps[0]) + period_ns
+        started = time.perf_counter()
+        lap = 0
+        with_depth = options.depth and dataset.has_depth
+        while self.links.running():
+            for position, index in enumerate(indices):
+                if not self.links.running():
+                    break
+                offset_ns = int(stamps[position] - stamps[0]) + lap * lap_ns
+                release = started + offset_ns / 1e9 / options.rate
+                try:
+                    frame = dataset.load_frame(index, with_depth=with_depth)
+                except FrameError as error:
+                    logger.warning("skipping frame %d: %s", index, error)
+                    stats.unreadable += 1
+                    continue
+                delay = release - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                elif delay < -0.005:
+                    stats.late += 1
+                recorded_ns = int(stamps[position]) + lap * lap_ns
+                stamp_ns = time.time_ns() if options.stamp == "now" else recorded_ns
+                frame_id = options.camera_frame
+                if options.frame_info:
+                    frame_id = tagged_frame_id(options.camera_frame, index, recorded_ns)
+                self.links.publish_frame(frame, stamp_ns, frame_id)
+                stats.published += 1
+                if progress:
+                    progress(position + 1, len(indices))
+            stats.loops = lap + 1
+            if not options.loop:
+                break
+            lap += 1
+        stats.seconds = time.perf_counter() - started
+        return stats

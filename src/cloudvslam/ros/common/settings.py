@@ -1,0 +1,154 @@
+"""A node's effective settings and where each came from: a flag, a ROS parameter, the
+``--config`` file, or the default.
+
+Parameters left on a ROS 1 parameter server by an earlier roslaunch (or a ROS 2 parameters
+file) silently change a later run; so every node logs at start, for each setting, its value and
+its source, and warns about the values that came from parameters. A flag wins over a
+parameter, a parameter over the file, the file over the default.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from cloudvslam import config as settings_module
+from cloudvslam.config import LocalizationConfig
+from cloudvslam.flags import LOCALIZATION_OPTIONS, LocalizationFlags
+
+logger = logging.getLogger(__name__)
+
+FLAG, FILE, DEFAULT = "flag", "file", "default"
+
+
+class Parameters(Protocol):
+    """A node's parameters, as its ROS version keeps them."""
+
+    label: str  # how the source is named in the log: "parameter server", "ROS parameter"
+
+    def lookup(self, name: str) -> tuple[bool, Any]:
+        """(whether the parameter is set, its value)."""
+        ...
+
+    def where(self, name: str) -> str:
+        """The parameter's full name, for the log."""
+        ...
+
+
+@dataclass(frozen=True)
+class Effective:
+    name: str
+    value: Any
+    source: str
+
+
+class EffectiveSettings:
+    """Resolves a node's settings and remembers where each came from.
+
+    Args:
+        parameters: The node's parameters.
+    """
+
+    def __init__(self, parameters: Parameters) -> None:
+        self.parameters = parameters
+        self.entries: list[Effective] = []
+
+    def value(
+        self,
+        name: str,
+        flag_value: Any,
+        default: Any,
+        convert: Callable[[Any], Any] | None = None,
+    ) -> Any:
+        """The setting ``name``: the flag if given, else the parameter, else ``default``."""
+        if flag_value is not None:
+            value, source = flag_value, FLAG
+        else:
+            found, value = self.parameters.lookup(name)
+            source = self.parameters.label if found else DEFAULT
+            if not found:
+                value = default
+        if convert is not None and value is not None:
+            value = convert(value)
+        self.entries.append(Effective(name, value, source))
+        return value
+
+    def localization(self, flags: LocalizationFlags) -> tuple[LocalizationConfig, str]:
+        """The localization settings of the group's options (``flags.LOCALIZATION_OPTIONS``).
+
+        Returns:
+            The settings, and the backend's name. ``ros2`` is validated as ``ros`` (a networked
+            backend with the same fields) until the settings know it.
+
+        Raises:
+            ConfigError: Naming the field, for an invalid value.
+        """
+        config_path = self.value("config", flags.config, None)
+        file_layer = settings_module.load_config_file(Path(config_path)) if config_path else {}
+        overrides: dict[str, dict] = {}
+        sources: dict[str, str] = {}
+        for option in LOCALIZATION_OPTIONS:
+            section, key = option.setting.split(".")
+            given = flags.values.get(option.name)
+            if given is not None:
+                value, source = given, FLAG
+            else:
+                found, value = self.parameters.lookup(option.name)
+                source = self.parameters.label if found else ""
+            if source:
+                overrides.setdefault(section, {})[key] = value
+            elif key in file_layer.get(section, {}):
+                source = FILE
+            else:
+                source = DEFAULT
+            sources[option.name] = source
+        backend = overrides.get("backend", {}).get("name") or file_layer.get("backend", {}).get(
+            "name", "inline"
+        )
+        if backend == "ros2":
+            overrides.setdefault("backend", {})["name"] = "ros"
+            file_layer = {**file_layer, "backend": {**file_layer.get("backend", {}), "name": "ros"}}
+        settings = settings_module.make_settings(LocalizationConfig, file_layer, overrides)
+        for option in LOCALIZATION_OPTIONS:
+            section, key = option.setting.split(".")
+            value = getattr(getattr(settings, section), key)
+            if option.name == "backend":
+                value = backend
+            self.entries.append(Effective(option.name, value, sources[option.name]))
+        return settings, str(backend)
+
+    def lines(self) -> list[str]:
+        """One line per setting: ``name = value (source)``."""
+        return [f"{entry.name} = {entry.value!r} ({entry.source})" for entry in self.entries]
+
+    def summary(self) -> str:
+        """The settings that are not defaults, on one line."""
+        given = [
+            f"{entry.name}={entry.value!r} ({entry.source})"
+            for entry in self.entries
+            if entry.source != DEFAULT
+        ]
+        return "settings: " + (", ".join(given) if given else "all defaults")
+
+    def from_parameters(self) -> list[Effective]:
+        return [entry for entry in self.entries if entry.source == self.parameters.label]
+
+    def log(self, node: str) -> None:
+        """Log every setting (INFO) and warn about those that came from parameters."""
+        logger.info("%s settings:\n  %s", node, "\n  ".join(self.lines()))
+        for entry in self.from_parameters():
+            logger.warning(
+                "%s = %r comes from the %s (%s), not from this command line",
+                entry.name,
+                entry.value,
+                self.parameters.label,
+                self.parameters.where(entry.name),
+            )
+
+    def to_dict(self) -> dict:
+        return {
+            entry.name: {"value": entry.value, "source": entry.source} for entry in self.entries
+        }

@@ -1,0 +1,89 @@
+"""cloudvslam records to and from ROS 2 messages (poses, TF, camera info, images).
+
+The same message definitions as ROS 1 except the header (``stamp.sec``/``nanosec``, no
+``seq``) and CameraInfo's lower-case ``k``, ``d``, ``r``, ``p``. rclpy checks every element of
+a ``uint8[]`` field it is given as ``bytes``; an ``array.array('B')`` is taken as it is, so the
+image data goes in as one.
+"""
+
+from __future__ import annotations
+
+import array
+from types import SimpleNamespace
+
+import numpy as np
+
+from cloudvslam.images import fill_compressed_message, fill_image_message
+from cloudvslam.ros.common.messages import camera_info_matrices, fill_pose, fill_transform
+from cloudvslam.ros2.node import ros_time
+from cloudvslam.ros2.rclpy_imports import (
+    CameraInfo,
+    CompressedImage,
+    Image,
+    PoseStamped,
+    TFMessage,
+    TransformStamped,
+)
+from cloudvslam.types import Camera
+
+
+def pose_stamped(world_from_cam: np.ndarray, timestamp_ns: int, frame_id: str) -> PoseStamped:
+    message = PoseStamped()
+    message.header.stamp = ros_time(timestamp_ns)
+    message.header.frame_id = frame_id
+    fill_pose(message.pose, world_from_cam)
+    return message
+
+
+def transform_message(
+    parent_from_child: np.ndarray, timestamp_ns: int, parent: str, child: str
+) -> object:
+    """One TF edge as a TFMessage (``TFMessage`` must be importable)."""
+    transform = TransformStamped()
+    transform.header.stamp = ros_time(timestamp_ns)
+    transform.header.frame_id = parent
+    transform.child_frame_id = child
+    fill_transform(transform.transform, parent_from_child)
+    return TFMessage(transforms=[transform])
+
+
+def camera_info_message(camera: Camera, timestamp_ns: int, frame_id: str) -> CameraInfo:
+    message = CameraInfo()
+    message.header.stamp = ros_time(timestamp_ns)
+    message.header.frame_id = frame_id
+    message.width, message.height = camera.width, camera.height
+    message.distortion_model = "plumb_bob"
+    matrices = camera_info_matrices(camera)
+    message.k, message.r, message.p = matrices["K"], matrices["R"], matrices["P"]
+    message.d = matrices["D"]
+    return message
+
+
+def image_message(
+    image: np.ndarray, encoding: str, timestamp_ns: int, frame_id: str, row_padding: int = 0
+) -> Image:
+    """An Image message; ``image`` is already in ``encoding``'s channel order."""
+    filled = fill_image_message(SimpleNamespace(), image, encoding, row_padding)
+    message = Image()
+    message.header.stamp = ros_time(timestamp_ns)
+    message.header.frame_id = frame_id
+    message.height, message.width = filled.height, filled.width
+    message.encoding, message.is_bigendian, message.step = (
+        filled.encoding,
+        filled.is_bigendian,
+        filled.step,
+    )
+    message.data = array.array("B", filled.data)
+    return message
+
+
+def compressed_message(
+    image: np.ndarray, kind: str, timestamp_ns: int, frame_id: str, quality: int = 90
+) -> CompressedImage:
+    filled = fill_compressed_message(SimpleNamespace(), image, kind, quality)
+    message = CompressedImage()
+    message.header.stamp = ros_time(timestamp_ns)
+    message.header.frame_id = frame_id
+    message.format = filled.format
+    message.data = array.array("B", filled.data)
+    return message

@@ -1,0 +1,208 @@
+"""rclpy started once per process, on loopback unless told otherwise; ROS 2 parameters that
+mirror command-line options; the QoS profiles of cloudvslam's topics.
+
+DDS has no authentication either, and by default discovers peers on the whole subnet. So a
+cloudvslam ROS 2 process given none of ``ROS_AUTOMATIC_DISCOVERY_RANGE``, ``ROS_LOCALHOST_ONLY``,
+``ROS_STATIC_PEERS`` and ``FASTDDS_DEFAULT_PROFILES_FILE`` sets
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``: its nodes discover, and are discovered by, this
+machine's nodes only (other nodes of the run need the same setting, as every ROS 2 node of one
+system does). Several machines: ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` and one
+``ROS_DOMAIN_ID`` on each; sockets on loopback only: a Fast DDS profile (docs/ros2.md).
+
+Callbacks run on one multi-threaded executor in a background thread (each node's callbacks one
+at a time), so that the command's own loop (the localizer, a worker's tasks) runs in the main
+thread as with ROS 1.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from collections.abc import MutableMapping
+from typing import Any
+
+from cloudvslam.errors import ConfigError
+from cloudvslam.ros2.rclpy_imports import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    MultiThreadedExecutor,
+    Node,
+    QoSProfile,
+    ReliabilityPolicy,
+    Time,
+    qos_profile_sensor_data,
+    rclpy,
+)
+
+logger = logging.getLogger(__name__)
+
+PARAMETER_SOURCE = "ROS parameter"
+DISCOVERY_VARIABLES = (
+    "ROS_AUTOMATIC_DISCOVERY_RANGE",
+    "ROS_LOCALHOST_ONLY",
+    "ROS_STATIC_PEERS",
+    "FASTDDS_DEFAULT_PROFILES_FILE",
+    "FASTRTPS_DEFAULT_PROFILES_FILE",
+)
+
+# Images: the sensor-data profile (best effort, keep last 5) on the subscriber side, so that a
+# late image is never re-sent; publishers are reliable, which serves reliable and best-effort
+# subscribers alike. The subscriber keeps 5, not 1: images that queue up while the node is
+# busy reach its one-frame slot, which keeps the newest and counts the others as dropped
+# (a depth of 1 would let DDS replace them unseen). Poses, paths, statuses and the search:
+# reliable. Camera info, the path and the search settings: transient local, so that late
+# subscribers get the last one.
+SENSOR_QOS = qos_profile_sensor_data
+LATEST_IMAGE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.BEST_EFFORT
+)
+RELIABLE_IMAGE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.RELIABLE
+)
+IMAGE_PUBLISHER_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.RELIABLE
+)
+RELIABLE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE
+)
+LATCHED_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
+
+def image_subscription_qos(kind: str) -> QoSProfile:
+    """``sensor`` (best effort, newest only) or ``reliable`` (every image, newest kept)."""
+    if kind == "sensor":
+        return LATEST_IMAGE_QOS
+    if kind == "reliable":
+        return RELIABLE_IMAGE_QOS
+    raise ConfigError(f"--image-qos must be sensor or reliable, got {kind!r}")
+
+
+def localhost_by_default(environ: MutableMapping[str, str] | None = None) -> str:
+    """Discover on this machine only unless a discovery variable says otherwise; return what
+    applies (for the log)."""
+    environ = os.environ if environ is None else environ
+    given = {name: environ[name] for name in DISCOVERY_VARIABLES if environ.get(name)}
+    if given:
+        return ", ".join(f"{name}={value}" for name, value in given.items())
+    environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    return "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (cloudvslam's default)"
+
+
+def ros_time(timestamp_ns: int) -> Time:
+    timestamp_ns = max(0, int(timestamp_ns))
+    return Time(sec=timestamp_ns // 1_000_000_000, nanosec=timestamp_ns % 1_000_000_000)
+
+
+def nanoseconds(stamp: Time) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class Runtime:
+    """This process's rclpy: initialised once, nodes spun by one executor thread."""
+
+    def __init__(self, arguments: list[str]) -> None:
+        self.discovery = localhost_by_default()
+        try:
+            rclpy.init(
+                args=["cloudvslam", *arguments],
+                signal_handler_options=rclpy.signals.SignalHandlerOptions.NO,
+            )
+        except Exception as error:  # rclpy's RCLError for malformed --ros-args
+            raise ConfigError(f"ROS 2 arguments {' '.join(arguments)!r}: {error}") from None
+        self.executor = MultiThreadedExecutor(num_threads=4)
+        self._stopped = threading.Event()
+        self._thread = threading.Thread(target=self._spin, name="cloudvslam-rclpy", daemon=True)
+        self._thread.start()
+        logger.info(
+            "rclpy on ROS_DOMAIN_ID=%s, %s", os.environ.get("ROS_DOMAIN_ID", "0"), self.discovery
+        )
+
+    def _spin(self) -> None:
+        try:
+            while rclpy.ok() and not self._stopped.is_set():
+                self.executor.spin_once(timeout_sec=0.1)
+        except Exception as error:  # the context shut down under the executor
+            if not self._stopped.is_set():
+                logger.warning("the ROS 2 executor stopped: %s", error)
+
+    def node(self, name: str, main: bool = False) -> Node:
+        """A node spun by the executor. The ``main`` node takes the command line's remappings
+        and parameters (``--ros-args``); others (the search master) only their own name."""
+        created = Node(
+            name,
+            use_global_arguments=main,
+            automatically_declare_parameters_from_overrides=main,
+        )
+        self.executor.add_node(created)
+        return created
+
+    def running(self) -> bool:
+        return rclpy.ok() and not self._stopped.is_set()
+
+    def shutdown(self, reason: str = "") -> None:
+        if self._stopped.is_set():
+            return
+        logger.info("ROS 2 shutdown: %s", reason)
+        self._stopped.set()
+        self._thread.join(timeout=5)
+        for node in list(self.executor.get_nodes()):
+            self.executor.remove_node(node)
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+_runtime: Runtime | None = None
+
+
+def runtime(arguments: list[str] | None = None) -> Runtime:
+    """This process's runtime (started with ``arguments`` the first time)."""
+    global _runtime
+    if _runtime is None:
+        _runtime = Runtime(arguments or [])
+    return _runtime
+
+
+def shutdown_runtime(reason: str) -> None:
+    """Stop this process's rclpy, if it was started."""
+    if _runtime is not None:
+        _runtime.shutdown(reason)
+
+
+def ros_arguments(arguments: list[str]) -> list[str]:
+    """The ROS 2 arguments among extra command-line arguments: ``--ros-args`` and what
+    follows it.
+
+    Raises:
+        ConfigError: For any other extra argument.
+    """
+    if not arguments:
+        return []
+    if arguments[0] != "--ros-args":
+        raise ConfigError(
+            f"unexpected arguments: {' '.join(arguments)} (ROS 2 arguments go after --ros-args)"
+        )
+    return list(arguments)
+
+
+class NodeParameters:
+    """The node's ROS 2 parameters (from ``--ros-args -p name:=value`` or ``--params-file``)."""
+
+    label = PARAMETER_SOURCE
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+
+    def lookup(self, name: str) -> tuple[bool, Any]:
+        if self.node.has_parameter(name):
+            return True, self.node.get_parameter(name).value
+        return False, None
+
+    def where(self, name: str) -> str:
+        return f"{self.node.get_fully_qualified_name()}:{name}"

@@ -1,0 +1,147 @@
+"""ROS 2 (rclpy from the wheels) in separate processes: the nodes, and an independent rclpy
+probe (``ros2_probe.py``) that subscribes and publishes like a user's node would.
+
+The test process never imports rclpy: it may have imported ROS 1 already (tests/ros), and a
+process is either. The ROS 2 Python is this one unless ``CLOUDVSLAM_ROS2_PYTHON`` names
+another. Every session gets its own random ROS_DOMAIN_ID, so that runs do not hear each other;
+nodes keep to loopback (cloudvslam's default profile). Tests skip without rclpy, and fail under
+CI=true (`.ci/run` installs the wheels through scripts/setup.sh --test). The probes run with
+ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, as docs/ros2.md tells a user's own nodes to; the
+cloudvslam nodes get it by default (``node_env``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).resolve().parent
+DISCOVERY_VARIABLES = (
+    "ROS_AUTOMATIC_DISCOVERY_RANGE",
+    "ROS_LOCALHOST_ONLY",
+    "ROS_STATIC_PEERS",
+    "FASTDDS_DEFAULT_PROFILES_FILE",
+    "FASTRTPS_DEFAULT_PROFILES_FILE",
+)
+
+
+def skip_or_fail(config, reason: str) -> None:
+    """tests/conftest.py's ``skip_or_fail`` (see tests/ros/conftest.py for why it is found
+    among the plugins)."""
+    root = HERE.parent / "conftest.py"
+    for plugin in config.pluginmanager.get_plugins():
+        path = getattr(plugin, "__file__", None)
+        if path and Path(path).resolve() == root:
+            plugin.skip_or_fail(reason)
+    raise RuntimeError(f"{root} is not loaded")
+
+
+@dataclass
+class Ros2:
+    python: str
+    env: dict[str, str]
+    domain: int
+
+    @property
+    def probe_env(self) -> dict[str, str]:
+        return {**self.env, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+
+    @property
+    def cli(self) -> list[str]:
+        return [self.python, "-m", "cloudvslam.ros2.cli"]
+
+    @property
+    def probe(self) -> list[str]:
+        return [self.python, str(HERE / "ros2_probe.py")]
+
+
+@pytest.fixture(scope="session")
+def ros2(request, tmp_path_factory) -> Ros2:
+    python = os.environ.get("CLOUDVSLAM_ROS2_PYTHON", sys.executable)
+    check = subprocess.run(
+        [python, "-c", "import rclpy, sensor_msgs.msg, geometry_msgs.msg, nav_msgs.msg"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    if check.returncode != 0:
+        skip_or_fail(
+            request.config,
+            f"rclpy is not importable ({check.stderr.strip().splitlines()[-1:]}); run "
+            "scripts/setup_ros2.sh",
+        )
+    domain = random.Random(os.getpid() ^ time.time_ns()).randint(1, 100)
+    env = {name: value for name, value in os.environ.items() if name not in DISCOVERY_VARIABLES}
+    home = tmp_path_factory.mktemp("ros2_home")
+    env.update(ROS_DOMAIN_ID=str(domain), ROS_LOG_DIR=str(home / "log"), PYTHONUNBUFFERED="1")
+    return Ros2(python, env, domain)
+
+
+def stop_group(process: subprocess.Popen, first: int = signal.SIGTERM, wait_s: float = 15) -> None:
+    if process.poll() is not None:
+        return
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(process.pid, first)
+    try:
+        process.wait(wait_s)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+        process.wait(5)
+
+
+@dataclass
+class Nodes:
+    """Processes started by one test (nodes and probes); all stopped at its end."""
+
+    ros2: Ros2
+    logs: Path
+    processes: list[subprocess.Popen] = field(default_factory=list)
+
+    def start(self, name: str, *arguments: str, probe: bool = False) -> subprocess.Popen:
+        log = open(self.logs / f"{name}.log", "w")  # noqa: SIM115 (the process owns it)
+        command = self.ros2.probe if probe else self.ros2.cli
+        process = subprocess.Popen(
+            [*command, *arguments],
+            env=self.ros2.probe_env if probe else self.ros2.env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        process.log_path = self.logs / f"{name}.log"
+        self.processes.append(process)
+        return process
+
+    def log(self, process) -> str:
+        return process.log_path.read_text()
+
+    def wait_for_line(self, process, text: str, timeout_s: float = 120) -> None:
+        give_up = time.monotonic() + timeout_s
+        while text not in self.log(process):
+            if process.poll() is not None or time.monotonic() > give_up:
+                raise AssertionError(f"no {text!r} from the process:\n{self.log(process)}")
+            time.sleep(0.1)
+
+    def stop(self, process, first: int = signal.SIGTERM) -> None:
+        stop_group(process, first)
+
+    def stop_all(self) -> None:
+        for process in reversed(self.processes):
+            stop_group(process)
+
+
+@pytest.fixture
+def nodes(ros2, tmp_path):
+    started = Nodes(ros2, tmp_path)
+    yield started
+    started.stop_all()

@@ -1,0 +1,60 @@
+"""Every `cloudvslam ros2` command answers --help; a ROS 2 node discovers only this machine's
+nodes by default, takes its settings from a parameters file, and logs where each came from."""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+
+
+@pytest.mark.parametrize("command", ["play", "localize", "worker", "monitor"])
+def test_every_ros2_command_answers_help(ros2, command):
+    result = subprocess.run(
+        [*ros2.cli, command, "--help"], capture_output=True, text=True, env=ros2.env, timeout=120
+    )
+    assert result.returncode == 0 and "Usage" in result.stdout, result.stderr
+    if command == "localize":
+        for option in ("--address", "--image-qos", "--backend", "--map-mode", "--config"):
+            assert option in result.stdout
+
+
+def test_a_node_discovers_on_this_machine_and_reads_a_parameters_file(
+    nodes, tmp_path, seven_scenes_db
+):
+    parameters = tmp_path / "params.yaml"
+    parameters.write_text(
+        "cloudvslam_localizer:\n  ros__parameters:\n"
+        f"    db: {seven_scenes_db}\n    min_inliers: 25\n    stats_period: 1.0\n"
+    )
+    localizer = nodes.start("localize", "localize", "--ros-args", "--params-file", str(parameters))
+    nodes.wait_for_line(localizer, "ready: ", timeout_s=180)
+    log = nodes.log(localizer)
+    assert "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (cloudvslam's default)" in log
+    assert "min_inliers = 25 comes from the ROS parameter" in log
+    assert "db=" in log and "(ROS parameter)" in log
+
+
+def test_record_writes_a_bag_that_is_a_dataset(nodes, tmp_path, seven_scenes):
+    from cloudvslam.datasets import open_dataset
+
+    bag = tmp_path / "run_bag"
+    recorder = nodes.start("record", "record", "--out", str(bag), "--duration", "20")
+    nodes.wait_for_line(recorder, "ROS 2 node")
+    player = nodes.start(
+        "play",
+        *("play", str(seven_scenes), "--frames", "500:530:3", "--rate", "0.25"),
+        *("--wait-subscribers", "1"),
+    )
+    assert player.wait(timeout=120) == 0, nodes.log(player)
+    assert recorder.wait(timeout=60) == 0, nodes.log(recorder)
+    assert "recording /camera/rgb/image_color" in nodes.log(recorder)
+    dataset = open_dataset(bag)
+    assert dataset.format_name == "rosbag2" and len(dataset) == 10
+    truth = open_dataset(seven_scenes)
+    assert dataset.camera == truth.camera
+    frame = dataset.load_frame(9)
+    assert frame.color_bgr.shape == (480, 640, 3)
+    # Ground truth came too (its topic may be subscribed a moment after the images').
+    assert dataset.ground_truth(9) is not None
+    dataset.close()
