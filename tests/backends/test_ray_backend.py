@@ -362,7 +362,8 @@ def test_a_master_on_the_cluster_extracts_and_png_gives_the_robot_results(
         name: run.config["run"]["backend"]["bytes_up"] / len(run.record.results)
         for name, run in (("png", png), ("jpeg", jpeg))
     }
-    assert 20_000 < sent["jpeg"] < sent["png"] < 640 * 480 * 3
+    # Each image goes with its registered depth (the RGB-D pose), lossless: at most raw sizes.
+    assert 20_000 < sent["jpeg"] < sent["png"] < 640 * 480 * (3 + 4)
     master = jpeg.config["run"]["backend"]["master"]
     assert master["backend"] == "ray" and master["landmarks"] == 34
     assert len(master["search"]["workers"]) == 3
@@ -472,9 +473,9 @@ def test_a_lost_node_is_survived_and_its_workers_move(
     assert_accuracy_kept("killed node", results, inline_every_second, dataset)
 
 
-def listening_processes() -> dict[str, set[str]]:
-    """Addresses the machine's network namespace (init's) has listening TCP sockets on, by
-    process name."""
+def listening_processes(pids: set[int]) -> dict[str, set[str]]:
+    """Addresses that processes ``pids`` listen on in the machine's network namespace
+    (init's), by process name."""
     inodes: dict[str, str] = {}
     for table in ("/proc/1/net/tcp", "/proc/1/net/tcp6"):
         with open(table) as lines:
@@ -484,14 +485,12 @@ def listening_processes() -> dict[str, set[str]]:
                 if fields[3] == "0A":  # LISTEN
                     inodes[fields[9]] = fields[1]
     found: dict[str, set[str]] = {}
-    for process in os.listdir("/proc"):
-        if not process.isdigit():
-            continue
+    for pid in pids:
         try:
-            with open(f"/proc/{process}/comm") as comm:
+            with open(f"/proc/{pid}/comm") as comm:
                 name = comm.read().strip()
-            for fd in os.listdir(f"/proc/{process}/fd"):
-                target = os.readlink(f"/proc/{process}/fd/{fd}")
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
                 if target.startswith("socket:[") and target[8:-1] in inodes:
                     found.setdefault(name, set()).add(inodes[target[8:-1]])
         except OSError:
@@ -499,39 +498,75 @@ def listening_processes() -> dict[str, set[str]]:
     return found
 
 
-def test_a_local_ray_listens_on_nothing_outside(monkeypatch):
-    """A Ray started by the backend serves this process only: none of its servers listens in
+def descendants(root: int) -> set[int]:
+    """``root`` and every process below it."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as stat:
+                    parent = int(stat.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(parent, []).append(int(entry))
+    found, todo = set(), [root]
+    while todo:
+        pid = todo.pop()
+        found.add(pid)
+        todo.extend(children.get(pid, []))
+    return found
+
+
+# A process of its own: the private namespace is for a process's first Ray (its gRPC threads
+# stay in the namespace they started in), and this test process has used Ray before.
+_LOCAL_RAY = """
+import sys
+import numpy as np
+from cloudvslam.assembly import task_settings_of
+from cloudvslam.backends.ray.transport import RayTransport
+from cloudvslam.config import LocalizationConfig
+from cloudvslam.database import LandmarkMap
+from cloudvslam.types import Camera, Features, Landmark
+
+camera = Camera(64, 48, 50.0, 50.0, 32.0, 24.0)
+rng = np.random.default_rng(0)
+features = Features(
+    rng.uniform(0, 60, (50, 2)).astype(np.float32), rng.integers(0, 256, (50, 32), dtype=np.uint8)
+)
+landmarks = LandmarkMap.from_landmarks([Landmark(0, 0, np.eye(4), camera, features)])
+transport = RayTransport("in-memory", task_settings_of(LocalizationConfig()), 1,
+                         landmark_map=landmarks)
+print("ready", flush=True)
+sys.stdin.readline()
+transport.close()
+"""
+
+
+def test_a_local_ray_listens_on_nothing_outside():
+    """A Ray started by the backend serves its process only: none of its servers listens in
     the machine's network namespace (Ray itself binds every interface)."""
     if os.geteuid() != 0:
         pytest.skip("a private network namespace needs root (the backend warns instead)")
-    monkeypatch.setenv("RAY_AUTH_TOKEN", SESSION_TOKEN)
-    landmark_map = LandmarkMap.from_landmarks([])
-    from cloudvslam.types import Camera, Features, Landmark
-
-    camera = Camera(64, 48, 50.0, 50.0, 32.0, 24.0)
-    rng = np.random.default_rng(0)
-    landmark_map = LandmarkMap.from_landmarks(
-        [
-            Landmark(
-                0,
-                0,
-                np.eye(4),
-                camera,
-                Features(
-                    rng.uniform(0, 60, (50, 2)).astype(np.float32),
-                    rng.integers(0, 256, (50, 32), dtype=np.uint8),
-                ),
-            )
-        ]
-    )
-    transport = RayTransport(
-        "in-memory", task_settings_of(LocalizationConfig()), 1, landmark_map=landmark_map
+    child = subprocess.Popen(
+        [sys.executable, "-c", _LOCAL_RAY],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "RAY_AUTH_TOKEN": SESSION_TOKEN},
     )
     try:
-        listeners = listening_processes()
-        ray_names = {"gcs_server", "raylet"} | {
-            name for name in listeners if name.startswith("ray::")
-        }
-        assert not ray_names & set(listeners), listeners
+        assert child.stdout.readline().strip() == "ready"
+        ray_processes = descendants(child.pid)
+        names = set()
+        for pid in ray_processes:
+            with open(f"/proc/{pid}/comm") as comm:
+                names.add(comm.read().strip())
+        assert {"gcs_server", "raylet"} <= names  # the local Ray is up, below the child
+        listeners = listening_processes(ray_processes)
+        assert not listeners, listeners
+        child.stdin.write("stop\n")
+        child.stdin.flush()
+        assert child.wait(timeout=120) == 0
     finally:
-        transport.close()
+        if child.poll() is None:
+            child.kill()

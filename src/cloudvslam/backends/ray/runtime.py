@@ -24,6 +24,11 @@ ACTOR_PREFIX = "cloudvslam"  # named actors: cloudvslam-<run>-worker-<index>-g<g
 REACH_TIMEOUT_S = 5.0
 LOCAL_ADDRESS = "127.0.0.1"
 
+# Ray's client threads (gRPC) start with the first ``ray.init`` of a process and stay, in the
+# network namespace they started in: a later local Ray in a private namespace would be out of
+# their reach, so only the first connection of a process may use one.
+_initialized_before = False
+
 
 @dataclass
 class RayConnection:
@@ -89,12 +94,14 @@ def connect(
         "logging_level": logging.WARNING,
         "log_to_driver": False,
     }
+    global _initialized_before
     network = None
     try:
         if address is None:
             # A Ray started here serves only this process: in a network namespace of its own
             # where this process may make one (Ray's servers listen on every interface).
-            network = private_network.enter()
+            network = None if _initialized_before else private_network.enter()
+            _initialized_before = True
             if network is None:
                 logger.warning(
                     "the local Ray listens on every interface of this machine (Ray offers no "
@@ -109,6 +116,7 @@ def connect(
                 **options,
             )
         else:
+            _initialized_before = True
             ray.init(address=address, **options)
     except ray.exceptions.AuthenticationError as error:
         raise BackendError(
