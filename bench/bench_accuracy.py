@@ -1,19 +1,25 @@
-"""Accuracy sweeps on the 7-Scenes split (issue 9): verification threshold, pose method,
-camera model, map density.
+"""Accuracy sweeps on the 7-Scenes split (issue 9): camera model, verification threshold, pose
+method, temporal terms, relocalization.
 
-Database: frames 0:500 (keyframes at 2 Hz unless the variant says otherwise); queries:
-frames 500:1000, every frame, inline backend, no real-time playback (accuracy, not latency,
-is measured here; latency p50 is recorded beside it). Each variant is a set of overrides:
+Database: frames 0:500 at 2 Hz (34 keyframes); queries: frames 500:1000, every frame, inline
+backend, no real-time playback (accuracy, not latency, is measured here; the processing
+latency p50 is recorded beside it). ``--reverse`` swaps the split (map 500:1000, queries
+0:500): the split the temporal weights were chosen on is then not the one reported.
 
-- ``build``: BuildConfig settings (keyframe rate, ...), one database per distinct value;
+Each variant is a set of overrides:
+
 - ``localize``: LocalizationConfig settings (verification threshold, pose method, ...);
-- ``dataset``: keyword arguments of ``open_dataset`` (camera rig, depth registration).
+- ``rig``: a ``CameraRig`` for the reader (the camera model), else the reader's default
+  (given to the reader as ``rig.json`` in a folder of links to the dataset's files);
+- ``use_prior``: False localizes every frame on its own (a kidnapped robot).
 
-A variant whose settings or dataset options this version of cloudvslam does not know (a
-``ConfigError`` or ``TypeError`` when they are applied) is recorded as skipped with the
-reason, so the same sweep runs unchanged once the camera rig and the RGB-D pose exist.
+One database per distinct rig. The ``default`` sweep is the issue's acceptance: the default
+pose and ``--pose landmark``.
 
     python -m bench.bench_accuracy --out bench/results/accuracy.json
+    python -m bench.bench_accuracy --sweep default --sweep temporal
+    python -m bench.bench_accuracy --reverse --sweep temporal \
+        --out bench/results/accuracy_reverse.json
 """
 
 from __future__ import annotations
@@ -29,15 +35,23 @@ from rich.console import Console
 from rich.table import Table
 
 from bench.common import provenance, write_json
-from cloudvslam.config import BuildConfig, LocalizationConfig, make_settings
+from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import build_database
-from cloudvslam.datasets import FrameSelection, open_dataset
-from cloudvslam.errors import ConfigError
+from cloudvslam.datasets import RIG_FILE, FrameSelection, open_dataset, write_rig_file
+from cloudvslam.datasets.seven_scenes import COLOR_FROM_DEPTH, DEFAULT_RIG, DEPTH_CAMERA
 from cloudvslam.pipeline import localize_dataset
+from cloudvslam.types import Camera, CameraRig
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
-MAP_FRAMES = "0:500"
-QUERY_FRAMES = "500:1000"
+SPLITS = {False: ("0:500", "500:1000"), True: ("500:1000", "0:500")}
+
+# The camera models compared: the published camera for both images (what the reader did before
+# issue 9: depth read at the colour pixel, poses taken as the colour camera's); the 525 px
+# colour camera DSAC*/ACE assume, with the LIRIS extrinsic; the calibrated default.
+PUBLISHED_ONLY = CameraRig.registered(DEPTH_CAMERA)
+DSAC_525 = CameraRig(
+    Camera(640, 480, 525.0, 525.0, 320.0, 240.0), DEPTH_CAMERA, COLOR_FROM_DEPTH, "depth"
+)
 
 
 @dataclass(frozen=True)
@@ -47,152 +61,150 @@ class Variant:
     Attributes:
         name: Row label.
         sweep: Which sweep it belongs to (a table per sweep).
-        build: BuildConfig overrides.
         localize: LocalizationConfig overrides.
-        dataset: ``open_dataset`` keyword arguments beyond the path.
+        rig: The reader's rig (None: its default).
+        use_prior: False: every frame a relocalization.
     """
 
     name: str
     sweep: str
-    build: dict = field(default_factory=dict)
     localize: dict = field(default_factory=dict)
-    dataset: dict = field(default_factory=dict)
+    rig: CameraRig | None = None
+    use_prior: bool = True
 
 
 def variants() -> list[Variant]:
-    """The sweeps. Names of settings not yet in LocalizationConfig / BuildConfig / the 7-Scenes
-    reader are the ones phase B of issue 9 adds (see its design notes): ``pose.method``
-    (``pnp``, ``rgbd_joint``, ``rgbd_rigid``) with ``pose.depth_weight``, the reader's
-    ``register_depth`` and ``color_intrinsics``, and keyframes by motion."""
-    registered = {"register_depth": True}
-    joint = {"pose": {"method": "rgbd_joint", "depth_weight": 3.0}}
     out = [
-        # Camera model (PnP pose, today's verification).
-        Variant("585 px, depth read at the colour pixel (published reader)", "camera"),
+        Variant("default (auto: RGB-D pose)", "default"),
+        Variant("--pose landmark (the paper)", "default", {"pose": {"mode": "landmark"}}),
+        Variant("--pose pnp", "default", {"pose": {"mode": "pnp"}}),
         Variant(
-            "525 px colour, unregistered depth",
-            "camera",
-            dataset={"intrinsics": _intrinsics(525.0, 525.0, 320.0, 240.0)},
-        ),
-        Variant("525 px colour, registered depth", "camera", dataset=registered),
-        Variant(
-            "calibrated colour (532.4 px, k1 -0.133, k2 0.088), registered",
-            "camera",
-            dataset={
-                **registered,
-                "color_intrinsics": {
-                    "fx": 532.4,
-                    "fy": 532.8,
-                    "cx": 319.8,
-                    "cy": 240.0,
-                    "k1": -0.133,
-                    "k2": 0.088,
-                },
-            },
+            "no prior, retrieval top 10",
+            "default",
+            {"retrieval": {"mode": "always", "full_top_k": 10}},
+            use_prior=False,
         ),
     ]
-    # Verification threshold on the corrected geometry.
+    for name, rig in (
+        ("585 px for colour and depth, unregistered (old reader)", PUBLISHED_ONLY),
+        ("525 px colour, registered (DSAC*/ACE rig)", DSAC_525),
+        ("calibrated colour, registered (default rig)", None),
+    ):
+        out.append(Variant(f"{name}, default pose", "camera", rig=rig))
+        out.append(Variant(f"{name}, pnp", "camera", {"pose": {"mode": "pnp"}}, rig=rig))
     for pixels in (4.0, 6.0, 8.0, 10.0):
         out.append(
             Variant(
-                f"RANSAC threshold {pixels:g} px",
-                "verification",
-                localize={"verify": {"reprojection_px": pixels}, **joint},
-                dataset=registered,
+                f"RANSAC {pixels:g} px", "verification", {"verify": {"reprojection_px": pixels}}
             )
         )
-    # Pose methods with the query's registered depth.
-    out += [
-        Variant("pnp (LM + guided matching)", "pose", dataset=registered),
-        Variant("landmark (the paper)", "pose", localize={"pose": {"mode": "landmark"}}),
-        Variant(
-            "rgbd_rigid (3-point RANSAC + rigid fit)",
-            "pose",
-            localize={"pose": {"method": "rgbd_rigid"}},
-            dataset=registered,
-        ),
-    ]
+    no_temporal = {"previous_frame_weight": 0.0}
+    out.append(Variant("pnp (LM + guided matching)", "pose", {"pose": {"mode": "pnp"}}))
     for weight in (1.0, 3.0, 10.0):
         out.append(
             Variant(
-                f"rgbd_joint, depth weight {weight:g}",
+                f"rgbd, depth weight {weight:g}, no temporal term",
                 "pose",
-                localize={"pose": {"method": "rgbd_joint", "depth_weight": weight}},
-                dataset=registered,
-            )
-        )
-    # Map density.
-    for rate in (0.5, 1.0, 2.0, 4.0):
-        out.append(
-            Variant(
-                f"keyframes at {rate:g} Hz",
-                "density",
-                build={"keyframes": {"rate_hz": rate}},
-                localize=joint,
-                dataset=registered,
+                {"pose": {"depth_weight": weight, **no_temporal}},
             )
         )
     out.append(
         Variant(
-            "keyframes by motion (10 cm or 10 deg)",
-            "density",
-            build={"keyframes": {"min_translation_m": 0.10, "min_rotation_deg": 10.0}},
-            localize=joint,
-            dataset=registered,
+            "rgbd, one round of guided matching",
+            "pose",
+            {"pose": {"rgbd_rounds": 1, **no_temporal}},
+        )
+    )
+    for weight in (0.0, 0.02, 0.05, 0.1, 0.2, 1.0):
+        out.append(
+            Variant(
+                f"previous frame weight {weight:g}",
+                "temporal",
+                {"pose": {"previous_frame_weight": weight}},
+            )
+        )
+    for sigma_mm in (4.0, 1.0, 0.5):
+        out.append(
+            Variant(
+                f"motion prior {sigma_mm:g} mm / {0.06 * sigma_mm:g} deg, no previous frame",
+                "temporal",
+                {
+                    "pose": {
+                        "motion_sigma_m": sigma_mm / 1000,
+                        "motion_sigma_deg": 0.06 * sigma_mm,
+                        **no_temporal,
+                    }
+                },
+            )
+        )
+    out.append(
+        Variant(
+            "motion prior 1 mm + previous frame 0.05",
+            "temporal",
+            {"pose": {"motion_sigma_m": 0.001, "motion_sigma_deg": 0.06}},
         )
     )
     return out
 
 
-def _intrinsics(fx: float, fy: float, cx: float, cy: float):
-    from cloudvslam.datasets import Intrinsics
+def _rig_key(rig: CameraRig | None) -> str:
+    if rig is None:
+        return "default"
+    return json.dumps(
+        {
+            "color": vars(rig.color),
+            "depth": None if rig.depth is None else vars(rig.depth),
+            "poses_of": rig.poses_of,
+            "extrinsic": None if rig.color_from_depth is None else rig.color_from_depth.tolist(),
+        },
+        sort_keys=True,
+    )
 
-    return Intrinsics(fx, fy, cx, cy)
+
+def with_rig(dataset_path: Path, rig: CameraRig, folder: Path) -> Path:
+    """The dataset seen through another rig: a folder of links to its files and a rig.json
+    (the 7-Scenes reader takes the rig from there), so every command reads it unchanged."""
+    folder.mkdir(parents=True)
+    for entry in Path(dataset_path).iterdir():
+        if entry.name.startswith("frame-"):
+            (folder / entry.name).symlink_to(entry.resolve())
+    write_rig_file(folder / RIG_FILE, rig)
+    return folder
 
 
-def _key(settings: dict) -> str:
-    return json.dumps(settings, sort_keys=True, default=str)
-
-
-def run_variant(variant: Variant, dataset_path: Path, work: Path, databases: dict) -> dict:
+def run_variant(
+    variant: Variant, dataset_path: Path, work: Path, databases: dict, reverse: bool
+) -> dict:
     """Build (or reuse) the variant's database, localize the queries, return the metrics."""
-    try:
-        build_config = make_settings(BuildConfig, variant.build)
-        localize_config = make_settings(
-            LocalizationConfig, {"backend": {"name": "inline"}}, variant.localize
-        )
-        dataset = open_dataset(dataset_path, **variant.dataset)
-    except (ConfigError, TypeError) as error:
-        return {"name": variant.name, "sweep": variant.sweep, "skipped": str(error)}
-    build_key = _key({"build": variant.build, "dataset": variant.dataset})
-    if build_key not in databases:
+    map_frames, query_frames = SPLITS[reverse]
+    key = _rig_key(variant.rig)
+    if key not in databases:
+        source = dataset_path
+        if variant.rig is not None:
+            source = with_rig(dataset_path, variant.rig, work / f"dataset-{len(databases)}")
         path = work / f"map-{len(databases)}.db"
         built = build_database(
-            dataset, path, build_config, FrameSelection.parse(MAP_FRAMES), overwrite=True
+            open_dataset(source), path, selection=FrameSelection.parse(map_frames)
         )
-        databases[build_key] = (path, built.landmarks)
-    database, landmarks = databases[build_key]
+        databases[key] = (path, built.landmarks, source)
+    database, landmarks, source = databases[key]
+    config = make_settings(LocalizationConfig, {"backend": {"name": "inline"}}, variant.localize)
     started = time.perf_counter()
-    options = dict(variant.dataset)
-    intrinsics = options.pop("intrinsics", None)
-    try:
-        run = localize_dataset(
-            dataset_path,
-            database,
-            work / f"run-{len(databases)}-{abs(hash(variant.name))}",
-            localize_config,
-            FrameSelection.parse(QUERY_FRAMES),
-            intrinsics,
-            **options,
-        )
-    except TypeError as error:
-        return {"name": variant.name, "sweep": variant.sweep, "skipped": str(error)}
+    run = localize_dataset(
+        source,
+        database,
+        work / f"run-{abs(hash((variant.name, variant.sweep)))}",
+        config,
+        FrameSelection.parse(query_frames),
+        use_prior=variant.use_prior,
+    )
     evaluation = run.evaluation
     return {
         "name": variant.name,
         "sweep": variant.sweep,
-        "settings": {"build": variant.build, "localize": variant.localize},
-        "dataset_options": {key: str(value) for key, value in variant.dataset.items()},
+        "settings": variant.localize,
+        "rig": key,
+        "use_prior": variant.use_prior,
         "landmarks": landmarks,
         "map_bytes": database.stat().st_size,
         "within_5cm_5deg": evaluation.success_of_queries["5cm_5deg"],
@@ -201,10 +213,14 @@ def run_variant(variant: Variant, dataset_path: Path, work: Path, databases: dic
         "median_rotation_deg": evaluation.rotation_deg.median,
         "max_translation_m": evaluation.translation_m.max,
         "frames_over_50cm": evaluation.frames_over_50cm,
+        "frames_over_1m": evaluation.frames_over_1m,
+        "ate_rmse_m": evaluation.ate_rmse_m,
+        "ate_aligned_rmse_m": evaluation.ate_aligned_rmse_m,
         "rpe_per_frame_median_m": evaluation.rpe_per_frame.translation_m.median,
         "rpe_per_frame_median_deg": evaluation.rpe_per_frame.rotation_deg.median,
         "rpe_per_second_median_m": evaluation.rpe_per_second.translation_m.median,
         "localized_share": evaluation.localized_share,
+        "pose_sources": evaluation.pose_sources,
         "latency_p50_ms": evaluation.latency_ms.get("p50"),
         "pose_p50_ms": evaluation.stage_ms.get("pose"),
         "wall_s": time.perf_counter() - started,
@@ -216,13 +232,12 @@ def _cell(value, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
 
-def print_tables(console: Console, results: list[dict]) -> None:
+def print_tables(console: Console, results: list[dict], split: tuple[str, str]) -> None:
     for sweep in dict.fromkeys(result["sweep"] for result in results):
-        table = Table(
-            title=f"7-Scenes redkitchen, map {MAP_FRAMES}, queries {QUERY_FRAMES}: {sweep}"
-        )
+        table = Table(title=f"7-Scenes redkitchen, map {split[0]}, queries {split[1]}: {sweep}")
         for column in (
             "variant",
+            "localized",
             "5cm 5deg",
             "10cm 10deg",
             "median cm",
@@ -231,17 +246,14 @@ def print_tables(console: Console, results: list[dict]) -> None:
             "> 0.5 m",
             "RPE/frame mm",
             "latency ms",
-            "landmarks",
-            "map MB",
+            "pose ms",
         ):
             table.add_column(column, justify="left" if column == "variant" else "right")
         for result in (item for item in results if item["sweep"] == sweep):
-            if "skipped" in result:
-                table.add_row(result["name"], f"skipped: {result['skipped'][:60]}")
-                continue
             median_m, rpe_m = result["median_translation_m"], result["rpe_per_frame_median_m"]
             table.add_row(
                 result["name"],
+                _cell(result["localized_share"], ".1%"),
                 _cell(result["within_5cm_5deg"], ".1%"),
                 _cell(result["within_10cm_10deg"], ".1%"),
                 _cell(None if median_m is None else median_m * 100, ".2f"),
@@ -250,8 +262,7 @@ def print_tables(console: Console, results: list[dict]) -> None:
                 str(result["frames_over_50cm"]),
                 _cell(None if rpe_m is None else rpe_m * 1000, ".1f"),
                 _cell(result["latency_p50_ms"], ".1f"),
-                str(result["landmarks"]),
-                f"{result['map_bytes'] / 1e6:.1f}",
+                _cell(result["pose_p50_ms"], ".1f"),
             )
         console.print(table)
 
@@ -261,8 +272,11 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, default=DEFAULT_DATASET)
     parser.add_argument("--out", type=Path, default=Path("bench/results/accuracy.json"))
     parser.add_argument(
-        "--sweep", action="append", help="run only these sweeps (camera, verification, ...)"
+        "--sweep",
+        action="append",
+        help="run only these sweeps (default, camera, verification, pose, temporal)",
     )
+    parser.add_argument("--reverse", action="store_true", help="map 500:1000, queries 0:500")
     args = parser.parse_args()
     console = Console(width=200)
     chosen = [v for v in variants() if not args.sweep or v.sweep in args.sweep]
@@ -271,15 +285,22 @@ def main() -> None:
     results = []
     for variant in chosen:
         console.print(f"running {variant.sweep}: {variant.name} ...")
-        results.append(run_variant(variant, args.dataset, work, databases))
-    print_tables(console, results)
+        results.append(run_variant(variant, args.dataset, work, databases, args.reverse))
+        result = results[-1]
+        console.print(
+            f"  5cm {result['within_5cm_5deg']:.1%} 10cm {result['within_10cm_10deg']:.1%} "
+            f"RPE {result['rpe_per_frame_median_m'] * 1000:.2f} mm"
+        )
+    split = SPLITS[args.reverse]
+    print_tables(console, results, split)
     write_json(
         args.out,
         {
             **provenance(),
             "dataset": str(args.dataset),
-            "map_frames": MAP_FRAMES,
-            "query_frames": QUERY_FRAMES,
+            "map_frames": split[0],
+            "query_frames": split[1],
+            "default_rig": _rig_key(DEFAULT_RIG),
             "results": results,
         },
     )

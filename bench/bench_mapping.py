@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -25,7 +24,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from bench.common import machine, versions, write_json
+from bench.common import provenance, versions, write_json
 from cloudvslam.config import LocalizationConfig
 from cloudvslam.database import add_to_database, build_database
 from cloudvslam.datasets import FrameSelection, Intrinsics, open_dataset
@@ -37,17 +36,14 @@ from cloudvslam.results import localized_trajectory
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
 
 
-def git_commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return ""
-
-
 def keyframe_truth(dataset, result) -> np.ndarray:
-    return np.array([dataset.ground_truth(k.observation.frame_index) for k in result.keyframes])
+    """Ground truth of the keyframes as colour-camera poses (mapping estimates those)."""
+    return np.array(
+        [
+            dataset.rig.color_pose(dataset.ground_truth(k.observation.frame_index))
+            for k in result.keyframes
+        ]
+    )
 
 
 def rmse(residual: np.ndarray) -> float:
@@ -93,18 +89,21 @@ def map_run(dataset_path: Path, database: Path, frames: str, intrinsics: Intrins
 def localization_share(dataset_path, database, out, queries, truth_from_map=None) -> dict:
     config = LocalizationConfig()
     run = localize_dataset(dataset_path, database, out, config, FrameSelection.parse(queries))
+    dataset = open_dataset(dataset_path)
+    # Colour-camera estimates, aligned in the map's frame, then in the dataset's convention.
     stamps, poses = localized_trajectory(run.record.results)
     if truth_from_map is not None:
         poses = aligned(poses, truth_from_map)
-    truth_ns, truth_poses = ground_truth_of(
-        open_dataset(dataset_path), FrameSelection.parse(queries)
-    )
+    poses = dataset.rig.dataset_pose(poses)
+    truth_ns, truth_poses = ground_truth_of(dataset, FrameSelection.parse(queries))
     evaluation = evaluate(stamps, poses, truth_ns, truth_poses, run.record.results)
     return {
         "within_10cm_10deg": evaluation.success_of_queries["10cm_10deg"],
         "within_5cm_5deg": evaluation.success_of_queries["5cm_5deg"],
         "median_error_m": evaluation.translation_m.median,
+        "median_rotation_deg": evaluation.rotation_deg.median,
         "localized_share": evaluation.localized_share,
+        "pose_sources": evaluation.pose_sources,
     }
 
 
@@ -386,8 +385,7 @@ def main() -> None:
     parser.add_argument("--no-solvers", action="store_true", help="skip the solver comparison")
     args = parser.parse_args()
     console = Console(width=160)
-    report: dict = {"machine": machine(), "versions": versions("gtsam", "pyceres", "symforce")}
-    report["git_commit"] = git_commit()
+    report: dict = provenance("gtsam", "pyceres", "symforce")
     if not args.no_solvers:
         report["solvers"] = compare_solvers()
         table = Table(title="pose-graph solvers: the same graph (loop of 200 poses, 1 false loop)")
@@ -436,7 +434,7 @@ def main() -> None:
             "wall s",
         ):
             table.add_column(column, justify="right")
-        for name, row in (("map f=585", mapped), ("map f=525", mapped_525)):
+        for name, row in (("map (default rig)", mapped), ("map, colour 525 px", mapped_525)):
             table.add_row(
                 name,
                 row["frames"],

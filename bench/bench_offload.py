@@ -20,6 +20,11 @@ CPU per frame (the robot process's own CPU while frames ran, and its cgroup's), 
 each way on the link. The reference is the unconstrained inline run: every frame (offline) and
 in real time with no budget and no link.
 
+Every row uses the RGB pose (``--pose pnp``, the default of ``--pose`` here): the paper's robot
+has a colour camera, and ``cloudvslam camera`` delivers colour frames only. (Offloading an RGB-D
+pose costs the link the depth too: per keypoint, 8 bytes, with ``--extract-on robot``; the
+lossless depth image, about 0.6 MB, with ``--extract-on cloud``.)
+
 Then the paper's exhaustive search (``--retrieval never``) at the smallest budget, and a fleet:
 robots at 10 Hz each served at once, against the number of cloud workers.
 
@@ -73,6 +78,7 @@ def main() -> None:
     parser.add_argument("--fleet-robots", type=int, nargs="+", default=[1, 2, 3, 4])
     parser.add_argument("--fleet-workers", type=int, nargs="+", default=[2, 9])
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "offload")
+    parser.add_argument("--pose", default="pnp", help="the pose of every row (see above)")
     parser.add_argument("--skip", nargs="*", default=[], help="sections: paper, building, fleet")
     parser.add_argument(
         "--building-size", type=int, default=54, help="synthetic building (54: ~20,000 landmarks)"
@@ -179,6 +185,8 @@ def reference_rows(args, maps, console) -> dict:
                 args.frames,
                 "--out",
                 str(out),
+                "--pose",
+                args.pose,
                 *extra,
             ]
         )
@@ -302,6 +310,8 @@ def run_row(args, emulation, mode, budget, options, console, workers=None) -> di
         str(out),
         "--camera",
         str(socket_path),
+        "--pose",
+        args.pose,
         *options,
     ]
     try:
@@ -350,6 +360,8 @@ def serving(cluster, emulation, database, workers, args, extra=()):
         cluster.address,
         "--workers",
         str(workers),
+        "--pose",
+        args.pose,
     ]
     with open(log, "w") as output:
         process = subprocess.Popen(
@@ -403,6 +415,8 @@ def fleet_rows(args, maps, cluster, console) -> list[dict]:
                     cluster.address,
                     "--workers",
                     str(workers),
+                    "--pose",
+                    args.pose,
                 ]
             )
             per_robot = [summary_of(out / f"robot{number}") for number in range(robots)]

@@ -294,3 +294,42 @@ def test_matches_evo_on_a_small_trajectory(tmp_path):
     per_frame = evaluation.rpe_per_frame
     assert per_frame.translation_m.median == pytest.approx(rpe_translation["median"], abs=1e-6)
     assert per_frame.rotation_deg.median == pytest.approx(rpe_angle["median"], abs=1e-3)
+
+
+def test_the_evaluate_command_aligns_on_request_and_prints_the_rpe(tmp_path):
+    from typer.testing import CliRunner
+
+    from cloudvslam.cli import app
+    from cloudvslam.datasets.tum import write_trajectory
+
+    rng = np.random.default_rng(2)
+    truth = poses_at(
+        list(rng.uniform(-2, 2, (30, 3))),
+        [about_axis(rng.normal(size=3), rng.uniform(0, 90)) for _ in range(30)],
+    )
+    offset = pose_from_rt(about_axis([0, 1, 0], 20.0), [1.0, 0.0, 0.0])
+    stamps = np.arange(30) * 100_000_000
+    write_trajectory(tmp_path / "truth.txt", stamps, truth)
+    write_trajectory(tmp_path / "estimate.txt", stamps, offset @ truth)
+    runner = CliRunner()
+    for flag, within in (("--no-align", "0.0%"), ("--align", "100.0%")):
+        out = tmp_path / f"{flag}.json"
+        result = runner.invoke(
+            app,
+            [
+                "evaluate",
+                str(tmp_path / "estimate.txt"),
+                "--gt",
+                str(tmp_path / "truth.txt"),
+                flag,
+                "--json",
+                str(out),
+            ],
+        )
+        assert result.exit_code == 0, result.output
+        assert "RPE per frame" in result.output
+        metrics = json.loads(out.read_text())
+        assert f"{metrics['success_of_queries']['5cm_5deg']:.1%}" == within
+        # A rigid change of frame leaves the relative motion, hence the RPE, unchanged.
+        assert metrics["rpe_per_frame"]["translation_m"]["max"] < 1e-5
+        assert metrics["rpe_per_frame"]["pairs"] == 29

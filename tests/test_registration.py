@@ -149,3 +149,47 @@ def test_a_depth_map_of_the_wrong_size_is_an_error():
         registration.register(np.ones((240, 320), dtype=np.float32))
     with pytest.raises(ValueError, match="finite"):
         DepthRegistration(DEPTH_CAMERA, COLOR_CAMERA, np.full((4, 4), np.nan))
+
+
+def test_a_rendered_room_registers_to_what_the_colour_camera_sees():
+    """Known answer: the synthetic room rendered by a depth camera at the rig's pose,
+    registered, against the same room rendered by the colour camera itself."""
+    from cloudvslam.registration import RigDepth
+    from cloudvslam.synth import SynthSettings, make_scene, make_trajectory
+    from cloudvslam.synth.generate import render_frame
+    from cloudvslam.types import CameraRig
+
+    color = Camera(320, 240, 262.5, 262.5, 159.5, 119.5)
+    depth_camera = Camera(320, 240, 292.5, 292.5, 160.0, 120.0)
+    rig = CameraRig(color, depth_camera, COLOR_FROM_DEPTH, "depth")
+    settings = SynthSettings(scene="room", width=320, height=240, fps=2.0, laps=1)
+    scene = make_scene(settings)
+    world_from_color = make_trajectory(settings, scene).world_from_cam[5]
+    _, seen_by_depth = render_frame(scene, depth_camera, world_from_color @ COLOR_FROM_DEPTH)
+    _, expected = render_frame(scene, color, world_from_color)
+    registered = RigDepth(rig).register(seen_by_depth)
+    both = np.isfinite(registered) & np.isfinite(expected)
+    assert both.mean() > 0.8
+    error = np.abs(registered - expected)[both]
+    # Nearest-pixel rounding: most pixels agree to a millimetre; edges (a pixel off across a
+    # depth step) are few.
+    assert np.median(error) < 1e-3
+    assert np.mean(error < 0.01) > 0.97
+
+
+def test_rig_depth_undistorts_registered_depth_of_a_distorted_camera():
+    from cloudvslam.features import distort_points
+    from cloudvslam.registration import RigDepth
+    from cloudvslam.types import CameraRig
+
+    camera = Camera(64, 48, 60.0, 60.0, 31.5, 23.5, k1=0.2)
+    rows, columns = np.mgrid[0:48, 0:64]
+    depth = (1.0 + columns / 100 + rows / 10000).astype(np.float32)
+    moved = RigDepth(CameraRig.registered(camera)).register(depth)
+    u, v = 50, 40
+    raw_u, raw_v = np.rint(distort_points(np.array([[u, v]], float), camera)[0]).astype(int)
+    assert moved[v, u] == pytest.approx(depth[raw_v, raw_u])
+    # Pinhole and registered: nothing to do, any size.
+    pinhole = CameraRig.registered(camera.pinhole())
+    assert RigDepth(pinhole).register(depth[::2, ::2]) is not None
+    np.testing.assert_array_equal(RigDepth(pinhole).register(depth), depth)

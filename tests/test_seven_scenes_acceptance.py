@@ -1,11 +1,14 @@
-"""The core issue's acceptance numbers on real data: 7-Scenes redkitchen, database from frames
-0:500 at 2 Hz, queries 500:1000. These guard the numbers the README reports."""
+"""The acceptance numbers on real data: 7-Scenes redkitchen, database from frames 0:500 at
+2 Hz, queries 500:1000 (issue 9: a true camera model and peer-level poses). These guard the
+numbers the README and docs/results.md report (`python -m bench.bench_accuracy`)."""
 
+import numpy as np
 import pytest
 
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import LandmarkDatabase
-from cloudvslam.datasets import FrameSelection
+from cloudvslam.datasets import FrameSelection, open_dataset
+from cloudvslam.datasets.tum import read_trajectory
 from cloudvslam.pipeline import localize_dataset
 
 QUERIES = FrameSelection(500, 1000)
@@ -15,6 +18,7 @@ def localize(
     seven_scenes, seven_scenes_db, tmp_path, selection=QUERIES, use_prior=True, **settings
 ):
     config = make_settings(LocalizationConfig, settings)
+    tmp_path.mkdir(parents=True, exist_ok=True)
     return localize_dataset(
         seven_scenes, seven_scenes_db, tmp_path / "run", config, selection, use_prior=use_prior
     )
@@ -25,17 +29,39 @@ def test_the_database_holds_every_15th_frame(seven_scenes_db):
         ids, _ = database.poses()
         assert len(ids) == 34
         sources = [database.read_landmark(int(i)).timestamp_ns for i in ids]
+        # The Kinect's rig, landmark poses stored as the depth camera's (the ground truth's).
+        assert database.rig.poses_of == "depth" and database.rig.depth.fx == 585.0
     assert [round(stamp * 30 / 1e9) for stamp in sources] == list(range(0, 500, 15))
 
 
 @pytest.mark.slow
-def test_pnp_pose_meets_the_targets(seven_scenes, seven_scenes_db, tmp_path):
-    evaluation = localize(seven_scenes, seven_scenes_db, tmp_path, pose={"mode": "pnp"}).evaluation
+def test_the_default_pose_meets_the_targets(seven_scenes, seven_scenes_db, tmp_path):
+    run = localize(seven_scenes, seven_scenes_db, tmp_path)
+    evaluation = run.evaluation
     assert evaluation.queries == 500
+    assert evaluation.pose_sources == {"rgbd": evaluation.localized}
+    assert evaluation.success_of_queries["10cm_10deg"] >= 0.92
+    assert evaluation.success_of_queries["5cm_5deg"] >= 0.75
+    assert evaluation.rotation_deg.median <= 1.2
+    assert evaluation.translation_m.median <= 0.03
+    assert evaluation.frames_over_50cm == 0
+    assert evaluation.rpe_per_frame.translation_m.median <= 0.005
+    # The trajectory file is in the ground truth's convention (the depth camera's): scored
+    # from the file against the published poses, it gives the same errors.
+    stamps, poses = read_trajectory(tmp_path / "run" / "trajectory.txt")
+    dataset = open_dataset(seven_scenes)
+    published = np.array([dataset.ground_truth(round(stamp * 30 / 1e9)) for stamp in stamps])
+    errors = np.linalg.norm(poses[:, :3, 3] - published[:, :3, 3], axis=1)
+    assert np.median(errors) == pytest.approx(evaluation.translation_m.median, abs=1e-6)
+
+
+@pytest.mark.slow
+def test_pnp_pose_is_reported_beside(seven_scenes, seven_scenes_db, tmp_path):
+    evaluation = localize(seven_scenes, seven_scenes_db, tmp_path, pose={"mode": "pnp"}).evaluation
+    assert evaluation.pose_sources == {"pnp": evaluation.localized}
     assert evaluation.success_of_queries["10cm_10deg"] >= 0.85
     assert evaluation.translation_m.median <= 0.05
     assert evaluation.frames_over_1m == 0
-    assert evaluation.pose_sources == {"pnp": evaluation.localized}
 
 
 @pytest.mark.slow
@@ -59,7 +85,7 @@ def test_relocalization_without_prior(seven_scenes, seven_scenes_db, tmp_path):
         retrieval={"mode": "always", "full_top_k": 10},
     ).evaluation
     assert evaluation.stages_of_localized["full"] == 1.0
-    assert evaluation.success_of_queries["10cm_10deg"] >= 0.85
+    assert evaluation.success_of_queries["10cm_10deg"] >= 0.88
     assert evaluation.frames_over_1m == 0
 
 

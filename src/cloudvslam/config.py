@@ -43,6 +43,20 @@ class KeyframeSettings(_Settings):
     rate_hz: float = Field(2.0, gt=0.0, description="keyframes per second (the paper's 2 Hz)")
     min_depth_m: float = Field(0.1, ge=0.0, description="nearer depth is treated as invalid")
     max_depth_m: float = Field(10.0, gt=0.0, description="farther depth is treated as invalid")
+    # Keyframes by motion instead of time (a robot standing still adds none): with either
+    # threshold set, a frame is a keyframe when it moved or turned that much since the last
+    # keyframe (by its pose), and rate_hz is not used.
+    min_distance_m: float | None = Field(
+        None, gt=0.0, description="by motion: a keyframe after moving this far (None: unused)"
+    )
+    min_angle_deg: float | None = Field(
+        None, gt=0.0, description="by motion: a keyframe after turning this much (None: unused)"
+    )
+
+    @property
+    def by_motion(self) -> bool:
+        """Whether keyframes are chosen by motion (a threshold is set) rather than by time."""
+        return self.min_distance_m is not None or self.min_angle_deg is not None
 
 
 class VocabularySettings(_Settings):
@@ -74,9 +88,12 @@ class VerifySettings(_Settings):
         "auto", description="auto: PnP where the landmark has 3D points, else fundamental matrix"
     )
     min_matches: int = Field(12, ge=6, description="fewer matches: the landmark scores 0")
-    # 10 px tolerates the error of 3D points from depth that is not registered to colour
-    # (as in 7-Scenes); measured on that data: 4 px 82 %, 8 px 88 %, 10 px 88.4 % within 10 cm.
-    reprojection_px: float = Field(10.0, gt=0.0, description="RANSAC inlier threshold, pixels")
+    # With depth registered to the (calibrated, undistorted) colour image, map points are good
+    # to a pixel or two; the threshold still has to take the slowly varying disagreement of
+    # 7-Scenes' colour images with its depth-based poses (a few px). Measured on the 7-Scenes
+    # split with the default pose, `python -m bench.bench_accuracy --sweep verification`
+    # (docs/results.md): 8 px keeps >= 92 % within 10 cm, 10 deg and no error above 0.5 m.
+    reprojection_px: float = Field(8.0, gt=0.0, description="RANSAC inlier threshold, pixels")
     iterations: int = Field(100, gt=0, description="RANSAC iterations (at most)")
     pnp_solver: Literal[
         "ap3p", "p3p", "epnp", "sqpnp", "usac_fast", "usac_default", "usac_magsac"
@@ -142,8 +159,11 @@ class RetrievalSettings(_Settings):
 class PoseSettings(_Settings):
     """How the pose is produced from the best candidate."""
 
-    mode: Literal["auto", "pnp", "landmark"] = Field(
-        "auto", description="pnp: 6-DoF PnP pose; landmark: the best landmark's pose (the paper)"
+    mode: Literal["auto", "pnp", "rgbd", "landmark"] = Field(
+        "auto",
+        description="pnp: 6-DoF PnP pose; rgbd: PnP refined with the query's own depth; "
+        "landmark: the best landmark's pose (the paper); auto: rgbd where the query has depth, "
+        "else pnp where the map has 3D points, else landmark",
     )
     refine_landmarks: int = Field(
         3, ge=1, description="landmarks whose 3D points refine the PnP pose (guided matching)"
@@ -151,15 +171,57 @@ class PoseSettings(_Settings):
     guided_radius_px: float = Field(8.0, gt=0.0, description="search radius of guided matching")
     guided_max_distance: int = Field(50, gt=0, le=256, description="Hamming limit, guided matching")
     refine_iterations: int = Field(1, ge=0, description="rounds of guided matching + refinement")
+    # rgbd: reprojection and depth residuals refined jointly (rgbd_pose.refine_rgbd), each
+    # over its noise; the depth weight, the previous frame's weight and the motion prior are
+    # swept by `python -m bench.bench_accuracy --sweep pose` (docs/results.md).
+    depth_weight: float = Field(
+        3.0, ge=0.0, description="rgbd: weight of the depth residuals (0: reprojection only)"
+    )
+    pixel_sigma: float = Field(1.0, gt=0.0, description="rgbd: keypoint noise, pixels")
+    huber: float = Field(2.0, gt=0.0, description="rgbd: Huber threshold, standard deviations")
+    rgbd_rounds: int = Field(
+        2, ge=1, description="rgbd: rounds of guided matching + joint refinement"
+    )
+    motion_sigma_m: float | None = Field(
+        None,
+        gt=0.0,
+        description="rgbd: the constant-velocity prediction from the last two frames as a "
+        "prior, this standard deviation of position (None: no motion prior)",
+    )
+    motion_sigma_deg: float = Field(
+        0.06, gt=0.0, description="rgbd: standard deviation of the prediction's orientation"
+    )
+    motion_gate_m: float = Field(
+        0.03, gt=0.0, description="rgbd: a prediction further off than this is not used"
+    )
+    motion_gate_deg: float = Field(
+        2.0, gt=0.0, description="rgbd: a prediction turned more than this is not used"
+    )
+    temporal_max_gap_s: float = Field(
+        0.1,
+        gt=0.0,
+        description="rgbd: a previous frame further back than this informs neither the "
+        "motion prior nor the refinement",
+    )
+    # The previous frame's correspondences tie consecutive poses together (the per-frame
+    # RPE on 7-Scenes falls from 6.6 to 4.5 mm at 0.05) without moving the absolute pose
+    # much: they all carry the previous pose's error, so together they count as little.
+    previous_frame_weight: float = Field(
+        0.05,
+        ge=0.0,
+        description="rgbd: the previous frame's keypoints with depth (placed with its pose) "
+        "join the refinement with this weight (0: not used)",
+    )
 
 
 class BackendSettings(_Settings):
     """Where the search tasks run."""
 
-    name: Literal["inline", "process", "ray", "ros", "remote"] = Field(
+    name: Literal["inline", "process", "ray", "ros", "ros2", "remote"] = Field(
         "inline",
-        description="inline, process, ray, ros; remote: a master in the cloud "
-        "(`cloudvslam serve` at address) localizes, this process only sends frames",
+        description="inline, process, ray, ros (ROS 1 topics), ros2 (ROS 2 topics); remote: a "
+        "master in the cloud (`cloudvslam serve` at address) localizes, this process only sends "
+        "frames",
     )
     workers: int = Field(9, gt=0, le=1024, description="worker processes / actors / nodes")
     address: str | None = Field(

@@ -24,7 +24,13 @@ import numpy as np
 
 from cloudvslam.datasets.tum import MAX_ASSOCIATION_NS, associate_nearest
 from cloudvslam.errors import DatasetError
-from cloudvslam.geometry import align_rigid, invert_pose, transform_points
+from cloudvslam.geometry import (
+    align_rigid,
+    invert_pose,
+    nearest_rotation,
+    rotation_errors_deg,
+    transform_points,
+)
 from cloudvslam.types import TIMING_STAGES, LocalizationResult, Stage, Status
 
 SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.10, 10.0), (0.50, 20.0))
@@ -36,44 +42,6 @@ RPE_DELTA_TOLERANCE = 0.1
 
 def threshold_name(metres: float, degrees: float) -> str:
     return f"{round(metres * 100)}cm_{round(degrees)}deg"
-
-
-def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
-    """The rotation closest to a (..., 3, 3) matrix in the Frobenius norm (polar decomposition).
-
-    Args:
-        matrix: (3, 3) or (N, 3, 3), nearly orthonormal.
-
-    Returns:
-        Same shape, orthonormal with determinant +1.
-    """
-    u, _, vt = np.linalg.svd(matrix)
-    sign = np.sign(np.linalg.det(u @ vt))
-    u[..., :, 2] *= sign[..., None]
-    return u @ vt
-
-
-def rotation_errors_deg(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """Angles in degrees of ``estimate^T truth`` for (N, 3, 3) rotations, both projected onto
-    SO(3) first.
-
-    ``atan2(|axis|, cos)`` with ``|axis| = |vee(R - R^T)| / 2 = sin(angle)`` is accurate over
-    [0, 180] degrees, unlike arccos of the trace near 0.
-    """
-    relative = np.swapaxes(nearest_rotation(estimate), -1, -2) @ nearest_rotation(truth)
-    sine = 0.5 * np.linalg.norm(
-        np.stack(
-            [
-                relative[..., 2, 1] - relative[..., 1, 2],
-                relative[..., 0, 2] - relative[..., 2, 0],
-                relative[..., 1, 0] - relative[..., 0, 1],
-            ],
-            axis=-1,
-        ),
-        axis=-1,
-    )
-    cosine = 0.5 * (np.trace(relative, axis1=-2, axis2=-1) - 1.0)
-    return np.degrees(np.arctan2(sine, cosine))
 
 
 def pose_errors_of(estimates: np.ndarray, truths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,9 @@
-"""ORB feature extraction, and the 3D points of keypoints from a depth map."""
+"""ORB feature extraction, keypoint undistortion, and the 3D points of keypoints from depth.
+
+Keypoints are undistorted right after ORB (``extract(..., camera=...)``), so that every later
+step (matching, PnP, depth lookup, the pose) works with the pinhole ``fx, fy, cx, cy`` of the
+camera: ORB runs on the raw image, whose pixels are where the lens put them.
+"""
 
 from __future__ import annotations
 
@@ -61,7 +66,7 @@ class FeatureExtractor:
         self.downscale = float(downscale)
         self.scale_factor = float(scale_factor)
         self.n_levels = int(n_levels)
-        self._orb = cv2.ORB_create(
+        self._orb = cv2.ORB.create(
             nfeatures=int(n_features),
             scaleFactor=self.scale_factor,
             nlevels=self.n_levels,
@@ -80,12 +85,16 @@ class FeatureExtractor:
         smallest_level = self.scale_factor ** (self.n_levels - 1)
         return math.ceil(smallest_level / self.downscale)
 
-    def extract(self, image: np.ndarray, source: str = "image") -> Features:
+    def extract(
+        self, image: np.ndarray, source: str = "image", camera: Camera | None = None
+    ) -> Features:
         """ORB keypoints and descriptors of a BGR, BGRA or grey image.
 
         Args:
             image: (H, W, 3) uint8 BGR, (H, W, 4) BGRA, (H, W, 1) or (H, W) uint8 grey.
             source: Name used in error messages.
+            camera: The image's camera; when it has distortion, keypoints are returned
+                undistorted (``undistort_keypoints``).
 
         Returns:
             Features; empty (0 rows) when the image has no corners.
@@ -139,7 +148,70 @@ class FeatureExtractor:
         if self.downscale != 1.0:
             # Pixel centres: full-resolution u = (u_small + 0.5) / factor - 0.5.
             keypoints_uv = (keypoints_uv + 0.5) / np.float32(self.downscale) - 0.5
+        if camera is not None and camera.has_distortion:
+            keypoints_uv = undistort_keypoints(keypoints_uv, camera)
         return Features(keypoints_uv=keypoints_uv, descriptors=np.ascontiguousarray(descriptors))
+
+
+# Fixed-point iterations of OpenCV's undistortion: the default 5 leave ~0.1 px at the corners
+# of a Kinect image (k1 ~ -0.13); 20 converge to well below 1e-3 px.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)
+
+
+def _undistort_points(points: np.ndarray, matrix: np.ndarray, distortion: np.ndarray) -> np.ndarray:
+    # OpenCV 4 names the variant with a termination criterion undistortPointsIter; OpenCV 5
+    # gives undistortPoints the criterion instead (and drops the other name).
+    if int(cv2.__version__.split(".")[0]) < 5:
+        # The OpenCV 5 stubs (the installed ones) lack the OpenCV 4 name; unused on OpenCV 4.
+        return cv2.undistortPointsIter(  # type: ignore[attr-defined,unused-ignore]
+            points, matrix, distortion, None, matrix, _UNDISTORT_CRITERIA
+        )
+    return cv2.undistortPoints(points, matrix, distortion, None, None, matrix, _UNDISTORT_CRITERIA)
+
+
+def undistort_keypoints(keypoints_uv: np.ndarray, camera: Camera) -> np.ndarray:
+    """Raw-image pixel coordinates to the pinhole image of the same ``fx, fy, cx, cy``.
+
+    Inverts OpenCV's distortion model (``cv2.undistortPoints`` iterated to convergence, the new
+    camera matrix being the camera's own), so that a point at normalised coordinates ``x`` lands at
+    ``K x``.
+
+    Args:
+        keypoints_uv: (N, 2) pixel coordinates in the raw (distorted) image.
+        camera: The camera with its distortion.
+
+    Returns:
+        (N, 2) float32 undistorted pixel coordinates.
+    """
+    if not camera.has_distortion or not len(keypoints_uv):
+        return np.asarray(keypoints_uv, dtype=np.float32)
+    matrix = camera.matrix()
+    points = np.asarray(keypoints_uv, dtype=np.float64).reshape(-1, 1, 2)
+    undistorted = _undistort_points(points, matrix, camera.distortion)
+    return undistorted.reshape(-1, 2).astype(np.float32)
+
+
+def distort_points(points_uv: np.ndarray, camera: Camera) -> np.ndarray:
+    """Pinhole pixel coordinates to where the lens puts them in the raw image (the forward
+    model, the inverse of ``undistort_keypoints``).
+
+    Args:
+        points_uv: (N, 2) pixel coordinates in the undistorted image.
+
+    Returns:
+        (N, 2) float64 raw-image pixel coordinates.
+    """
+    points = np.asarray(points_uv, dtype=np.float64)
+    if not camera.has_distortion or not len(points):
+        return points.copy()
+    normalised = np.column_stack(
+        [(points[:, 0] - camera.cx) / camera.fx, (points[:, 1] - camera.cy) / camera.fy]
+    )
+    rays = np.column_stack([normalised, np.ones(len(points))])
+    projected, _ = cv2.projectPoints(
+        rays, np.zeros(3), np.zeros(3), camera.matrix(), camera.distortion
+    )
+    return projected.reshape(-1, 2)
 
 
 def points_from_depth(

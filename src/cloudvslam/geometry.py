@@ -73,16 +73,57 @@ def tum_from_pose(pose: np.ndarray) -> np.ndarray:
     return np.concatenate([pose[:3, 3], quat_xyzw_from_rotation(pose[:3, :3])])
 
 
+def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
+    """The rotation closest to a (..., 3, 3) matrix in the Frobenius norm (polar decomposition).
+
+    Ground-truth files store rotations that are orthonormal only to their printed digits
+    (7-Scenes: ~4e-4); projecting them onto SO(3) first keeps that from reading as rotation.
+
+    Args:
+        matrix: (3, 3) or (N, 3, 3), nearly orthonormal.
+
+    Returns:
+        Same shape, orthonormal with determinant +1.
+    """
+    u, _, vt = np.linalg.svd(matrix)
+    sign = np.sign(np.linalg.det(u @ vt))
+    u[..., :, 2] *= sign[..., None]
+    return u @ vt
+
+
+def rotation_errors_deg(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Angles in degrees of ``estimate^T truth`` for (..., 3, 3) rotations, both projected onto
+    SO(3) first.
+
+    ``atan2(|axis|, cos)`` with ``|axis| = |vee(R - R^T)| / 2 = sin(angle)`` is accurate over
+    [0, 180] degrees, unlike ``arccos((trace - 1) / 2)``, which is ill-conditioned near 0: on
+    a matrix orthonormal to 4e-4 it reads about 1 degree where the true angle is 0.
+    """
+    relative = np.swapaxes(nearest_rotation(estimate), -1, -2) @ nearest_rotation(truth)
+    sine = 0.5 * np.linalg.norm(
+        np.stack(
+            [
+                relative[..., 2, 1] - relative[..., 1, 2],
+                relative[..., 0, 2] - relative[..., 2, 0],
+                relative[..., 1, 0] - relative[..., 0, 1],
+            ],
+            axis=-1,
+        ),
+        axis=-1,
+    )
+    cosine = 0.5 * (np.trace(relative, axis1=-2, axis2=-1) - 1.0)
+    return np.degrees(np.arctan2(sine, cosine))
+
+
 def rotation_angle_deg(rotation: np.ndarray) -> float:
-    """Angle of a rotation matrix in degrees, in [0, 180]."""
-    cosine = (np.trace(rotation) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+    """Angle of a (3, 3) rotation matrix in degrees, in [0, 180] (see ``rotation_errors_deg``)."""
+    return float(rotation_errors_deg(np.eye(3), np.asarray(rotation, dtype=np.float64)))
 
 
 def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     """Translation (metres) and rotation (degrees) error between two ``world_from_cam`` poses."""
     translation = float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]))
-    rotation = rotation_angle_deg(estimate[:3, :3].T @ truth[:3, :3])
+    rotation = float(rotation_errors_deg(estimate[:3, :3], truth[:3, :3]))
     return translation, rotation
 
 

@@ -22,19 +22,32 @@ from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import FrameError
 from cloudvslam.pose import PoseEstimator, resolve_pose_mode
 from cloudvslam.retrieval.retriever import Retriever
+from cloudvslam.rgbd_pose import keypoint_depths
 from cloudvslam.search.frame_search import FrameSearch, RoundRunner, SearchOutcome
 from cloudvslam.search.plane import GroundPlane
 from cloudvslam.search.planner import SearchPlanner
 from cloudvslam.search.ranking import AmbiguityTest
 from cloudvslam.search.shortlist import Shortlist
-from cloudvslam.types import Features, Frame, LocalizationResult, PoseSource, QueryFeatures, Status
+from cloudvslam.types import (
+    Camera,
+    Features,
+    Frame,
+    LocalizationResult,
+    PoseSource,
+    QueryFeatures,
+    Status,
+)
 
 
 class FeatureExtraction(Protocol):
     """What extracts a frame's features: ``FeatureExtractor``, or one that ships the image to a
     cluster and gets the features back."""
 
-    def extract(self, image: np.ndarray, source: str = "image") -> Features: ...
+    def extract(
+        self, image: np.ndarray, source: str = "image", camera: Camera | None = None
+    ) -> Features:
+        """Features of the image, keypoints undistorted with ``camera``'s distortion."""
+        ...
 
 
 class Localizer:
@@ -105,6 +118,11 @@ class Localizer:
     def pose_mode(self) -> PoseSource:
         return self.pose.mode
 
+    @property
+    def needs_depth(self) -> bool:
+        """Whether frames should come with their depth (the RGB-D pose uses it)."""
+        return self.pose.needs_depth
+
     def localize(
         self, frame: Frame, deadline_s: float | None = None, use_prior: bool = True
     ) -> LocalizationResult:
@@ -112,13 +130,16 @@ class Localizer:
         started = time.perf_counter()
         try:
             features = self.extractor.extract(
-                frame.color_bgr, source=frame.source or f"frame {frame.index}"
+                frame.color_bgr, source=frame.source or f"frame {frame.index}", camera=frame.camera
             )
         except FrameError as error:
             return LocalizationResult(
                 frame.index, frame.timestamp_ns, Status.ERROR, message=str(error)
             )
-        query = QueryFeatures(frame.index, frame.timestamp_ns, frame.camera, features)
+        depth = None
+        if self.pose.needs_depth and frame.depth_m is not None:
+            depth = keypoint_depths(features.keypoints_uv, frame.depth_m, frame.camera)
+        query = QueryFeatures(frame.index, frame.timestamp_ns, frame.camera, features, depth)
         features_ms = (time.perf_counter() - started) * 1e3
         remaining = None if deadline_s is None else deadline_s - features_ms / 1e3
         result = self.localize_features(query, remaining, use_prior)
@@ -154,7 +175,9 @@ class Localizer:
             )
             return result
         pose_started = time.perf_counter()
-        result.world_from_cam, result.pose_source = self.pose.estimate(query, outcome.ranked)
+        result.world_from_cam, result.pose_source = self.pose.estimate(
+            query, outcome.ranked, use_motion=use_prior
+        )
         result.timings_ms["pose"] = (time.perf_counter() - pose_started) * 1e3
         result.status = Status.OK
         self.prior_xyz = result.world_from_cam[:3, 3].copy()

@@ -250,6 +250,7 @@ def refine_pose(
     radius_px: float,
     max_distance: int,
     iterations: int,
+    matcher: GuidedMatcher | None = None,
 ) -> PoseEstimate:
     """Refine a PnP pose on its inliers, then by guided matching against nearby landmarks.
 
@@ -264,6 +265,8 @@ def refine_pose(
         cam_from_world: Initial pose (from RANSAC PnP).
         seed_points, seed_uv: (K, 3) / (K, 2) inlier correspondences of the initial pose.
         landmarks: Landmarks with 3D points whose points may join (the best one first).
+        matcher: A guided matcher over those landmarks' points (``stack_landmark_points``),
+            to share with later refinements of the same frame; None makes one.
     """
     matrix = camera.matrix()
     rotation_vector = cv2.Rodrigues(cam_from_world[:3, :3])[0]
@@ -280,24 +283,18 @@ def refine_pose(
     best_count = int(
         reprojection_inliers(seed_points, seed_uv, best, camera, reprojection_px).sum()
     )
-    map_points, map_descriptors, contributing = _stack_landmark_points(landmarks)
-    if len(query) == 0 or len(map_points) == 0:
+    if matcher is None:
+        map_points, map_descriptors, contributing = stack_landmark_points(landmarks)
+        matcher = GuidedMatcher(query, camera, map_points, map_descriptors)
+    else:
+        contributing = len(landmarks)
+    if len(query) == 0 or len(matcher.points) == 0:
         iterations = 0
-    tree = cKDTree(query.keypoints_uv) if iterations else None
-    query_words = query.descriptors.view(np.uint64)
     used = 1
     for _ in range(iterations):
-        points, image_uv = _guided_correspondences(
-            query_words,
-            query.keypoints_uv,
-            tree,
-            camera,
-            best,
-            map_points,
-            map_descriptors,
-            radius_px,
-            max_distance,
-        )
+        point_rows, query_rows = matcher.match(best, radius_px, max_distance)
+        points = matcher.points[point_rows]
+        image_uv = query.keypoints_uv[query_rows].astype(np.float64)
         if len(points) < 6:
             break
         inliers = reprojection_inliers(points, image_uv, best, camera, reprojection_px)
@@ -318,8 +315,9 @@ def refine_pose(
     return PoseEstimate(invert_pose(best), best_count, used)
 
 
-def _stack_landmark_points(landmarks: Sequence[Landmark]) -> tuple[np.ndarray, np.ndarray, int]:
-    """(P, 3) float64 valid 3D points and their (P, 4) uint64 descriptor words, of all landmarks."""
+def stack_landmark_points(landmarks: Sequence[Landmark]) -> tuple[np.ndarray, np.ndarray, int]:
+    """(P, 3) float64 valid 3D points and their (P, 4) uint64 descriptor words, of all
+    landmarks, and how many landmarks contributed."""
     points_all, descriptors_all = [], []
     for landmark in landmarks:
         if landmark.points_world is None:
@@ -334,56 +332,135 @@ def _stack_landmark_points(landmarks: Sequence[Landmark]) -> tuple[np.ndarray, n
     return np.concatenate(points_all), descriptors.view(np.uint64), len(points_all)
 
 
-def _guided_correspondences(
-    query_words: np.ndarray,
-    query_uv: np.ndarray,
-    tree: cKDTree,
-    camera: Camera,
-    cam_from_world: np.ndarray,
-    points: np.ndarray,
-    words: np.ndarray,
-    radius_px: float,
-    max_distance: int,
-    neighbours: int = 4,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Map points matched to the closest-descriptor query keypoint near their projection.
+class GuidedMatcher:
+    """Matches map points to a query by projection (ORB-SLAM's search by projection): each
+    visible point takes the closest-descriptor query keypoint among the keypoints within a
+    radius of where it projects (the nearer on a tie; at most ``neighbours + spare`` of the
+    nearest are considered); each query keypoint is used once, by the point closest to it in
+    descriptor space (then the lowest point row).
+
+    A frame's pose is refined in several rounds that move the projections by a pixel or two,
+    so the nearest-keypoint search (a k-d tree) runs once: it keeps each point's
+    ``neighbours + spare`` nearest keypoints within ``radius + margin`` of its projection,
+    and their descriptor distances; a later round only re-measures pixel distances to those
+    candidates. When any projection moves by more than the margin, the search runs again.
 
     Args:
-        query_words, map ``words``: descriptors as (N, 4) uint64 words (popcount on 64 bits).
+        query: The query's features (undistorted keypoints).
+        camera: The query camera (its pinhole).
+        points: (P, 3) float64 map points (world).
+        words: (P, 4) uint64 their descriptor words (``stack_landmark_points``).
     """
-    points_cam = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    depth = points_cam[:, 2]
-    in_front = depth > 1e-6
-    safe_depth = np.where(in_front, depth, 1.0)
-    projected = np.stack(
-        [
-            camera.fx * points_cam[:, 0] / safe_depth + camera.cx,
-            camera.fy * points_cam[:, 1] / safe_depth + camera.cy,
-        ],
-        axis=1,
-    )
-    visible = in_front & (projected[:, 0] >= 0) & (projected[:, 0] < camera.width)
-    visible &= (projected[:, 1] >= 0) & (projected[:, 1] < camera.height)
-    rows = np.nonzero(visible)[0]
-    if not len(rows):
-        return np.zeros((0, 3)), np.zeros((0, 2))
-    k = min(neighbours, len(query_uv))
-    distances_px, nearest = tree.query(projected[rows], k=k, distance_upper_bound=radius_px)
-    nearest = np.asarray(nearest).reshape(len(rows), k)
-    found = np.isfinite(np.asarray(distances_px).reshape(len(rows), k))
-    safe = np.where(found, nearest, 0)
-    hamming = np.bitwise_count(np.bitwise_xor(query_words[safe], words[rows][:, None, :])).sum(
-        axis=2, dtype=np.int32
-    )
-    hamming[~found] = 10_000
-    choice = np.argmin(hamming, axis=1)
-    best_hamming = hamming[np.arange(len(rows)), choice]
-    query_index = safe[np.arange(len(rows)), choice]
-    keep = best_hamming <= max_distance
-    rows, best_hamming, query_index = rows[keep], best_hamming[keep], query_index[keep]
-    # Each query keypoint is used once: the closest descriptor wins, then the lowest row.
-    order = np.lexsort((rows, best_hamming, query_index))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = query_index[order][1:] != query_index[order][:-1]
-    chosen = np.sort(order[first])
-    return points[rows[chosen]], query_uv[query_index[chosen]].astype(np.float64)
+
+    MARGIN_PX = 6.0
+    SPARE = 4
+
+    def __init__(
+        self, query: Features, camera: Camera, points: np.ndarray, words: np.ndarray
+    ) -> None:
+        self.query = query
+        self.camera = camera
+        self.points = points
+        self.words = words
+        self._tree = cKDTree(query.keypoints_uv) if len(query) else None
+        self._query_uv = np.asarray(query.keypoints_uv, dtype=np.float64)
+        self._query_words = query.descriptors.view(np.uint64)
+        self._cache: tuple | None = None  # radius, rows, projected, candidates, hamming
+
+    def match(
+        self,
+        cam_from_world: np.ndarray,
+        radius_px: float,
+        max_distance: int,
+        neighbours: int = 4,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(K,) int64 rows of the matched map points and (K,) int64 the query keypoint of
+        each, for the map seen from ``cam_from_world``.
+
+        Args:
+            cam_from_world: Pose to project with.
+            radius_px: Search radius around each projection.
+            max_distance: Largest Hamming distance of a match.
+            neighbours: Query keypoints considered per point (the nearest within the radius).
+        """
+        empty = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        if self._tree is None or not len(self.points):
+            return empty
+        projected, in_front = self._project(cam_from_world)
+        cache = self._cache
+        if cache is not None and cache[0] == (radius_px, neighbours):
+            rows = cache[1]
+            moved = np.abs(projected[rows] - cache[2]).max(initial=0.0)
+            if not np.all(in_front[rows]) or moved > self.MARGIN_PX:
+                cache = None
+        else:
+            cache = None
+        if cache is None:
+            cache = self._search(projected, in_front, radius_px, neighbours)
+            self._cache = cache
+        _, rows, _, candidates, hamming = cache
+        camera = self.camera
+        inside = (projected[rows, 0] >= 0) & (projected[rows, 0] < camera.width)
+        inside &= (projected[rows, 1] >= 0) & (projected[rows, 1] < camera.height)
+        # Pixel distances to the candidates now; those beyond the radius drop out. The best
+        # descriptor wins, the nearer keypoint on a tie (distance / (2 radius) < 1).
+        offsets = self._query_uv[candidates] - projected[rows][:, None, :]
+        distance = np.hypot(offsets[..., 0], offsets[..., 1])
+        usable = (candidates >= 0) & (distance <= radius_px) & inside[:, None]
+        score = np.where(usable, hamming + distance / (2.0 * radius_px), np.inf)
+        choice = np.argmin(score, axis=1)
+        picked = np.arange(len(rows))
+        best_hamming = np.where(np.isfinite(score[picked, choice]), hamming[picked, choice], 10_000)
+        query_index = candidates[picked, choice]
+        keep = best_hamming <= max_distance
+        point_rows, best_hamming, query_index = rows[keep], best_hamming[keep], query_index[keep]
+        # Each query keypoint is used once: the closest descriptor wins, then the lowest row.
+        order = np.lexsort((point_rows, best_hamming, query_index))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = query_index[order][1:] != query_index[order][:-1]
+        chosen = np.sort(order[first])
+        return point_rows[chosen].astype(np.int64), query_index[chosen].astype(np.int64)
+
+    def _project(self, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        camera = self.camera
+        points_cam = self.points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+        depth = points_cam[:, 2]
+        in_front = depth > 1e-6
+        safe_depth = np.where(in_front, depth, 1.0)
+        projected = np.stack(
+            [
+                camera.fx * points_cam[:, 0] / safe_depth + camera.cx,
+                camera.fy * points_cam[:, 1] / safe_depth + camera.cy,
+            ],
+            axis=1,
+        )
+        return projected, in_front
+
+    def _search(
+        self, projected: np.ndarray, in_front: np.ndarray, radius_px: float, neighbours: int
+    ) -> tuple:
+        """The k-d tree search: candidates (R, k) (-1: none) and their Hamming distances of
+        the points (R,) that project near the image."""
+        assert self._tree is not None
+        camera, margin = self.camera, self.MARGIN_PX
+        near_image = in_front & (projected[:, 0] >= -margin)
+        near_image &= projected[:, 0] < camera.width + margin
+        near_image &= (projected[:, 1] >= -margin) & (projected[:, 1] < camera.height + margin)
+        rows = np.nonzero(near_image)[0]
+        k = min(neighbours + self.SPARE, len(self._query_words))
+        _, nearest = self._tree.query(projected[rows], k=k, distance_upper_bound=radius_px + margin)
+        nearest = np.asarray(nearest).reshape(len(rows), k)
+        found = nearest < len(self._query_words)  # missing neighbours come as n
+        # Points without a keypoint near them cannot match in any later round either.
+        any_found = found.any(axis=1)
+        rows, nearest, found = rows[any_found], nearest[any_found], found[any_found]
+        candidates = np.where(found, nearest, -1)
+        hamming = np.full((len(rows), k), 10_000, dtype=np.int32)
+        slot_rows, slot_columns = np.nonzero(found)
+        hamming[slot_rows, slot_columns] = np.bitwise_count(
+            np.bitwise_xor(
+                self._query_words[candidates[slot_rows, slot_columns]],
+                self.words[rows[slot_rows]],
+            )
+        ).sum(axis=1, dtype=np.int32)
+        return (radius_px, neighbours), rows, projected[rows].copy(), candidates, hamming

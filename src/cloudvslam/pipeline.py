@@ -13,6 +13,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,7 +45,7 @@ from cloudvslam.plots import plot_trajectories
 from cloudvslam.remote.masters import make_cloud_master, wants_cloud_master
 from cloudvslam.results import PLOT_FILE, localized_trajectory, read_run, write_run
 from cloudvslam.search.plane import GroundPlane
-from cloudvslam.types import Status
+from cloudvslam.types import PoseSource, Status
 
 logger = logging.getLogger(__name__)
 
@@ -138,6 +139,7 @@ def localize_dataset(
     progress: ProgressCallback | None = None,
     camera_socket: Path | None = None,
     force: bool = False,
+    open_options: dict[str, Any] | None = None,
 ) -> LocalizationRun:
     """Localize the selected frames of a dataset and write the results folder.
 
@@ -147,13 +149,14 @@ def localize_dataset(
         camera_socket: Frames come from a camera process there (``cloudvslam camera``)
             instead of this process reading the dataset.
         force: Replace an existing results folder (one cloudvslam wrote).
+        open_options: More ``open_dataset`` arguments (``rig``, ``bag``).
 
     Raises:
         DatasetError, DatabaseError, ConfigError, BackendError: On bad input or a backend that
             cannot start. Bad single frames do not raise; they get a status in the log.
     """
     check_output(out, force)  # before any work
-    dataset = open_dataset(dataset_path, intrinsics)
+    dataset = open_dataset(dataset_path, intrinsics, **(open_options or {}))
     indices = list((selection or FrameSelection()).indices(len(dataset)))
     if not indices:
         raise ConfigError(f"{dataset_path}: the selection {selection} holds no frame")
@@ -186,10 +189,13 @@ def localize_dataset(
             waker=waker,
             feed=feed,
             with_jpeg=config.backend.extract_on == "cloud" and config.backend.image_codec == "jpeg",
+            with_depth=target.pose_mode == PoseSource.RGBD.value,
         )
         description = target.describe()
+    # Estimates are colour-camera poses; the ground truth and the files are in the dataset's
+    # convention (7-Scenes: the depth camera), so the estimates are converted through its rig.
     truth_ns, truth_poses = ground_truth_of(dataset, selection)
-    stamps, poses = localized_trajectory(record.results)
+    stamps, poses = localized_trajectory(record.results, dataset.rig)
     evaluation = (
         evaluate(stamps, poses, truth_ns, truth_poses, record.results, record.wall_s)
         if len(truth_ns)
@@ -224,7 +230,7 @@ def localize_dataset(
         },
     }
     with output_folder(out, force, "results") as staging:
-        write_run(staging, record.results, effective, metrics)
+        write_run(staging, record.results, effective, metrics, dataset.rig)
         plot_run(
             staging / PLOT_FILE,
             target.landmark_positions,
@@ -272,9 +278,10 @@ def plot_run(
 
 
 def evaluate_path(
-    run_path: Path, truth_path: Path, intrinsics: Intrinsics | None = None
+    run_path: Path, truth_path: Path, intrinsics: Intrinsics | None = None, align: bool = False
 ) -> Evaluation:
-    """Evaluate a results folder or TUM trajectory against a dataset or a ground-truth file.
+    """Evaluate a results folder or TUM trajectory against a dataset or a ground-truth file;
+    ``align`` scores every error after one rigid fit of the estimate onto the ground truth.
 
     Raises:
         DatasetError: If either path is missing or malformed.
@@ -288,7 +295,7 @@ def evaluate_path(
     else:
         truth_ns, truth_poses = read_trajectory(truth_path)
     wall_s = metrics.get("run", {}).get("wall_s")
-    return evaluate(stamps, poses, truth_ns, truth_poses, log, wall_s)
+    return evaluate(stamps, poses, truth_ns, truth_poses, log, wall_s, align=align)
 
 
 def _is_dataset(path: Path) -> bool:

@@ -127,15 +127,19 @@ class RunRecord:
         return self.processed / self.wall_s if self.wall_s > 0 else 0.0
 
 
-def load_frame(dataset: Dataset, index: int, with_jpeg: bool = False) -> Frame | LocalizationResult:
-    """A frame without depth (queries use colour only), or an error result naming the frame.
+def load_frame(
+    dataset: Dataset, index: int, with_jpeg: bool = False, with_depth: bool = False
+) -> Frame | LocalizationResult:
+    """A query frame, or an error result naming the frame.
 
     Args:
         with_jpeg: Also attach the colour file's bytes when it is a JPEG (a camera that
             delivers JPEG, whose bytes a robot can send as they are).
+        with_depth: Also load the depth (registered to colour): the RGB-D pose uses it;
+            colour-only poses do not, and reading depth costs time.
     """
     try:
-        frame = dataset.load_frame(index, with_depth=False)
+        frame = dataset.load_frame(index, with_depth=with_depth)
     except FrameError as error:
         return LocalizationResult(
             index, dataset.timestamp_ns(index), Status.ERROR, message=str(error)
@@ -152,8 +156,15 @@ def load_frame(dataset: Dataset, index: int, with_jpeg: bool = False) -> Frame |
 class SequenceFeed:
     """Every selected frame in order, each loaded when it is taken (no playback, no drops)."""
 
-    def __init__(self, dataset: Dataset, indices: list[int], with_jpeg: bool = False) -> None:
+    def __init__(
+        self,
+        dataset: Dataset,
+        indices: list[int],
+        with_jpeg: bool = False,
+        with_depth: bool = False,
+    ) -> None:
         self.dataset, self.indices, self.with_jpeg = dataset, indices, with_jpeg
+        self.with_depth = with_depth
         self.total = len(indices)
         self._next = 0
 
@@ -161,7 +172,7 @@ class SequenceFeed:
         if self._next >= self.total:
             return None
         position, self._next = self._next, self._next + 1
-        item = load_frame(self.dataset, self.indices[position], self.with_jpeg)
+        item = load_frame(self.dataset, self.indices[position], self.with_jpeg, self.with_depth)
         return Delivery(position, item, time.perf_counter())
 
     @property
@@ -222,6 +233,7 @@ class DatasetPlayer:
         waker: Woken at each release.
         with_jpeg: Attach the colour file's JPEG bytes (see ``load_frame``).
         clock, sleep: Time source and sleep (replaceable for tests).
+        with_depth: Load each frame's depth too (see ``load_frame``).
     """
 
     def __init__(
@@ -233,8 +245,10 @@ class DatasetPlayer:
         with_jpeg: bool = False,
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
+        with_depth: bool = False,
     ) -> None:
         self.total = len(indices)
+        self._with_depth = with_depth
         self._slot = LatestFrameSlot(waker)
         self._dataset, self._indices, self._rate = dataset, indices, rate
         self._with_jpeg, self._clock, self._sleep = with_jpeg, clock, sleep
@@ -251,7 +265,7 @@ class DatasetPlayer:
             for position, index in enumerate(self._indices):
                 if self._stop.is_set():
                     break
-                item = load_frame(self._dataset, index, self._with_jpeg)
+                item = load_frame(self._dataset, index, self._with_jpeg, self._with_depth)
                 offset_s = (self._dataset.timestamp_ns(index) - first_stamp) / 1e9 / self._rate
                 release = self.started_at + offset_s
                 delay = release - self._clock()
@@ -333,6 +347,7 @@ def run_sequence(
     waker: Waker | None = None,
     feed: FrameFeed | None = None,
     with_jpeg: bool = False,
+    with_depth: bool = False,
 ) -> RunRecord:
     """Localize the selected frames of ``dataset``.
 
@@ -346,6 +361,7 @@ def run_sequence(
         waker: The waker the processor notifies when results come back (remote processors).
         feed: Where frames come from instead of this process's player (a camera process).
         with_jpeg: Frames carry their JPEG file bytes (for a robot that sends them as they are).
+        with_depth: Frames carry their depth (for the RGB-D pose).
     """
     if isinstance(processor, Localizer):
         processor = LocalProcessor(processor)
@@ -355,9 +371,9 @@ def run_sequence(
     cpu_started = time.process_time()
     if feed is None:
         feed = (
-            DatasetPlayer(dataset, indices, rate, waker, with_jpeg)
+            DatasetPlayer(dataset, indices, rate, waker, with_jpeg, with_depth=with_depth)
             if realtime
-            else SequenceFeed(dataset, indices, with_jpeg)
+            else SequenceFeed(dataset, indices, with_jpeg, with_depth)
         )
     try:
         by_position = run_feed(feed, processor, waker, deadline_s, use_prior, progress)

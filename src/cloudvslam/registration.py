@@ -13,13 +13,20 @@ Limits of Pseudo Ground Truth in Visual Camera Re-localisation", ICCV 2021, code
 tsattler/visloc_pseudo_gt_limitations and nianticlabs/ace ``datasets/setup_7scenes.py``),
 vectorised; a depth pixel (column, row) is the point at its centre, in the integer-centre
 pixel convention of ``Camera``.
+
+Registered depth lives in the *undistorted* colour image (the pinhole of the colour camera),
+where keypoints are after ``features.undistort_keypoints``: the colour camera's distortion is
+never applied here. A depth map that a driver registered to the raw colour image (TUM's
+Kinects) is moved into the undistorted image by ``undistort_depth``. ``RigDepth`` picks the
+right one of the two for a ``CameraRig``.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
-from cloudvslam.types import Camera
+from cloudvslam.types import Camera, CameraRig
 
 
 class DepthRegistration:
@@ -45,9 +52,7 @@ class DepthRegistration:
         self.depth_camera = depth_camera
         self.color_camera = color_camera
         self.color_from_depth = transform
-        columns = (np.arange(depth_camera.width) - depth_camera.cx) / depth_camera.fx
-        rows = (np.arange(depth_camera.height) - depth_camera.cy) / depth_camera.fy
-        ray_x, ray_y = np.meshgrid(columns, rows)
+        ray_x, ray_y = _pixel_rays(depth_camera)
         # A depth pixel's colour-camera point is R @ (ray_x z, ray_y z, z) + t = direction z + t
         # with a per-pixel direction R @ (ray_x, ray_y, 1), computed once. float32 keeps the
         # per-frame work small (its 1e-7 relative error is far below the sensor's).
@@ -125,3 +130,99 @@ def register_depth(
         (H_c, W_c) float32 metres along the colour camera's axis, NaN where unknown.
     """
     return DepthRegistration(depth_camera, color_camera, color_from_depth).register(depth_m)
+
+
+def _pixel_rays(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) normalised x and y of every pixel centre of a camera (undistorted)."""
+    columns = (np.arange(camera.width) - camera.cx) / camera.fx
+    rows = (np.arange(camera.height) - camera.cy) / camera.fy
+    ray_x, ray_y = np.meshgrid(columns, rows)
+    if not camera.has_distortion:
+        return ray_x, ray_y
+    grid = np.stack(np.meshgrid(np.arange(camera.width), np.arange(camera.height)), axis=-1)
+    normalised = cv2.undistortPoints(
+        grid.reshape(-1, 1, 2).astype(np.float64), camera.matrix(), camera.distortion
+    ).reshape(camera.height, camera.width, 2)
+    return normalised[..., 0], normalised[..., 1]
+
+
+def undistort_depth(depth_m: np.ndarray, camera: Camera) -> np.ndarray:
+    """A depth map registered to a distorted colour image, moved into its undistorted image.
+
+    Each pixel of the undistorted image takes the depth of the raw pixel nearest to where the
+    lens put it (``cv2.initUndistortRectifyMap``, nearest neighbour: depth is not
+    interpolated across edges).
+
+    Args:
+        depth_m: (H, W) float32 metres in the raw colour image, NaN where invalid.
+        camera: The colour camera with its distortion.
+
+    Returns:
+        (H, W) float32 metres in the undistorted image, NaN where invalid or outside.
+    """
+    if not camera.has_distortion:
+        return depth_m
+    map_x, map_y = _undistortion_maps(camera)
+    return cv2.remap(
+        np.asarray(depth_m, dtype=np.float32),
+        map_x,
+        map_y,
+        cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=float("nan"),
+    )
+
+
+_MAPS: dict[Camera, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _undistortion_maps(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    if camera not in _MAPS:
+        if len(_MAPS) > 8:
+            _MAPS.clear()
+        matrix = camera.matrix()
+        _MAPS[camera] = cv2.initUndistortRectifyMap(
+            matrix,
+            camera.distortion,
+            None,
+            matrix,
+            (camera.width, camera.height),
+            cv2.CV_32FC1,
+        )
+    return _MAPS[camera]
+
+
+class RigDepth:
+    """Depth maps of a rig as the undistorted colour camera sees them.
+
+    A rig with a depth camera of its own is registered (``DepthRegistration``, z-buffer); a
+    registered rig whose colour camera has distortion is undistorted (``undistort_depth``);
+    otherwise depth maps pass unchanged (of any size: lookups scale coordinates to it).
+
+    Args:
+        rig: The sensor.
+    """
+
+    def __init__(self, rig: CameraRig) -> None:
+        self.rig = rig
+        self._registration: DepthRegistration | None = None
+        if rig.depth is not None:
+            transform = np.eye(4) if rig.color_from_depth is None else rig.color_from_depth
+            self._registration = DepthRegistration(rig.depth, rig.color.pinhole(), transform)
+
+    def register(self, depth_m: np.ndarray) -> np.ndarray:
+        """(H_c, W_c) float32 metres in the undistorted colour image, NaN where unknown.
+
+        Raises:
+            ValueError: If the depth map's size is not the depth camera's.
+        """
+        if self._registration is not None:
+            return self._registration.register(depth_m)
+        if not self.rig.color.has_distortion:
+            return depth_m  # registered and pinhole: as it is (any size; lookups scale)
+        if depth_m.shape != (self.rig.color.height, self.rig.color.width):
+            raise ValueError(
+                f"depth map is {depth_m.shape[1]}x{depth_m.shape[0]}, the colour camera "
+                f"{self.rig.color.width}x{self.rig.color.height} (registered depth)"
+            )
+        return undistort_depth(depth_m, self.rig.color)

@@ -3,6 +3,10 @@
 Files:
     trajectory.txt  TUM trajectory of the localized frames (``timestamp tx ty tz qx qy qz qw``).
     frames.csv      One row per query frame (dropped and lost frames included).
+
+Poses in files are in the dataset's convention (the camera its ground truth describes: for
+7-Scenes the depth camera), converted from the colour camera's through the dataset's
+``CameraRig``, so that any evaluator compares them with that ground truth directly.
     metrics.json    The evaluation (when ground truth exists) and run statistics.
     config.json     The effective settings, database and dataset of the run.
     trajectory.png  Top-down plot of ground truth and estimate.
@@ -23,7 +27,14 @@ from cloudvslam.datasets.base import format_timestamp, parse_timestamp_ns, read_
 from cloudvslam.datasets.tum import read_trajectory, write_trajectory
 from cloudvslam.errors import DatasetError
 from cloudvslam.geometry import pose_from_tum, tum_from_pose
-from cloudvslam.types import TIMING_STAGES, LocalizationResult, PoseSource, Stage, Status
+from cloudvslam.types import (
+    TIMING_STAGES,
+    CameraRig,
+    LocalizationResult,
+    PoseSource,
+    Stage,
+    Status,
+)
 
 TRAJECTORY_FILE = "trajectory.txt"
 FRAME_LOG_FILE = "frames.csv"
@@ -56,14 +67,20 @@ FRAME_LOG_COLUMNS = (
 )
 
 
-def write_frame_log(path: Path, results: Sequence[LocalizationResult]) -> None:
-    """Write the per-frame log as CSV with a header row."""
+def write_frame_log(
+    path: Path, results: Sequence[LocalizationResult], rig: CameraRig | None = None
+) -> None:
+    """Write the per-frame log as CSV with a header row.
+
+    Args:
+        rig: The dataset's rig: poses are written in its convention (None: as they are).
+    """
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(FRAME_LOG_COLUMNS)
         for result in results:
             pose = (
-                tum_from_pose(result.world_from_cam)
+                tum_from_pose(_in_dataset_convention(result.world_from_cam, rig))
                 if result.world_from_cam is not None
                 else [""] * 7
             )
@@ -123,9 +140,10 @@ def read_frame_log(path: Path) -> list[LocalizationResult]:
     return results
 
 
-def _parse_row(row: dict[str, str | None]) -> LocalizationResult:
-    if None in row or any(value is None for value in row.values()):
+def _parse_row(raw: dict[str, str | None]) -> LocalizationResult:
+    if None in raw or any(value is None for value in raw.values()):
         raise ValueError(f"expected {len(FRAME_LOG_COLUMNS)} columns")
+    row = {name: value for name, value in raw.items() if value is not None}  # all of them
     pose = None
     if row["tx"]:
         values = np.array([_finite(row[name], name) for name in POSE_COLUMNS])
@@ -177,8 +195,19 @@ def _format_ms(value: float | None) -> str:
     return "" if value is None else f"{value:.3f}"
 
 
-def localized_trajectory(results: Sequence[LocalizationResult]) -> tuple[np.ndarray, np.ndarray]:
-    """Timestamps (N,) and poses (N, 4, 4) of the localized frames."""
+def _in_dataset_convention(world_from_color: np.ndarray, rig: CameraRig | None) -> np.ndarray:
+    return world_from_color if rig is None else rig.dataset_pose(world_from_color)
+
+
+def localized_trajectory(
+    results: Sequence[LocalizationResult], rig: CameraRig | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Timestamps (N,) and poses (N, 4, 4) of the localized frames.
+
+    Args:
+        rig: The dataset's rig: poses in its convention, comparable with its ground truth
+            (None: the colour camera's, as localized).
+    """
     localized = [
         result
         for result in results
@@ -186,7 +215,7 @@ def localized_trajectory(results: Sequence[LocalizationResult]) -> tuple[np.ndar
     ]
     stamps = np.array([result.timestamp_ns for result in localized], dtype=np.int64)
     poses = np.array([result.world_from_cam for result in localized]).reshape(-1, 4, 4)
-    return stamps, poses
+    return stamps, _in_dataset_convention(poses, rig)
 
 
 def write_run(
@@ -194,12 +223,17 @@ def write_run(
     results: Sequence[LocalizationResult],
     config: dict,
     metrics: dict,
+    rig: CameraRig | None = None,
 ) -> None:
-    """Write trajectory, frame log, metrics and config into ``folder`` (created if needed)."""
+    """Write trajectory, frame log, metrics and config into ``folder`` (created if needed).
+
+    Args:
+        rig: The dataset's rig: trajectory and frame-log poses are written in its convention.
+    """
     folder.mkdir(parents=True, exist_ok=True)
-    stamps, poses = localized_trajectory(results)
+    stamps, poses = localized_trajectory(results, rig)
     write_trajectory(folder / TRAJECTORY_FILE, stamps, poses)
-    write_frame_log(folder / FRAME_LOG_FILE, results)
+    write_frame_log(folder / FRAME_LOG_FILE, results, rig)
     write_json(folder / METRICS_FILE, metrics)
     write_json(folder / CONFIG_FILE, config)
 

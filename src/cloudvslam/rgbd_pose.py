@@ -179,6 +179,24 @@ class RefinedPose:
     iterations: int
 
 
+@dataclass
+class PosePrior:
+    """A Gaussian prior on a pose, as a camera position and an orientation.
+
+    Residuals: the camera centre (world, metres) minus ``centre_xyz`` over ``sigma_m``, and
+    the rotation vector of ``R R_prior^T`` (radians) over ``sigma_rad``.
+
+    Attributes:
+        cam_from_world: (4, 4) the prior's pose.
+        sigma_m: Standard deviation of the position, metres.
+        sigma_rad: Standard deviation of the orientation, radians.
+    """
+
+    cam_from_world: np.ndarray
+    sigma_m: float
+    sigma_rad: float
+
+
 def refine_rgbd(
     cam_from_world: np.ndarray,
     points_world: np.ndarray,
@@ -191,13 +209,17 @@ def refine_rgbd(
     iterations: int = 10,
     inlier_px: float = 4.0,
     inlier_sigmas: float = 3.0,
+    prior: PosePrior | None = None,
+    tolerance: float = 1e-7,
+    weights: np.ndarray | None = None,
 ) -> RefinedPose:
     """Refine a pose on reprojection and depth residuals jointly (robust Gauss-Newton).
 
     Residuals, each divided by its expected noise: ``(u, v)`` reprojection error over
     ``pixel_sigma`` for every correspondence, and ``z_predicted - z_measured`` over
     ``depth_sigma_m(z_measured)`` (times ``depth_weight``) where the keypoint has a depth.
-    Huber weights (threshold ``huber`` in those units) keep outliers from pulling.
+    Huber weights (threshold ``huber`` in those units) keep outliers from pulling. An optional
+    ``prior`` adds its six residuals (not robustified).
 
     Args:
         cam_from_world: (4, 4) initial pose.
@@ -212,6 +234,10 @@ def refine_rgbd(
         iterations: At most this many Gauss-Newton steps.
         inlier_px: Reprojection error of an inlier (for the returned masks).
         inlier_sigmas: Depth error of a depth inlier, in standard deviations.
+        prior: A prior on the pose (e.g. a motion model's prediction), or None.
+        tolerance: Stop when a step turns by less than this (radians) and moves by less
+            (metres).
+        weights: (N,) weight of each correspondence's residuals (None: all 1).
 
     Returns:
         The refined pose and its inlier masks. The initial pose is returned unchanged when
@@ -223,6 +249,9 @@ def refine_rgbd(
     usable = np.isfinite(points_world).all(axis=1)
     has_depth = usable & np.isfinite(measured) & (depth_weight > 0)
     depth_scale = np.where(has_depth, depth_weight / depth_sigma_m(np.nan_to_num(measured)), 0.0)
+    measured_or_zero = np.nan_to_num(measured)
+    row_weights = np.ones(len(points_world)) if weights is None else np.asarray(weights, float)
+    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
     pose = np.array(cam_from_world, dtype=np.float64)
     steps = 0
     for _ in range(iterations):
@@ -232,42 +261,45 @@ def refine_rgbd(
             break
         x, y, z = points_cam[front].T
         inverse = 1.0 / z
-        u = camera.fx * x * inverse + camera.cx
-        v = camera.fy * y * inverse + camera.cy
-        # Jacobians of (u, v, z) with respect to a left perturbation
-        # exp([omega, t]) of cam_from_world: d point = -[point]x omega + t.
-        zeros = np.zeros_like(z)
-        du_dp = np.stack([camera.fx * inverse, zeros, -camera.fx * x * inverse**2], axis=1)
-        dv_dp = np.stack([zeros, camera.fy * inverse, -camera.fy * y * inverse**2], axis=1)
-        dz_dp = np.stack([zeros, zeros, np.ones_like(z)], axis=1)
-        point = np.stack([x, y, z], axis=1)
-
-        def twist_jacobian(d_dp: np.ndarray, point: np.ndarray = point) -> np.ndarray:
-            # d/d omega of (d_dp . (omega x p)) = p x d_dp; d/dt = d_dp.
-            return np.hstack([np.cross(point, d_dp), d_dp])
-
+        a, b = fx * inverse, fy * inverse
+        c, e = -a * x * inverse, -b * y * inverse
         rows_uv = keypoints_uv[front]
-        residual_u = (u - rows_uv[:, 0]) / pixel_sigma
-        residual_v = (v - rows_uv[:, 1]) / pixel_sigma
+        residual_u = (fx * x * inverse + cx - rows_uv[:, 0]) / pixel_sigma
+        residual_v = (fy * y * inverse + cy - rows_uv[:, 1]) / pixel_sigma
         scale_z = depth_scale[front]
-        residual_z = np.where(scale_z > 0, (z - np.nan_to_num(measured[front])) * scale_z, 0.0)
-        jacobian = np.vstack(
-            [
-                twist_jacobian(du_dp) / pixel_sigma,
-                twist_jacobian(dv_dp) / pixel_sigma,
-                twist_jacobian(dz_dp) * scale_z[:, None],
-            ]
-        )
-        residual = np.concatenate([residual_u, residual_v, residual_z])
+        residual_z = (z - measured_or_zero[front]) * scale_z
+        # Jacobians of (u, v, z) with respect to a left perturbation exp([omega, t]) of
+        # cam_from_world (d point = omega x point + t): d/d omega = point x (d/d point).
+        count = len(z)
+        jacobian_u = np.empty((count, 6))
+        jacobian_u[:, 0], jacobian_u[:, 1], jacobian_u[:, 2] = y * c, z * a - x * c, -y * a
+        jacobian_u[:, 3], jacobian_u[:, 4], jacobian_u[:, 5] = a, 0.0, c
+        jacobian_v = np.empty((count, 6))
+        jacobian_v[:, 0], jacobian_v[:, 1], jacobian_v[:, 2] = y * e - z * b, -x * e, x * b
+        jacobian_v[:, 3], jacobian_v[:, 4], jacobian_v[:, 5] = 0.0, b, e
+        jacobian_z = np.zeros((count, 6))
+        jacobian_z[:, 0], jacobian_z[:, 1], jacobian_z[:, 5] = y, -x, 1.0
         # Huber weights: a match is downweighted by its reprojection error as a whole.
         pixel_error = np.hypot(residual_u, residual_v)
         weight_uv = np.where(pixel_error <= huber, 1.0, huber / np.maximum(pixel_error, 1e-12))
         magnitude_z = np.abs(residual_z)
         weight_z = np.where(magnitude_z <= huber, 1.0, huber / np.maximum(magnitude_z, 1e-12))
-        weight = np.concatenate([weight_uv, weight_uv, weight_z])
-        weighted = jacobian * weight[:, None]
-        normal = weighted.T @ jacobian
-        gradient = weighted.T @ residual
+        weight_uv = weight_uv * row_weights[front] / pixel_sigma**2
+        weight_z = weight_z * row_weights[front] * scale_z**2
+        weighted_u = jacobian_u * weight_uv[:, None]
+        weighted_v = jacobian_v * weight_uv[:, None]
+        weighted_z = jacobian_z * weight_z[:, None]
+        normal = weighted_u.T @ jacobian_u + weighted_v.T @ jacobian_v + weighted_z.T @ jacobian_z
+        # The weights hold both factors of 1 / sigma: the residuals enter unscaled.
+        gradient = (
+            weighted_u.T @ (residual_u * pixel_sigma)
+            + weighted_v.T @ (residual_v * pixel_sigma)
+            + weighted_z.T @ (z - measured_or_zero[front])
+        )
+        if prior is not None:
+            prior_normal, prior_gradient = _prior_terms(pose, prior)
+            normal = normal + prior_normal
+            gradient = gradient + prior_gradient
         try:
             step = -np.linalg.solve(normal + 1e-9 * np.eye(6), gradient)
         except np.linalg.LinAlgError:
@@ -275,7 +307,7 @@ def refine_rgbd(
         update = pose_from_rt(cv2.Rodrigues(step[:3].reshape(3, 1))[0], step[3:])
         pose = update @ pose
         steps += 1
-        if np.linalg.norm(step[:3]) < 1e-7 and np.linalg.norm(step[3:]) < 1e-7:
+        if np.linalg.norm(step[:3]) < tolerance and np.linalg.norm(step[3:]) < tolerance:
             break
     points_cam = points_world @ pose[:3, :3].T + pose[:3, 3]
     front = usable & (points_cam[:, 2] > 1e-3)
@@ -294,6 +326,27 @@ def refine_rgbd(
             & (np.abs(points_cam[:, 2] - measured) < inlier_sigmas * depth_sigma_m(measured))
         )
     return RefinedPose(pose, reprojection, depth_ok, steps)
+
+
+def _prior_terms(pose: np.ndarray, prior: PosePrior) -> tuple[np.ndarray, np.ndarray]:
+    """Normal-equation terms (6, 6) and (6,) of a ``PosePrior`` at ``pose``.
+
+    Under the left perturbation ``exp([omega, t]) pose``, the camera centre moves by
+    ``-R^T t`` (to first order; a rotation about the camera's own centre leaves it), and the
+    rotation vector of ``R R_prior^T`` by ``omega``.
+    """
+    rotation, translation = pose[:3, :3], pose[:3, 3]
+    prior_rotation = prior.cam_from_world[:3, :3]
+    centre = -rotation.T @ translation
+    prior_centre = -prior_rotation.T @ prior.cam_from_world[:3, 3]
+    residual_rotation = cv2.Rodrigues(rotation @ prior_rotation.T)[0][:, 0]
+    jacobian = np.zeros((6, 6))
+    jacobian[:3, :3] = np.eye(3) / prior.sigma_rad
+    jacobian[3:, 3:] = -rotation.T / prior.sigma_m
+    residual = np.concatenate(
+        [residual_rotation / prior.sigma_rad, (centre - prior_centre) / prior.sigma_m]
+    )
+    return jacobian.T @ jacobian, jacobian.T @ residual
 
 
 def world_from_cam_of(cam_from_world: np.ndarray) -> np.ndarray:

@@ -17,13 +17,20 @@ DESCRIPTOR_BYTES = 32
 
 @dataclass(frozen=True)
 class Camera:
-    """A pinhole camera without distortion.
+    """A pinhole camera, with the lens distortion of its raw images.
+
+    Distortion follows OpenCV's model (Brown-Conrady: radial ``k1``, ``k2``, ``k3`` and
+    tangential ``p1``, ``p2`` on normalised coordinates; the order of OpenCV's
+    ``distCoeffs``), all 0 by default. It describes the raw images only: keypoints are
+    undistorted right after ORB (``features.undistort_keypoints``) and depth is registered to
+    the undistorted image, so everything downstream is the pinhole ``fx, fy, cx, cy``.
 
     Attributes:
         width: Image width in pixels.
         height: Image height in pixels.
         fx, fy: Focal lengths in pixels.
         cx, cy: Principal point in pixels.
+        k1, k2, p1, p2, k3: Distortion coefficients (dimensionless).
     """
 
     width: int
@@ -32,6 +39,11 @@ class Camera:
     fy: float
     cx: float
     cy: float
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+    k3: float = 0.0
 
     def matrix(self) -> np.ndarray:
         """The 3x3 intrinsic matrix K as float64."""
@@ -39,8 +51,22 @@ class Camera:
             [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
         )
 
+    @property
+    def distortion(self) -> np.ndarray:
+        """(5,) float64 ``k1, k2, p1, p2, k3``, OpenCV's ``distCoeffs``."""
+        return np.array([self.k1, self.k2, self.p1, self.p2, self.k3], dtype=np.float64)
+
+    @property
+    def has_distortion(self) -> bool:
+        return any(value != 0.0 for value in (self.k1, self.k2, self.p1, self.p2, self.k3))
+
+    def pinhole(self) -> Camera:
+        """The same intrinsics without distortion (the camera of undistorted images)."""
+        return Camera(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
+
     def scaled(self, factor: float) -> Camera:
-        """The same camera for an image resized by ``factor`` (pixel centres kept)."""
+        """The same camera for an image resized by ``factor`` (pixel centres kept; distortion,
+        a function of normalised coordinates, is unchanged)."""
         return Camera(
             width=round(self.width * factor),
             height=round(self.height * factor),
@@ -48,7 +74,23 @@ class Camera:
             fy=self.fy * factor,
             cx=(self.cx + 0.5) * factor - 0.5,
             cy=(self.cy + 0.5) * factor - 0.5,
+            k1=self.k1,
+            k2=self.k2,
+            p1=self.p1,
+            p2=self.p2,
+            k3=self.k3,
         )
+
+
+POSES_OF = ("color", "depth")
+
+
+def _inverse_rigid(pose: np.ndarray) -> np.ndarray:
+    rotation, translation = pose[:3, :3], pose[:3, 3]
+    inverse = np.eye(4)
+    inverse[:3, :3] = rotation.T
+    inverse[:3, 3] = -rotation.T @ translation
+    return inverse
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,12 +103,20 @@ class CameraRig:
     are the depth camera's. Inside cloudvslam every pose is the colour camera's
     (``color_pose``); files take the dataset's own convention (``dataset_pose``).
 
+    ``depth`` None means the depth images are already registered to the colour images;
+    otherwise they are registered with ``depth`` and ``color_from_depth``
+    (``registration.DepthRegistration``).
+
     Attributes:
         color: The colour camera (the images ORB runs on).
         depth: The depth camera, when the depth images are not registered to colour.
         color_from_depth: (4, 4) float64 transform from depth to colour camera coordinates,
             or None for identity.
         poses_of: ``color`` or ``depth``: which camera the dataset's poses describe.
+
+    Raises:
+        ValueError: If ``poses_of`` is unknown or ``color_from_depth`` is not a finite rigid
+            (4, 4) transform.
     """
 
     color: Camera
@@ -74,31 +124,79 @@ class CameraRig:
     color_from_depth: np.ndarray | None = None
     poses_of: str = "color"
 
+    def __post_init__(self) -> None:
+        if self.poses_of not in POSES_OF:
+            raise ValueError(f"poses_of {self.poses_of!r} is not one of {', '.join(POSES_OF)}")
+        if self.color_from_depth is not None:
+            transform = np.array(self.color_from_depth, dtype=np.float64)
+            rotation = transform[:3, :3] if transform.shape == (4, 4) else None
+            if (
+                rotation is None
+                or not np.all(np.isfinite(transform))
+                or np.abs(rotation.T @ rotation - np.eye(3)).max() > 1e-6
+                or abs(np.linalg.det(rotation) - 1.0) > 1e-6
+                or not np.allclose(transform[3], [0.0, 0.0, 0.0, 1.0])
+            ):
+                raise ValueError(
+                    f"color_from_depth must be a finite rigid (4, 4) transform, got {transform}"
+                )
+            transform.setflags(write=False)
+            object.__setattr__(self, "color_from_depth", transform)
+
     @classmethod
     def registered(cls, camera: Camera) -> CameraRig:
         """One camera whose depth (if any) is registered to it, poses of that camera."""
         return cls(camera)
 
+    @property
+    def is_registered(self) -> bool:
+        """Whether depth images are registered to colour as they are read (nothing to do)."""
+        return self.depth is None
+
+    @property
+    def identity_convention(self) -> bool:
+        """Whether the dataset's poses are the colour camera's (no conversion)."""
+        return self.poses_of == "color" or self.color_from_depth is None
+
+    def with_color(self, camera: Camera) -> CameraRig:
+        """This rig with another colour camera (an ``--intrinsics`` override)."""
+        return CameraRig(camera, self.depth, self.color_from_depth, self.poses_of)
+
     def _depth_from_color(self) -> np.ndarray:
         if self.color_from_depth is None:
             return np.eye(4)
-        rotation, translation = self.color_from_depth[:3, :3], self.color_from_depth[:3, 3]
-        inverse = np.eye(4)
-        inverse[:3, :3] = rotation.T
-        inverse[:3, 3] = -rotation.T @ translation
-        return inverse
+        return _inverse_rigid(self.color_from_depth)
 
     def color_pose(self, world_from_dataset_camera: np.ndarray) -> np.ndarray:
-        """``world_from_color`` of a pose in the dataset's convention."""
-        if self.poses_of == "color" or self.color_from_depth is None:
+        """``world_from_color`` of a pose (4, 4), or a stack (N, 4, 4), in the dataset's
+        convention."""
+        if self.identity_convention:
             return world_from_dataset_camera
         return world_from_dataset_camera @ self._depth_from_color()
 
     def dataset_pose(self, world_from_color: np.ndarray) -> np.ndarray:
-        """A colour-camera pose in the dataset's convention (what its ground truth describes)."""
-        if self.poses_of == "color" or self.color_from_depth is None:
+        """A colour-camera pose (4, 4), or a stack (N, 4, 4), in the dataset's convention (what
+        its ground truth describes)."""
+        if self.identity_convention:
             return world_from_color
         return world_from_color @ self.color_from_depth
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, CameraRig):
+            return NotImplemented
+        transforms_equal = (self.color_from_depth is None and other.color_from_depth is None) or (
+            self.color_from_depth is not None
+            and other.color_from_depth is not None
+            and np.array_equal(self.color_from_depth, other.color_from_depth)
+        )
+        return (
+            self.color == other.color
+            and self.depth == other.depth
+            and self.poses_of == other.poses_of
+            and transforms_equal
+        )
+
+    __hash__ = None  # type: ignore[assignment]
 
 
 @dataclass
@@ -109,10 +207,12 @@ class Frame:
         index: Position of the frame in its sequence (0-based, before any selection).
         timestamp_ns: Capture time in integer nanoseconds.
         color_bgr: Colour image, (H, W, 3) uint8 in OpenCV's BGR order.
-        camera: Intrinsics of the colour image.
-        depth_m: Depth registered to the colour image, (H, W) float32 metres; NaN where
-            invalid. None when the sequence has no depth (or it was not requested).
-        world_from_cam: Ground-truth pose (4, 4) float64, or None.
+        camera: The colour camera (with the distortion of ``color_bgr``).
+        depth_m: Depth registered to the undistorted colour image (the pinhole of
+            ``camera``), (H, W) float32 metres; NaN where invalid. None when the sequence
+            has no depth (or it was not requested).
+        world_from_cam: Ground-truth pose (4, 4) float64 of the colour camera (converted
+            from the dataset's convention through its ``CameraRig``), or None.
         source: Where the frame came from (file name), for error messages.
         color_jpeg: The colour image as the camera delivered it, when it delivers JPEG (a
             robot can send these bytes as they are), else None.
@@ -151,7 +251,7 @@ class Landmark:
     Attributes:
         id: Landmark id in the database.
         timestamp_ns: Capture time of the keyframe.
-        world_from_cam: (4, 4) float64 pose of the keyframe camera.
+        world_from_cam: (4, 4) float64 pose of the keyframe's colour camera.
         camera: Intrinsics of the keyframe.
         features: Keypoints and descriptors.
         points_world: (N, 3) float32 world coordinates of each keypoint from depth; rows of
@@ -172,12 +272,23 @@ class Landmark:
 
 @dataclass
 class QueryFeatures:
-    """What the master sends to the workers for one frame: features, not the image."""
+    """What the master sends to the workers for one frame: features, not the image.
+
+    Attributes:
+        frame_index: Index of the frame in its sequence.
+        timestamp_ns: Capture time.
+        camera: The colour camera; ``features`` are undistorted (its pinhole).
+        features: ORB keypoints and descriptors.
+        keypoint_depth_m: (N,) float64 depth of each keypoint from the frame's registered
+            depth (metres, NaN where there is none), or None for a colour-only query. A robot
+            can send these instead of its depth image.
+    """
 
     frame_index: int
     timestamp_ns: int
     camera: Camera
     features: Features
+    keypoint_depth_m: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass
@@ -274,7 +385,11 @@ class Status(StrEnum):
 
 
 class PoseSource(StrEnum):
+    """Where a frame's pose came from: PnP on the map's points, PnP and the query's own depth
+    (``rgbd``), or the best landmark's pose (the paper's output)."""
+
     PNP = "pnp"
+    RGBD = "rgbd"
     LANDMARK = "landmark"
     NONE = "none"
 

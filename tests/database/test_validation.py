@@ -66,7 +66,10 @@ def test_the_valid_database_reads(database):
 
 def corrupt(path, sql, parameters=()):
     connection = sqlite3.connect(path)
-    connection.execute(sql, parameters)
+    if ";" in sql:
+        connection.executescript(sql)
+    else:
+        connection.execute(sql, parameters)
     connection.commit()
     connection.close()
 
@@ -151,6 +154,23 @@ MUTATIONS = {
         "table landmark_words, landmark 99: no such landmark",
     ),
     "histograms without vocabulary": ("DELETE FROM vocabulary", "no vocabulary"),
+    "huge distortion": ("UPDATE cameras SET k1 = 1e300", "table cameras.*k1"),
+    "text distortion": ("UPDATE cameras SET k3 = 'barrel'", "table cameras.*k3"),
+    "no rig": ("DELETE FROM rig", "table rig is empty but there are landmarks"),
+    "rig of an unknown camera": ("UPDATE rig SET color_camera_id = 9", "table rig: unknown colour"),
+    "rig of an unknown depth camera": (
+        "UPDATE rig SET depth_camera_id = 9",
+        "table rig: unknown depth camera",
+    ),
+    "rig poses of nothing": ("UPDATE rig SET poses_of = 'lidar'", "table rig: poses_of 'lidar'"),
+    "half an extrinsic": ("UPDATE rig SET tx = 0.1", "table rig: color_from_depth: pose values"),
+    "two rigs": (
+        "CREATE TABLE rig_copy AS SELECT * FROM rig; DROP TABLE rig; "
+        "CREATE TABLE rig AS SELECT * FROM rig_copy UNION ALL SELECT 2, * FROM "
+        "(SELECT color_camera_id, depth_camera_id, tx, ty, tz, qx, qy, qz, qw, poses_of "
+        "FROM rig_copy)",
+        "table rig: more than one row",
+    ),
 }
 
 

@@ -47,11 +47,11 @@ def write_small_tum(folder: Path, name_hint: str = "") -> Path:
 
 
 def test_reads_frames_with_association_and_published_intrinsics(tmp_path):
-    folder = write_small_tum(tmp_path / "rgbd_dataset_freiburg2_desk")
+    folder = write_small_tum(tmp_path / "rgbd_dataset_freiburg3_desk")
     dataset = open_dataset(folder)
     assert isinstance(dataset, TumDataset)
     assert len(dataset) == 3
-    expected = PUBLISHED_INTRINSICS["freiburg2"]
+    expected = PUBLISHED_INTRINSICS["freiburg3"]
     assert (dataset.camera.fx, dataset.camera.cy) == (expected.fx, expected.cy)
     assert (dataset.camera.width, dataset.camera.height) == (32, 24)
     frame0 = dataset.load_frame(0)
@@ -154,3 +154,74 @@ def test_write_and_read_back_a_sequence(tmp_path):
     assert stamps.tolist() == [frame.timestamp_ns for frame in frames]
     selected = [index for index in FrameSelection.parse("1:4:2").indices(len(dataset))]
     assert selected == [1, 3]
+
+
+def write_tum_640(folder: Path, depth_raw: np.ndarray) -> Path:
+    """One 640 x 480 frame (colour noise, the given raw depth in 5000 units per metre)."""
+    folder.mkdir(parents=True)
+    (folder / "rgb").mkdir()
+    (folder / "depth").mkdir()
+    rng = np.random.default_rng(1)
+    cv2.imwrite(str(folder / "rgb" / "1.0.png"), rng.integers(0, 255, (480, 640, 3), np.uint8))
+    cv2.imwrite(str(folder / "depth" / "1.0.png"), depth_raw)
+    (folder / "rgb.txt").write_text("1.0 rgb/1.0.png\n")
+    (folder / "depth.txt").write_text("1.0 depth/1.0.png\n")
+    (folder / "groundtruth.txt").write_text("1.0 1 2 3 0 0 0 1\n")
+    return folder
+
+
+@pytest.mark.parametrize("kinect", ["freiburg1", "freiburg2", "freiburg3"])
+def test_the_rig_is_one_registered_camera_with_the_published_calibration(tmp_path, kinect):
+    """TUM: colour and depth registered by the OpenNI driver, ground truth of the colour
+    camera, the published intrinsics and distortion d0..d4 of each Kinect."""
+    folder = write_small_tum(tmp_path / f"rgbd_dataset_{kinect}_xyz")
+    dataset = open_dataset(folder)
+    rig = dataset.rig
+    assert rig.depth is None and rig.color_from_depth is None and rig.poses_of == "color"
+    assert rig.color is dataset.camera
+    published = {
+        "freiburg1": (517.3, 516.5, 318.6, 255.3, 0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
+        "freiburg2": (520.9, 521.0, 325.1, 249.7, 0.2312, -0.7849, -0.0033, -0.0001, 0.9172),
+        "freiburg3": (535.4, 539.2, 320.1, 247.6, 0.0, 0.0, 0.0, 0.0, 0.0),
+    }[kinect]
+    camera = dataset.camera
+    assert (camera.fx, camera.fy, camera.cx, camera.cy, *camera.distortion) == published
+    # Registered: a frame's pose is the file's, unchanged.
+    np.testing.assert_array_equal(dataset.load_frame(0).world_from_cam, dataset.ground_truth(0))
+
+
+def test_depth_registered_to_the_raw_image_moves_into_the_undistorted_image(tmp_path):
+    # Depth that encodes its raw pixel: 1 m + column / 1000 m + row / 100000 m (in 1/5000 m).
+    rows, columns = np.mgrid[0:480, 0:640]
+    raw = np.round((1.0 + columns / 1000 + rows / 100000) * 5000).astype(np.uint16)
+    dataset = open_dataset(write_tum_640(tmp_path / "rgbd_dataset_freiburg1_desk", raw))
+    camera = dataset.camera
+    assert camera.has_distortion
+    depth = dataset.load_frame(0).depth_m
+    from cloudvslam.features import distort_points
+
+    # A pixel of the undistorted image holds the depth of the raw pixel the lens put it on.
+    for u, v in ((20, 20), (320, 240), (600, 450), (100, 400)):
+        raw_u, raw_v = np.rint(distort_points(np.array([[u, v]], float), camera)[0]).astype(int)
+        if 0 <= raw_u < 640 and 0 <= raw_v < 480:
+            assert depth[v, u] == pytest.approx(raw[raw_v, raw_u] / 5000, abs=1e-6)
+    # fr1's barrel distortion: the undistorted corners lie outside the raw image.
+    assert np.isnan(depth[0, 0]) and np.isfinite(depth[240, 320])
+
+
+def test_camera_file_gives_a_pinhole_rig_and_a_rig_file_wins(tmp_path):
+    from cloudvslam.datasets import write_rig_file
+    from cloudvslam.datasets.intrinsics import write_camera_file
+    from cloudvslam.types import CameraRig
+
+    folder = write_small_tum(tmp_path / "freiburg1")
+    camera = Camera(32, 24, 30.0, 30.0, 15.5, 11.5)
+    write_camera_file(folder, camera)
+    dataset = open_dataset(folder)
+    assert dataset.rig == CameraRig.registered(camera)
+    distorted = Camera(32, 24, 30.0, 30.0, 15.5, 11.5, k1=-0.1, k2=0.02)
+    write_camera_file(folder, distorted)
+    assert open_dataset(folder).camera == distorted
+    rig = CameraRig(camera, Camera(32, 24, 33.0, 33.0, 16.0, 12.0), np.eye(4), "depth")
+    write_rig_file(folder / "rig.json", rig)
+    assert open_dataset(folder).rig == rig

@@ -796,7 +796,7 @@ def check_heartbeat(text: str) -> None:
 
 @st.composite
 def _image_message(draw) -> SimpleNamespace:
-    from cloudvslam.ros.image import ENCODINGS
+    from cloudvslam.images import ENCODINGS
 
     integer = st.one_of(
         st.integers(-2, 40),
@@ -840,7 +840,7 @@ def _image_message(draw) -> SimpleNamespace:
 
 
 def check_image_message(message: SimpleNamespace) -> None:
-    from cloudvslam.ros.image import (
+    from cloudvslam.images import (
         bgr_or_grey_from_message,
         depth_from_message,
         image_from_message,
@@ -889,7 +889,7 @@ def _compressed_message(draw) -> SimpleNamespace:
 
 
 def check_compressed_message(message: SimpleNamespace) -> None:
-    from cloudvslam.ros.image import image_from_compressed
+    from cloudvslam.images import image_from_compressed
 
     image = image_from_compressed(message, "fuzz")
     assert image.dtype in (np.uint8, np.uint16) and image.ndim in (2, 3)
@@ -897,7 +897,7 @@ def check_compressed_message(message: SimpleNamespace) -> None:
 
 @st.composite
 def _image_for_encoding(draw) -> tuple[str, np.ndarray, int]:
-    from cloudvslam.ros.image import ENCODINGS
+    from cloudvslam.images import ENCODINGS
 
     encoding = draw(st.sampled_from(sorted(ENCODINGS)))
     layout = ENCODINGS[encoding]
@@ -915,7 +915,7 @@ def _image_for_encoding(draw) -> tuple[str, np.ndarray, int]:
 
 
 def check_image_round_trip(value: tuple[str, np.ndarray, int]) -> None:
-    from cloudvslam.ros.image import fill_image_message, image_from_message
+    from cloudvslam.images import fill_image_message, image_from_message
 
     encoding, array, padding = value
     message = SimpleNamespace(height=0, width=0, encoding="", is_bigendian=0, step=0, data=b"")

@@ -141,6 +141,8 @@ def test_a_corrupt_page_that_repeats_rows_ends_the_read_instead_of_filling_memor
         spec.loader.exec_module(sys.modules[name])
     targets = sys.modules[name]
     patch = b"\xeb\xc8\x9c\x148\x14\x0e\xce#^\x8f\xa0\x9d;\x08\x91S]\xcc\xac$\x86"
+    # The patch ends a page and overwrites the next one's b-tree header: at 131071 in the base
+    # database of schema 2, at 24575 in that of schema 3 (found again by scanning every offset).
     # Once an endless read (16 GB a minute); now an error (bench_fuzz times every input).
     with pytest.raises(DatabaseError, match=r"map\.db: table landmarks: row \d+ returned again"):
-        targets.check_database_file([("overwrite", 131071, patch)])
+        targets.check_database_file([("overwrite", 24575, patch)])

@@ -17,7 +17,7 @@ class NoTruth:
     def __init__(self, inner) -> None:
         self.inner = inner
         self.path, self.format_name, self.layout_hint = inner.path, inner.format_name, ""
-        self.camera, self.has_depth = inner.camera, inner.has_depth
+        self.camera, self.rig, self.has_depth = inner.camera, inner.rig, inner.has_depth
         self.loaded: list[int] = []
 
     def __len__(self) -> int:
@@ -40,9 +40,13 @@ class NoTruth:
 
 
 def positions_of(dataset, result) -> np.ndarray:
-    """(K, 3) ground-truth positions of a mapping result's keyframes (read by the test)."""
+    """(K, 3) ground-truth positions of a mapping result's keyframes (read by the test), of
+    the colour camera (mapping estimates colour-camera poses)."""
     return np.array(
-        [dataset.ground_truth(k.observation.frame_index)[:3, 3] for k in result.keyframes]
+        [
+            dataset.rig.color_pose(dataset.ground_truth(k.observation.frame_index))[:3, 3]
+            for k in result.keyframes
+        ]
     )
 
 

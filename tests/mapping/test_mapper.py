@@ -161,3 +161,15 @@ def test_cli_builds_with_slam_and_exports(small_room, tmp_path):
     result = runner.invoke(app, ["db", "export-poses", str(out), str(tmp_path / "poses.txt")])
     assert result.exit_code == 0, result.output
     assert len(read_trajectory(tmp_path / "poses.txt")[0]) > 0
+
+
+def test_an_empty_selection_is_an_error_and_writes_nothing(small_room, tmp_path):
+    from cloudvslam.database import build_database
+    from cloudvslam.datasets import FrameSelection, open_dataset
+    from cloudvslam.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="holds no frame"):
+        build_database(
+            open_dataset(small_room), tmp_path / "map.db", selection=FrameSelection(5, 5)
+        )
+    assert not (tmp_path / "map.db").exists()

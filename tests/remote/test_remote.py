@@ -198,3 +198,32 @@ def test_a_camera_process_feeds_every_frame_in_real_time(
     assert sum(result.status is Status.OK for result in record.results) >= 36
     assert all(result.timings_ms["end_to_end"] < 1000 for result in record.results)
     assert not player.memory_path.exists()  # the ring is removed with the camera
+
+
+def test_frames_carry_their_depth_losslessly_and_bad_depth_is_a_protocol_error():
+    from cloudvslam.features import FeatureExtractor
+    from cloudvslam.remote.protocol import ProtocolError, decode_frame, encode_frame, frame_message
+    from cloudvslam.rgbd_pose import keypoint_depths
+    from cloudvslam.types import Camera, Frame
+
+    rng = np.random.default_rng(3)
+    camera = Camera(160, 120, 150.0, 150.0, 80.0, 60.0)
+    image = (rng.random((120, 160, 3)) * 255).astype(np.uint8)
+    depth = (0.5 + 3 * rng.random((120, 160))).astype(np.float32)
+    depth[:10] = np.nan  # holes stay holes
+    frame = Frame(7, 70, image, camera, depth_m=depth)
+    extractor = FeatureExtractor()
+    sent = frame_message(frame, None, True, "png", extractor)
+    received = decode_frame(encode_frame(sent))
+    expected = keypoint_depths(received.features.keypoints_uv, depth, camera)
+    np.testing.assert_array_equal(received.keypoint_depth_m, expected)
+    assert np.isfinite(expected).sum() > 10
+    received = decode_frame(encode_frame(frame_message(frame, None, True, "png")))
+    np.testing.assert_array_equal(received.depth_m, depth)  # NaN compares equal here
+    no_depth = Frame(7, 70, image, camera)
+    assert decode_frame(encode_frame(frame_message(no_depth, None, True, "png"))).depth_m is None
+    body = encode_frame(frame_message(frame, None, True, "png"))
+    with pytest.raises(ProtocolError, match="depth"):
+        decode_frame(body[:-5])  # truncated depth
+    with pytest.raises(ProtocolError, match="depth"):
+        decode_frame(body[:-40] + b"\x00" * 40)  # corrupt zlib stream

@@ -52,6 +52,15 @@ def _ros(
     return SearchBackend(transport, networked=True)
 
 
+def _ros2(
+    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
+) -> SearchBackend:
+    from cloudvslam.ros2.backend import Ros2Transport
+
+    transport = Ros2Transport.from_settings(settings, task_settings, landmarks)
+    return SearchBackend(transport, networked=True)
+
+
 # Explicit registry: backend name -> factory. Factories import their transport when called,
 # so that the core never imports Ray or ROS.
 BACKENDS: dict[str, BackendFactory] = {
@@ -59,6 +68,7 @@ BACKENDS: dict[str, BackendFactory] = {
     "process": _process,
     "ray": _ray,
     "ros": _ros,
+    "ros2": _ros2,
 }
 
 

@@ -2,8 +2,8 @@
 
 Library code raises ``CloudVslamError`` subclasses; ``main`` turns them into one red line and
 exit code 1 (evo's ``launch()`` pattern). The commands live in ``data`` (scenes, databases),
-``run`` (localize, evaluate, demo, fleet) and ``cloud`` (serve, camera); ``ros`` and
-``cluster`` are the ROS and Ray groups of their own packages.
+``run`` (localize, evaluate, demo, fleet) and ``cloud`` (serve, camera); ``ros``, ``ros2``
+and ``cluster`` are the ROS 1, ROS 2 and Ray groups of their own packages.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from cloudvslam.cli.apps import app, db_app
 from cloudvslam.cli.common import error_console, say
 from cloudvslam.errors import CloudVslamError
 from cloudvslam.ros.cli import app as ros_app
+from cloudvslam.ros2.cli import app as ros2_app
 
 # The commands, in the order of the data flow: data and maps, localization, the cloud side.
 app.command()(data.synth)
@@ -37,6 +38,7 @@ app.command()(cloud.serve)
 app.command()(cloud.camera)
 # Front-ends in their own modules; importing them imports neither rospy nor ray.
 app.add_typer(ros_app, name="ros")
+app.add_typer(ros2_app, name="ros2")
 app.add_typer(cluster_app, name="cluster")
 
 

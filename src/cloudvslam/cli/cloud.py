@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
 import typer
 
@@ -15,37 +15,29 @@ from cloudvslam.cli.common import (
 )
 from cloudvslam.errors import ConfigError
 from cloudvslam.flags import (
-    ConfigOption,
     FramesOption,
     IntrinsicsOption,
+    LocalizationFlags,
+    localization_options,
     parse_intrinsics,
     parse_selection,
 )
 
-if TYPE_CHECKING:
-    pass
 
-
+@localization_options
 def serve(
     db: Annotated[Path, typer.Option("--db", help="Landmark database.")],
+    localization: LocalizationFlags,
     listen: Annotated[
         str, typer.Option(help="HOST:PORT to listen on (0.0.0.0 opens it to the network).")
     ] = "127.0.0.1:7447",
-    backend: Annotated[
-        str | None, typer.Option(help="Where the search runs: inline, process, ray, ros.")
-    ] = None,
-    workers: Annotated[int | None, typer.Option(help="Workers of the backend.")] = None,
-    address: Annotated[str | None, typer.Option(help="ray: the cluster's address.")] = None,
-    config: ConfigOption = None,
 ) -> None:
     """The master in the cloud: robots send frames (`localize --backend remote`), get poses."""
     from cloudvslam.remote.client import DEFAULT_PORT
     from cloudvslam.remote.protocol import parse_address
     from cloudvslam.remote.server import serve as serve_robots
 
-    settings = localization_config(
-        config, {"backend.name": backend, "backend.workers": workers, "backend.address": address}
-    )
+    settings = localization_config(localization.config, localization.overrides())
     if settings.backend.name == "remote":
         raise ConfigError("serve runs the search itself: --backend inline, process, ray or ros")
     host, port = parse_address(listen, DEFAULT_PORT)

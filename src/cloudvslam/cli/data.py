@@ -19,8 +19,10 @@ from cloudvslam.cli.common import (
 )
 from cloudvslam.flags import (
     ConfigOption,
+    DatasetFlags,
     FramesOption,
     IntrinsicsOption,
+    dataset_options,
     parse_intrinsics,
     parse_selection,
 )
@@ -69,9 +71,13 @@ def synth(
     )
 
 
+@dataset_options
 def build_db(
-    dataset: Annotated[Path, typer.Argument(help="Dataset folder (TUM RGB-D or 7-Scenes layout).")],
+    dataset: Annotated[
+        Path, typer.Argument(help="Dataset: TUM RGB-D or 7-Scenes folder, ROS 1 or ROS 2 bag.")
+    ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Database file to write.")],
+    reading: DatasetFlags,
     frames: FramesOption = None,
     rate: Annotated[
         float | None, typer.Option(help="Keyframes per second (default 2, the paper's).")
@@ -120,7 +126,7 @@ def build_db(
     )
     selection = parse_selection(frames)  # flags are checked before any work
     mapping = settings_from_file(config)
-    source = open_dataset(dataset, parse_intrinsics(intrinsics))
+    source = open_dataset(dataset, parse_intrinsics(intrinsics), **reading.open_options())
     with phase_progress() as update:
         summary = build_database(
             source, out, build_config, selection, force, update, poses=poses, mapping=mapping
@@ -144,9 +150,11 @@ def _report_skipped(skipped: list[str]) -> None:
         say(error_console, "skipped", "yellow", reason)
 
 
+@dataset_options
 def db_add(
     database: Annotated[Path, typer.Argument(help="Existing database file.")],
     dataset: Annotated[Path, typer.Argument(help="Dataset with the new pass.")],
+    reading: DatasetFlags,
     frames: FramesOption = None,
     rate: Annotated[
         float | None, typer.Option(help="Keyframes per second (the database's).")
@@ -167,7 +175,7 @@ def db_add(
 
     selection = parse_selection(frames)
     mapping = settings_from_file(config)
-    source = open_dataset(dataset, parse_intrinsics(intrinsics))
+    source = open_dataset(dataset, parse_intrinsics(intrinsics), **reading.open_options())
     with phase_progress() as update:
         summary = add_to_database(
             source, database, selection, rate, update, poses=poses, mapping=mapping

@@ -18,9 +18,12 @@ from cloudvslam.cli.common import (
 )
 from cloudvslam.errors import ConfigError
 from cloudvslam.flags import (
-    ConfigOption,
+    DatasetFlags,
     FramesOption,
     IntrinsicsOption,
+    LocalizationFlags,
+    dataset_options,
+    localization_options,
     parse_intrinsics,
     parse_selection,
 )
@@ -29,23 +32,17 @@ if TYPE_CHECKING:
     from cloudvslam.evaluation import Evaluation
 
 
+@localization_options
+@dataset_options
 def localize(
     dataset: Annotated[
         Path, typer.Argument(help="Dataset with the query frames (and their ground truth).")
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Results folder.")],
+    localization: LocalizationFlags,
+    reading: DatasetFlags,
     db: Annotated[
         Path | None, typer.Option("--db", help="Landmark database (not needed with remote).")
-    ] = None,
-    backend: Annotated[
-        str | None,
-        typer.Option(
-            help="inline, process, ray, ros; remote: send frames to `cloudvslam serve` at "
-            "--address."
-        ),
-    ] = None,
-    workers: Annotated[
-        int | None, typer.Option(help="Parallel workers of the backend (default 9).")
     ] = None,
     frames: FramesOption = None,
     realtime: Annotated[
@@ -58,43 +55,6 @@ def localize(
     rate: Annotated[
         float | None, typer.Option(help="Playback speed factor for --realtime.")
     ] = None,
-    pose: Annotated[
-        str | None, typer.Option(help="auto, pnp (6-DoF) or landmark (the paper's).")
-    ] = None,
-    radius: Annotated[
-        float | None, typer.Option(help="Half-size of the first neighbourhood, metres.")
-    ] = None,
-    max_failures: Annotated[
-        int | None, typer.Option(help="Neighbourhood rounds before the full search.")
-    ] = None,
-    min_inliers: Annotated[
-        int | None, typer.Option(help="Inliers the best candidate needs.")
-    ] = None,
-    deadline_ms: Annotated[float | None, typer.Option(help="Per-frame search deadline.")] = None,
-    address: Annotated[
-        str | None,
-        typer.Option(help="ray: cluster address; remote: HOST:PORT of `cloudvslam serve`."),
-    ] = None,
-    retrieval: Annotated[
-        str | None,
-        typer.Option(help="Bag-of-words retrieval before matching: auto, always or never."),
-    ] = None,
-    retrieval_top_k: Annotated[
-        int | None, typer.Option(help="Landmarks retrieval keeps in a neighbourhood round.")
-    ] = None,
-    relocalization_top_k: Annotated[
-        int | None, typer.Option(help="Landmarks retrieval keeps in a whole-database round.")
-    ] = None,
-    extract_on: Annotated[
-        str | None,
-        typer.Option(help="ray, remote: ORB here (send features) or in the cloud (send images)."),
-    ] = None,
-    image_codec: Annotated[
-        str | None, typer.Option(help="--extract-on cloud: jpeg, png or raw images.")
-    ] = None,
-    in_flight: Annotated[
-        int | None, typer.Option(help="remote: frames sent before their results are back.")
-    ] = None,
     camera: Annotated[
         Path | None,
         typer.Option(help="Take frames from `cloudvslam camera --socket PATH` (real time)."),
@@ -102,43 +62,20 @@ def localize(
     force: Annotated[
         bool, typer.Option(help="Replace an existing results folder cloudvslam wrote.")
     ] = False,
-    map_mode: Annotated[
-        str | None,
-        typer.Option(help="ray: ship the map through the object store, or read --db per node."),
-    ] = None,
-    node_resource: Annotated[
-        str | None, typer.Option(help="ray: only nodes with this custom resource get workers.")
-    ] = None,
     no_prior: Annotated[
         bool, typer.Option("--no-prior", help="Search every frame as if just switched on.")
     ] = False,
-    config: ConfigOption = None,
     intrinsics: IntrinsicsOption = None,
 ) -> None:
     """Phase 2: localize each frame against the database; write trajectory, log, metrics, plot."""
     from cloudvslam.pipeline import localize_dataset
 
     settings = localization_config(
-        config,
+        localization.config,
         {
-            "backend.name": backend,
-            "backend.workers": workers,
-            "backend.deadline_ms": deadline_ms,
-            "backend.address": address,
+            **localization.overrides(),
             "playback.realtime": realtime,
             "playback.rate": rate,
-            "pose.mode": pose,
-            "search.radius_m": radius,
-            "search.max_failures": max_failures,
-            "search.min_inliers": min_inliers,
-            "retrieval.mode": retrieval,
-            "retrieval.top_k": retrieval_top_k,
-            "retrieval.full_top_k": relocalization_top_k,
-            "backend.extract_on": extract_on,
-            "backend.image_codec": image_codec,
-            "backend.map_mode": map_mode,
-            "backend.node_resource": node_resource,
-            "backend.in_flight": in_flight,
         },
     )
     selection, cameras = parse_selection(frames), parse_intrinsics(intrinsics)
@@ -154,6 +91,7 @@ def localize(
             update,
             camera_socket=camera,
             force=force,
+            open_options=reading.open_options(),
         )
     if run.evaluation is None:
         statuses = ", ".join(f"{k} {v}" for k, v in sorted(run.config["run"]["statuses"].items()))
@@ -174,12 +112,20 @@ def evaluate(
         Path | None, typer.Option("--json", help="Also write the metrics as JSON here.")
     ] = None,
     intrinsics: IntrinsicsOption = None,
+    align: Annotated[
+        bool,
+        typer.Option(
+            "--align/--no-align",
+            help="Fit one rigid transform of the run onto the ground truth before scoring "
+            "(for maps whose frame is arbitrary).",
+        ),
+    ] = False,
 ) -> None:
-    """Compare a run with ground truth: errors, success rates, latency, throughput, drops."""
+    """Compare a run with ground truth: errors, RPE, success rates, latency, throughput, drops."""
     from cloudvslam.pipeline import evaluate_path
     from cloudvslam.results import write_json
 
-    evaluation = evaluate_path(run, gt, parse_intrinsics(intrinsics))
+    evaluation = evaluate_path(run, gt, parse_intrinsics(intrinsics), align)
     print_evaluation(evaluation, title=f"{run} against {gt}")
     if json_out:
         write_json(json_out, evaluation.to_dict())
@@ -203,7 +149,21 @@ def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
     add("ATE RMSE, SE(3)-aligned (m)", value_text(evaluation.ate_aligned_rmse_m, "{:.3f}"))
     for name, share in evaluation.success_of_queries.items():
         add(f"within {name.replace('_', ', ')} (of queries)", value_text(share, "{:.1%}"))
-    add("localized frames with error > 1 m", str(evaluation.frames_over_1m))
+    add(
+        "localized frames with error > 0.5 m / > 1 m",
+        f"{evaluation.frames_over_50cm} / {evaluation.frames_over_1m}",
+    )
+    for name, rpe in (
+        ("per frame", evaluation.rpe_per_frame),
+        ("per second", evaluation.rpe_per_second),
+    ):
+        add(
+            f"RPE {name}: median translation (m) / rotation (deg), pairs",
+            f"{value_text(rpe.translation_m.median, '{:.4f}')} / "
+            f"{value_text(rpe.rotation_deg.median, '{:.2f}')}, {rpe.pairs}",
+        )
+    if evaluation.aligned:
+        add("scored after one rigid alignment", "yes")
     if evaluation.statuses:
         add("statuses", ", ".join(f"{k} {v}" for k, v in sorted(evaluation.statuses.items())))
         add(
@@ -311,14 +271,12 @@ def demo(
     console.print(f"results: {run.out}")
 
 
+@localization_options
 def fleet(
     robots: Annotated[Path, typer.Option(help="TOML file of [[robot]] entries (see docs).")],
     db: Annotated[Path, typer.Option("--db", help="Landmark database.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the robots' results.")],
-    backend: Annotated[str | None, typer.Option(help="inline, process, ray or ros.")] = None,
-    workers: Annotated[int | None, typer.Option(help="Workers of the backend.")] = None,
-    address: Annotated[str | None, typer.Option(help="ray: the cluster's address.")] = None,
-    config: ConfigOption = None,
+    localization: LocalizationFlags,
     force: Annotated[bool, typer.Option(help="Replace an earlier fleet's results.")] = False,
 ) -> None:
     """Several robots at once against one map and one backend, each with its own camera,
@@ -326,9 +284,7 @@ def fleet(
     from cloudvslam.fleet import read_robots, run_fleet
 
     specs = read_robots(robots)
-    settings = localization_config(
-        config, {"backend.name": backend, "backend.workers": workers, "backend.address": address}
-    )
+    settings = localization_config(localization.config, localization.overrides())
     if settings.backend.name == "remote":
         raise ConfigError("fleet runs the masters itself: --backend inline, process, ray or ros")
     with sigterm_as_interrupt():

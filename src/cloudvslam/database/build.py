@@ -15,8 +15,10 @@ import numpy as np
 from cloudvslam.config import BuildConfig, KeyframeSettings
 from cloudvslam.database.store import DatabaseAppender, DatabaseWriter, LandmarkDatabase
 from cloudvslam.datasets import Dataset, FrameSelection
-from cloudvslam.errors import ConfigError, DatasetError, FrameError
+from cloudvslam.datasets.rig import rig_fields
+from cloudvslam.errors import ConfigError, FrameError
 from cloudvslam.features import FeatureExtractor, points_from_depth
+from cloudvslam.geometry import invert_pose, rotation_angle_deg
 from cloudvslam.types import Frame, Landmark
 
 if TYPE_CHECKING:
@@ -44,6 +46,34 @@ def select_keyframes(timestamps_ns: Sequence[int], rate_hz: float) -> list[int]:
         if last is None or stamp - last >= period - _PERIOD_TOLERANCE_NS:
             chosen.append(position)
             last = stamp
+    return chosen
+
+
+def select_keyframes_by_motion(
+    world_from_cam: Sequence[np.ndarray | None],
+    min_distance_m: float | None,
+    min_angle_deg: float | None,
+) -> list[int]:
+    """Positions of keyframes chosen by motion: the first frame with a pose, then each frame
+    that moved at least ``min_distance_m`` from the previous keyframe or turned at least
+    ``min_angle_deg`` from it (either threshold may be None: not used). Frames without a
+    pose are never chosen."""
+    chosen: list[int] = []
+    last: np.ndarray | None = None
+    for position, pose in enumerate(world_from_cam):
+        if pose is None:
+            continue
+        if last is None:
+            chosen.append(position)
+            last = pose
+            continue
+        moved = float(np.linalg.norm(pose[:3, 3] - last[:3, 3]))
+        turned = rotation_angle_deg((invert_pose(last) @ pose)[:3, :3])
+        if (min_distance_m is not None and moved >= min_distance_m) or (
+            min_angle_deg is not None and turned >= min_angle_deg
+        ):
+            chosen.append(position)
+            last = pose
     return chosen
 
 
@@ -75,9 +105,9 @@ def resolve_pose_source(dataset: Dataset, selection: FrameSelection | None, requ
     if requested not in POSE_SOURCES:
         raise ConfigError(f"--poses {requested!r} is unknown; known: {', '.join(POSE_SOURCES)}")
     if requested == "tf":
-        from cloudvslam.datasets import RosbagDataset
+        from cloudvslam.datasets.bag import BagDataset
 
-        if not isinstance(dataset, RosbagDataset):
+        if not isinstance(dataset, BagDataset):
             raise ConfigError(
                 f"--poses tf reads a ROS bag's /tf chain; {dataset.path} is a "
                 f"{dataset.format_name} dataset"
@@ -86,31 +116,24 @@ def resolve_pose_source(dataset: Dataset, selection: FrameSelection | None, requ
         return requested
     indices = (selection or FrameSelection()).indices(len(dataset))
     if not len(indices):
-        return "gt"
+        return "gt"  # nothing to probe; the build refuses an empty selection
     return "gt" if dataset.ground_truth(indices[0]) is not None else "slam"
 
 
-def _tf_dataset(dataset: Dataset, mapping: MappingSettings | None) -> Dataset:
-    """The bag again, with its ground truth taken from the /tf chain only (no pose topic)."""
-    from cloudvslam.datasets import Intrinsics, RosbagDataset
-    from cloudvslam.mapping import MappingSettings
-
-    settings = mapping or MappingSettings()
-    camera = dataset.camera
-    reader = RosbagDataset(
-        dataset.path,
-        Intrinsics(camera.fx, camera.fy, camera.cx, camera.cy),
-        pose_topic="",  # no such topic: the reader falls back to the /tf chain
-        tf_parent=settings.tf_parent,
-        tf_child=settings.tf_child,
-    )
-    indices = range(len(reader))
-    if not any(reader.ground_truth(index) is not None for index in indices):
-        reader.close()
-        raise DatasetError(
-            f"{dataset.path}: no /tf chain from {settings.tf_parent} to {settings.tf_child}"
+def _check_selection(dataset: Dataset, selection: FrameSelection | None) -> None:
+    """Raises ConfigError if the selection holds no frame of the dataset (nothing to map)."""
+    if not len((selection or FrameSelection()).indices(len(dataset))):
+        raise ConfigError(
+            f"{dataset.path}: the selection {selection} holds no frame of its {len(dataset)}"
         )
-    return reader
+
+
+def _tf_dataset(dataset: Dataset) -> Dataset:
+    """The bag again, with its ground truth taken from the /tf chain only (no pose topic)."""
+    from cloudvslam.datasets.bag import BagDataset
+
+    assert isinstance(dataset, BagDataset)  # resolve_pose_source checked it
+    return dataset.with_pose_source("tf")
 
 
 def build_database(
@@ -142,14 +165,16 @@ def build_database(
 
     Raises:
         DatabaseError: If ``out`` exists and ``overwrite`` is false.
-        ConfigError: If ``poses`` is unknown or ``tf`` is asked of a dataset that is no bag.
+        ConfigError: If ``poses`` is unknown, ``tf`` is asked of a dataset that is no bag, or
+            the selection holds no frame.
         DatasetError: If ``slam`` finds no depth, or ``tf`` no /tf chain.
     """
     config = config or BuildConfig()
     started = time.perf_counter()
+    _check_selection(dataset, selection)
     source = resolve_pose_source(dataset, selection, poses)
     if source == "tf":
-        dataset = _tf_dataset(dataset, mapping)
+        dataset = _tf_dataset(dataset)
     metadata = {
         "source": json.dumps(
             {
@@ -180,7 +205,9 @@ def build_database(
         summary.mapping = result
         summary.skipped = list(result.summary.unreadable)
         landmarks = landmarks_of(result, 0)
-        with DatabaseWriter(out, config.features, config.keyframes, metadata, overwrite) as writer:
+        with DatabaseWriter(
+            out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
+        ) as writer:
             for done, landmark in enumerate(landmarks, start=1):
                 writer.add(landmark, _slam_source(dataset, result, done - 1))
                 summary.landmarks += 1
@@ -190,10 +217,12 @@ def build_database(
                 summary.vocabulary_words = writer.index(config.vocabulary, progress).num_words
         summary.seconds = time.perf_counter() - started
         return summary
-    keyframes, considered = _keyframes(dataset, selection, config.keyframes.rate_hz)
+    keyframes, considered = _keyframes(dataset, selection, config.keyframes)
     extractor = FeatureExtractor.from_settings(config.features)
     summary = BuildSummary(Path(out), 0, considered, len(keyframes), pose_source=source)
-    with DatabaseWriter(out, config.features, config.keyframes, metadata, overwrite) as writer:
+    with DatabaseWriter(
+        out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
+    ) as writer:
         _add_keyframes(dataset, keyframes, 0, extractor, config, writer.add, summary, progress)
         if config.vocabulary.enabled and summary.landmarks:
             summary.vocabulary_words = writer.index(config.vocabulary, progress).num_words
@@ -228,15 +257,16 @@ def add_to_database(
         ConfigError, DatasetError: As for ``build_database``.
     """
     started = time.perf_counter()
-    appender = DatabaseAppender(path)
+    appender = DatabaseAppender(path, dataset.rig)
     with LandmarkDatabase(path) as database:
         keyframe_settings = database.keyframe_settings
     if rate_hz:
         keyframe_settings = keyframe_settings.model_copy(update={"rate_hz": rate_hz})
     config = BuildConfig(features=appender.feature_settings, keyframes=keyframe_settings)
+    _check_selection(dataset, selection)
     source = resolve_pose_source(dataset, selection, poses)
     if source == "tf":
-        dataset = _tf_dataset(dataset, mapping)
+        dataset = _tf_dataset(dataset)
     if source == "slam":
         from cloudvslam.mapping import landmarks_of, load_prior_map, map_sequence
 
@@ -264,7 +294,7 @@ def add_to_database(
                     progress("keyframes", done, len(landmarks))
         summary.seconds = time.perf_counter() - started
         return summary
-    keyframes, considered = _keyframes(dataset, selection, keyframe_settings.rate_hz)
+    keyframes, considered = _keyframes(dataset, selection, keyframe_settings)
     extractor = FeatureExtractor.from_settings(appender.feature_settings)
     summary = BuildSummary(Path(path), 0, considered, len(keyframes), pose_source=source)
     with appender:
@@ -298,11 +328,22 @@ def _add_keyframes(
 
 
 def _keyframes(
-    dataset: Dataset, selection: FrameSelection | None, rate_hz: float
+    dataset: Dataset, selection: FrameSelection | None, settings: KeyframeSettings
 ) -> tuple[list[int], int]:
+    """Frame indices of the keyframes (by time, or by motion when the settings ask), and the
+    number of frames considered."""
     indices = list((selection or FrameSelection()).indices(len(dataset)))
-    stamps = [dataset.timestamp_ns(index) for index in indices]
-    return [indices[position] for position in select_keyframes(stamps, rate_hz)], len(indices)
+    if settings.by_motion:
+        poses = [dataset.ground_truth(index) for index in indices]
+        chosen = select_keyframes_by_motion(
+            [None if pose is None else dataset.rig.color_pose(pose) for pose in poses],
+            settings.min_distance_m,
+            settings.min_angle_deg,
+        )
+    else:
+        stamps = [dataset.timestamp_ns(index) for index in indices]
+        chosen = select_keyframes(stamps, settings.rate_hz)
+    return [indices[position] for position in chosen], len(indices)
 
 
 def _make_landmark(
@@ -342,7 +383,7 @@ def landmark_from_frame(
     """
     if frame.world_from_cam is None:
         raise FrameError(f"{frame.source or f'frame {frame.index}'}: no pose")
-    features = extractor.extract(frame.color_bgr, source=frame.source)
+    features = extractor.extract(frame.color_bgr, source=frame.source, camera=frame.camera)
     if len(features) == 0:
         return None
     points = None
@@ -380,6 +421,7 @@ class DatabaseInfo:
     vocabulary_words: int = 0
     vocabulary_shape: str = ""
     indexed_landmarks: int = 0
+    rig: dict | None = None  # as in rig.json (datasets.rig); poses_of: the stored convention
 
 
 def describe_database(path: Path) -> DatabaseInfo:
@@ -418,4 +460,5 @@ def describe_database(path: Path) -> DatabaseInfo:
             if vocabulary
             else "",
             indexed_landmarks=len(indexed),
+            rig=None if database.rig is None else rig_fields(database.rig),
         )

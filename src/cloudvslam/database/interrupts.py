@@ -11,8 +11,9 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from types import FrameType
+from typing import Any
 
 
 class TerminateAsInterrupt:
@@ -26,7 +27,7 @@ class TerminateAsInterrupt:
     """
 
     def __init__(self) -> None:
-        self._previous: object = None
+        self._previous: Callable[[int, FrameType | None], Any] | int | None = None
         self._installed = False
         self._deferring = 0
         self._pending = False

@@ -1,11 +1,18 @@
-"""The SQLite layout of a landmark database (version 2). See docs/formats.md.
+"""The SQLite layout of a landmark database (version 3). See docs/formats.md.
 
 Arrays are stored as little-endian BLOBs of known dtype and shape (never pickle), so that
 another language can read them: keypoints ``<f4`` (N, 2), descriptors ``u1`` (N, 32),
 points ``<f4`` (N, 3) with NaN rows where a keypoint had no depth.
+
+Landmark poses are stored in the convention of the dataset the map was built from (the
+camera its ground truth describes, ``rig.poses_of``: for 7-Scenes the depth camera), so that
+they compare with that ground truth directly; the ``rig`` table says how to convert them to
+the colour camera, which is what the store hands out.
 """
 
-SCHEMA_VERSION = 2  # 2: vocabulary and per-landmark word histograms for retrieval
+# 2: vocabulary and per-landmark word histograms for retrieval;
+# 3: the camera rig, distortion of the cameras, landmark poses in the rig's convention.
+SCHEMA_VERSION = 3
 APPLICATION_ID = 0x43565331  # "CVS1": lets `file` and our reader tell our databases apart
 
 KEYPOINT_DTYPE = "<f4"
@@ -18,16 +25,31 @@ CREATE_STATEMENTS = (
         key   TEXT PRIMARY KEY,
         value TEXT NOT NULL
     )""",
+    # Pinhole intrinsics and OpenCV distortion (k1, k2, p1, p2, k3) of the raw images;
+    # stored keypoints are undistorted.
     """CREATE TABLE cameras (
         id     INTEGER PRIMARY KEY,
         width  INTEGER NOT NULL,
         height INTEGER NOT NULL,
-        fx REAL NOT NULL, fy REAL NOT NULL, cx REAL NOT NULL, cy REAL NOT NULL
+        fx REAL NOT NULL, fy REAL NOT NULL, cx REAL NOT NULL, cy REAL NOT NULL,
+        k1 REAL NOT NULL DEFAULT 0, k2 REAL NOT NULL DEFAULT 0, p1 REAL NOT NULL DEFAULT 0,
+        p2 REAL NOT NULL DEFAULT 0, k3 REAL NOT NULL DEFAULT 0
+    )""",
+    # The sensor (at most one row): its colour camera, its depth camera (NULL: depth was
+    # registered to colour), color_from_depth as tx..qw (NULL: identity) and the camera the
+    # landmark poses describe ('color' or 'depth').
+    """CREATE TABLE rig (
+        id              INTEGER PRIMARY KEY CHECK (id = 1),
+        color_camera_id INTEGER NOT NULL REFERENCES cameras(id),
+        depth_camera_id INTEGER REFERENCES cameras(id),
+        tx REAL, ty REAL, tz REAL, qx REAL, qy REAL, qz REAL, qw REAL,
+        poses_of        TEXT NOT NULL
     )""",
     """CREATE TABLE landmarks (
         id            INTEGER PRIMARY KEY,
         timestamp_ns  INTEGER NOT NULL,
         camera_id     INTEGER NOT NULL REFERENCES cameras(id),
+        -- world_from_cam of the camera rig.poses_of names
         tx REAL NOT NULL, ty REAL NOT NULL, tz REAL NOT NULL,
         qx REAL NOT NULL, qy REAL NOT NULL, qz REAL NOT NULL, qw REAL NOT NULL,
         num_keypoints INTEGER NOT NULL,
@@ -63,6 +85,7 @@ MAX_LANDMARK_ID = 2**62
 MAX_KEYPOINTS = 1_000_000  # per landmark
 MAX_IMAGE_SIDE = 100_000  # pixels; also bounds keypoint coordinates
 MAX_COORDINATE = 1e9  # metres (poses, points) and pixels (principal point)
+MAX_DISTORTION = 1e3  # a distortion coefficient beyond this is corruption
 MAX_BRANCHING = 1024
 MAX_DEPTH = 32
 MAX_VALUE_BYTES = 256 * 2**20  # longest BLOB or text SQLite may return (corrupt lengths)

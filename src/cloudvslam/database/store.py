@@ -6,9 +6,13 @@ exists (so of two builds racing to one path exactly one wins), with it by an ato
 An interrupted build leaves no half database behind, and the temporary files of builds that
 were killed (their names carry the writer's host and pid) are swept by the next build.
 
-Everything read back is checked before use: ids, sizes, shapes, finite values, the vocabulary
-tree. A corrupt file gives a ``DatabaseError`` naming the file, the table and the row; it never
-allocates more than the file holds.
+Everything read back is checked before use: ids, sizes, shapes, finite values, the rig, the
+vocabulary tree. A corrupt file gives a ``DatabaseError`` naming the file, the table and the
+row; it never allocates more than the file holds.
+
+Landmark poses are stored in the convention of the map's rig (``rig.poses_of``: the camera the
+dataset's ground truth describes) and handed out as the colour camera's: ``add`` converts
+with ``CameraRig.dataset_pose``, reading with ``CameraRig.color_pose``.
 
 The store only stores rows; training a vocabulary and computing histograms is
 ``cloudvslam.retrieval.indexing``, which the writer and the appender call.
@@ -29,6 +33,7 @@ import socket
 import sqlite3
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -42,6 +47,7 @@ from cloudvslam.database.schema import (
     MAX_BRANCHING,
     MAX_COORDINATE,
     MAX_DEPTH,
+    MAX_DISTORTION,
     MAX_IMAGE_SIDE,
     MAX_KEYPOINTS,
     MAX_LANDMARK_ID,
@@ -55,7 +61,7 @@ from cloudvslam.geometry import pose_from_tum, tum_from_pose
 from cloudvslam.retrieval.index import WordHistogram
 from cloudvslam.retrieval.indexing import histogram_of, index_landmarks
 from cloudvslam.retrieval.vocabulary import Vocabulary
-from cloudvslam.types import DESCRIPTOR_BYTES, Camera, Features, Landmark
+from cloudvslam.types import DESCRIPTOR_BYTES, POSES_OF, Camera, CameraRig, Features, Landmark
 
 logger = logging.getLogger(__name__)
 
@@ -63,6 +69,8 @@ _LANDMARK_COLUMNS = (
     "id, timestamp_ns, camera_id, tx, ty, tz, qx, qy, qz, qw, "
     "num_keypoints, keypoints, descriptors, points, source"
 )
+_CAMERA_COLUMNS = "id, width, height, fx, fy, cx, cy, k1, k2, p1, p2, k3"
+_RIG_COLUMNS = "color_camera_id, depth_camera_id, tx, ty, tz, qx, qy, qz, qw, poses_of"
 _PARTIAL_SUFFIX = ".partial"
 # sqlite3 raises UnicodeDecodeError itself when an error message holds bytes of a corrupt file.
 _SQLITE_ERRORS = (sqlite3.Error, UnicodeDecodeError)
@@ -81,7 +89,7 @@ def sqlite_uri(path: Path, mode: str) -> str:
     return f"{Path(path).resolve().as_uri()}?mode={mode}"
 
 
-def connect(path: Path, mode: str, **options: object) -> sqlite3.Connection:
+def connect(path: Path, mode: str, **options: Any) -> sqlite3.Connection:
     """Open ``path`` through an escaped URI (``sqlite_uri``) with the given mode.
 
     Values longer than ``MAX_VALUE_BYTES`` are refused by SQLite itself: a corrupt record
@@ -193,9 +201,18 @@ class LandmarkDatabase:
         self.cameras = {
             row[0]: _camera(row, f"{self.path}: table cameras, row {row[0]!r}")
             for row in self._scan(
-                "SELECT id, width, height, fx, fy, cx, cy FROM cameras ORDER BY id", (), "cameras"
+                f"SELECT {_CAMERA_COLUMNS} FROM cameras ORDER BY id", (), "cameras"
             )
         }
+        self.rig: CameraRig | None = _read_rig(
+            self._query(f"SELECT {_RIG_COLUMNS} FROM rig LIMIT 2"),
+            self.cameras,
+            f"{self.path}: table rig",
+        )
+        if self.rig is None and self._query("SELECT id FROM landmarks LIMIT 1"):
+            raise DatabaseError(
+                f"{self.path}: table rig is empty but there are landmarks (corrupt file)"
+            )
 
     def _open(self) -> tuple[list[tuple], object]:
         """Connect read-only (rolling back a hot journal once if needed); the metadata rows."""
@@ -206,16 +223,16 @@ class LandmarkDatabase:
             except _SQLITE_ERRORS as error:
                 raise DatabaseError(f"{self.path}: cannot open ({error})") from None
             try:
-                rows = []
+                numbered: list[tuple] = []
                 for rowid, key, value in self._connection.execute(
                     "SELECT rowid, key, value FROM metadata ORDER BY rowid"
                 ):
-                    if rows and rowid <= rows[-1][0]:
+                    if numbered and rowid <= numbered[-1][0]:
                         raise DatabaseError(
                             f"{self.path}: table metadata: rows repeated (corrupt file)"
                         )
-                    rows.append((rowid, key, value))
-                rows = [(key, value) for _, key, value in rows]
+                    numbered.append((rowid, key, value))
+                rows = [(key, value) for _, key, value in numbered]
                 application_id = self._connection.execute("PRAGMA application_id").fetchone()[0]
                 return rows, application_id
             except DatabaseError:
@@ -265,7 +282,8 @@ class LandmarkDatabase:
         return np.array([row[0] for row in rows], dtype=np.int64)
 
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """Ids (L,) int64 and ``world_from_cam`` (L, 4, 4) of all landmarks, by ascending id.
+        """Ids (L,) int64 and colour-camera ``world_from_cam`` (L, 4, 4) of all landmarks, by
+        ascending id.
 
         Raises:
             DatabaseError: If an id or a pose is corrupt.
@@ -277,8 +295,13 @@ class LandmarkDatabase:
         for row in rows:
             where = f"{self.path}: table landmarks, landmark {row[0]!r}"
             ids.append(_landmark_id(row[0], where))
-            poses.append(_pose(row[1:], where))
+            poses.append(self._color_pose(_pose(row[1:], where)))
         return np.array(ids, dtype=np.int64), np.array(poses).reshape(-1, 4, 4)
+
+    def _color_pose(self, stored: np.ndarray) -> np.ndarray:
+        # A landmark row implies a rig row (checked at opening).
+        assert self.rig is not None
+        return self.rig.color_pose(stored)
 
     def read_landmark(self, landmark_id: int) -> Landmark:
         """One landmark with its features and points.
@@ -403,7 +426,7 @@ class LandmarkDatabase:
             raise DatabaseError(f"{where}: timestamp_ns {timestamp_ns!r} is not an integer")
         if camera_id not in self.cameras:
             raise DatabaseError(f"{where}: unknown camera {camera_id!r}")
-        world_from_cam = _pose(pose_values, where)
+        world_from_cam = self._color_pose(_pose(pose_values, where))
         count = _count(count, MAX_KEYPOINTS, where, "num_keypoints")
         keypoints_uv = _decode_array(keypoints, KEYPOINT_DTYPE, (count, 2), where, "keypoints")
         if not (np.abs(keypoints_uv) <= MAX_IMAGE_SIDE).all():
@@ -447,6 +470,9 @@ class DatabaseWriter:
         extra_metadata: Further key/value pairs (source dataset, frame range...).
         overwrite: Replace an existing file; otherwise an existing file is an error, also
             when another build publishes to ``path`` while this one runs.
+        rig: The sensor of the dataset; landmark poses (given as the colour camera's) are
+            stored in its convention. None: one registered camera, that of the first
+            landmark.
 
     Raises:
         DatabaseError: If ``path`` exists and ``overwrite`` is false, or its folder is missing.
@@ -459,9 +485,11 @@ class DatabaseWriter:
         keyframes: KeyframeSettings,
         extra_metadata: dict[str, str] | None = None,
         overwrite: bool = False,
+        rig: CameraRig | None = None,
     ) -> None:
         self.path = Path(path)
         self.overwrite = overwrite
+        self.rig = rig
         if self.path.exists() and not overwrite:
             raise DatabaseError(f"{self.path}: exists; pass --force to overwrite it")
         if not self.path.parent.is_dir():
@@ -487,7 +515,7 @@ class DatabaseWriter:
             self._connection.execute("BEGIN")
             for statement in CREATE_STATEMENTS:
                 self._connection.execute(statement)
-            self._rows = _RowWriter(self._connection, self._temporary)
+            self._rows = _RowWriter(self._connection, self._temporary, self.rig)
         except BaseException as error:
             with self._signals.deferred():
                 self._discard()
@@ -532,6 +560,7 @@ class DatabaseWriter:
         assert self._rows is not None and self._temporary is not None
         connection = self._rows.connection
         try:
+            self._rows.write_rig()
             self._metadata["landmark_count"] = str(self._rows.count_landmarks())
             for key, value in self._metadata.items():
                 connection.execute("INSERT INTO metadata VALUES (?, ?)", (key, value))
@@ -565,16 +594,28 @@ class DatabaseAppender:
     (if any), so the bag-of-words index stays complete without retraining. On an exception,
     Ctrl-C or SIGTERM the transaction is rolled back and the file is as before.
 
+    Landmarks (colour-camera poses) are stored in the convention of the database's rig; a
+    database without landmarks (and so without a rig yet) takes ``rig``.
+
     Raises:
         DatabaseError: If the file is not a database of this version, or is corrupt.
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, rig: CameraRig | None = None) -> None:
         self.path = Path(path)
         with LandmarkDatabase(self.path) as database:  # validates file and version
             self.feature_settings = database.feature_settings
             self.vocabulary = database.vocabulary()
             ids = database.landmark_ids()
+            self.rig = database.rig or rig
+            if database.rig is not None and rig is not None and rig != database.rig:
+                logger.warning(
+                    "%s: the new landmarks' sensor differs from the map's; their poses are "
+                    "stored in the map's convention (%s camera)",
+                    self.path,
+                    database.rig.poses_of,
+                )
+            self._has_rig = database.rig is not None
         self.next_id = int(ids.max()) + 1 if len(ids) else 0
         self._rows: _RowWriter | None = None
         self._signals = TerminateAsInterrupt()
@@ -588,7 +629,7 @@ class DatabaseAppender:
             except _SQLITE_ERRORS:
                 connection.close()
                 raise
-            self._rows = _RowWriter(connection, self.path)
+            self._rows = _RowWriter(connection, self.path, self.rig)
         except BaseException as error:
             self._signals.__exit__(None, None, None)
             if isinstance(error, _SQLITE_ERRORS):
@@ -620,6 +661,8 @@ class DatabaseAppender:
             with self._signals.deferred():
                 try:
                     if exc_type is None:
+                        if not self._has_rig:
+                            self._rows.write_rig()
                         connection.execute(
                             "UPDATE metadata SET value = ? WHERE key = 'landmark_count'",
                             (str(self._rows.count_landmarks()),),
@@ -647,7 +690,8 @@ def reindex_database(
         DatabaseError: If the file is not a database of this version, or cannot be written.
     """
     path = Path(path)
-    LandmarkDatabase(path).close()  # validates file and version
+    with LandmarkDatabase(path) as database:  # validates file and version
+        rig = database.rig
     with TerminateAsInterrupt() as signals:
         try:
             connection = connect(path, "rw", isolation_level=None)
@@ -655,7 +699,7 @@ def reindex_database(
             raise DatabaseError(f"{path}: cannot open for writing ({error})") from None
         try:
             connection.execute("BEGIN IMMEDIATE")
-            vocabulary = index_landmarks(_RowWriter(connection, path), settings, progress)
+            vocabulary = index_landmarks(_RowWriter(connection, path, rig), settings, progress)
             with signals.deferred():
                 connection.execute("COMMIT")
             return vocabulary
@@ -676,13 +720,34 @@ class _RowWriter:
     duplicate id) become ``DatabaseError`` naming the file.
     """
 
-    def __init__(self, connection: sqlite3.Connection, path: Path) -> None:
+    def __init__(
+        self, connection: sqlite3.Connection, path: Path, rig: CameraRig | None = None
+    ) -> None:
         self.connection = connection
         self.path = path
+        self.rig = rig
         self._cameras = {
             Camera(*row[1:]): row[0]
-            for row in self._execute("SELECT id, width, height, fx, fy, cx, cy FROM cameras")
+            for row in self._execute(f"SELECT {_CAMERA_COLUMNS} FROM cameras")
         }
+
+    def write_rig(self) -> None:
+        """Store the rig (replacing one); without a rig, none is stored (an empty map)."""
+        if self.rig is None:
+            return
+        rig = self.rig
+        color_id = self._camera_id(rig.color)
+        depth_id = None if rig.depth is None else self._camera_id(rig.depth)
+        transform = (
+            [None] * 7
+            if rig.color_from_depth is None
+            else [float(value) for value in tum_from_pose(rig.color_from_depth)]
+        )
+        self._execute("DELETE FROM rig")
+        self._execute(
+            f"INSERT INTO rig (id, {_RIG_COLUMNS}) VALUES (1, {', '.join('?' * 10)})",
+            (color_id, depth_id, *transform, rig.poses_of),
+        )
 
     def _execute(self, sql: str, parameters: tuple = ()) -> sqlite3.Cursor:
         try:
@@ -702,7 +767,10 @@ class _RowWriter:
         points = None
         if landmark.points_world is not None:
             points = np.ascontiguousarray(landmark.points_world, dtype=POINT_DTYPE).tobytes()
-        values = tum_from_pose(landmark.world_from_cam)
+        if self.rig is None:
+            # A map without a given sensor: one registered camera, the first landmark's.
+            self.rig = CameraRig.registered(landmark.camera)
+        values = tum_from_pose(self.rig.dataset_pose(np.asarray(landmark.world_from_cam)))
         if not np.all(np.isfinite(values)):
             raise DatabaseError(f"{where}: the pose is not finite")
         self._execute(
@@ -785,6 +853,7 @@ class _RowWriter:
                 operator.index(camera.width),
                 operator.index(camera.height),
                 *(float(value) for value in (camera.fx, camera.fy, camera.cx, camera.cy)),
+                *(float(value) for value in camera.distortion),
             )
         except (TypeError, ValueError):
             raise DatabaseError(f"{self.path}: camera {camera} is not numeric") from None
@@ -792,16 +861,8 @@ class _RowWriter:
         if camera not in self._cameras:
             camera_id = max(self._cameras.values(), default=0) + 1
             self._execute(
-                "INSERT INTO cameras VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (
-                    camera_id,
-                    int(camera.width),
-                    int(camera.height),
-                    float(camera.fx),
-                    float(camera.fy),
-                    float(camera.cx),
-                    float(camera.cy),
-                ),
+                f"INSERT INTO cameras ({_CAMERA_COLUMNS}) VALUES ({', '.join('?' * 12)})",
+                (camera_id, *values),
             )
             self._cameras[camera] = camera_id
         return self._cameras[camera]
@@ -849,7 +910,7 @@ def sweep_stale_partials(path: Path) -> list[Path]:
     """
     path = Path(path)
     prefix, host = _partial_prefix(path), _host_token()
-    removed = []
+    removed: list[Path] = []
     try:
         entries = list(path.parent.iterdir())
     except OSError:
@@ -935,7 +996,7 @@ def _publish(temporary: Path, path: Path, overwrite: bool) -> None:
 # Checks of what is read back.
 
 
-def _is_integer(value: object) -> bool:
+def _is_integer(value: object) -> TypeGuard[int]:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
@@ -956,7 +1017,7 @@ def _count(value: object, maximum: int, where: str, name: str) -> int:
 
 
 def _camera(row: tuple, where: str) -> Camera:
-    _, width, height, fx, fy, cx, cy = row
+    _, width, height, fx, fy, cx, cy, *distortion = row
     for name, value in (("width", width), ("height", height)):
         if not _is_integer(value) or not 1 <= value <= MAX_IMAGE_SIDE:
             raise DatabaseError(
@@ -968,7 +1029,48 @@ def _camera(row: tuple, where: str) -> Camera:
     for name, value in (("cx", cx), ("cy", cy)):
         if not _is_number(value) or not abs(value) <= MAX_COORDINATE:
             raise DatabaseError(f"{where}: {name} {value!r} is not a finite number")
-    return Camera(int(width), int(height), float(fx), float(fy), float(cx), float(cy))
+    for name, value in zip(("k1", "k2", "p1", "p2", "k3"), distortion, strict=True):
+        if not _is_number(value) or not abs(value) <= MAX_DISTORTION:
+            raise DatabaseError(
+                f"{where}: {name} {value!r} is not a finite number within +-{MAX_DISTORTION:g}"
+            )
+    return Camera(
+        int(width),
+        int(height),
+        float(fx),
+        float(fy),
+        float(cx),
+        float(cy),
+        *(float(value) for value in distortion),
+    )
+
+
+def _read_rig(rows: list[tuple], cameras: dict[int, Camera], where: str) -> CameraRig | None:
+    """The rig row: cameras that exist, a rigid ``color_from_depth`` (or none), a known
+    ``poses_of``; None when the table is empty."""
+    if not rows:
+        return None
+    if len(rows) > 1:
+        raise DatabaseError(f"{where}: more than one row")
+    color_id, depth_id, *transform, poses_of = rows[0]
+    if color_id not in cameras:
+        raise DatabaseError(f"{where}: unknown colour camera {color_id!r}")
+    if depth_id is not None and depth_id not in cameras:
+        raise DatabaseError(f"{where}: unknown depth camera {depth_id!r}")
+    if poses_of not in POSES_OF:
+        raise DatabaseError(f"{where}: poses_of {poses_of!r} is not one of {', '.join(POSES_OF)}")
+    color_from_depth = None
+    if any(value is not None for value in transform):
+        color_from_depth = _pose(transform, f"{where}: color_from_depth")
+    try:
+        return CameraRig(
+            cameras[color_id],
+            None if depth_id is None else cameras[depth_id],
+            color_from_depth,
+            poses_of,
+        )
+    except ValueError as error:
+        raise DatabaseError(f"{where}: {error}") from None
 
 
 def _pose(values: tuple | list, where: str) -> np.ndarray:

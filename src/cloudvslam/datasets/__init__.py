@@ -3,19 +3,38 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Protocol
 
+from cloudvslam.datasets.bag import BagDataset
 from cloudvslam.datasets.base import Dataset, FrameSelection, iter_frames
 from cloudvslam.datasets.intrinsics import Intrinsics
+from cloudvslam.datasets.rig import RIG_FILE, read_rig_file, write_rig_file
 from cloudvslam.datasets.rosbag import RosbagDataset
+from cloudvslam.datasets.rosbag2 import Rosbag2Dataset
 from cloudvslam.datasets.seven_scenes import SevenScenesDataset
 from cloudvslam.datasets.tum import TumDataset
 from cloudvslam.errors import DatasetError
+from cloudvslam.types import CameraRig
 
-# Explicit registry: format name -> reader class. Later readers (ROS bags) register here.
-DATASET_FORMATS: dict[str, type] = {
+
+class DatasetReader(Protocol):
+    """A registered reader class: its layout's hint, its detection and its constructor."""
+
+    layout_hint: str
+
+    def detect(self, path: Path) -> bool: ...
+
+    def __call__(
+        self, path: Path, intrinsics: Intrinsics | None = None, *, rig: CameraRig | None = None
+    ) -> Dataset: ...
+
+
+# Explicit registry: format name -> reader class.
+DATASET_FORMATS: dict[str, DatasetReader] = {
     TumDataset.format_name: TumDataset,
     SevenScenesDataset.format_name: SevenScenesDataset,
     RosbagDataset.format_name: RosbagDataset,
+    Rosbag2Dataset.format_name: Rosbag2Dataset,
 }
 
 
@@ -40,9 +59,21 @@ def detect_format(path: Path) -> str:
 
 
 def open_dataset(
-    path: Path, intrinsics: Intrinsics | None = None, format_name: str | None = None
+    path: Path,
+    intrinsics: Intrinsics | None = None,
+    format_name: str | None = None,
+    rig: CameraRig | Path | None = None,
+    bag: dict[str, str] | None = None,
 ) -> Dataset:
     """Open a dataset, detecting its layout unless ``format_name`` is given.
+
+    Args:
+        path: The dataset folder (or bag).
+        intrinsics: Replaces the colour camera of the reader's rig.
+        format_name: The layout, when it is not to be detected.
+        rig: Replaces the reader's rig: a ``CameraRig``, or a rig file (``datasets.rig``).
+        bag: Options of a bag reader (``BagDataset``: topic names, ``pose_source``, the TF
+            chain's frames); an error for any other layout.
 
     Raises:
         DatasetError: On an unknown layout, a missing file or a malformed line.
@@ -50,11 +81,21 @@ def open_dataset(
     name = format_name or detect_format(path)
     if name not in DATASET_FORMATS:
         raise DatasetError(f"unknown dataset format {name!r}; known: {', '.join(DATASET_FORMATS)}")
-    return DATASET_FORMATS[name](Path(path), intrinsics=intrinsics)
+    options: dict = {"intrinsics": intrinsics}
+    if bag:
+        reader = DATASET_FORMATS[name]
+        if not (isinstance(reader, type) and issubclass(reader, BagDataset)):
+            given = ", ".join(sorted(bag))
+            raise DatasetError(f"{path} is a {name} dataset; bag options ({given}) apply to bags")
+        options.update(bag)
+    if rig is not None:
+        options["rig"] = rig if isinstance(rig, CameraRig) else read_rig_file(Path(rig))
+    return DATASET_FORMATS[name](Path(path), **options)
 
 
 __all__ = [
     "DATASET_FORMATS",
+    "RIG_FILE",
     "Dataset",
     "FrameSelection",
     "Intrinsics",
@@ -64,4 +105,6 @@ __all__ = [
     "detect_format",
     "iter_frames",
     "open_dataset",
+    "read_rig_file",
+    "write_rig_file",
 ]

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from cloudvslam.errors import DatasetError, FrameError
-from cloudvslam.types import Camera, Frame
+from cloudvslam.types import Camera, CameraRig, Frame
 
 
 class Dataset(Protocol):
@@ -20,12 +20,20 @@ class Dataset(Protocol):
 
     Readers open their index files eagerly (so that malformed files fail at once, naming the
     file and line) and decode images only in ``load_frame``.
+
+    Conventions: ``rig`` is the sensor (colour and depth cameras, their extrinsic, which
+    camera the ground truth describes); ``camera`` is ``rig.color``. Frames come out in the
+    colour camera's convention (``Frame``: depth registered into the undistorted colour image,
+    ``world_from_cam`` the colour camera's pose); ``ground_truth`` is in the dataset's own
+    convention, as its files have it (``rig.color_pose`` converts), so that trajectories
+    written in that convention compare with it directly.
     """
 
     format_name: ClassVar[str]
     layout_hint: ClassVar[str]
     path: Path
     camera: Camera
+    rig: CameraRig
     has_depth: bool
 
     @classmethod
@@ -38,7 +46,8 @@ class Dataset(Protocol):
     def timestamp_ns(self, index: int) -> int: ...
 
     def ground_truth(self, index: int) -> np.ndarray | None:
-        """The ``world_from_cam`` pose of frame ``index``, or None where there is none."""
+        """The pose (4, 4) of frame ``index`` in the dataset's convention (``rig.poses_of``),
+        rotation on SO(3), or None where there is none."""
         ...
 
     def load_frame(self, index: int, *, with_depth: bool = True) -> Frame:

@@ -4,7 +4,10 @@ Format as published with the benchmark (J. Sturm et al., "A Benchmark for the Ev
 RGB-D SLAM Systems", IROS 2012; https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats):
 each list line is ``timestamp filename``, ground truth lines are ``timestamp tx ty tz qx qy qz qw``
 (``world_from_cam``), ``#`` starts a comment, depth PNGs are uint16 with 5000 units per metre
-and 0 for no depth.
+and 0 for no depth. Colour and depth are registered by the OpenNI driver, and the ground truth
+is the colour camera's, so the rig is one camera; for the Kinects of freiburg1 and freiburg2
+it has the published lens distortion (keypoints are undistorted, and depth is moved into the
+undistorted image).
 """
 
 from __future__ import annotations
@@ -33,9 +36,11 @@ from cloudvslam.datasets.intrinsics import (
     read_camera_file,
     write_camera_file,
 )
-from cloudvslam.errors import DatasetError
+from cloudvslam.datasets.rig import RIG_FILE, read_rig_file
+from cloudvslam.errors import DatasetError, FrameError
 from cloudvslam.geometry import pose_from_tum, tum_from_pose
-from cloudvslam.types import Camera, Frame
+from cloudvslam.registration import RigDepth
+from cloudvslam.types import Camera, CameraRig, Frame
 
 DEPTH_UNITS_PER_METRE = 5000.0
 # The convention of TUM's associate.py: pairs further apart than this are not associated.
@@ -43,12 +48,13 @@ MAX_ASSOCIATION_NS = 20_000_000
 # Pose values beyond this (metres, quaternion components) are corruption, not a trajectory.
 MAX_POSE_VALUE = 1e9
 
-# Published colour-camera calibration of the three Kinects of the benchmark
+# Published colour-camera calibration of the three Kinects of the benchmark, with the
+# distortion d0..d4 = k1, k2, p1, p2, k3 of OpenCV's model
 # (https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats, "Intrinsic Camera
-# Calibration of the Kinect"). Distortion is ignored.
+# Calibration of the Kinect"; freiburg3's images are published undistorted).
 PUBLISHED_INTRINSICS = {
-    "freiburg1": Intrinsics(517.3, 516.5, 318.6, 255.3),
-    "freiburg2": Intrinsics(520.9, 521.0, 325.1, 249.7),
+    "freiburg1": Intrinsics(517.3, 516.5, 318.6, 255.3, 0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
+    "freiburg2": Intrinsics(520.9, 521.0, 325.1, 249.7, 0.2312, -0.7849, -0.0033, -0.0001, 0.9172),
     "freiburg3": Intrinsics(535.4, 539.2, 320.1, 247.6),
 }
 _FREIBURG_PATTERN = re.compile(r"(?:freiburg|fr)([123])(?![0-9])")
@@ -165,12 +171,16 @@ class TumDataset:
         path: The folder holding ``rgb.txt``.
         intrinsics: Overrides the camera; otherwise ``camera.json`` in the folder, or the
             published values of the Kinect named by the folder or the ``# file:`` header.
+        rig: Overrides the rig (else ``rig.json`` in the folder, else one registered camera
+            as above); ``intrinsics`` still replaces its colour camera.
     """
 
     format_name: ClassVar[str] = "tum"
     layout_hint: ClassVar[str] = "rgb.txt (+ depth.txt, groundtruth.txt) beside rgb/ and depth/"
 
-    def __init__(self, path: Path, intrinsics: Intrinsics | None = None) -> None:
+    def __init__(
+        self, path: Path, intrinsics: Intrinsics | None = None, rig: CameraRig | None = None
+    ) -> None:
         self.path = Path(path)
         rgb_list = self.path / "rgb.txt"
         if not rgb_list.is_file():
@@ -195,7 +205,16 @@ class TumDataset:
             truth_stamps, self._truth_poses = read_trajectory(truth_file)
             self._truth_of = associate_nearest(self._stamps, truth_stamps, MAX_ASSOCIATION_NS)
 
-        self.camera = self._find_camera(intrinsics)
+        if rig is None and (self.path / RIG_FILE).is_file():
+            rig = read_rig_file(self.path / RIG_FILE)
+        if rig is None:
+            rig = CameraRig.registered(self._find_camera(intrinsics))
+        elif intrinsics is not None:
+            width, height = image_size(self.path / self._colors[0].relative_path)
+            rig = rig.with_color(intrinsics.camera(width, height))
+        self.rig = rig
+        self.camera = rig.color
+        self._depth_in_color = RigDepth(rig)
 
     @classmethod
     def detect(cls, path: Path) -> bool:
@@ -208,6 +227,8 @@ class TumDataset:
         return int(self._stamps[index])
 
     def ground_truth(self, index: int) -> np.ndarray | None:
+        """The ground-truth pose of frame ``index`` in the dataset's convention (TUM: the
+        colour camera's), or None."""
         truth = self._truth_of[index]
         return None if truth < 0 else self._truth_poses[truth].copy()
 
@@ -216,16 +237,21 @@ class TumDataset:
         depth = None
         if with_depth and self._depth_of[index] >= 0:
             depth_file = self.path / self._depths[self._depth_of[index]].relative_path
-            depth = read_depth(depth_file, DEPTH_UNITS_PER_METRE, invalid=(0,))
+            raw = read_depth(depth_file, DEPTH_UNITS_PER_METRE, invalid=(0,))
+            try:
+                depth = self._depth_in_color.register(raw)
+            except ValueError as error:
+                raise FrameError(f"{depth_file}: {error}") from None
         color = read_color(self.path / entry.relative_path)
         check_frame_size(color, self.camera, str(self.path / entry.relative_path))
+        truth = self.ground_truth(index)
         return Frame(
             index=index,
             timestamp_ns=entry.timestamp_ns,
             color_bgr=color,
             camera=self.camera,
             depth_m=depth,
-            world_from_cam=self.ground_truth(index),
+            world_from_cam=None if truth is None else self.rig.color_pose(truth),
             source=str(self.path / entry.relative_path),
         )
 

@@ -143,18 +143,24 @@ class PacketDelayer:
         except _StopSignal:
             logger.info("stopping; %d packets still held are dropped", len(self._pending))
 
+    def _bound_socket(self) -> socket.socket:
+        """The queue's netlink socket, which ``bind()`` opens."""
+        if self._socket is None:
+            raise BackendError(f"netfilter queue {self.queue} is not bound: call bind() first")
+        return self._socket
+
     def _wait_and_receive(self) -> None:
         timeout = None
         if self._pending:
             timeout = max(0.0, (self._pending[0][0] - time.monotonic_ns()) / 1e9)
-        readable, _, _ = select.select([self._socket], [], [], timeout)
+        readable, _, _ = select.select([self._bound_socket()], [], [], timeout)
         if readable:
             self._receive()
 
     def _receive(self) -> None:
         while True:
             try:
-                data = self._socket.recv(1 << 20)
+                data = self._bound_socket().recv(1 << 20)
             except BlockingIOError:
                 return
             except OSError as error:
@@ -181,7 +187,7 @@ class PacketDelayer:
             last_id = self._pending.popleft()[1]
         if last_id is not None:
             verdict = _attribute(NFQA_VERDICT_HDR, struct.pack("!II", NF_ACCEPT, last_id))
-            self._socket.send(_message(NFQNL_MSG_VERDICT_BATCH, self.queue, [verdict]))
+            self._bound_socket().send(_message(NFQNL_MSG_VERDICT_BATCH, self.queue, [verdict]))
 
 
 def _raise_stop(signal_number: int, frame: object) -> None:

@@ -7,6 +7,8 @@ extension with an AVX-512 path). ``make_kernel("auto")`` picks the fastest one a
 
 from __future__ import annotations
 
+from typing import Protocol
+
 from cloudvslam.errors import ConfigError
 from cloudvslam.kernels.base import (
     DESCRIPTOR_BYTES,
@@ -21,8 +23,17 @@ from cloudvslam.kernels.native import NativeKernel, supported_paths
 from cloudvslam.kernels.numpy_kernel import NumpyKernel
 from cloudvslam.kernels.opencv_kernel import OpencvKernel
 
+
+class KernelClass(Protocol):
+    """A registered kernel class: whether it can run here, and its constructor."""
+
+    def is_available(self) -> bool: ...
+
+    def __call__(self, threads: int = 1) -> HammingKernel: ...
+
+
 # Explicit registry: kernel name -> class.
-KERNELS: dict[str, type] = {
+KERNELS: dict[str, KernelClass] = {
     NumpyKernel.name: NumpyKernel,
     FaissKernel.name: FaissKernel,
     OpencvKernel.name: OpencvKernel,

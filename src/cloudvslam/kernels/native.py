@@ -11,7 +11,7 @@ from cloudvslam.errors import ConfigError
 from cloudvslam.kernels.base import Knn2Result, check_knn2_inputs
 
 try:
-    from cloudvslam.kernels import _hamming
+    from cloudvslam.kernels import _hamming  # type: ignore[attr-defined]  # C extension, no stub
 except ImportError:  # built with optional=True: absent where it could not be compiled
     _hamming = None
 

@@ -26,7 +26,7 @@ class OpencvKernel:
 
     name: ClassVar[str] = "opencv"
     exact: ClassVar[bool] = True
-    max_train_rows: ClassVar[int] = (1 << 18) - 1
+    max_train_rows: int = (1 << 18) - 1  # the class's limit; an instance may lower it
 
     def __init__(self, threads: int = 1, max_train_rows: int | None = None) -> None:
         self.threads = threads

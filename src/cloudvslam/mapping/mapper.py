@@ -59,7 +59,8 @@ def load_prior_map(path: Path) -> PriorMap:
     Raises:
         DatabaseError: If the file is not a database of this version.
     """
-    keyframes, ids = [], []
+    keyframes: list[Keyframe] = []
+    ids: list[int] = []
     with LandmarkDatabase(path) as database:
         vocabulary = database.vocabulary()
         for landmark in database.iter_landmarks():

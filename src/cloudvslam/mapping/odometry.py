@@ -122,7 +122,7 @@ class Tracker:
 
     def observe(self, frame: Frame) -> Observation:
         """Features of a frame and their camera-frame points (its ground truth is never read)."""
-        features = self.extractor.extract(frame.color_bgr, source=frame.source)
+        features = self.extractor.extract(frame.color_bgr, source=frame.source, camera=frame.camera)
         if frame.depth_m is None:
             points = np.full((len(features), 3), np.nan, np.float32)
         else:

@@ -20,12 +20,16 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol, cast
 
 import numpy as np
 
 from cloudvslam.errors import CloudVslamError
 from cloudvslam.mapping.graph import Edge, EdgeKind, Keyframe
 from cloudvslam.mapping.settings import PoseGraphSettings
+
+if TYPE_CHECKING:
+    import gtsam  # imported where used: loading it takes a while
 
 logger = logging.getLogger(__name__)
 
@@ -120,13 +124,13 @@ def optimize_pose_graph(
     poses = {keyframe.id: values.atPose3(keyframe.id).matrix() for keyframe in keyframes}
     chi2 = []
     for index, edge in enumerate(edges):
-        factor = graph.at(len(fixed) + index)
+        factor = _factor(graph, len(fixed) + index)
         whitened = _whitened(factor, values, edge.information * scale)
         squared = float(whitened @ whitened)
         chi2.append(squared)
         robust = edge.kind in _ROBUST_KINDS and settings.robust_loss in M_ESTIMATORS
         if robust:
-            weights[index] = float(factor.noiseModel().robust().weight(np.sqrt(squared)))
+            weights[index] = _robust_weight(factor, float(np.sqrt(squared)))
     final_error = float(graph.error(values))
     logger.info(
         "pose graph: %d keyframes, %d edges, information x%.3g, error %.4g -> %.4g in %d its",
@@ -140,7 +144,32 @@ def optimize_pose_graph(
     return PoseGraphResult(poses, scale, initial_error, final_error, iterations, weights, chi2)
 
 
-def _whitened(factor: object, values: object, information: np.ndarray) -> np.ndarray:
+def _factor(graph: gtsam.NonlinearFactorGraph, index: int) -> gtsam.NoiseModelFactor:
+    """Factor ``index`` of a graph ``_graph`` built (gtsam's stubs say a NonlinearFactor; every
+    factor of these graphs is a prior or between factor, a NoiseModelFactor)."""
+    return cast("gtsam.NoiseModelFactor", graph.at(index))
+
+
+class _MEstimator(Protocol):
+    """A gtsam M-estimator (Cauchy, Huber, GemanMcClure): each subclass binds ``weight``."""
+
+    def weight(self, error: float) -> float: ...
+
+
+def _robust_weight(factor: gtsam.NoiseModelFactor, residual: float) -> float:
+    """The M-estimator weight of a robust edge at its whitened residual norm.
+
+    gtsam's stubs give the noise model as noiseModel.Base and its M-estimator as
+    mEstimator.Base (which has no ``weight``); ``_graph`` made them Robust and one of
+    ``M_ESTIMATORS``.
+    """
+    noise = cast("gtsam.noiseModel.Robust", factor.noiseModel())
+    return float(cast(_MEstimator, noise.robust()).weight(residual))
+
+
+def _whitened(
+    factor: gtsam.NoiseModelFactor, values: gtsam.Values, information: np.ndarray
+) -> np.ndarray:
     """The residual whitened by the edge's own (scaled, unweighted) information."""
     error = factor.unwhitenedError(values)
     return np.linalg.cholesky(information).T @ error
@@ -151,7 +180,7 @@ def _gnc_weights(
     fixed: Sequence[Keyframe],
     scale: float,
     settings: PoseGraphSettings,
-    initial: object,
+    initial: gtsam.Values,
 ) -> list[float]:
     """Per-edge weights in [0, 1] from graduated non-convexity (H. Yang et al., RA-L 2020).
 
@@ -186,7 +215,7 @@ def _information_scale(
     edges: Sequence[Edge],
     fixed: Sequence[Keyframe],
     settings: PoseGraphSettings,
-    initial: object,
+    initial: gtsam.Values,
 ) -> float:
     """The factor that makes the PnP information matrices match the graph's residuals."""
     if settings.effective_points:
@@ -199,7 +228,7 @@ def _information_scale(
     values, _, _ = _run(graph, initial, settings, None)
     chi2 = []
     for index in range(len(redundant)):
-        factor = graph.at(len(fixed) + index)
+        factor = _factor(graph, len(fixed) + index)
         if redundant[index].kind is EdgeKind.LOCAL:
             whitened = factor.noiseModel().whiten(factor.unwhitenedError(values))
             chi2.append(float(whitened @ whitened))
@@ -216,7 +245,7 @@ def _graph(
     settings: PoseGraphSettings,
     robust: bool,
     weights: Sequence[float] | None = None,
-) -> object:
+) -> gtsam.NonlinearFactorGraph:
     import gtsam
 
     graph = gtsam.NonlinearFactorGraph()
@@ -226,7 +255,9 @@ def _graph(
     for index, edge in enumerate(edges):
         # A weight of exactly 0 would make the information singular; 1e-9 is as good as gone.
         weight = max(weights[index], 1e-9) if weights is not None else 1.0
-        noise = gtsam.noiseModel.Gaussian.Information(edge.information * scale * weight)
+        noise: gtsam.noiseModel.Base = gtsam.noiseModel.Gaussian.Information(
+            edge.information * scale * weight
+        )
         if robust and edge.kind in _ROBUST_KINDS and settings.robust_loss in M_ESTIMATORS:
             noise = gtsam.noiseModel.Robust.Create(_m_estimator(settings), noise)
         graph.add(
@@ -237,7 +268,7 @@ def _graph(
     return graph
 
 
-def _m_estimator(settings: PoseGraphSettings) -> object:
+def _m_estimator(settings: PoseGraphSettings) -> gtsam.noiseModel.mEstimator.Base:
     import gtsam
 
     return getattr(gtsam.noiseModel.mEstimator, M_ESTIMATORS[settings.robust_loss]).Create(
@@ -246,11 +277,11 @@ def _m_estimator(settings: PoseGraphSettings) -> object:
 
 
 def _run(
-    graph: object,
-    initial: object,
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
     settings: PoseGraphSettings,
     progress: OptimizationProgress | None,
-) -> tuple[object, float, int]:
+) -> tuple[gtsam.Values, float, int]:
     """Levenberg-Marquardt, one iteration at a time so that progress can be reported."""
     import gtsam
 

@@ -116,10 +116,6 @@ class MappingSettings(_Settings):
     tracking: TrackingSettings = Field(default_factory=TrackingSettings)
     loops: LoopSettings = Field(default_factory=LoopSettings)
     pose_graph: PoseGraphSettings = Field(default_factory=PoseGraphSettings)
-    tf_parent: str = Field("world", description="--poses tf: the /tf chain's fixed frame")
-    tf_child: str = Field(
-        "openni_rgb_optical_frame", description="--poses tf: the camera's optical frame"
-    )
 
 
 class MappingConfig(_Settings):

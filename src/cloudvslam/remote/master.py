@@ -69,7 +69,11 @@ class MasterSession:
             deadline_s = None if message.deadline_ms is None else message.deadline_ms / 1e3
             if message.features is not None:
                 query = QueryFeatures(
-                    message.frame_index, message.timestamp_ns, message.camera, message.features
+                    message.frame_index,
+                    message.timestamp_ns,
+                    message.camera,
+                    message.features,
+                    message.keypoint_depth_m,
                 )
                 result = self.localizer.localize_features(query, deadline_s, message.use_prior)
                 result.timings_ms["total"] = (time.perf_counter() - started) * 1e3
@@ -90,6 +94,7 @@ class MasterSession:
                     message.timestamp_ns,
                     image,
                     message.camera,
+                    depth_m=message.depth_m,
                     source=f"{self.robot} frame {message.frame_index}",
                 )
                 remaining = None if deadline_s is None else deadline_s - (decoded - started)

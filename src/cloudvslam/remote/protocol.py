@@ -11,10 +11,19 @@ another Python, or no Python at all):
 
     HELLO, WELCOME, RESULT, ERROR: UTF-8 JSON objects
     FRAME: frame_index i64 | timestamp_ns i64 | sent_ns i64 | width u32 | height u32
-           | fx f64 | fy f64 | cx f64 | cy f64 | use_prior u8 | deadline_ms f64 (NaN: none)
+           | fx f64 | fy f64 | cx f64 | cy f64 | k1 k2 p1 p2 k3 f64 (OpenCV distortion)
+           | use_prior u8 | deadline_ms f64 (NaN: none)
            | payload u8 (0 features, 1 jpeg, 2 png, 3 raw) | then
            features: n u32 | keypoints_uv f32[n, 2] | descriptors u8[n, 32]
+                     | has_depth u8 | (if 1) keypoint depth f64[n] (metres, NaN: none)
            image:    channels u8 | length u32 | bytes (raw: uint8 pixels, H x W x channels)
+                     | depth height u32 | depth width u32 | length u32 | zlib(f32[h, w])
+                     (height 0: no depth; metres, NaN where invalid)
+
+The depth travels only where the master's pose uses it (``--pose rgbd``, or ``auto`` with a
+depth camera): per keypoint when the robot extracts the features (8 bytes each), else the
+frame's registered depth image, lossless, so that the cloud computes the very pose this process
+would. Version 2 added the depth and the camera's distortion.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ import math
 import socket
 import struct
 import time
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +42,7 @@ from cloudvslam.errors import CloudVslamError, ConfigError
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.geometry import is_rigid
 from cloudvslam.image_codec import EncodedImage, encode_image
+from cloudvslam.rgbd_pose import keypoint_depths
 from cloudvslam.types import (
     DESCRIPTOR_BYTES,
     Camera,
@@ -43,7 +54,7 @@ from cloudvslam.types import (
     Status,
 )
 
-VERSION = 1
+VERSION = 2
 MAGIC = b"CVLM"
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 
@@ -54,9 +65,11 @@ KINDS[BYE] = "bye"
 PAYLOADS = ("features", "jpeg", "png", "raw")
 
 _HEAD = struct.Struct("<4sBBI")
-_FRAME_HEAD = struct.Struct("<qqqIIddddBdB")
+_FRAME_HEAD = struct.Struct("<qqqIIdddddddddBdB")
 _COUNT = struct.Struct("<I")
 _IMAGE_HEAD = struct.Struct("<BI")
+_DEPTH_HEAD = struct.Struct("<III")
+_HAS_DEPTH = struct.Struct("<B")
 
 
 class ProtocolError(CloudVslamError):
@@ -75,6 +88,8 @@ class FrameMessage:
         deadline_ms: The search deadline the robot asks for, or None.
         features: The features (``payload == "features"``), else None.
         image: The encoded image (``payload`` jpeg, png, raw), else None.
+        keypoint_depth_m: With features: (n,) depth of each keypoint, or None.
+        depth_m: With an image: its registered depth, float32 metres, or None.
     """
 
     frame_index: int
@@ -85,6 +100,8 @@ class FrameMessage:
     deadline_ms: float | None = None
     features: Features | None = None
     image: EncodedImage | None = None
+    keypoint_depth_m: np.ndarray | None = None
+    depth_m: np.ndarray | None = None
 
     @property
     def payload(self) -> str:
@@ -99,7 +116,8 @@ def frame_message(
     extractor: FeatureExtractor | None = None,
 ) -> FrameMessage:
     """What a robot sends for one frame: its features (ORB here, with ``extractor``), or its
-    image (the camera's own JPEG as it is when it delivered one, else encoded with ``codec``).
+    image (the camera's own JPEG as it is when it delivered one, else encoded with ``codec``);
+    with the frame's depth (per keypoint, or the image) when the frame has one.
 
     Raises:
         FrameError: If the image cannot be used.
@@ -114,10 +132,16 @@ def frame_message(
     )
     if extractor is not None:
         message.features = extractor.extract(frame.color_bgr, frame.source)
-    elif codec == "jpeg" and frame.color_jpeg is not None:
+        if frame.depth_m is not None:
+            message.keypoint_depth_m = keypoint_depths(
+                message.features.keypoints_uv, frame.depth_m, frame.camera
+            )
+        return message
+    if codec == "jpeg" and frame.color_jpeg is not None:
         message.image = EncodedImage("jpeg", frame.color_jpeg, frame.color_bgr.shape)
     else:
         message.image = encode_image(frame.color_bgr, codec)
+    message.depth_m = frame.depth_m
     return message
 
 
@@ -134,6 +158,11 @@ def encode_frame(message: FrameMessage) -> bytes:
         camera.fy,
         camera.cx,
         camera.cy,
+        camera.k1,
+        camera.k2,
+        camera.p1,
+        camera.p2,
+        camera.k3,
         int(message.use_prior),
         math.nan if message.deadline_ms is None else float(message.deadline_ms),
         payload,
@@ -144,13 +173,25 @@ def encode_frame(message: FrameMessage) -> bytes:
             raise ProtocolError("a frame needs features or an image")
         keypoints = np.ascontiguousarray(features.keypoints_uv, dtype="<f4")
         descriptors = np.ascontiguousarray(features.descriptors, dtype=np.uint8)
-        return b"".join(
-            [head, _COUNT.pack(len(features)), keypoints.tobytes(), descriptors.tobytes()]
-        )
+        parts = [head, _COUNT.pack(len(features)), keypoints.tobytes(), descriptors.tobytes()]
+        depth = message.keypoint_depth_m
+        parts.append(_HAS_DEPTH.pack(depth is not None))
+        if depth is not None:
+            if depth.shape != (len(features),):
+                raise ProtocolError(f"{depth.shape} keypoint depths for {len(features)} features")
+            parts.append(np.ascontiguousarray(depth, dtype="<f8").tobytes())
+        return b"".join(parts)
     image = message.image
     data = image.payload if isinstance(image.payload, bytes) else image.payload.tobytes()
     channels = image.shape[2] if len(image.shape) == 3 else 1
-    return b"".join([head, _IMAGE_HEAD.pack(channels, len(data)), data])
+    parts = [head, _IMAGE_HEAD.pack(channels, len(data)), data]
+    if message.depth_m is None:
+        parts.append(_DEPTH_HEAD.pack(0, 0, 0))
+    else:
+        height, width = message.depth_m.shape
+        packed = zlib.compress(np.ascontiguousarray(message.depth_m, dtype="<f4").tobytes(), 1)
+        parts += [_DEPTH_HEAD.pack(height, width, len(packed)), packed]
+    return b"".join(parts)
 
 
 def decode_frame(data: bytes) -> FrameMessage:
@@ -161,18 +202,21 @@ def decode_frame(data: bytes) -> FrameMessage:
     """
     view = memoryview(data)
     fields = _unpack(_FRAME_HEAD, view, 0, "frame header")
-    (index, stamp, sent, width, height, fx, fy, cx, cy, use_prior, deadline, payload) = fields
+    (index, stamp, sent, width, height, fx, fy, cx, cy, *distortion, use_prior) = fields[:15]
+    deadline, payload = fields[15:]
     if not 0 < width <= 1 << 15 or not 0 < height <= 1 << 15:
         raise ProtocolError(f"frame {index}: image size {width}x{height} is out of range")
-    if not all(math.isfinite(value) for value in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
-        raise ProtocolError(f"frame {index}: camera {fx}, {fy}, {cx}, {cy} is not valid")
+    if not all(math.isfinite(value) for value in (fx, fy, cx, cy, *distortion)) or min(fx, fy) <= 0:
+        raise ProtocolError(
+            f"frame {index}: camera {fx}, {fy}, {cx}, {cy} (distortion {distortion}) is not valid"
+        )
     if payload >= len(PAYLOADS):
         raise ProtocolError(f"frame {index}: unknown payload {payload}")
     message = FrameMessage(
         index,
         stamp,
         sent,
-        Camera(width, height, fx, fy, cx, cy),
+        Camera(width, height, fx, fy, cx, cy, *distortion),
         bool(use_prior),
         None if math.isnan(deadline) else deadline,
     )
@@ -181,25 +225,30 @@ def decode_frame(data: bytes) -> FrameMessage:
         (count,) = _unpack(_COUNT, view, offset, "feature count")
         offset += _COUNT.size
         end = offset + count * (8 + DESCRIPTOR_BYTES)
-        if end != len(view):
+        (has_depth,) = _unpack(_HAS_DEPTH, view, end, "depth flag")
+        if has_depth > 1 or end + 1 + has_depth * count * 8 != len(view):
             raise ProtocolError(
-                f"frame {index}: {count} features need {end} bytes, got {len(view)}"
+                f"frame {index}: {count} features (depth {has_depth}) need "
+                f"{end + 1 + has_depth * count * 8} bytes, got {len(view)}"
             )
         keypoints = np.frombuffer(view, "<f4", count * 2, offset).reshape(count, 2)
         descriptors = np.frombuffer(view, np.uint8, count * DESCRIPTOR_BYTES, offset + count * 8)
         message.features = Features(
             keypoints.astype(np.float32), descriptors.reshape(count, DESCRIPTOR_BYTES).copy()
         )
+        if has_depth:
+            message.keypoint_depth_m = np.frombuffer(view, "<f8", count, end + 1).astype(float)
         return message
     channels, length = _unpack(_IMAGE_HEAD, view, offset, "image header")
     offset += _IMAGE_HEAD.size
-    if channels not in (1, 3) or offset + length != len(view):
+    if channels not in (1, 3) or offset + length > len(view):
         raise ProtocolError(
             f"frame {index}: image of {channels} channels, {length} bytes is malformed"
         )
     shape = (height, width, 3) if channels == 3 else (height, width)
     codec = PAYLOADS[payload]
-    body = bytes(view[offset:])
+    body = bytes(view[offset : offset + length])
+    message.depth_m = _decode_depth(view, offset + length, index)
     if codec == "raw":
         if length != int(np.prod(shape)):
             raise ProtocolError(f"frame {index}: {length} raw bytes for a {shape} image")
@@ -207,6 +256,27 @@ def decode_frame(data: bytes) -> FrameMessage:
     else:
         message.image = EncodedImage(codec, body, shape)
     return message
+
+
+def _decode_depth(view: memoryview, offset: int, index: int) -> np.ndarray | None:
+    """The depth image after an image payload (None when the robot sent none)."""
+    height, width, length = _unpack(_DEPTH_HEAD, view, offset, "depth header")
+    offset += _DEPTH_HEAD.size
+    if offset + length != len(view) or (height == 0) != (length == 0):
+        raise ProtocolError(f"frame {index}: depth of {length} bytes is malformed")
+    if height == 0:
+        return None
+    if not 0 < width <= 1 << 15 or height > 1 << 15:
+        raise ProtocolError(f"frame {index}: depth size {width}x{height} is out of range")
+    try:
+        raw = zlib.decompressobj().decompress(bytes(view[offset:]), height * width * 4 + 1)
+    except zlib.error as error:
+        raise ProtocolError(f"frame {index}: depth is not zlib data ({error})") from None
+    if len(raw) != height * width * 4:
+        raise ProtocolError(
+            f"frame {index}: depth of {len(raw)} bytes for a {height}x{width} float32 image"
+        )
+    return np.frombuffer(raw, "<f4").reshape(height, width).astype(np.float32)
 
 
 def encode_result(result: LocalizationResult, sent_ns: int, session: int) -> bytes:

@@ -40,7 +40,7 @@ class Retriever:
             return None
         index = BowIndex(vocabulary.num_words)
         ids, histograms = database.word_histograms()
-        index.add_many(ids, histograms)
+        index.add_many(ids.tolist(), histograms)
         index.prepare()  # at load time, not in the first frame's latency
         return cls(vocabulary, index)
 

@@ -16,6 +16,7 @@ from cloudvslam.synth.generate import (
     synthesize,
 )
 from cloudvslam.synth.render import render
+from cloudvslam.synth.rig import distort_image, synthesize_rig_sequence
 from cloudvslam.synth.scene import SCENE_BUILDERS, Rectangle, Scene
 
 __all__ = [
@@ -24,6 +25,7 @@ __all__ = [
     "Scene",
     "SynthSettings",
     "SynthSummary",
+    "distort_image",
     "generate_frames",
     "make_scene",
     "make_trajectory",
@@ -31,4 +33,5 @@ __all__ = [
     "read_synth_settings",
     "render",
     "synthesize",
+    "synthesize_rig_sequence",
 ]

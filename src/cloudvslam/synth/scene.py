@@ -173,8 +173,12 @@ class _SceneBuilder:
             self.floor(x0, y0, x1, y1, 0.0)
             self.ceiling(x0, y0, x1, y1, CEILING_HEIGHT_M)
             # Counter-clockwise around the cell: each wall faces into it.
-            sides = (((x0, y0), (x1, y0)), ((x1, y0), (x1, y1)), ((x1, y1), (x0, y1)))
-            sides += (((x0, y1), (x0, y0)),)
+            sides = (
+                ((x0, y0), (x1, y0)),
+                ((x1, y0), (x1, y1)),
+                ((x1, y1), (x0, y1)),
+                ((x0, y1), (x0, y0)),
+            )
             for (dx, dy), (start, end) in zip(steps, sides, strict=True):
                 if (column + dx, row + dy) not in free_cells:
                     self.wall(start, end, 0.0, CEILING_HEIGHT_M)

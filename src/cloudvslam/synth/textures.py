@@ -162,8 +162,8 @@ def _draw_shape(rng: np.random.Generator, image: np.ndarray, per_metre: float) -
         cv2.line(image, centre, (int(end[0]), int(end[1])), color, max(1, half // 6), cv2.LINE_AA)
     elif kind == 4:
         # A glyph: a random polygon, filled (a blob) or drawn as a stroke.
-        points = np.asarray(centre) + rng.integers(-half, half + 1, size=(rng.integers(3, 7), 2))
-        points = points.astype(np.int32).reshape(-1, 1, 2)
+        offsets = rng.integers(-half, half + 1, size=(rng.integers(3, 7), 2))
+        points = (np.asarray(centre) + offsets).astype(np.int32).reshape(-1, 1, 2)
         if thickness < 0:
             cv2.fillPoly(image, [points], color, cv2.LINE_AA)
         else:

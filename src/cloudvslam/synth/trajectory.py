@@ -69,7 +69,8 @@ def round_route(route_xy: np.ndarray, corner_radius_m: float) -> np.ndarray:
     for i in range(count):
         previous, corner, following = corners[i - 1], corners[i], corners[(i + 1) % count]
         incoming, outgoing = corner - previous, following - corner
-        radius = min(corner_radius_m, np.linalg.norm(incoming) / 2, np.linalg.norm(outgoing) / 2)
+        incoming_m, outgoing_m = float(np.linalg.norm(incoming)), float(np.linalg.norm(outgoing))
+        radius = min(corner_radius_m, incoming_m / 2, outgoing_m / 2)
         start = corner - radius * incoming / np.linalg.norm(incoming)
         end = corner + radius * outgoing / np.linalg.norm(outgoing)
         tau = np.linspace(0.0, 1.0, max(8, math.ceil(2 * radius / ROUTE_SPACING_M)))[:, None]
