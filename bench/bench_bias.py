@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import provenance, write_json
+from bench.common import provenance, verified_pair, write_json
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
@@ -38,7 +38,6 @@ from cloudvslam.datasets.base import read_depth
 from cloudvslam.features import FeatureExtractor, points_from_depth
 from cloudvslam.geometry import invert_pose
 from cloudvslam.kernels import make_kernel
-from cloudvslam.matching import covered_cells, ratio_test, verify_pnp
 from cloudvslam.pipeline import ground_truth_of, localize_dataset
 from cloudvslam.results import localized_trajectory
 
@@ -95,23 +94,10 @@ def pairwise(dataset_path: Path, query_step: int = 10, keyframe_step: int = 15) 
         for k in keyframes:
             if k == j:
                 continue
-            reference = features[k]
-            knn = kernel.knn2(
-                query.descriptors, reference.descriptors, np.array([0, len(reference)], np.int64)
-            )
-            matches = ratio_test(
-                knn.best_index[0], knn.best_distance[0], knn.second_distance[0], 0, 0.8, 64
-            )
-            if len(matches) < 30:
+            pair = verified_pair(kernel, query, features[k], points[k], camera, 6.0)
+            if pair is None:
                 continue
-            verified = verify_pnp(
-                query.keypoints_uv, points[k], matches, camera, 6.0, 200, 0.999, 12
-            )
-            if verified.cam_from_world is None or verified.count < 40:
-                continue
-            inliers = query.keypoints_uv[matches.query_indices[verified.inliers]]
-            if covered_cells(inliers, camera) < 8:
-                continue
+            _, verified = pair
             estimate = invert_pose(verified.cam_from_world)
             rows.append([j, k, verified.count, *(estimate[:3, 3] - truth[:3, 3])])
     return {"pairs": np.array(rows)}

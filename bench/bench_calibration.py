@@ -28,14 +28,13 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
-from bench.common import provenance, write_json
+from bench.common import provenance, verified_pair, write_json
 from cloudvslam.datasets import open_dataset
 from cloudvslam.datasets.base import read_depth
 from cloudvslam.datasets.seven_scenes import COLOR_FROM_DEPTH, DEPTH_CAMERA
 from cloudvslam.features import FeatureExtractor, points_from_depth
 from cloudvslam.geometry import invert_pose
 from cloudvslam.kernels import make_kernel
-from cloudvslam.matching import covered_cells, ratio_test, verify_pnp
 from cloudvslam.types import Camera, CameraRig
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
@@ -108,23 +107,12 @@ def collect(dataset_path: Path, seed: int = 0, per_pair: int = 150) -> np.ndarra
             if j == k:
                 continue
             query, reference = features[j], features[k]
-            knn = kernel.knn2(
-                query.descriptors, reference.descriptors, np.array([0, len(reference)], np.int64)
-            )
-            matches = ratio_test(
-                knn.best_index[0], knn.best_distance[0], knn.second_distance[0], 0, 0.8, 64
-            )
-            if len(matches) < 30:
+            pair = verified_pair(kernel, query, reference, points[k], INITIAL, 8.0)
+            if pair is None:
                 continue
-            verified = verify_pnp(
-                query.keypoints_uv, points[k], matches, INITIAL, 8.0, 200, 0.999, 12
-            )
-            if verified.cam_from_world is None or verified.count < 40:
-                continue
+            matches, verified = pair
             query_rows = matches.query_indices[verified.inliers]
             reference_rows = matches.landmark_indices[verified.inliers]
-            if covered_cells(query.keypoints_uv[query_rows], INITIAL) < 8:
-                continue
             if len(query_rows) > per_pair:
                 keep = rng.choice(len(query_rows), per_pair, replace=False)
                 query_rows, reference_rows = query_rows[keep], reference_rows[keep]

@@ -181,7 +181,7 @@ def part_one(args, console: Console) -> dict:
     reference_runner = TaskRunner(
         landmark_map,
         TaskSettings(
-            top_k=25, verify=LocalizationConfig().verify.model_copy(update={"verify_top": 25})
+            candidates=25, verify=LocalizationConfig().verify.model_copy(update={"verify_top": 25})
         ),
     )
     queries = [

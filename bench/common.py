@@ -67,3 +67,31 @@ def write_json(path: Path, data: dict) -> None:
     """Write a benchmark's results (numpy values and paths included), creating the folder."""
     path.parent.mkdir(parents=True, exist_ok=True)
     results.write_json(path, data)
+
+
+def verified_pair(kernel, query, reference, reference_points, camera, threshold_px: float):
+    """Match a query's features against one keyframe's (2-NN, ratio 0.8) and verify them by
+    RANSAC PnP on the keyframe's 3D points: (matches, verification) when at least 40 inliers
+    cover 8 cells of the image, else None. The keyframe-pair check of bench_bias and
+    bench_calibration."""
+    import numpy as np
+
+    from cloudvslam.matching import covered_cells, ratio_test, verify_pnp
+
+    knn = kernel.knn2(
+        query.descriptors, reference.descriptors, np.array([0, len(reference)], np.int64)
+    )
+    matches = ratio_test(
+        knn.best_index[0], knn.best_distance[0], knn.second_distance[0], 0, 0.8, 64
+    )
+    if len(matches) < 30:
+        return None
+    verified = verify_pnp(
+        query.keypoints_uv, reference_points, matches, camera, threshold_px, 200, 0.999, 12
+    )
+    if verified.cam_from_world is None or verified.count < 40:
+        return None
+    inliers = query.keypoints_uv[matches.query_indices[verified.inliers]]
+    if covered_cells(inliers, camera) < 8:
+        return None
+    return matches, verified

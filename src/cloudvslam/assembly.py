@@ -21,7 +21,9 @@ from cloudvslam.search.task import TaskSettings
 
 
 def task_settings_of(config: LocalizationConfig) -> TaskSettings:
-    return TaskSettings(match=config.match, verify=config.verify, top_k=config.search.top_k)
+    return TaskSettings(
+        match=config.match, verify=config.verify, candidates=config.search.candidates
+    )
 
 
 @dataclass

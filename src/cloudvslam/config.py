@@ -128,7 +128,7 @@ class SearchSettings(_Settings):
     )
     ambiguity_distance_m: float = Field(0.3, gt=0.0, description="poses further apart disagree")
     ambiguity_angle_deg: float = Field(15.0, gt=0.0, description="poses turned more disagree")
-    top_k: int = Field(3, gt=0, description="candidates each task returns")
+    candidates: int = Field(3, gt=0, description="ranked candidates each task returns")
     grid: int = Field(3, ge=1, description="the neighbourhood is split into grid x grid parts")
     full_parts: int = Field(
         9,

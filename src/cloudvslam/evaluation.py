@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -308,14 +308,16 @@ def _add_run_statistics(
         for stage in (Stage.NEIGHBOURHOOD, Stage.EXPANDED, Stage.FULL)
     }
     evaluation.pose_sources = dict(Counter(result.pose_source.value for result in localized))
-    evaluation.latency_ms = _percentiles(
+    evaluation.latency_ms = percentile_summary(
         [result.timings_ms.get("total", np.nan) for result in processed]
     )
-    evaluation.end_to_end_ms = _percentiles(
+    evaluation.end_to_end_ms = percentile_summary(
         [result.timings_ms.get("end_to_end", np.nan) for result in processed]
     )
     evaluation.stage_ms = {
-        stage: _percentiles([result.timings_ms.get(stage, np.nan) for result in processed])["p50"]
+        stage: percentile_summary([result.timings_ms.get(stage, np.nan) for result in processed])[
+            "p50"
+        ]
         for stage in TIMING_STAGES
     }
     searched = [
@@ -329,15 +331,18 @@ def _add_run_statistics(
         evaluation.throughput_hz = len(processed) / wall_s
 
 
-def _percentiles(values: Sequence[float]) -> dict[str, float | None]:
+def percentile_summary(values: Iterable[float]) -> dict[str, float | None]:
+    """p50, p95, max, mean and count of the finite values (latencies, in any unit); None
+    values (count 0) for none. The one summary of timings every report uses."""
     array = np.array([value for value in values if np.isfinite(value)], dtype=np.float64)
     if not len(array):
-        return dict.fromkeys(("p50", "p95", "max", "mean"))
+        return {**dict.fromkeys(("p50", "p95", "max", "mean")), "count": 0}
     return {
         "p50": float(np.percentile(array, 50)),
         "p95": float(np.percentile(array, 95)),
         "max": float(array.max()),
         "mean": float(array.mean()),
+        "count": len(array),
     }
 
 

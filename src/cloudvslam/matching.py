@@ -191,14 +191,10 @@ def verify_fundamental(
     return Verification(mask[:, 0].astype(bool), None)
 
 
-def reprojection_inliers(
-    points_world: np.ndarray,
-    image_uv: np.ndarray,
-    cam_from_world: np.ndarray,
-    camera: Camera,
-    threshold_px: float,
-) -> np.ndarray:
-    """(N,) bool: points in front of the camera that project within ``threshold_px``."""
+def project_points(
+    points_world: np.ndarray, cam_from_world: np.ndarray, camera: Camera
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) pinhole pixels of (N, 3) world points, and (N,) whether each is in front."""
     points_cam = points_world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
     depth = points_cam[:, 2]
     in_front = depth > 1e-6
@@ -210,6 +206,18 @@ def reprojection_inliers(
         ],
         axis=1,
     )
+    return projected, in_front
+
+
+def reprojection_inliers(
+    points_world: np.ndarray,
+    image_uv: np.ndarray,
+    cam_from_world: np.ndarray,
+    camera: Camera,
+    threshold_px: float,
+) -> np.ndarray:
+    """(N,) bool: points in front of the camera that project within ``threshold_px``."""
+    projected, in_front = project_points(points_world, cam_from_world, camera)
     error = np.linalg.norm(projected - image_uv, axis=1)
     return in_front & (error < threshold_px)
 
@@ -236,7 +244,6 @@ class PoseEstimate:
 
     world_from_cam: np.ndarray
     inliers: int
-    landmarks_used: int
 
 
 def refine_pose(
@@ -284,13 +291,10 @@ def refine_pose(
         reprojection_inliers(seed_points, seed_uv, best, camera, reprojection_px).sum()
     )
     if matcher is None:
-        map_points, map_descriptors, contributing = stack_landmark_points(landmarks)
+        map_points, map_descriptors, _ = stack_landmark_points(landmarks)
         matcher = GuidedMatcher(query, camera, map_points, map_descriptors)
-    else:
-        contributing = len(landmarks)
     if len(query) == 0 or len(matcher.points) == 0:
         iterations = 0
-    used = 1
     for _ in range(iterations):
         point_rows, query_rows = matcher.match(best, radius_px, max_distance)
         points = matcher.points[point_rows]
@@ -311,8 +315,8 @@ def refine_pose(
         )
         if count < best_count:
             break
-        best, best_count, used = candidate, count, contributing
-    return PoseEstimate(invert_pose(best), best_count, used)
+        best, best_count = candidate, count
+    return PoseEstimate(invert_pose(best), best_count)
 
 
 def stack_landmark_points(landmarks: Sequence[Landmark]) -> tuple[np.ndarray, np.ndarray, int]:
@@ -422,19 +426,7 @@ class GuidedMatcher:
         return point_rows[chosen].astype(np.int64), query_index[chosen].astype(np.int64)
 
     def _project(self, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        camera = self.camera
-        points_cam = self.points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-        depth = points_cam[:, 2]
-        in_front = depth > 1e-6
-        safe_depth = np.where(in_front, depth, 1.0)
-        projected = np.stack(
-            [
-                camera.fx * points_cam[:, 0] / safe_depth + camera.cx,
-                camera.fy * points_cam[:, 1] / safe_depth + camera.cy,
-            ],
-            axis=1,
-        )
-        return projected, in_front
+        return project_points(self.points, cam_from_world, self.camera)
 
     def _search(
         self, projected: np.ndarray, in_front: np.ndarray, radius_px: float, neighbours: int

@@ -35,8 +35,8 @@ from cloudvslam.geometry import pose_errors
 from cloudvslam.outputs import check_output, output_folder
 from cloudvslam.playback import (
     FrameProcessor,
+    FrameProgress,
     LocalProcessor,
-    ProgressCallback,
     RunRecord,
     Waker,
     run_sequence,
@@ -136,7 +136,7 @@ def localize_dataset(
     selection: FrameSelection | None = None,
     intrinsics: Intrinsics | None = None,
     use_prior: bool = True,
-    progress: ProgressCallback | None = None,
+    progress: FrameProgress | None = None,
     camera_socket: Path | None = None,
     force: bool = False,
     open_options: dict[str, Any] | None = None,

@@ -24,7 +24,7 @@ from cloudvslam.errors import FrameError
 from cloudvslam.localization import Localizer
 from cloudvslam.types import Frame, LocalizationResult, Status
 
-ProgressCallback = Callable[[int, int, LocalizationResult], None]
+FrameProgress = Callable[[int, int, LocalizationResult], None]
 """Called with (frames done, frames in the run, the result just done)."""
 
 START_DELAY_S = 0.05  # the first frame is released this long after playback starts
@@ -296,7 +296,7 @@ def run_feed(
     waker: Waker,
     deadline_s: float | None = None,
     use_prior: bool = True,
-    progress: ProgressCallback | None = None,
+    progress: FrameProgress | None = None,
     clock: Callable[[], float] = time.perf_counter,
     idle_s: float = 0.05,
 ) -> dict[int, LocalizationResult]:
@@ -343,7 +343,7 @@ def run_sequence(
     rate: float = 1.0,
     deadline_s: float | None = None,
     use_prior: bool = True,
-    progress: ProgressCallback | None = None,
+    progress: FrameProgress | None = None,
     waker: Waker | None = None,
     feed: FrameFeed | None = None,
     with_jpeg: bool = False,

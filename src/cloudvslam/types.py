@@ -7,10 +7,14 @@ nanoseconds; descriptors are ORB's 256 bits as ``uint8`` rows of 32 bytes.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
+
+PhaseProgress = Callable[[str, int, int], None]
+"""Progress of long work in phases (building, indexing): called with (phase, done, total)."""
 
 DESCRIPTOR_BYTES = 32
 

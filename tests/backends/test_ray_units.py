@@ -15,8 +15,9 @@ from testing.ray_cluster import free_port, processes_in_group  # noqa: E402
 from cloudvslam.backends.ray.runtime import check_reachable  # noqa: E402
 from cloudvslam.backends.ray.transport import database_path_of  # noqa: E402
 from cloudvslam.backends.ray.wire_stats import WireStats, wire_bytes  # noqa: E402
-from cloudvslam.backends.ray.worker import memory_of_process, percentiles  # noqa: E402
+from cloudvslam.backends.ray.worker import memory_of_process  # noqa: E402
 from cloudvslam.errors import BackendError, ConfigError, FrameError  # noqa: E402
+from cloudvslam.evaluation import percentile_summary  # noqa: E402
 from cloudvslam.image_codec import decode_image, encode_image  # noqa: E402
 from cloudvslam.types import Camera, Features, QueryFeatures  # noqa: E402
 
@@ -109,8 +110,10 @@ def test_an_address_that_is_not_a_ray_head_fails_fast():
 
 
 def test_percentiles_and_memory():
-    assert percentiles([]) == {"p50": None, "p95": None}
-    stats = percentiles(range(1, 101))
+    empty = percentile_summary([])
+    assert empty["count"] == 0 and empty["p50"] is None and empty["p95"] is None
+    stats = percentile_summary([*range(1, 101), float("nan")])  # NaN (no timing) is left out
+    assert stats["count"] == 100 and stats["max"] == 100 and stats["mean"] == 50.5
     assert 49 <= stats["p50"] <= 51 and 94 <= stats["p95"] <= 96
     memory = memory_of_process()
     assert memory["rss"] >= memory["uss"] > 0

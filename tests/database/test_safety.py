@@ -17,7 +17,7 @@ import pytest
 
 from cloudvslam.config import FeatureSettings, KeyframeSettings
 from cloudvslam.database import DatabaseWriter, LandmarkDatabase, LandmarkMap
-from cloudvslam.database import store as store_module
+from cloudvslam.database import files as files_module
 from cloudvslam.errors import DatabaseError
 from cloudvslam.types import Camera, Features, Landmark
 
@@ -167,7 +167,7 @@ def test_a_hot_journal_in_a_read_only_location_says_what_to_do(tmp_path, monkeyp
     process.send_signal(signal.SIGKILL)
     process.wait()
     # Tests run as root, to whom everything is writable: pretend the folder is read-only.
-    monkeypatch.setattr(store_module.os, "access", lambda *args, **kwargs: False)
+    monkeypatch.setattr(files_module.os, "access", lambda *args, **kwargs: False)
     with pytest.raises(DatabaseError, match=r"map\.db-journal.*read-only.*Do not delete"):
         LandmarkDatabase(path)
     monkeypatch.undo()
@@ -211,7 +211,7 @@ def test_the_next_build_sweeps_a_killed_builds_partial_file(tmp_path):
 def test_only_partials_of_writers_that_are_gone_are_swept(tmp_path):
     finished = subprocess.Popen([sys.executable, "-c", "pass"])
     finished.wait()
-    host = store_module._host_token()
+    host = files_module.host_token()
     names = {
         "dead": f".map.db.{host}-{finished.pid}-0badc0de.partial",
         "dead journal": f".map.db.{host}-{finished.pid}-0badc0de.partial-journal",
@@ -223,7 +223,7 @@ def test_only_partials_of_writers_that_are_gone_are_swept(tmp_path):
     }
     for name in names.values():
         (tmp_path / name).write_bytes(b"x")
-    removed = store_module.sweep_stale_partials(tmp_path / "map.db")
+    removed = files_module.sweep_stale_partials(tmp_path / "map.db")
     assert sorted(entry.name for entry in removed) == sorted([names["dead"], names["dead journal"]])
     kept = {entry.name for entry in tmp_path.iterdir()}
     assert kept == set(names.values()) - {names["dead"], names["dead journal"]}

@@ -40,14 +40,16 @@ def blank_image() -> SimpleNamespace:
 
 
 def through_rospy(message):
-    """Serialize and deserialize as a real sensor_msgs/Image (when rospy is installed)."""
-    sensor_msgs = pytest.importorskip("sensor_msgs.msg")
-    real = sensor_msgs.Image()
+    """Serialize and deserialize as a real ROS 1 sensor_msgs/Image (``ros1`` puts ROS 1's
+    packages ahead of the ROS 2 wheels' messages of the same name)."""
+    from cloudvslam.ros.ros1 import Image
+
+    real = Image()
     for name in ("height", "width", "encoding", "is_bigendian", "step", "data"):
         setattr(real, name, getattr(message, name))
     buffer = io.BytesIO()
     real.serialize(buffer)
-    return sensor_msgs.Image().deserialize(buffer.getvalue())
+    return Image().deserialize(buffer.getvalue())
 
 
 def test_every_encoding_has_a_sample():

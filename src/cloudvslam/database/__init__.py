@@ -1,6 +1,8 @@
 """The landmark database: SQLite store, in-memory map for workers, and building from a sequence.
 
-The store depends on ``cloudvslam.retrieval`` (indexing), never the other way round.
+``files`` opens and publishes the SQLite file, ``store`` reads it, ``writer`` writes it,
+``rows`` checks every row read back. The writer depends on ``cloudvslam.retrieval``
+(indexing), never the other way round.
 """
 
 from cloudvslam.database.build import (
@@ -13,12 +15,8 @@ from cloudvslam.database.build import (
 )
 from cloudvslam.database.interrupts import terminate_as_interrupt
 from cloudvslam.database.landmark_map import LandmarkMap
-from cloudvslam.database.store import (
-    DatabaseAppender,
-    DatabaseWriter,
-    LandmarkDatabase,
-    reindex_database,
-)
+from cloudvslam.database.store import LandmarkDatabase
+from cloudvslam.database.writer import DatabaseAppender, DatabaseWriter, reindex_database
 
 __all__ = [
     "BuildSummary",

@@ -13,13 +13,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cloudvslam.config import BuildConfig, KeyframeSettings
-from cloudvslam.database.store import DatabaseAppender, DatabaseWriter, LandmarkDatabase
+from cloudvslam.database.store import LandmarkDatabase
+from cloudvslam.database.writer import DatabaseAppender, DatabaseWriter
 from cloudvslam.datasets import Dataset, FrameSelection
 from cloudvslam.datasets.rig import rig_fields
 from cloudvslam.errors import ConfigError, FrameError
 from cloudvslam.features import FeatureExtractor, points_from_depth
 from cloudvslam.geometry import invert_pose, rotation_angle_deg
-from cloudvslam.types import Frame, Landmark
+from cloudvslam.types import Frame, Landmark, PhaseProgress
 
 if TYPE_CHECKING:
     from cloudvslam.mapping import MappingSettings, MapResult
@@ -90,9 +91,6 @@ class BuildSummary:
     mapping: MapResult | None = None
 
 
-BuildProgress = Callable[[str, int, int], None]
-
-
 def resolve_pose_source(dataset: Dataset, selection: FrameSelection | None, requested: str) -> str:
     """The pose source to use: ``requested``, with ``auto`` decided by one ground-truth probe.
 
@@ -142,7 +140,7 @@ def build_database(
     config: BuildConfig | None = None,
     selection: FrameSelection | None = None,
     overwrite: bool = False,
-    progress: BuildProgress | None = None,
+    progress: PhaseProgress | None = None,
     poses: str = "gt",
     mapping: MappingSettings | None = None,
 ) -> BuildSummary:
@@ -239,7 +237,7 @@ def add_to_database(
     path: Path,
     selection: FrameSelection | None = None,
     rate_hz: float | None = None,
-    progress: BuildProgress | None = None,
+    progress: PhaseProgress | None = None,
     poses: str = "gt",
     mapping: MappingSettings | None = None,
 ) -> BuildSummary:
@@ -314,7 +312,7 @@ def _add_keyframes(
     config: BuildConfig,
     add: Callable[[Landmark, str], None],
     summary: BuildSummary,
-    progress: BuildProgress | None,
+    progress: PhaseProgress | None,
 ) -> None:
     """Turn keyframes into landmarks with consecutive ids from ``first_id`` and ``add`` them."""
     for done, index in enumerate(keyframes, start=1):

@@ -1,13 +1,13 @@
 """Indexing a map for retrieval: train a vocabulary on its descriptors, write each histogram.
 
 This module knows nothing of SQLite: it works through ``IndexRows``, which the landmark store
-implements inside its own transaction (``cloudvslam.database.store``). So the dependency goes
+implements inside its own transaction (``cloudvslam.database.writer``). So the dependency goes
 one way only, from the store to retrieval.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Protocol
 
 import numpy as np
@@ -16,8 +16,7 @@ from cloudvslam.config import VocabularySettings
 from cloudvslam.errors import DatabaseError
 from cloudvslam.retrieval.index import WordHistogram
 from cloudvslam.retrieval.vocabulary import Vocabulary, train_vocabulary
-
-ProgressCallback = Callable[[str, int, int], None]
+from cloudvslam.types import PhaseProgress
 
 
 class IndexRows(Protocol):
@@ -44,7 +43,7 @@ def histogram_of(vocabulary: Vocabulary, descriptors: np.ndarray) -> WordHistogr
 
 
 def index_landmarks(
-    rows: IndexRows, settings: VocabularySettings, progress: ProgressCallback | None = None
+    rows: IndexRows, settings: VocabularySettings, progress: PhaseProgress | None = None
 ) -> Vocabulary:
     """Train a vocabulary on a sample of the landmarks' descriptors, store it, index them all.
 

@@ -10,8 +10,6 @@ geometry_msgs/PoseStamped (frame ``map_frame``, the image's stamp) per localized
 
 from __future__ import annotations
 
-import numpy as np
-
 from cloudvslam.backends.base import SearchBackend
 from cloudvslam.localization import Localizer
 from cloudvslam.ros.common.localizer import (
@@ -19,6 +17,7 @@ from cloudvslam.ros.common.localizer import (
     ImageHeader,
     LocalizerNode,
     LocalizerNodeOptions,
+    PublishingLocalizerLinks,
 )
 from cloudvslam.ros.messages import nanoseconds, pose_stamped, transform_message
 from cloudvslam.ros.ros1 import (
@@ -37,7 +36,11 @@ IMAGE_BUFFER_BYTES = 1 << 26
 __all__ = ["STATUS_FIELDS", "LocalizerNodeOptions", "Ros1LocalizerLinks", "start_localizer"]
 
 
-class Ros1LocalizerLinks:
+class Ros1LocalizerLinks(PublishingLocalizerLinks):
+    pose_message = staticmethod(pose_stamped)
+    transform_message = staticmethod(transform_message)
+    string_message = String
+
     """Publishers and subscriptions of the ROS 1 localizer node."""
 
     def __init__(self, options: LocalizerNodeOptions) -> None:
@@ -91,22 +94,6 @@ class Ros1LocalizerLinks:
                 tcp_nodelay=True,
             ),
         ]
-
-    def publish_localized(self, world_from_cam: np.ndarray, stamp_ns: int) -> None:
-        options = self.options
-        pose = pose_stamped(world_from_cam, stamp_ns, options.map_frame)
-        self.pose_publisher.publish(pose)
-        self.path.header.stamp = pose.header.stamp
-        self.path.poses.append(pose)
-        del self.path.poses[: -options.max_path]
-        self.path_publisher.publish(self.path)
-        if self.tf_publisher is not None:
-            self.tf_publisher.publish(
-                transform_message(world_from_cam, stamp_ns, options.map_frame, options.camera_frame)
-            )
-
-    def publish_status(self, text: str) -> None:
-        self.status_publisher.publish(String(data=text))
 
     def running(self) -> bool:
         return not rospy.is_shutdown()

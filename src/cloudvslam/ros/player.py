@@ -4,12 +4,16 @@ rospy publishers."""
 from __future__ import annotations
 
 import time
-
-import numpy as np
+from typing import Any
 
 from cloudvslam.datasets import Dataset
-from cloudvslam.errors import ConfigError
-from cloudvslam.ros.common.player import Player, PlayOptions, PlayStats, encode_color
+from cloudvslam.ros.common.player import (
+    MessageMakers,
+    Player,
+    PlayOptions,
+    PlayStats,
+    PublishingLinks,
+)
 from cloudvslam.ros.messages import (
     camera_info_message,
     compressed_message,
@@ -19,12 +23,15 @@ from cloudvslam.ros.messages import (
     transform_message,
 )
 from cloudvslam.ros.ros1 import CameraInfo, CompressedImage, Image, PoseStamped, TFMessage, rospy
-from cloudvslam.types import Camera, Frame
 
 __all__ = ["PlayOptions", "PlayStats", "Player", "Ros1PlayerLinks", "ros_time", "start_player"]
 
 
-class Ros1PlayerLinks:
+class Ros1PlayerLinks(PublishingLinks):
+    makers = MessageMakers(
+        camera_info_message, image_message, compressed_message, pose_stamped, transform_message
+    )
+
     def __init__(self, options: PlayOptions, has_depth: bool) -> None:
         self.options = options
         queue = 10  # asynchronous publishing: a slow subscriber never stalls the schedule
@@ -47,40 +54,8 @@ class Ros1PlayerLinks:
             rospy.Publisher("/tf", TFMessage, queue_size=queue) if options.publish_tf else None
         )
 
-    def publish_camera_info(self, camera: Camera, stamp_ns: int) -> None:
-        self.info.publish(camera_info_message(camera, stamp_ns, self.options.camera_frame))
-
-    def publish_frame(self, frame: Frame, stamp_ns: int, color_frame_id: str) -> None:
-        options = self.options
-        self.publish_camera_info(frame.camera, stamp_ns)
-        if self.depth is not None and frame.depth_m is not None:
-            depth = np.ascontiguousarray(frame.depth_m, dtype=np.float32)
-            self.depth.publish(image_message(depth, "32FC1", stamp_ns, options.camera_frame))
-        if frame.world_from_cam is not None:
-            self.pose.publish(pose_stamped(frame.world_from_cam, stamp_ns, options.world_frame))
-            if self.tf is not None:
-                self.tf.publish(
-                    transform_message(
-                        frame.world_from_cam, stamp_ns, options.world_frame, options.camera_frame
-                    )
-                )
-        if self.compressed is not None:
-            if options.compressed is None:  # the publisher exists for --compressed only
-                raise ConfigError("a compressed image topic without --compressed")
-            self.compressed.publish(
-                compressed_message(frame.color_bgr, options.compressed, stamp_ns, color_frame_id)
-            )
-        if options.raw:
-            image = encode_color(frame.color_bgr, options.color_encoding)
-            self.color.publish(
-                image_message(image, options.color_encoding, stamp_ns, color_frame_id)
-            )
-
-    def image_subscribers(self) -> int:
-        topic = self.color if self.options.raw else self.compressed
-        if topic is None:  # PlayOptions refuses --no-raw without --compressed
-            raise ConfigError("--no-raw needs --compressed: nothing is published")
-        return topic.get_num_connections()
+    def subscribers(self, publisher: Any) -> int:
+        return int(publisher.get_num_connections())
 
     def running(self) -> bool:
         return not rospy.is_shutdown()
@@ -88,9 +63,8 @@ class Ros1PlayerLinks:
     def close(self) -> None:
         # Give the asynchronous publishers time to send the last messages before unregistering.
         time.sleep(0.3)
-        for publisher in (self.color, self.compressed, self.depth, self.info, self.pose, self.tf):
-            if publisher is not None:
-                publisher.unregister()
+        for publisher in self.publishers():
+            publisher.unregister()
 
 
 def start_player(dataset: Dataset, options: PlayOptions) -> tuple[Player, Ros1PlayerLinks]:

@@ -13,10 +13,13 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
-
 from cloudvslam.errors import ConfigError
-from cloudvslam.ros.common.localizer import ImageHeader, LocalizerNode, LocalizerNodeOptions
+from cloudvslam.ros.common.localizer import (
+    ImageHeader,
+    LocalizerNode,
+    LocalizerNodeOptions,
+    PublishingLocalizerLinks,
+)
 from cloudvslam.ros2.messages import pose_stamped, transform_message
 from cloudvslam.ros2.node import (
     LATCHED_QOS,
@@ -43,7 +46,11 @@ TF_MISSING = (
 )
 
 
-class Ros2LocalizerLinks:
+class Ros2LocalizerLinks(PublishingLocalizerLinks):
+    pose_message = staticmethod(pose_stamped)
+    transform_message = staticmethod(transform_message)
+    string_message = String
+
     """Publishers and subscriptions of the ROS 2 localizer node."""
 
     def __init__(self, node: Node, options: LocalizerNodeOptions) -> None:
@@ -105,22 +112,6 @@ class Ros2LocalizerLinks:
             ),
             images,
         ]
-
-    def publish_localized(self, world_from_cam: np.ndarray, stamp_ns: int) -> None:
-        options = self.options
-        pose = pose_stamped(world_from_cam, stamp_ns, options.map_frame)
-        self.pose_publisher.publish(pose)
-        self.path.header.stamp = pose.header.stamp
-        self.path.poses.append(pose)
-        del self.path.poses[: -options.max_path]
-        self.path_publisher.publish(self.path)
-        if self.tf_publisher is not None:
-            self.tf_publisher.publish(
-                transform_message(world_from_cam, stamp_ns, options.map_frame, options.camera_frame)
-            )
-
-    def publish_status(self, text: str) -> None:
-        self.status_publisher.publish(String(data=text))
 
     def running(self) -> bool:
         import rclpy

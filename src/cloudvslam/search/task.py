@@ -30,12 +30,13 @@ class TaskSettings:
 
     Attributes:
         match, verify: Matching and verification settings.
-        top_k: Candidates a task returns (``SearchSettings.top_k``, its one home).
+        candidates: Ranked candidates a task returns (``SearchSettings.candidates``, its
+            one home).
     """
 
     match: MatchSettings = field(default_factory=MatchSettings)
     verify: VerifySettings = field(default_factory=VerifySettings)
-    top_k: int = SearchSettings.model_fields["top_k"].default
+    candidates: int = SearchSettings.model_fields["candidates"].default
 
 
 class TaskRunner:
@@ -106,7 +107,7 @@ class TaskRunner:
         finished = time.perf_counter()
         return TaskResult(
             part=task.part,
-            candidates=candidates[: self.settings.top_k],
+            candidates=candidates[: self.settings.candidates],
             worker=self.worker,
             node=self.node,
             matching_ms=(matched - started) * 1e3,

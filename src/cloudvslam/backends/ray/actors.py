@@ -33,8 +33,9 @@ from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from cloudvslam.backends.ray.deploy import runtime_env
 from cloudvslam.backends.ray.runtime import ACTOR_PREFIX, NAMESPACE, NodeInfo, eligible_nodes
-from cloudvslam.backends.ray.worker import NodeWorker, load_map_on_node, percentiles
+from cloudvslam.backends.ray.worker import NodeWorker, load_map_on_node
 from cloudvslam.errors import BackendError
+from cloudvslam.evaluation import percentile_summary
 from cloudvslam.search.rounds import RoundKey, WorkerLost
 from cloudvslam.search.task import TaskSettings
 
@@ -93,7 +94,7 @@ class NodeActor:
             "code": self.info.get("code"),
             "calls": self.calls,
             "late_calls": self.late_calls,
-            "round_trip_ms": percentiles(self.round_trips),
+            "round_trip_ms": percentile_summary(self.round_trips),
             "last_error": self.last_error,
         }
 

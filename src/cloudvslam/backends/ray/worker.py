@@ -17,7 +17,6 @@ import collections
 import os
 import threading
 import time
-from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -26,6 +25,7 @@ import ray
 
 import cloudvslam as cloudvslam_package
 from cloudvslam.database.landmark_map import LandmarkMap
+from cloudvslam.evaluation import percentile_summary
 from cloudvslam.search.task import TaskRunner, TaskSettings
 from cloudvslam.types import Camera, Features, QueryFeatures, SearchTask, TaskResult
 
@@ -66,14 +66,6 @@ def memory_of_process(pid: int | str = "self") -> dict[str, int]:
     except OSError:
         return {}
     return memory
-
-
-def percentiles(values: Iterable[float]) -> dict[str, float | None]:
-    """p50 and p95 of a window of latencies (None for an empty window)."""
-    array = np.asarray(list(values), dtype=np.float64)
-    if not len(array):
-        return {"p50": None, "p95": None}
-    return {"p50": float(np.percentile(array, 50)), "p95": float(np.percentile(array, 95))}
 
 
 @ray.remote(  # type: ignore[call-overload]  # Ray's stubs lack concurrency_groups
@@ -226,8 +218,8 @@ class NodeWorker:
                 tasks_served=self._tasks_served,
                 calls_served=self._calls_served,
                 parts_skipped=self._skipped,
-                task_ms=percentiles(self._task_ms),
-                call_ms=percentiles(self._call_ms),
+                task_ms=percentile_summary(self._task_ms),
+                call_ms=percentile_summary(self._call_ms),
                 window=LATENCY_WINDOW,
             )
         stats["memory"] = memory_of_process()

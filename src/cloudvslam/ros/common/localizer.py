@@ -19,7 +19,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -40,6 +40,7 @@ __all__ = [
     "LocalizerLinks",
     "LocalizerNode",
     "LocalizerNodeOptions",
+    "PublishingLocalizerLinks",
 ]
 
 _PERIOD_WINDOW = 30
@@ -56,6 +57,40 @@ class LocalizerLinks(Protocol):
     def publish_status(self, text: str) -> None: ...
 
     def running(self) -> bool: ...
+
+
+class PublishingLocalizerLinks:
+    """``publish_localized`` and ``publish_status`` over one node layer's publishers, the same
+    for ROS 1 and ROS 2: a subclass makes the publishers, the path message and the messages."""
+
+    options: LocalizerNodeOptions
+    path: Any  # nav_msgs/Path, its poses so far
+    pose_publisher: Any
+    path_publisher: Any
+    tf_publisher: Any  # None without --tf
+    status_publisher: Any
+    pose_message: Callable[[np.ndarray, int, str], Any]
+    transform_message: Callable[[np.ndarray, int, str, str], object]
+    string_message: Callable[..., object]
+
+    def publish_localized(self, world_from_cam: np.ndarray, stamp_ns: int) -> None:
+        """Publish the pose, the path so far and (if asked) TF of a localized frame."""
+        options = self.options
+        pose = self.pose_message(world_from_cam, stamp_ns, options.map_frame)
+        self.pose_publisher.publish(pose)
+        self.path.header.stamp = pose.header.stamp
+        self.path.poses.append(pose)
+        del self.path.poses[: -options.max_path]
+        self.path_publisher.publish(self.path)
+        if self.tf_publisher is not None:
+            self.tf_publisher.publish(
+                self.transform_message(
+                    world_from_cam, stamp_ns, options.map_frame, options.camera_frame
+                )
+            )
+
+    def publish_status(self, text: str) -> None:
+        self.status_publisher.publish(self.string_message(data=text))
 
 
 @dataclass

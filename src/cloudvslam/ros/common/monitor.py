@@ -16,7 +16,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 
-import numpy as np
+from cloudvslam.evaluation import percentile_summary
 
 _ANSWERED = ("ok", "lost", "no_features")
 
@@ -41,9 +41,9 @@ class MonitorSummary:
     images: int = 0
     statuses: dict[str, int] = field(default_factory=dict)
     dropped: int = 0
-    end_to_end_ms: dict[str, float] = field(default_factory=dict)
-    stamp_to_answer_ms: dict[str, float] = field(default_factory=dict)
-    node_latency_ms: dict[str, float] = field(default_factory=dict)
+    end_to_end_ms: dict[str, float | None] = field(default_factory=dict)
+    stamp_to_answer_ms: dict[str, float | None] = field(default_factory=dict)
+    node_latency_ms: dict[str, float | None] = field(default_factory=dict)
     partial: int = 0
     retries: int = 0
 
@@ -68,26 +68,13 @@ class MonitorSummary:
         return "\n".join(lines)
 
 
-def _percentile_text(values: dict[str, float]) -> str:
-    if not values:
+def _percentile_text(values: dict[str, float | None]) -> str:
+    if not values.get("count"):
         return "-"
     return (
         f"p50 {values['p50']:.1f} ms, p95 {values['p95']:.1f} ms, max {values['max']:.1f} ms "
         f"({values['count']} frames)"
     )
-
-
-def _percentiles(values: list[float]) -> dict[str, float]:
-    if not values:
-        return {}
-    array = np.array(values)
-    return {
-        "p50": float(np.median(array)),
-        "p95": float(np.percentile(array, 95)),
-        "max": float(array.max()),
-        "mean": float(array.mean()),
-        "count": len(values),
-    }
 
 
 class Monitor:
@@ -143,9 +130,9 @@ class Monitor:
             images=len(arrivals),
             statuses=dict(counts),
             dropped=max(reported, counts.get("dropped", 0)),
-            end_to_end_ms=_percentiles(end_to_end),
-            stamp_to_answer_ms=_percentiles(since_stamp),
-            node_latency_ms=_percentiles(node_latency),
+            end_to_end_ms=percentile_summary(end_to_end),
+            stamp_to_answer_ms=percentile_summary(since_stamp),
+            node_latency_ms=percentile_summary(node_latency),
             partial=sum(bool(status.get("partial")) for status, _ in statuses),
             retries=sum(int(status.get("retries") or 0) for status, _ in statuses),
         )

@@ -14,7 +14,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -108,6 +108,80 @@ class PlayerLinks(Protocol):
         ...
 
     def running(self) -> bool: ...
+
+
+@dataclass(frozen=True)
+class MessageMakers:
+    """One ROS version's message constructors (``ros.messages``, ``ros2.messages``)."""
+
+    camera_info: Callable[[Camera, int, str], object]
+    image: Callable[[np.ndarray, str, int, str], object]
+    compressed: Callable[[np.ndarray, str, int, str], object]
+    pose: Callable[[np.ndarray, int, str], object]
+    transform: Callable[[np.ndarray, int, str, str], object]
+
+
+class PublishingLinks:
+    """``PlayerLinks`` over one node layer's publishers, the same for ROS 1 and ROS 2: a
+    subclass creates the publishers (``None`` where the options want none) and says how many
+    subscribers one has and whether the node runs."""
+
+    makers: MessageMakers
+    options: PlayOptions
+    color: Any
+    compressed: Any
+    depth: Any
+    info: Any
+    pose: Any
+    tf: Any
+
+    def publish_camera_info(self, camera: Camera, stamp_ns: int) -> None:
+        self.info.publish(self.makers.camera_info(camera, stamp_ns, self.options.camera_frame))
+
+    def publish_frame(self, frame: Frame, stamp_ns: int, color_frame_id: str) -> None:
+        """Camera info, depth, ground truth (and TF), then colour, as the options say."""
+        options, makers = self.options, self.makers
+        self.publish_camera_info(frame.camera, stamp_ns)
+        if self.depth is not None and frame.depth_m is not None:
+            depth = np.ascontiguousarray(frame.depth_m, dtype=np.float32)
+            self.depth.publish(makers.image(depth, "32FC1", stamp_ns, options.camera_frame))
+        if frame.world_from_cam is not None:
+            self.pose.publish(makers.pose(frame.world_from_cam, stamp_ns, options.world_frame))
+            if self.tf is not None:
+                self.tf.publish(
+                    makers.transform(
+                        frame.world_from_cam, stamp_ns, options.world_frame, options.camera_frame
+                    )
+                )
+        if self.compressed is not None:
+            if options.compressed is None:  # the publisher exists for --compressed only
+                raise ConfigError("a compressed image topic without --compressed")
+            self.compressed.publish(
+                makers.compressed(frame.color_bgr, options.compressed, stamp_ns, color_frame_id)
+            )
+        if options.raw:
+            image = encode_color(frame.color_bgr, options.color_encoding)
+            self.color.publish(
+                makers.image(image, options.color_encoding, stamp_ns, color_frame_id)
+            )
+
+    def image_subscribers(self) -> int:
+        """Subscribers of the colour topic (raw, else compressed)."""
+        topic = self.color if self.options.raw else self.compressed
+        if topic is None:  # PlayOptions refuses --no-raw without --compressed
+            raise ConfigError("--no-raw needs --compressed: nothing is published")
+        return self.subscribers(topic)
+
+    def publishers(self) -> list[Any]:
+        """Every publisher the links made."""
+        candidates = (self.color, self.compressed, self.depth, self.info, self.pose, self.tf)
+        return [publisher for publisher in candidates if publisher is not None]
+
+    def subscribers(self, publisher: Any) -> int:
+        raise NotImplementedError
+
+    def running(self) -> bool:
+        raise NotImplementedError
 
 
 def encode_color(color_bgr: np.ndarray, encoding: str) -> np.ndarray:

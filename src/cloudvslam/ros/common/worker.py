@@ -53,7 +53,7 @@ def settings_to_json(settings: TaskSettings) -> dict:
     return {
         "match": settings.match.model_dump(),
         "verify": settings.verify.model_dump(),
-        "top_k": settings.top_k,
+        "candidates": settings.candidates,
     }
 
 
@@ -61,7 +61,7 @@ def settings_from_json(fields: dict) -> TaskSettings:
     return TaskSettings(
         match=MatchSettings.model_validate(fields["match"]),
         verify=VerifySettings.model_validate(fields["verify"]),
-        top_k=int(fields["top_k"]),
+        candidates=int(fields["candidates"]),
     )
 
 
