@@ -103,7 +103,9 @@ def main() -> None:
             cluster.start(num_cpus=1, resources={"head": 1})
             cluster.add_node(num_cpus=1)
             os.environ.update(cluster.client_env())
+            report["rows"] = rows  # written after each section: a late failure keeps the rest
             rows += robot_only_rows(args, maps, emulation, console)
+            write_json(args.out, report)
             for workers in args.workers:
                 with serving(cluster, emulation, maps["full"], workers, args) as address:
                     for budget in args.budgets:
@@ -127,13 +129,15 @@ def main() -> None:
                                     workers=workers,
                                 )
                             )
+                write_json(args.out, report)
             if "paper" not in args.skip:
                 rows += paper_rows(args, maps, emulation, cluster, console)
+                write_json(args.out, report)
             if "building" not in args.skip:
                 rows += building_rows(args, emulation, cluster, console)
-            report["rows"] = rows
+                write_json(args.out, report)
             if "fleet" not in args.skip:
-                report["fleet"] = fleet_rows(args, maps, cluster, console)
+                report["fleet"] = fleet_rows(args, maps, emulation, cluster, console)
     report["targets"] = targets(report, min(args.budgets))
     print_rows(report, console)
     write_json(args.out, report)
@@ -381,9 +385,10 @@ def serving(cluster, emulation, database, workers, args, extra=()):
         _stop(process)
 
 
-def fleet_rows(args, maps, cluster, console) -> list[dict]:
+def fleet_rows(args, maps, emulation, cluster, console) -> list[dict]:
     """Robots at 10 Hz each (every third frame of the 30 Hz queries), served at once by one
-    cluster: how many keep at most 10 % dropped each, against the number of workers."""
+    cluster: how many keep at most 10 % dropped each, against the number of workers. The
+    fleet's masters run beside the cluster, in the cloud namespace (no robot budget)."""
     rows = []
     for workers in args.fleet_workers:
         for robots in args.fleet_robots:
@@ -400,24 +405,27 @@ def fleet_rows(args, maps, cluster, console) -> list[dict]:
             out = args.work / f"fleet-w{workers}-r{robots}"
             shutil.rmtree(out, ignore_errors=True)
             _run(
-                [
-                    *CLI,
-                    "fleet",
-                    "--robots",
-                    str(robots_file),
-                    "--db",
-                    str(maps["full"]),
-                    "--out",
-                    str(out),
-                    "--backend",
-                    "ray",
-                    "--address",
-                    cluster.address,
-                    "--workers",
-                    str(workers),
-                    "--pose",
-                    args.pose,
-                ]
+                emulation.command(
+                    "cloud",
+                    [
+                        *CLI,
+                        "fleet",
+                        "--robots",
+                        str(robots_file),
+                        "--db",
+                        str(maps["full"]),
+                        "--out",
+                        str(out),
+                        "--backend",
+                        "ray",
+                        "--address",
+                        cluster.address,
+                        "--workers",
+                        str(workers),
+                        "--pose",
+                        args.pose,
+                    ],
+                )
             )
             per_robot = [summary_of(out / f"robot{number}") for number in range(robots)]
             served = sum(row["dropped_share"] <= 0.10 for row in per_robot)
