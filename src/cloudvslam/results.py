@@ -3,13 +3,13 @@
 Files:
     trajectory.txt  TUM trajectory of the localized frames (``timestamp tx ty tz qx qy qz qw``).
     frames.csv      One row per query frame (dropped and lost frames included).
+    metrics.json    The evaluation (when ground truth exists) and run statistics.
+    config.json     The effective settings, database and dataset of the run.
+    trajectory.png  Top-down plot of ground truth and estimate.
 
 Poses in files are in the dataset's convention (the camera its ground truth describes: for
 7-Scenes the depth camera), converted from the colour camera's through the dataset's
 ``CameraRig``, so that any evaluator compares them with that ground truth directly.
-    metrics.json    The evaluation (when ground truth exists) and run statistics.
-    config.json     The effective settings, database and dataset of the run.
-    trajectory.png  Top-down plot of ground truth and estimate.
 """
 
 from __future__ import annotations

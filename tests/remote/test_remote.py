@@ -200,14 +200,14 @@ def test_a_camera_process_feeds_every_frame_in_real_time(
     assert not player.memory_path.exists()  # the ring is removed with the camera
 
 
-def test_frames_carry_their_depth_losslessly_and_bad_depth_is_a_protocol_error():
+def test_frames_carry_depth_and_distortion_losslessly_and_bad_depth_is_a_protocol_error():
     from cloudvslam.features import FeatureExtractor
     from cloudvslam.remote.protocol import ProtocolError, decode_frame, encode_frame, frame_message
     from cloudvslam.rgbd_pose import keypoint_depths
     from cloudvslam.types import Camera, Frame
 
     rng = np.random.default_rng(3)
-    camera = Camera(160, 120, 150.0, 150.0, 80.0, 60.0)
+    camera = Camera(160, 120, 150.0, 150.0, 80.0, 60.0, k1=-0.13, k2=0.09)  # distorted
     image = (rng.random((120, 160, 3)) * 255).astype(np.uint8)
     depth = (0.5 + 3 * rng.random((120, 160))).astype(np.float32)
     depth[:10] = np.nan  # holes stay holes
@@ -215,6 +215,9 @@ def test_frames_carry_their_depth_losslessly_and_bad_depth_is_a_protocol_error()
     extractor = FeatureExtractor()
     sent = frame_message(frame, None, True, "png", extractor)
     received = decode_frame(encode_frame(sent))
+    assert received.camera == camera  # the distortion travels, and the robot undistorts
+    local = extractor.extract(image, camera=camera)
+    np.testing.assert_array_equal(received.features.keypoints_uv, local.keypoints_uv)
     expected = keypoint_depths(received.features.keypoints_uv, depth, camera)
     np.testing.assert_array_equal(received.keypoint_depth_m, expected)
     assert np.isfinite(expected).sum() > 10

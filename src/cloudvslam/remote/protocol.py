@@ -131,7 +131,7 @@ def frame_message(
         None if deadline_s is None else deadline_s * 1e3,
     )
     if extractor is not None:
-        message.features = extractor.extract(frame.color_bgr, frame.source)
+        message.features = extractor.extract(frame.color_bgr, frame.source, frame.camera)
         if frame.depth_m is not None:
             message.keypoint_depth_m = keypoint_depths(
                 message.features.keypoints_uv, frame.depth_m, frame.camera
