@@ -197,3 +197,20 @@ def test_candidates_with_negative_indices_or_a_non_finite_pose_are_rejected():
 def test_malformed_heartbeats_are_wire_errors(text):
     with pytest.raises(WireError, match="not a worker heartbeat"):
         Heartbeat.from_json(text)
+
+
+def test_the_monitor_reads_before_and_after_the_first_answer():
+    """Its live line and summary exist before any status came (no latency yet), then give
+    the latency of the answered frames."""
+    import json
+
+    from cloudvslam.ros.common.monitor import Monitor
+
+    monitor = Monitor()
+    monitor.on_image(1_000)
+    assert "0 answered" in monitor.live_line() and "latency" not in monitor.live_line()
+    assert "in the node                  -" in monitor.summary().text()
+    monitor.on_status(json.dumps({"status": "ok", "stamp_ns": 1_000, "latency_ms": 12.5}))
+    line = monitor.live_line()
+    assert "1 answered (1 ok" in line and "latency p50" in line
+    assert monitor.summary().node_latency_ms["p50"] == 12.5

@@ -142,9 +142,13 @@ class Monitor:
         summary = self.summary()
         answered = sum(summary.statuses.get(name, 0) for name in _ANSWERED)
         ok = summary.statuses.get("ok", 0)
-        latency = summary.end_to_end_ms or summary.node_latency_ms
+        latency = (
+            summary.end_to_end_ms if summary.end_to_end_ms.get("count") else summary.node_latency_ms
+        )
         latency_text = (
-            f"latency p50 {latency['p50']:.1f} ms p95 {latency['p95']:.1f} ms" if latency else ""
+            f"latency p50 {latency['p50']:.1f} ms p95 {latency['p95']:.1f} ms"
+            if latency.get("count")
+            else ""
         )
         return (
             f"{summary.images} images, {answered} answered ({ok} ok, "
