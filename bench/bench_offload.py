@@ -79,12 +79,28 @@ def main() -> None:
     parser.add_argument("--fleet-workers", type=int, nargs="+", default=[2, 9])
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "offload")
     parser.add_argument("--pose", default="pnp", help="the pose of every row (see above)")
+    parser.add_argument(
+        "--from-json",
+        type=Path,
+        default=None,
+        help="measure nothing: the table, targets and plot again from a report this wrote",
+    )
     parser.add_argument("--skip", nargs="*", default=[], help="sections: paper, building, fleet")
     parser.add_argument(
         "--building-size", type=int, default=54, help="synthetic building (54: ~20,000 landmarks)"
     )
     parser.add_argument("--building-frames", type=int, default=300, help="queries at 30 Hz")
     args = parser.parse_args()
+    if args.from_json is not None:
+        report = json.loads(args.from_json.read_text())
+        report["targets"] = targets(report, min(row["budget"] for row in report["rows"]))
+        console = Console(width=170)
+        print_rows(report, console)
+        write_json(args.from_json, report)
+        plot = args.plot or args.from_json.with_suffix(".png")
+        plot_rows(report, plot)
+        console.print(f"rewrote {args.from_json} (targets) and {plot}; measured nothing")
+        return
     if os.geteuid() != 0:
         sys.exit("bench_offload emulates a robot with cgroups and namespaces: run it as root")
     console = Console(width=170)
@@ -465,11 +481,9 @@ def summary_of(folder: Path) -> dict:
 def targets(report: dict, budget: float) -> dict:
     rows = [row for row in report["rows"] if row["budget"] == budget]
     robot_only = next(row for row in rows if row["mode"] == "robot only")
-    offloaded = [
-        row
-        for row in rows
-        if row["mode"].startswith("offloaded") and "exhaustive" not in row["mode"]
-    ]
+    # The targets are the 7-Scenes split's (the rows of the reference): not the exhaustive
+    # search's, nor the synthetic building's (another scene, another robot-only row).
+    offloaded = [row for row in rows if row["mode"] in ("offloaded, features", "offloaded, JPEG")]
     best = max(offloaded, key=lambda row: (row["throughput_hz"], row["within_10cm_10deg"]))
     reference = report["reference"]["realtime"]["within_10cm_10deg"]
     return {
@@ -569,8 +583,8 @@ def plot_rows(report: dict, path: Path) -> None:
     figure, (throughput_axes, accuracy_axes) = plt.subplots(1, 2, figsize=(13, 5), dpi=110)
     modes = {}
     for row in report["rows"]:
-        if "exhaustive" in row["mode"]:
-            continue
+        if "exhaustive" in row["mode"] or "building" in row["mode"]:
+            continue  # the 7-Scenes split only: other searches and scenes are in the table
         key = row["mode"] + (f", {row['workers']} workers" if row["workers"] else "")
         modes.setdefault(key, []).append(row)
     for key, rows in modes.items():
