@@ -374,14 +374,7 @@ def serving(cluster, emulation, database, workers, args, extra=()):
         str(database),
         "--listen",
         address,
-        "--backend",
-        "ray",
-        "--address",
-        cluster.address,
-        "--workers",
-        str(workers),
-        "--pose",
-        args.pose,
+        *_on_the_cluster(cluster, workers, args),
     ]
     with open(log, "w") as output:
         process = subprocess.Popen(
@@ -432,14 +425,7 @@ def fleet_rows(args, maps, emulation, cluster, console) -> list[dict]:
                         str(maps["full"]),
                         "--out",
                         str(out),
-                        "--backend",
-                        "ray",
-                        "--address",
-                        cluster.address,
-                        "--workers",
-                        str(workers),
-                        "--pose",
-                        args.pose,
+                        *_on_the_cluster(cluster, workers, args),
                     ],
                 )
             )
@@ -612,6 +598,20 @@ def plot_rows(report: dict, path: Path) -> None:
 
 
 # ---- processes -----------------------------------------------------------------------------
+
+
+def _on_the_cluster(cluster, workers: int, args) -> list[str]:
+    """The options of a command whose search runs on the benchmark's Ray cluster."""
+    return [
+        "--backend",
+        "ray",
+        "--address",
+        cluster.address,
+        "--workers",
+        str(workers),
+        "--pose",
+        args.pose,
+    ]
 
 
 def _run(command: list[str]) -> None:
