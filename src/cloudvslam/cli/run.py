@@ -221,6 +221,13 @@ def demo(
         bool, typer.Option("--realtime/--no-realtime", help="Real-time playback of the queries.")
     ] = True,
     seed: Annotated[int, typer.Option(help="Seed of the synthetic scene.")] = 0,
+    pose: Annotated[
+        str,
+        typer.Option(
+            help="The pose: pnp (colour only; keeps up with real-time playback on 2 cores), "
+            "auto (RGB-D where frames have depth, about 20 ms more a frame), rgbd, landmark."
+        ),
+    ] = "pnp",
 ) -> None:
     """Synthesize a scene (or take --dataset), build the database from the first pass at 2 Hz,
     localize the second pass with 9 workers in real-time playback, print the evaluation."""
@@ -232,7 +239,13 @@ def demo(
     if not 0.0 < split < 1.0:
         raise ConfigError(f"--split must be between 0 and 1, got {split}")
     settings = localization_config(
-        None, {"backend.name": backend, "backend.workers": workers, "playback.realtime": realtime}
+        None,
+        {
+            "backend.name": backend,
+            "backend.workers": workers,
+            "playback.realtime": realtime,
+            "pose.mode": pose,
+        },
     )
     if dataset is not None:
         real = open_dataset(dataset)  # every input is checked before the folder is touched
