@@ -64,12 +64,19 @@ def plot_trajectories(
             label="lost (true position)",
             zorder=4,
         )
+    return save_top_down(figure, axes, path, title or "top-down view")
+
+
+def save_top_down(figure, axes, path: Path, title: str) -> Path:
+    """Label, title and write a top-down plot in the ground plane (PNG), and close it."""
+    import matplotlib.pyplot as plt
+
     axes.set_xlabel("ground plane axis 1 (m)")
     axes.set_ylabel("ground plane axis 2 (m)")
     axes.set_aspect("equal", adjustable="datalim")
     axes.grid(alpha=0.3)
     axes.legend(loc="best", fontsize=8)
-    axes.set_title(title or "top-down view")
+    axes.set_title(title)
     figure.tight_layout()
     figure.savefig(path)
     plt.close(figure)

@@ -118,20 +118,26 @@ def resolve_pose_source(dataset: Dataset, selection: FrameSelection | None, requ
     return "gt" if dataset.ground_truth(indices[0]) is not None else "slam"
 
 
-def _check_selection(dataset: Dataset, selection: FrameSelection | None) -> None:
-    """Raises ConfigError if the selection holds no frame of the dataset (nothing to map)."""
+def _posed_dataset(
+    dataset: Dataset, selection: FrameSelection | None, poses: str
+) -> tuple[str, Dataset]:
+    """The pose source a build uses and the dataset to read (a bag reopened for ``tf``).
+
+    Raises:
+        ConfigError: If the selection holds no frame, or as ``resolve_pose_source``.
+        DatasetError: If ``tf`` finds no /tf chain.
+    """
     if not len((selection or FrameSelection()).indices(len(dataset))):
         raise ConfigError(
             f"{dataset.path}: the selection {selection} holds no frame of its {len(dataset)}"
         )
-
-
-def _tf_dataset(dataset: Dataset) -> Dataset:
-    """The bag again, with its ground truth taken from the /tf chain only (no pose topic)."""
+    source = resolve_pose_source(dataset, selection, poses)
+    if source != "tf":
+        return source, dataset
     from cloudvslam.datasets.bag import BagDataset
 
     assert isinstance(dataset, BagDataset)  # resolve_pose_source checked it
-    return dataset.with_pose_source("tf")
+    return source, dataset.with_pose_source("tf")
 
 
 def build_database(
@@ -169,10 +175,7 @@ def build_database(
     """
     config = config or BuildConfig()
     started = time.perf_counter()
-    _check_selection(dataset, selection)
-    source = resolve_pose_source(dataset, selection, poses)
-    if source == "tf":
-        dataset = _tf_dataset(dataset)
+    source, dataset = _posed_dataset(dataset, selection, poses)
     metadata = {
         "source": json.dumps(
             {
@@ -261,10 +264,7 @@ def add_to_database(
     if rate_hz:
         keyframe_settings = keyframe_settings.model_copy(update={"rate_hz": rate_hz})
     config = BuildConfig(features=appender.feature_settings, keyframes=keyframe_settings)
-    _check_selection(dataset, selection)
-    source = resolve_pose_source(dataset, selection, poses)
-    if source == "tf":
-        dataset = _tf_dataset(dataset)
+    source, dataset = _posed_dataset(dataset, selection, poses)
     if source == "slam":
         from cloudvslam.mapping import landmarks_of, load_prior_map, map_sequence
 

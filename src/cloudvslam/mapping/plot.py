@@ -8,6 +8,7 @@ import numpy as np
 
 from cloudvslam.mapping.graph import EdgeKind
 from cloudvslam.mapping.mapper import MapResult
+from cloudvslam.plots import save_top_down
 from cloudvslam.search.plane import GroundPlane
 
 # Below this robust weight a loop counts as rejected in the plot and the summary.
@@ -78,13 +79,4 @@ def plot_map(
         linewidth=1.2,
         label="keyframes (optimized)",
     )
-    axes.set_xlabel("ground plane axis 1 (m)")
-    axes.set_ylabel("ground plane axis 2 (m)")
-    axes.set_aspect("equal", adjustable="datalim")
-    axes.grid(alpha=0.3)
-    axes.legend(loc="best", fontsize=8)
-    axes.set_title(title or "mapped path, top-down")
-    figure.tight_layout()
-    figure.savefig(path)
-    plt.close(figure)
-    return Path(path)
+    return save_top_down(figure, axes, path, title or "mapped path, top-down")

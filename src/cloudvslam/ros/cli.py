@@ -11,34 +11,17 @@ inside the commands only (``cloudvslam.ros.ros1``).
 
 from __future__ import annotations
 
-import logging
 import sys
-from typing import Annotated
 
 import typer
 
 from cloudvslam.errors import CloudVslamError
-from cloudvslam.ros.common.commands import register_commands, stop_on_sigterm
+from cloudvslam.ros.common.commands import register_commands, ros_app, stop_on_sigterm
 
-app = typer.Typer(
-    name="ros",
-    help="ROS 1 nodes: dataset playback, the localizer, search workers (--backend ros), monitor.",
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    add_completion=False,
+app = ros_app(
+    "ros",
+    "ROS 1 nodes: dataset playback, the localizer, search workers (--backend ros), monitor.",
 )
-
-
-@app.callback()
-def _configure(
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress details.")] = False,
-) -> None:
-    # A no-op when the main `cloudvslam` app configured logging already.
-    logging.basicConfig(
-        level=logging.INFO if verbose else logging.WARNING,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
 
 
 class Ros1Front:

@@ -12,9 +12,8 @@ setting came from. Everything after ``--ros-args`` goes to rclpy (remapping ``-r
 
 from __future__ import annotations
 
-import logging
 import sys
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -22,6 +21,7 @@ from cloudvslam.errors import CloudVslamError
 from cloudvslam.ros.common.commands import (
     register_commands,
     register_record,
+    ros_app,
     say,
     stop_on_sigterm,
 )
@@ -29,24 +29,10 @@ from cloudvslam.ros.common.commands import (
 if TYPE_CHECKING:
     from cloudvslam.ros2.rclpy_imports import Node
 
-app = typer.Typer(
-    name="ros2",
-    help="ROS 2 nodes: dataset playback, the localizer, search workers (--backend ros2), monitor.",
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    add_completion=False,
+app = ros_app(
+    "ros2",
+    "ROS 2 nodes: dataset playback, the localizer, search workers (--backend ros2), monitor.",
 )
-
-
-@app.callback()
-def _configure(
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress details.")] = False,
-) -> None:
-    logging.basicConfig(
-        level=logging.INFO if verbose else logging.WARNING,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
 
 
 class Ros2Front:

@@ -12,6 +12,7 @@ commands are defined (no ``from __future__ import annotations``): they use the f
 import json
 import logging
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -44,6 +45,32 @@ NamespaceOption = Annotated[
 def say(text: str) -> None:
     """A line for the person at the terminal (stderr, at every log level)."""
     typer.echo(text, err=True)
+
+
+def ros_app(name: str, help_text: str) -> typer.Typer:
+    """The typer app of ``cloudvslam ros`` or ``cloudvslam ros2``, with its ``--verbose``."""
+    app = typer.Typer(
+        name=name,
+        help=help_text,
+        no_args_is_help=True,
+        pretty_exceptions_enable=False,
+        add_completion=False,
+    )
+
+    @app.callback()
+    def _configure(
+        verbose: Annotated[
+            bool, typer.Option("--verbose", "-v", help="Log progress details.")
+        ] = False,
+    ) -> None:
+        # A no-op when the main `cloudvslam` app configured logging already.
+        logging.basicConfig(
+            level=logging.INFO if verbose else logging.WARNING,
+            format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+            stream=sys.stderr,
+        )
+
+    return app
 
 
 def register_commands(app: typer.Typer, front: Any) -> None:
