@@ -6,6 +6,11 @@ Database: frames 0:500 at 2 Hz; queries: frames 500:1000. Every configuration ru
 = frames / wall time), real-time runs play the frames at their recorded 30 Hz and drop what
 arrives while the localizer is busy.
 
+A last section searches the whole database for every frame (no prior, no retrieval: the
+paper's third step, after the neighbourhood searches failed), inline against the process
+backend with 2 workers, on the 7-Scenes map and on the 20,000-landmark synthetic building
+(kept in --work, shared with bench_offload).
+
     python -m bench.bench_localization --out bench/results/localization.json
 """
 
@@ -20,7 +25,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from bench.common import provenance, write_json
+from bench.common import DEFAULT_WORK, building_inputs, provenance, write_json
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import LandmarkMap, build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
@@ -31,11 +36,13 @@ from cloudvslam.types import TIMING_STAGES as STAGES
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
 
 
-def run_configuration(name, dataset, database, out, settings, selection, warm_up):
+def run_configuration(
+    name, dataset, database, out, settings, selection, warm_up, use_prior: bool = True
+):
     config = make_settings(LocalizationConfig, settings)
     # Warm-up: imports, worker start-up, caches; not measured.
-    localize_dataset(dataset, database, out / f"{name}-warmup", config, warm_up)
-    run = localize_dataset(dataset, database, out / name, config, selection)
+    localize_dataset(dataset, database, out / f"{name}-warmup", config, warm_up, None, use_prior)
+    run = localize_dataset(dataset, database, out / name, config, selection, None, use_prior)
     evaluation = run.evaluation
     return {
         "name": name,
@@ -81,11 +88,90 @@ def kernel_rate(database: Path, repeats: int = 5) -> dict:
     return rates
 
 
+def whole_database_rows(args, database: Path, work: Path, console: Console) -> list[dict]:
+    """Every frame searches the whole map (no prior, no retrieval), inline and on 2 workers."""
+    building, building_queries = building_inputs(
+        args.work, args.building_size, args.building_queries, console
+    )
+    first = FrameSelection.parse(args.queries).start or 0
+    maps = [
+        ("7-Scenes", args.dataset, database, FrameSelection(first, first + args.whole_queries)),
+        ("building", building_queries, building, FrameSelection(0, args.building_queries)),
+    ]
+    settings = {"retrieval": {"mode": "never"}}
+    rows = []
+    for scene, dataset, scene_map, selection in maps:
+        warm_up = FrameSelection(selection.start, selection.start + 1)  # worker start-up
+        runs = {}
+        for backend in ({"name": "inline"}, {"name": "process", "workers": 2}):
+            name = f"{scene}, whole database, {backend['name']}"
+            console.print(f"running {name} ...")
+            runs[backend["name"]] = run_configuration(
+                name,
+                dataset,
+                scene_map,
+                work,
+                {**settings, "backend": backend},
+                selection,
+                warm_up,
+                use_prior=False,
+            )
+        inline, process = runs["inline"], runs["process"]
+        rows.append(
+            {
+                "scene": scene,
+                "queries": f"{selection.start}:{selection.stop}",
+                "landmarks_searched_mean": inline["landmarks_searched_mean"],
+                "inline": inline,
+                "process_2": process,
+                "search_stage_speedup": inline["stage_ms_p50"]["search"]
+                / process["stage_ms_p50"]["search"],
+                "throughput_speedup": process["throughput_hz"] / inline["throughput_hz"],
+            }
+        )
+    table = Table(
+        title="whole-database search (no prior, no retrieval): inline vs process, 2 workers"
+    )
+    for column in (
+        "scene",
+        "queries",
+        "landmarks/frame",
+        "search p50 ms inline / process",
+        "frames/s inline / process",
+        "search speed-up",
+        "throughput speed-up",
+        "within 10 cm inline / process",
+    ):
+        table.add_column(column, justify="right")
+    for row in rows:
+        inline, process = row["inline"], row["process_2"]
+        table.add_row(
+            row["scene"],
+            row["queries"],
+            f"{row['landmarks_searched_mean']:.0f}",
+            f"{inline['stage_ms_p50']['search']:.1f} / {process['stage_ms_p50']['search']:.1f}",
+            f"{inline['throughput_hz']:.2f} / {process['throughput_hz']:.2f}",
+            f"{row['search_stage_speedup']:.2f}x",
+            f"{row['throughput_speedup']:.2f}x",
+            f"{inline['within_10cm_10deg']:.1%} / {process['within_10cm_10deg']:.1%}",
+        )
+    console.print(table)
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path, default=DEFAULT_DATASET)
     parser.add_argument("--out", type=Path, default=Path("bench/results/localization.json"))
     parser.add_argument("--queries", default="500:1000", help="query frames START:STOP[:STEP]")
+    parser.add_argument("--work", type=Path, default=DEFAULT_WORK, help="the building's map")
+    parser.add_argument("--building-size", type=int, default=54, help="54: ~20,000 landmarks")
+    parser.add_argument(
+        "--whole-queries", type=int, default=100, help="7-Scenes queries of the whole search"
+    )
+    parser.add_argument(
+        "--building-queries", type=int, default=10, help="building queries of the whole search"
+    )
     args = parser.parse_args()
     console = Console(width=200)
     selection = FrameSelection.parse(args.queries)
@@ -183,6 +269,8 @@ def main() -> None:
         f"{speedup['frame_total']:.2f}x, throughput {speedup['throughput']:.2f}x"
     )
 
+    whole = whole_database_rows(args, database, work, console)
+
     kernels = kernel_rate(database)
     kernel_table = Table(
         title=f"matching kernel on this workload ({kernels['pairs_per_call']:.2e} pairs per call)"
@@ -208,6 +296,7 @@ def main() -> None:
             **provenance("faiss-cpu"),
             "repeats": 1,
             "process_2_over_inline_paper_search": speedup,
+            "whole_database_search": whole,
             "queries": args.queries,
             "warm_up_frames": 20,
             "configurations": results,

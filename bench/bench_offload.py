@@ -52,7 +52,7 @@ from rich.console import Console
 from rich.table import Table
 from testing.ray_cluster import LoopbackCluster
 
-from bench.common import provenance, write_json
+from bench.common import DEFAULT_WORK, building_inputs, provenance, write_json
 from cloudvslam.emulation import EmulationSettings, RobotEmulation
 
 REPOSITORY = Path(__file__).resolve().parents[1]
@@ -77,7 +77,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4, 9])
     parser.add_argument("--fleet-robots", type=int, nargs="+", default=[1, 2, 3, 4])
     parser.add_argument("--fleet-workers", type=int, nargs="+", default=[2, 9])
-    parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "offload")
+    parser.add_argument("--work", type=Path, default=DEFAULT_WORK)
     parser.add_argument("--pose", default="pnp", help="the pose of every row (see above)")
     parser.add_argument(
         "--from-json",
@@ -245,7 +245,9 @@ def paper_rows(args, maps, emulation, cluster, console) -> list[dict]:
 
 def building_rows(args, emulation, cluster, console) -> list[dict]:
     """The synthetic building, where the search itself is heavy: robot only and offloaded."""
-    database, queries = building_inputs(args, console)
+    database, queries = building_inputs(
+        args.work, args.building_size, args.building_frames, console
+    )
     row_args = argparse.Namespace(**{**vars(args), "dataset": queries, "frames": "0:"})
     return robot_and_cloud_rows(row_args, emulation, cluster, console, database, "building", [])
 
@@ -268,28 +270,6 @@ def robot_and_cloud_rows(args, emulation, cluster, console, database, name, extr
                 )
             )
     return rows
-
-
-def building_inputs(args, console) -> tuple[Path, Path]:
-    """The building's map (its first lap at 2 Hz, as bench_retrieval builds it) and a query
-    sequence of its second lap at 30 Hz, both kept in --work for later runs."""
-    from bench.bench_retrieval import build_building_database
-    from cloudvslam.datasets.tum import write_tum_sequence
-    from cloudvslam.synth import SynthSettings, generate_frames
-    from cloudvslam.synth.generate import make_scene, make_trajectory
-
-    database = args.work / f"building-{args.building_size}.db"
-    if not database.is_file():
-        build_building_database(database, args.building_size, 1000, 2, console)
-    queries = args.work / f"building-{args.building_size}-queries"
-    if not (queries / "rgb.txt").is_file():
-        settings = SynthSettings(
-            scene="building", size=args.building_size, fps=30.0, laps=2, seed=7
-        )
-        start = make_trajectory(settings, make_scene(settings)).lap_start_indices[1]
-        frames = generate_frames(settings, range(start, start + args.building_frames))
-        write_tum_sequence(queries, frames)
-    return database, queries
 
 
 def run_row(args, emulation, mode, budget, options, console, workers=None) -> dict:

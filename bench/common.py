@@ -6,9 +6,13 @@ import importlib.metadata
 import os
 import platform
 import subprocess
+import tempfile
 from pathlib import Path
 
 from cloudvslam import results
+
+# Where bench_offload and bench_localization keep the maps they build (--work).
+DEFAULT_WORK = Path(tempfile.gettempdir()) / "offload"
 
 
 def machine() -> dict:
@@ -95,3 +99,24 @@ def verified_pair(kernel, query, reference, reference_points, camera, threshold_
     if covered_cells(inliers, camera) < 8:
         return None
     return matches, verified
+
+
+def building_inputs(work: Path, size: int, frames: int, console) -> tuple[Path, Path]:
+    """The synthetic building's map (its first lap at 2 Hz, as bench_retrieval builds it) and
+    a query sequence of ``frames`` frames of its second lap at 30 Hz, both kept in ``work``
+    for later runs (the 20,000-landmark map of size 54 takes minutes to build)."""
+    from bench.bench_retrieval import build_building_database
+    from cloudvslam.datasets.tum import write_tum_sequence
+    from cloudvslam.synth import SynthSettings, generate_frames
+    from cloudvslam.synth.generate import make_scene, make_trajectory
+
+    work.mkdir(parents=True, exist_ok=True)
+    database = work / f"building-{size}.db"
+    if not database.is_file():
+        build_building_database(database, size, 1000, 2, console)
+    queries = work / f"building-{size}-queries"
+    if not (queries / "rgb.txt").is_file():
+        settings = SynthSettings(scene="building", size=size, fps=30.0, laps=2, seed=7)
+        start = make_trajectory(settings, make_scene(settings)).lap_start_indices[1]
+        write_tum_sequence(queries, generate_frames(settings, range(start, start + frames)))
+    return database, queries
