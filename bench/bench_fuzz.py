@@ -16,7 +16,6 @@ import argparse
 import contextlib
 import heapq
 import importlib.util
-import subprocess
 import sys
 import time
 import traceback
@@ -27,7 +26,7 @@ from hypothesis import HealthCheck, Phase, given, seed, settings
 from rich.console import Console
 from rich.table import Table
 
-from bench.common import machine, versions, write_json
+from bench.common import provenance, write_json
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 TARGETS_FILE = REPOSITORY / "tests" / "fuzz" / "targets.py"
@@ -133,19 +132,6 @@ def _time_ms(target, value) -> float:
     return (time.perf_counter() - began) * 1000
 
 
-def git_commit() -> str:
-    try:
-        completed = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=REPOSITORY, capture_output=True, text=True, timeout=10
-        )
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain"], cwd=REPOSITORY, capture_output=True, text=True
-        ).stdout.strip()
-        return completed.stdout.strip() + (" (with uncommitted changes)" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return ""
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--examples", type=int, default=10_000, help="inputs per target")
@@ -197,9 +183,7 @@ def main(argv: list[str] | None = None) -> None:
                 "benchmark": "fuzz",
                 "examples_per_target": arguments.examples,
                 "seed": arguments.seed,
-                "git_commit": git_commit(),
-                "machine": machine(),
-                "versions": versions("hypothesis", "rosbags"),
+                **provenance("hypothesis", "rosbags"),
                 "seconds": total_seconds,
                 "targets": [asdict(run) for run in runs],
             },

@@ -10,18 +10,14 @@ import contextlib
 import os
 import shutil
 import signal
-import socket
 import subprocess
-import sys
 import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-
-# How the tests start the `cloudvslam ros` sub-app; works before and after it is mounted.
-ROS_CLI = [sys.executable, "-m", "cloudvslam.ros.cli"]
+from ros_helpers import ROS_CLI, free_port, stop_group
 
 
 def skip_or_fail(config, reason: str) -> None:
@@ -47,12 +43,6 @@ def _require_ros(config) -> None:
         skip_or_fail(config, "roscore is not installed; run scripts/setup_ros.sh")
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 @dataclass
 class RosCore:
     uri: str
@@ -60,17 +50,10 @@ class RosCore:
     home: Path
 
 
-def _stop_group(process: subprocess.Popen, first: int = signal.SIGINT, wait_s: float = 10) -> None:
-    if process.poll() is not None:
-        return
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(process.pid, first)
-    try:
-        process.wait(wait_s)
-    except subprocess.TimeoutExpired:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(process.pid, signal.SIGKILL)
-        process.wait(5)
+@pytest.fixture
+def ros_installed(request) -> None:
+    """rospy and the ROS 1 tools are installed (skip, or fail under CI, otherwise)."""
+    _require_ros(request.config)
 
 
 @pytest.fixture(scope="session")
@@ -80,7 +63,7 @@ def roscore(request, tmp_path_factory) -> RosCore:
     from cloudvslam.ros.ros1 import rosgraph
 
     home = tmp_path_factory.mktemp("ros_home")
-    port = _free_port()
+    port = free_port()
     uri = f"http://127.0.0.1:{port}"
     env = dict(os.environ)
     env.pop("ROS_HOSTNAME", None)
@@ -118,7 +101,7 @@ def roscore(request, tmp_path_factory) -> RosCore:
             from cloudvslam.ros.ros1 import rospy
 
             rospy.signal_shutdown("tests finished")
-        _stop_group(process)
+        stop_group(process)
         log.close()
         for name, value in saved.items():
             if value is None:
@@ -165,11 +148,11 @@ class Nodes:
         return process.log_path.read_text()
 
     def stop(self, process, first: int = signal.SIGTERM) -> None:
-        _stop_group(process, first)
+        stop_group(process, first)
 
     def stop_all(self) -> None:
         for process in reversed(self.processes):
-            _stop_group(process, signal.SIGTERM)
+            stop_group(process, signal.SIGTERM)
 
 
 @pytest.fixture

@@ -12,11 +12,13 @@ inside the commands only (``cloudvslam.ros.ros1``).
 from __future__ import annotations
 
 import sys
+from typing import Annotated
 
 import typer
 
 from cloudvslam.errors import CloudVslamError
 from cloudvslam.ros.common.commands import register_commands, ros_app, stop_on_sigterm
+from cloudvslam.ros.core import DEFAULT_HOST, DEFAULT_PORT, run_master
 
 app = ros_app(
     "ros",
@@ -87,6 +89,23 @@ class Ros1Front:
 
 
 register_commands(app, Ros1Front())
+
+
+@app.command()
+def core(
+    port: Annotated[int, typer.Option("--port", "-p", help="The master's port.")] = DEFAULT_PORT,
+    host: Annotated[
+        str,
+        typer.Option(
+            help="Address the master listens on: 127.0.0.1 keeps a single-machine run on "
+            "loopback; this machine's address on the robots' network for several machines."
+        ),
+    ] = DEFAULT_HOST,
+) -> None:
+    """A ROS master alone (rosmaster --core, no rosout), on loopback unless --host says."""
+    from cloudvslam.ros.common.commands import say
+
+    raise typer.Exit(run_master(host, port, say))
 
 
 def main() -> None:
