@@ -6,7 +6,10 @@ reads it afterwards to score). Keyframe ATE after one rigid alignment (Umeyama, 
 fitted between the optimized keyframes and ground truth, beside the odometry-only ATE.
 Localization of 500:1000 against that map (inline backend), scored after the same alignment,
 beside the map built from ground truth. Second session: ``db add --poses slam`` of 500:1000,
-the added keyframes scored after the same alignment.
+the added keyframes scored after the same alignment. Every score is given after two
+alignments: the standard one on positions only, and one fitted on the keyframes' whole poses
+(``geometry.align_poses``), since the keyframes of 0:500 lie close to a line and positions
+alone leave the rotation about it to the noise.
 
     python -m bench.bench_mapping --out bench/results/mapping.json
     python -m bench.bench_mapping --solvers-only       # gtsam vs pyceres vs symforce
@@ -29,7 +32,7 @@ from cloudvslam.config import LocalizationConfig
 from cloudvslam.database import add_to_database, build_database
 from cloudvslam.datasets import FrameSelection, Intrinsics, open_dataset
 from cloudvslam.evaluation import evaluate
-from cloudvslam.geometry import align_rigid, transform_points
+from cloudvslam.geometry import align_poses, align_rigid, pose_errors, transform_points
 from cloudvslam.pipeline import ground_truth_of, localize_dataset
 from cloudvslam.results import localized_trajectory
 
@@ -55,6 +58,7 @@ def aligned(poses: np.ndarray, truth_from_map: np.ndarray) -> np.ndarray:
 
 
 def map_run(dataset_path: Path, database: Path, frames: str, intrinsics: Intrinsics | None):
+    """Map the frames; score the keyframes after each alignment; return the alignments too."""
     dataset = open_dataset(dataset_path, intrinsics)
     started = time.perf_counter()
     summary = build_database(
@@ -63,8 +67,9 @@ def map_run(dataset_path: Path, database: Path, frames: str, intrinsics: Intrins
     wall = time.perf_counter() - started
     result = summary.mapping
     truth = keyframe_truth(dataset, result)
-    truth_from_map = align_rigid(result.world_from_cam[:, :3, 3], truth[:, :3, 3])
+    alignments = {name: fit(result.world_from_cam, truth) for name, fit in ALIGNMENTS.items()}
     odometry_alignment = align_rigid(result.odometry_world_from_cam[:, :3, 3], truth[:, :3, 3])
+    centred = truth[:, :3, 3] - truth[:, :3, 3].mean(axis=0)
     return {
         "frames": frames,
         "intrinsics": None if intrinsics is None else vars(intrinsics),
@@ -76,19 +81,43 @@ def map_run(dataset_path: Path, database: Path, frames: str, intrinsics: Intrins
         "loops_down_weighted": result.summary.loops_down_weighted,
         "tracking_failures": result.summary.tracking.failures,
         "lost": result.summary.tracking.lost,
+        # RMS extent of the keyframes along their principal axes: a thin third axis leaves
+        # the position-only alignment's rotation about the path ill-conditioned.
+        "keyframe_spread_m": np.linalg.svd(centred, compute_uv=False) / np.sqrt(len(centred)),
         "ate_odometry_m": rmse(
             transform_points(odometry_alignment, result.odometry_world_from_cam[:, :3, 3])
             - truth[:, :3, 3]
         ),
-        "ate_m": rmse(
-            transform_points(truth_from_map, result.world_from_cam[:, :3, 3]) - truth[:, :3, 3]
-        ),
-    }, truth_from_map
+        "ate_m": keyframe_errors(result.world_from_cam, truth, alignments["positions"])[0],
+        "by_alignment": {
+            name: dict(
+                zip(
+                    ("ate_m", "rotation_error_deg_median"),
+                    keyframe_errors(result.world_from_cam, truth, alignment),
+                    strict=True,
+                )
+            )
+            for name, alignment in alignments.items()
+        },
+    }, alignments
 
 
-def localization_share(dataset_path, database, out, queries, truth_from_map=None) -> dict:
+def keyframe_errors(poses: np.ndarray, truth: np.ndarray, truth_from_map: np.ndarray):
+    """Keyframe ATE (m) and median rotation error (deg) after one alignment."""
+    moved = aligned(poses, truth_from_map)
+    rotations = [
+        pose_errors(estimate, true)[1] for estimate, true in zip(moved, truth, strict=True)
+    ]
+    return rmse(moved[:, :3, 3] - truth[:, :3, 3]), float(np.median(rotations))
+
+
+def localize_queries(dataset_path, database, out, queries):
     config = LocalizationConfig()
-    run = localize_dataset(dataset_path, database, out, config, FrameSelection.parse(queries))
+    return localize_dataset(dataset_path, database, out, config, FrameSelection.parse(queries))
+
+
+def localization_share(dataset_path, run, queries, truth_from_map=None) -> dict:
+    """A localization run scored against ground truth, after the map's alignment if given."""
     dataset = open_dataset(dataset_path)
     # Colour-camera estimates, aligned in the map's frame, then in the dataset's convention.
     stamps, poses = localized_trajectory(run.record.results)
@@ -107,22 +136,34 @@ def localization_share(dataset_path, database, out, queries, truth_from_map=None
     }
 
 
-def second_session(dataset_path, database, frames, truth_from_map) -> dict:
+def second_session(dataset_path, database, frames, alignments) -> dict:
     dataset = open_dataset(dataset_path)
     started = time.perf_counter()
     summary = add_to_database(dataset, database, FrameSelection.parse(frames), poses="slam")
     result = summary.mapping
     truth = keyframe_truth(dataset, result)
+    ates = {
+        name: keyframe_errors(result.world_from_cam, truth, alignment)[0]
+        for name, alignment in alignments.items()
+    }
     return {
         "frames": frames,
         "wall_s": time.perf_counter() - started,
         "keyframes": result.summary.keyframes,
         "edges": result.summary.edges,
         "not_relocalized_frames": result.summary.tracking.not_relocalized,
-        "ate_m": rmse(
-            transform_points(truth_from_map, result.world_from_cam[:, :3, 3]) - truth[:, :3, 3]
-        ),
+        "ate_m": ates["positions"],
+        "ate_m_by_alignment": ates,
     }
+
+
+# The map's frame is arbitrary: one rigid transform onto ground truth before scoring. The
+# standard fit (TUM's ATE, evo) uses the keyframe positions only; the second also fits the
+# keyframes' orientations (1 m^2 per unit of squared chordal distance).
+ALIGNMENTS = {
+    "positions": lambda poses, truth: align_rigid(poses[:, :3, 3], truth[:, :3, 3]),
+    "poses": lambda poses, truth: align_poses(poses, truth),
+}
 
 
 # The solver measurement: one synthetic loop (poses on a circle, noisy odometry, true loops
@@ -405,22 +446,26 @@ def main() -> None:
     if not args.solvers_only:
         work = Path(tempfile.mkdtemp(prefix="cloudvslam-bench-mapping-"))
         slam_db, gt_db = work / "slam.db", work / "gt.db"
-        mapped, truth_from_map = map_run(args.dataset, slam_db, "0:500", None)
+        mapped, alignments = map_run(args.dataset, slam_db, "0:500", None)
         mapped_525, _ = map_run(
             args.dataset, work / "slam525.db", "0:500", Intrinsics(525, 525, 320, 240)
         )
         build_database(open_dataset(args.dataset), gt_db, selection=FrameSelection(0, 500))
-        against_gt = localization_share(args.dataset, gt_db, work / "run-gt", "500:1000")
-        against_slam = localization_share(
-            args.dataset, slam_db, work / "run-slam", "500:1000", truth_from_map
-        )
+        gt_run = localize_queries(args.dataset, gt_db, work / "run-gt", "500:1000")
+        against_gt = localization_share(args.dataset, gt_run, "500:1000")
+        slam_run = localize_queries(args.dataset, slam_db, work / "run-slam", "500:1000")
+        against_slam = {
+            name: localization_share(args.dataset, slam_run, "500:1000", alignment)
+            for name, alignment in alignments.items()
+        }
         shutil.copy(slam_db, work / "two.db")
-        session = second_session(args.dataset, work / "two.db", "500:1000", truth_from_map)
+        session = second_session(args.dataset, work / "two.db", "500:1000", alignments)
         report.update(
             mapping=mapped,
             mapping_intrinsics_525=mapped_525,
             localization_gt_map=against_gt,
-            localization_slam_map=against_slam,
+            localization_slam_map=against_slam["positions"],
+            localization_slam_map_pose_aligned=against_slam["poses"],
             second_session=session,
         )
         table = Table(title="7-Scenes redkitchen, --poses slam (ground truth only to score)")
@@ -457,14 +502,38 @@ def main() -> None:
         table = Table(title="localization of 500:1000 (inline), after the map's alignment")
         for column in ("map", "within 10 cm, 10 deg", "within 5 cm, 5 deg", "median error"):
             table.add_column(column, justify="right")
-        for name, row in (("ground truth", against_gt), ("slam", against_slam)):
+        table.add_column("median rotation error", justify="right")
+        for name, row in (
+            ("ground truth", against_gt),
+            ("slam, positions aligned", against_slam["positions"]),
+            ("slam, poses aligned", against_slam["poses"]),
+        ):
             table.add_row(
                 name,
                 f"{row['within_10cm_10deg']:.1%}",
                 f"{row['within_5cm_5deg']:.1%}",
                 f"{row['median_error_m'] * 100:.1f} cm",
+                f"{row['median_rotation_deg']:.2f} deg",
             )
         console.print(table)
+        table = Table(title="the map 0:500 (default rig) after each alignment")
+        for column in (
+            "alignment",
+            "keyframe ATE",
+            "keyframe rotation error (median)",
+            "db add ATE",
+        ):
+            table.add_column(column, justify="right")
+        for name, row in mapped["by_alignment"].items():
+            table.add_row(
+                name,
+                f"{row['ate_m'] * 100:.2f} cm",
+                f"{row['rotation_error_deg_median']:.2f} deg",
+                f"{session['ate_m_by_alignment'][name] * 100:.2f} cm",
+            )
+        console.print(table)
+        spread = ", ".join(f"{value:.3f}" for value in mapped["keyframe_spread_m"])
+        console.print(f"keyframe positions, RMS extent along their principal axes (m): {spread}")
         console.print(f"mapping phases (s): {mapped['mapping_s']}")
     write_json(args.out, report)
     console.print(f"wrote {args.out}")

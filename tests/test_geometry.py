@@ -1,6 +1,7 @@
 import numpy as np
 
 from cloudvslam.geometry import (
+    align_poses,
     align_rigid,
     invert_pose,
     is_rigid,
@@ -58,3 +59,26 @@ def test_align_rigid_recovers_a_known_transform():
     source = rng.normal(size=(40, 3))
     target = transform_points(target_from_source, source)
     np.testing.assert_allclose(align_rigid(source, target), target_from_source, atol=1e-9)
+
+
+def test_align_poses_pins_the_rotation_about_a_straight_path():
+    rng = np.random.default_rng(4)
+    target_from_source = pose_from_rt(random_rotation(rng), [0.5, 0.1, -0.4])
+    # Cameras along a straight line, each looking its own way: positions alone say nothing
+    # of the rotation about the line.
+    source = np.array(
+        [pose_from_rt(random_rotation(rng), [0.1 * i, 0.0, 0.0]) for i in range(20)]
+    )
+    target = np.einsum("ij,njk->nik", target_from_source, source)
+    np.testing.assert_allclose(align_poses(source, target), target_from_source, atol=1e-9)
+    # Noisy positions (1 cm) on the line: the position-only fit turns the map about the line,
+    # the pose fit stays within a fraction of a degree.
+    noisy = source.copy()
+    noisy[:, :3, 3] += rng.normal(scale=0.01, size=(20, 3))
+    positions_only = align_rigid(noisy[:, :3, 3], target[:, :3, 3])
+    with_orientations = align_poses(noisy, target)
+    _, angle_positions = pose_errors(positions_only, target_from_source)
+    _, angle_poses = pose_errors(with_orientations, target_from_source)
+    assert angle_poses < 0.5 < angle_positions, (angle_poses, angle_positions)
+    # A weight of 0 is the position-only fit.
+    np.testing.assert_allclose(align_poses(noisy, target, 0.0), positions_only, atol=1e-9)

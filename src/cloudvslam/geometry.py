@@ -151,12 +151,45 @@ def align_rigid(source_xyz: np.ndarray, target_xyz: np.ndarray) -> np.ndarray:
     source_mean = source_xyz.mean(axis=0)
     target_mean = target_xyz.mean(axis=0)
     covariance = (target_xyz - target_mean).T @ (source_xyz - source_mean) / len(source_xyz)
-    u, _, vt = np.linalg.svd(covariance)
+    rotation = _nearest_rotation(covariance)
+    return pose_from_rt(rotation, target_mean - rotation @ source_mean)
+
+
+def align_poses(
+    source_poses: np.ndarray, target_poses: np.ndarray, orientation_weight_m2: float = 1.0
+) -> np.ndarray:
+    """The rigid transform ``target_from_source`` fitted on whole poses: squared position
+    distances plus ``orientation_weight_m2`` times the squared Frobenius distance of the
+    rotations (for each i: ``|R p_i + t - q_i|^2 + w |R R_i - Q_i|_F^2``).
+
+    Positions alone leave the rotation about a nearly straight path's axis ill-conditioned
+    (``align_rigid`` then turns the whole map by the noise); the cameras' orientations pin it.
+    Closed form: the positions' cross-covariance plus ``w`` times the sum of ``Q_i R_i^T``,
+    projected onto SO(3) as in Umeyama's method.
+
+    Args:
+        source_poses: (N, 4, 4) poses, N >= 1.
+        target_poses: (N, 4, 4) corresponding poses.
+        orientation_weight_m2: Metres squared that one unit of squared chordal rotation
+            distance counts (0 is ``align_rigid``; 1 counts 1 rad about like 1 m).
+    """
+    source_xyz, target_xyz = source_poses[:, :3, 3], target_poses[:, :3, 3]
+    source_mean, target_mean = source_xyz.mean(axis=0), target_xyz.mean(axis=0)
+    covariance = (target_xyz - target_mean).T @ (source_xyz - source_mean)
+    covariance = covariance + orientation_weight_m2 * np.einsum(
+        "nij,nkj->ik", target_poses[:, :3, :3], source_poses[:, :3, :3]
+    )
+    rotation = _nearest_rotation(covariance / len(source_poses))
+    return pose_from_rt(rotation, target_mean - rotation @ source_mean)
+
+
+def _nearest_rotation(matrix: np.ndarray) -> np.ndarray:
+    """The rotation R maximising trace(R^T matrix) (SVD, with the reflection removed)."""
+    u, _, vt = np.linalg.svd(matrix)
     sign = np.eye(3)
     if np.linalg.det(u) * np.linalg.det(vt) < 0:
         sign[2, 2] = -1.0
-    rotation = u @ sign @ vt
-    return pose_from_rt(rotation, target_mean - rotation @ source_mean)
+    return u @ sign @ vt
 
 
 def transform_points(a_from_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
