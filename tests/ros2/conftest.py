@@ -7,7 +7,8 @@ another. Every session gets its own random ROS_DOMAIN_ID, so that runs do not he
 nodes keep to loopback (cloudvslam's default profile). Tests skip without rclpy, and fail under
 CI=true (`.ci/run` installs the wheels through scripts/setup.sh --test). The probes run with
 ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, as docs/ros2.md tells a user's own nodes to; the
-cloudvslam nodes get it by default (``node_env``).
+cloudvslam nodes get the loopback profile by default (their environment sets no discovery
+variable).
 """
 
 from __future__ import annotations

@@ -1,8 +1,10 @@
-"""Every `cloudvslam ros2` command answers --help; a ROS 2 node discovers only this machine's
-nodes by default, takes its settings from a parameters file, and logs where each came from."""
+"""Every `cloudvslam ros2` command answers --help; a ROS 2 node keeps to loopback by default
+(every socket on 127.0.0.1), takes its settings from a parameters file, and logs where each
+came from."""
 
 from __future__ import annotations
 
+import ipaddress
 import subprocess
 
 import pytest
@@ -19,6 +21,15 @@ def test_every_ros2_command_answers_help(ros2, command):
             assert option in result.stdout
 
 
+def _bound_addresses(pid: int) -> list[str]:
+    """Local addresses of the UDP sockets and listening TCP sockets of process ``pid``."""
+    output = (
+        subprocess.run(["ss", "-uanpH"], capture_output=True, text=True, check=True).stdout
+        + subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True, check=True).stdout
+    )
+    return [line.split()[3] for line in output.splitlines() if f"pid={pid}," in line]
+
+
 def test_a_node_discovers_on_this_machine_and_reads_a_parameters_file(
     nodes, tmp_path, seven_scenes_db
 ):
@@ -30,7 +41,14 @@ def test_a_node_discovers_on_this_machine_and_reads_a_parameters_file(
     localizer = nodes.start("localize", "localize", "--ros-args", "--params-file", str(parameters))
     nodes.wait_for_line(localizer, "ready: ", timeout_s=180)
     log = nodes.log(localizer)
-    assert "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (cloudvslam's default)" in log
+    assert "Fast DDS on loopback only (cloudvslam's default profile)" in log
+    sockets = _bound_addresses(localizer.pid)
+    assert any(address.startswith("127.0.0.1:") for address in sockets), sockets
+    # Unicast on 127.0.0.1 only; DDS's discovery multicast group (joined on lo) aside.
+    assert all(
+        address.startswith("127.0.0.1:") or ipaddress.ip_address(address.split(":")[0]).is_multicast
+        for address in sockets
+    ), sockets
     assert "min_inliers = 25 comes from the ROS parameter" in log
     assert "db=" in log and "(ROS parameter)" in log
 

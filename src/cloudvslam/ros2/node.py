@@ -3,11 +3,12 @@ mirror command-line options; the QoS profiles of cloudvslam's topics.
 
 DDS has no authentication either, and by default discovers peers on the whole subnet. So a
 cloudvslam ROS 2 process given none of ``ROS_AUTOMATIC_DISCOVERY_RANGE``, ``ROS_LOCALHOST_ONLY``,
-``ROS_STATIC_PEERS`` and ``FASTDDS_DEFAULT_PROFILES_FILE`` sets
-``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``: its nodes discover, and are discovered by, this
-machine's nodes only (other nodes of the run need the same setting, as every ROS 2 node of one
-system does). Several machines: ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` and one
-``ROS_DOMAIN_ID`` on each; sockets on loopback only: a Fast DDS profile (docs/ros2.md).
+``ROS_STATIC_PEERS`` and ``FASTDDS_DEFAULT_PROFILES_FILE`` keeps every socket on loopback (a
+Fast DDS profile of shared memory and UDP on 127.0.0.1; ``ROS_AUTOMATIC_DISCOVERY_RANGE=
+LOCALHOST`` with another RMW): it discovers, and is discovered by, this machine's nodes only
+(other nodes of the run: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` or the same profile).
+Several machines: ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` and one ``ROS_DOMAIN_ID`` on each
+(docs/ros2.md).
 
 Callbacks run on one multi-threaded executor in a background thread (each node's callbacks one
 at a time), so that the command's own loop (the localizer, a worker's tasks) runs in the main
@@ -16,10 +17,12 @@ thread as with ROS 1.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
 from collections.abc import MutableMapping
+from pathlib import Path
 from typing import Any
 
 from cloudvslam.errors import ConfigError
@@ -83,15 +86,73 @@ def image_subscription_qos(kind: str) -> QoSProfile:
     raise ConfigError(f"--image-qos must be sensor or reliable, got {kind!r}")
 
 
+# Fast DDS (rmw_fastrtps_cpp, ROS 2's default RMW): shared memory and UDP on 127.0.0.1 only.
+# ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST limits discovery but still binds UDP sockets to
+# 0.0.0.0 and the machine's address; with this profile every socket is on loopback, and nodes
+# that use the LOCALHOST range still discover this one (they send to 127.0.0.1). Format:
+# Fast DDS's XML profiles (https://fast-dds.docs.eprosima.com, "XML profiles").
+LOOPBACK_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
+<dds xmlns="http://www.eprosima.com">
+  <profiles>
+    <transport_descriptors>
+      <transport_descriptor><transport_id>shm</transport_id><type>SHM</type></transport_descriptor>
+      <transport_descriptor>
+        <transport_id>loopback</transport_id><type>UDPv4</type>
+        <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>
+      </transport_descriptor>
+    </transport_descriptors>
+    <participant profile_name="loopback" is_default_profile="true">
+      <rtps>
+        <userTransports><transport_id>shm</transport_id><transport_id>loopback</transport_id></userTransports>
+        <useBuiltinTransports>false</useBuiltinTransports>
+      </rtps>
+    </participant>
+  </profiles>
+</dds>
+"""
+FAST_DDS_RMWS = ("", "rmw_fastrtps_cpp", "rmw_fastrtps_dynamic_cpp")
+
+
 def localhost_by_default(environ: MutableMapping[str, str] | None = None) -> str:
-    """Discover on this machine only unless a discovery variable says otherwise; return what
-    applies (for the log)."""
+    """Keep this process on loopback unless a discovery variable says otherwise; return what
+    applies (for the log).
+
+    With Fast DDS: ``FASTDDS_DEFAULT_PROFILES_FILE`` pointing at ``LOOPBACK_PROFILE`` (written
+    once into the user's cache folder); with another RMW:
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``.
+    """
     environ = os.environ if environ is None else environ
     given = {name: environ[name] for name in DISCOVERY_VARIABLES if environ.get(name)}
     if given:
         return ", ".join(f"{name}={value}" for name, value in given.items())
+    if environ.get("RMW_IMPLEMENTATION", "") in FAST_DDS_RMWS:
+        try:
+            environ["FASTDDS_DEFAULT_PROFILES_FILE"] = str(loopback_profile())
+            return "Fast DDS on loopback only (cloudvslam's default profile)"
+        except (OSError, RuntimeError) as error:  # RuntimeError: no home folder
+            logger.warning(
+                "cannot write the loopback Fast DDS profile (%s); discovery is "
+                "limited to this machine, but sockets bind to every interface",
+                error,
+            )
     environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     return "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (cloudvslam's default)"
+
+
+def loopback_profile() -> Path:
+    """The loopback profile's file in this user's cache folder (not a shared temporary
+    folder, where another user could put a file of that name), written atomically if missing
+    or different."""
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "cloudvslam"
+    cache.mkdir(parents=True, exist_ok=True)
+    path = cache / "fastdds-loopback.xml"
+    with contextlib.suppress(OSError):
+        if path.read_text() == LOOPBACK_PROFILE:
+            return path
+    partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
+    partial.write_text(LOOPBACK_PROFILE)
+    os.replace(partial, path)
+    return path
 
 
 def ros_time(timestamp_ns: int) -> Time:
