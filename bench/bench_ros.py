@@ -33,6 +33,7 @@ from rich.table import Table
 from bench.common import provenance, write_json
 from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
+from cloudvslam.ros2 import DISCOVERY_VARIABLES
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
 CLIS = {
@@ -168,9 +169,10 @@ def main() -> None:
         "ROS_LOG_DIR": str(work / "ros" / "log"),
         "ROS_DOMAIN_ID": str(random.Random(os.getpid()).randint(1, 100)),
     }
-    for variable in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOCALHOST_ONLY", "ROS_STATIC_PEERS"):
-        env.pop(variable, None)  # the nodes' default: discovery on this machine
-    roscore = start(["roscore", "-p", str(port)], env, work / "roscore.log")
+    for variable in DISCOVERY_VARIABLES:
+        env.pop(variable, None)  # the nodes' default: on loopback only
+    # The master as docs/ros.md starts it: alone, on loopback.
+    roscore = start([*CLIS["ros"], "core", "--port", str(port)], env, work / "roscore.log")
     results = {}
     try:
         time.sleep(3)

@@ -25,14 +25,9 @@ from pathlib import Path
 
 import pytest
 
+from cloudvslam.ros2 import DISCOVERY_VARIABLES
+
 HERE = Path(__file__).resolve().parent
-DISCOVERY_VARIABLES = (
-    "ROS_AUTOMATIC_DISCOVERY_RANGE",
-    "ROS_LOCALHOST_ONLY",
-    "ROS_STATIC_PEERS",
-    "FASTDDS_DEFAULT_PROFILES_FILE",
-    "FASTRTPS_DEFAULT_PROFILES_FILE",
-)
 
 
 def skip_or_fail(config, reason: str) -> None:

@@ -7,3 +7,13 @@ package does not import rclpy; ``rclpy_imports`` does, and only the node modules
 ``cli`` is the ``cloudvslam ros2`` command group (``play``, ``localize``, ``worker``,
 ``monitor``).
 """
+
+# The environment variables that choose where DDS discovers and listens; a process given none
+# of them keeps to loopback (``node.localhost_by_default``).
+DISCOVERY_VARIABLES = (
+    "ROS_AUTOMATIC_DISCOVERY_RANGE",
+    "ROS_LOCALHOST_ONLY",
+    "ROS_STATIC_PEERS",
+    "FASTDDS_DEFAULT_PROFILES_FILE",
+    "FASTRTPS_DEFAULT_PROFILES_FILE",
+)

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from cloudvslam.errors import ConfigError
+from cloudvslam.ros2 import DISCOVERY_VARIABLES
 from cloudvslam.ros2.rclpy_imports import (
     DurabilityPolicy,
     HistoryPolicy,
@@ -41,13 +42,6 @@ from cloudvslam.ros2.rclpy_imports import (
 logger = logging.getLogger(__name__)
 
 PARAMETER_SOURCE = "ROS parameter"
-DISCOVERY_VARIABLES = (
-    "ROS_AUTOMATIC_DISCOVERY_RANGE",
-    "ROS_LOCALHOST_ONLY",
-    "ROS_STATIC_PEERS",
-    "FASTDDS_DEFAULT_PROFILES_FILE",
-    "FASTRTPS_DEFAULT_PROFILES_FILE",
-)
 
 # Images: the sensor-data profile (best effort, keep last 5) on the subscriber side, so that a
 # late image is never re-sent; publishers are reliable, which serves reliable and best-effort
