@@ -50,6 +50,7 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
+from testing.processes import stop_group
 from testing.ray_cluster import LoopbackCluster
 
 from bench.common import DEFAULT_WORK, building_inputs, provenance, write_json
@@ -603,15 +604,7 @@ def _run(command: list[str]) -> None:
 
 
 def _stop(process: subprocess.Popen) -> None:
-    if process.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(process.pid, signal.SIGTERM)
-        try:
-            process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=10)
+    stop_group(process, signal.SIGTERM, 30)
 
 
 def _jsonable(args) -> dict:

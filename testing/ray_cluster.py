@@ -18,7 +18,6 @@ import os
 import secrets
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -27,16 +26,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cloudvslam.errors import BackendError
+from testing.processes import free_port
 
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 20.0
-
-
-def free_port(host: str = "") -> int:
-    """A TCP port nobody listens on now (on every interface, as Ray binds its servers)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind((host, 0))
-        return int(probe.getsockname()[1])
 
 
 def processes_in_group(group: int) -> list[tuple[int, str]]:

@@ -66,9 +66,7 @@ def test_align_poses_pins_the_rotation_about_a_straight_path():
     target_from_source = pose_from_rt(random_rotation(rng), [0.5, 0.1, -0.4])
     # Cameras along a straight line, each looking its own way: positions alone say nothing
     # of the rotation about the line.
-    source = np.array(
-        [pose_from_rt(random_rotation(rng), [0.1 * i, 0.0, 0.0]) for i in range(20)]
-    )
+    source = np.array([pose_from_rt(random_rotation(rng), [0.1 * i, 0.0, 0.0]) for i in range(20)])
     target = np.einsum("ij,njk->nik", target_from_source, source)
     np.testing.assert_allclose(align_poses(source, target), target_from_source, atol=1e-9)
     # Noisy positions (1 cm) on the line: the position-only fit turns the map about the line,

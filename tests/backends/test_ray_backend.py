@@ -371,7 +371,7 @@ def test_a_master_on_the_cluster_extracts_and_png_gives_the_robot_results(
 
 
 def test_connection_problems_are_clear_errors(ray_cluster):
-    from testing.ray_cluster import free_port
+    from testing.processes import free_port
 
     config = LocalizationConfig()
     with pytest.raises(BackendError, match=r"cannot connect to the Ray cluster at 127\.0\.0\.2"):

@@ -10,7 +10,8 @@ from ray_fixtures import require_ray
 
 require_ray()
 
-from testing.ray_cluster import free_port, processes_in_group  # noqa: E402
+from testing.processes import free_port  # noqa: E402
+from testing.ray_cluster import processes_in_group  # noqa: E402
 
 from cloudvslam.backends.ray.runtime import check_reachable  # noqa: E402
 from cloudvslam.backends.ray.transport import database_path_of  # noqa: E402

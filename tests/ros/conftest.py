@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from ros_helpers import ROS_CLI, free_port, stop_group
+from ros_helpers import ROS_CLI
+from testing.processes import free_port, stop_group
 
 
 def skip_or_fail(config, reason: str) -> None:

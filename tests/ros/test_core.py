@@ -11,7 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_helpers import ROS_CLI, free_port, stop_group
+from ros_helpers import ROS_CLI
+from testing.processes import free_port, stop_group
 
 from cloudvslam.errors import ConfigError
 from cloudvslam.ros.core import master_command, master_environment

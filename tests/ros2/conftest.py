@@ -13,7 +13,6 @@ variable).
 
 from __future__ import annotations
 
-import contextlib
 import os
 import random
 import signal
@@ -24,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from testing.processes import stop_group
 
 from cloudvslam.ros2 import DISCOVERY_VARIABLES
 
@@ -80,19 +80,6 @@ def ros2(request, tmp_path_factory) -> Ros2:
     home = tmp_path_factory.mktemp("ros2_home")
     env.update(ROS_DOMAIN_ID=str(domain), ROS_LOG_DIR=str(home / "log"), PYTHONUNBUFFERED="1")
     return Ros2(python, env, domain)
-
-
-def stop_group(process: subprocess.Popen, first: int = signal.SIGTERM, wait_s: float = 15) -> None:
-    if process.poll() is not None:
-        return
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(process.pid, first)
-    try:
-        process.wait(wait_s)
-    except subprocess.TimeoutExpired:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(process.pid, signal.SIGKILL)
-        process.wait(5)
 
 
 @dataclass
