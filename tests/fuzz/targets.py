@@ -30,6 +30,7 @@ import numpy as np
 from hypothesis import strategies as st
 
 from cloudvslam.errors import CloudVslamError
+from cloudvslam.geometry import pose_from_rt, rotation_from_quat_xyzw
 
 # Text of numbers at the edge of their type.
 EDGE_NUMBERS = [
@@ -189,12 +190,42 @@ def check_trajectory(content: bytes) -> None:
 
 
 @st.composite
-def _tum_folder(draw) -> dict[str, bytes]:
+def _valid_tum_files(draw) -> dict[str, bytes]:
+    """rgb.txt, depth.txt and groundtruth.txt of one small valid sequence."""
+    stamps = sorted(draw(st.lists(st.floats(0.0, 2e9), min_size=1, max_size=6, unique=True)))
+    poses = [
+        " ".join(
+            f"{value:.4f}" for value in draw(st.lists(st.floats(-10, 10), min_size=7, max_size=7))
+        )
+        for _ in stamps
+    ]
     return {
-        "rgb.txt": draw(_file_lines(_list_line())),
-        "depth.txt": draw(_file_lines(_list_line())),
-        "groundtruth.txt": draw(_file_lines(_trajectory_line())),
-        "camera.json": draw(_camera_json()),
+        "rgb.txt": "\n".join(f"{stamp:.6f} rgb/a.png" for stamp in stamps).encode(),
+        "depth.txt": "\n".join(f"{stamp:.6f} depth/b.png" for stamp in stamps).encode(),
+        "groundtruth.txt": "\n".join(
+            f"{stamp:.6f} {pose}" for stamp, pose in zip(stamps, poses, strict=True)
+        ).encode(),
+    }
+
+
+@st.composite
+def _tum_folder(draw) -> dict[str, bytes]:
+    valid = draw(_valid_tum_files())
+    if draw(st.booleans()):  # a whole valid folder, so that the reader's success path runs
+        camera = draw(_valid_camera_fields())
+        return {**valid, "camera.json": json.dumps(camera).encode()}
+    return {
+        "rgb.txt": draw(st.one_of(st.just(valid["rgb.txt"]), _file_lines(_list_line()))),
+        "depth.txt": draw(st.one_of(st.just(valid["depth.txt"]), _file_lines(_list_line()))),
+        "groundtruth.txt": draw(
+            st.one_of(st.just(valid["groundtruth.txt"]), _file_lines(_trajectory_line()))
+        ),
+        "camera.json": draw(
+            st.one_of(
+                _valid_camera_fields().map(lambda data: json.dumps(data).encode()),
+                _camera_json(),
+            )
+        ),
     }
 
 
@@ -215,10 +246,35 @@ def check_tum_folder(files: dict[str, bytes]) -> None:
                 dataset.load_frame(index)
 
 
+@st.composite
+def _valid_pose_entries(draw) -> list[list[str]]:
+    """A rigid 4x4 pose as the 7-Scenes files write it (rows of 6-decimal numbers)."""
+    quaternion = np.array(draw(st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4)))
+    if np.linalg.norm(quaternion) < 1e-3:
+        quaternion = np.array([0.0, 0.0, 0.0, 1.0])
+    translation = draw(st.lists(st.floats(-100.0, 100.0), min_size=3, max_size=3))
+    pose = pose_from_rt(rotation_from_quat_xyzw(quaternion), translation)
+    return [[f"{value:.6f}" for value in row] for row in pose]
+
+
+@st.composite
+def _pose_entry_changed(draw) -> list[list[str]]:
+    rows = draw(_valid_pose_entries())
+    row, column = draw(st.integers(0, 3)), draw(st.integers(0, 3))
+    rows[row][column] = draw(numbers_as_text())
+    return rows
+
+
 def _pose_file() -> st.SearchStrategy[bytes]:
     row = st.lists(numbers_as_text(), min_size=3, max_size=5).map(" ".join)
     identity = ["1 0 0 0", "0 1 0 0", "0 0 1 0", "0 0 0 1"]
+
+    def text(rows: list[list[str]]) -> bytes:
+        return "\n".join(" ".join(entries) for entries in rows).encode()
+
     return st.one_of(
+        _valid_pose_entries().map(text),
+        _pose_entry_changed().map(text),
         st.lists(st.one_of(row, st.sampled_from(identity)), max_size=6).map(
             lambda rows: "\n".join(rows).encode()
         ),
@@ -229,12 +285,17 @@ def _pose_file() -> st.SearchStrategy[bytes]:
     )
 
 
+# A black frame of the 7-Scenes colour camera's size (the reader checks the images' size
+# against its rig before any pose is read), encoded once.
+_SEVEN_SCENES_FRAME = cv2.imencode(".png", np.zeros((480, 640, 3), np.uint8))[1].tobytes()
+
+
 def check_pose_file(content: bytes) -> None:
     from cloudvslam.datasets.seven_scenes import SevenScenesDataset
 
     with _temporary_folder() as folder:
         root = Path(folder)
-        cv2.imwrite(str(root / "frame-000000.color.png"), np.zeros((8, 8, 3), np.uint8))
+        (root / "frame-000000.color.png").write_bytes(_SEVEN_SCENES_FRAME)
         (root / "frame-000000.pose.txt").write_bytes(content)
         pose = SevenScenesDataset(root).ground_truth(0)
         assert pose is not None and pose.shape == (4, 4) and np.all(np.isfinite(pose))
@@ -249,6 +310,35 @@ _JSON_LEAF = st.one_of(
 )
 
 
+def _valid_camera_fields() -> st.SearchStrategy[dict]:
+    """A camera.json object the reader must accept."""
+    positive = st.floats(1e-3, 1e5)
+    return st.fixed_dictionaries(
+        {
+            "width": st.integers(1, 4096),
+            "height": st.integers(1, 4096),
+            "fx": positive,
+            "fy": positive,
+            "cx": st.floats(-1e4, 1e4),
+            "cy": st.floats(-1e4, 1e4),
+        },
+        optional={name: st.floats(-2.0, 2.0) for name in ("k1", "k2", "p1", "p2", "k3")},
+    )
+
+
+@st.composite
+def _one_field_changed(draw, valid: st.SearchStrategy[dict]) -> dict:
+    """A valid object with one field removed or given any JSON value: the reader's checks one
+    at a time, next to inputs that pass them all."""
+    fields = dict(draw(valid))
+    name = draw(st.sampled_from(sorted(fields)))
+    if draw(st.booleans()):
+        del fields[name]
+    else:
+        fields[name] = draw(_JSON_LEAF)
+    return fields
+
+
 def _camera_json() -> st.SearchStrategy[bytes]:
     value = st.one_of(
         st.integers(-10, 5000), st.floats(allow_nan=True, allow_infinity=True), _JSON_LEAF
@@ -258,6 +348,8 @@ def _camera_json() -> st.SearchStrategy[bytes]:
         optional={name: value for name in ("width", "height", "fx", "fy", "cx", "cy", "extra")},
     )
     return st.one_of(
+        _valid_camera_fields().map(lambda data: json.dumps(data).encode()),
+        _one_field_changed(_valid_camera_fields()).map(lambda data: json.dumps(data).encode()),
         fields.map(lambda data: json.dumps(data).encode()),
         st.recursive(
             _JSON_LEAF,
@@ -1237,7 +1329,17 @@ def all_targets() -> dict[str, Target]:
             allowed=(),
         ),
         Target("metrics.json write", _json_documents(), check_json_round_trip, allowed=()),
-        Target("metrics.json read", _file_content(), check_metrics_json, describe=_describe_bytes),
+        Target(
+            "metrics.json read",
+            st.one_of(
+                st.dictionaries(st.text(max_size=5), _json_documents(), max_size=4).map(
+                    lambda data: json.dumps(data).encode()
+                ),
+                _file_content(),
+            ),
+            check_metrics_json,
+            describe=_describe_bytes,
+        ),
         Target("orb on odd frames", _odd_image(), check_orb, describe=_describe_image),
     ]
     return {target.name: target for target in targets}
