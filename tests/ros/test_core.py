@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -15,7 +16,7 @@ from ros_helpers import ROS_CLI
 from testing.processes import free_port, stop_group
 
 from cloudvslam.errors import ConfigError
-from cloudvslam.ros.core import master_command, master_environment
+from cloudvslam.ros.core import check_port_free, master_command, master_environment
 
 
 def _descendants(pid: int) -> list[int]:
@@ -112,6 +113,16 @@ def test_a_single_machine_run_listens_on_loopback_only(ros_installed, small_room
         for _, process, _ in reversed(processes):
             stop_group(process, signal.SIGTERM)
     assert core.returncode == 0, (tmp_path / "core.log").read_text()
+
+
+def test_a_port_in_use_is_an_error_not_a_hung_master():
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(ConfigError, match=f"cannot listen on 127.0.0.1:{port}"):
+            check_port_free("127.0.0.1", port)
+    check_port_free("127.0.0.1", port)  # free again once the socket is closed
 
 
 def test_the_master_needs_an_address_and_a_port_in_range():

@@ -14,6 +14,7 @@ import ipaddress
 import os
 import shutil
 import signal
+import socket
 import subprocess
 from collections.abc import Callable
 
@@ -53,10 +54,28 @@ def master_environment(host: str, environ: dict[str, str] | None = None) -> dict
     return environment
 
 
+def check_port_free(host: str, port: int) -> None:
+    """Raises ConfigError if ``host:port`` cannot be bound (rosmaster would hang, not exit)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind((host, port))
+        except OSError as error:
+            raise ConfigError(
+                f"cannot listen on {host}:{port} ({error.strerror}); is a ROS master running "
+                "there already? Choose another --port or --host"
+            ) from None
+
+
 def run_master(host: str, port: int, announce: Callable[[str], None]) -> int:
     """Run the master in the foreground until it exits or this process gets SIGINT/SIGTERM;
-    return its exit code (0 when a signal stopped it)."""
+    return its exit code (0 when a signal stopped it).
+
+    Raises:
+        ConfigError: As ``master_command``, ``master_environment``, ``check_port_free``.
+    """
     command, environment = master_command(port), master_environment(host)
+    check_port_free(host, port)
     uri_host = f"[{host}]" if ":" in host else host
     announce(
         f"ROS master on {host}:{port} (rosmaster --core, no rosout); nodes of this run use\n"
