@@ -28,7 +28,7 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
-from testing.processes import free_port, stop_group
+from testing.processes import free_port, start_logged, stop_group
 
 from bench.common import provenance, write_json
 from cloudvslam.database import build_database
@@ -55,12 +55,6 @@ CONFIGURATIONS = {
 }
 
 
-def start(command: list[str], env: dict, log: Path) -> subprocess.Popen:
-    return subprocess.Popen(
-        command, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True
-    )
-
-
 def stop(process: subprocess.Popen) -> None:
     stop_group(process, signal.SIGINT)
 
@@ -81,19 +75,19 @@ def run_configuration(
     try:
         for worker in range(worker_nodes):
             processes.append(
-                start(
+                start_logged(
                     [*ros, "worker", "--id", str(worker), "--db", str(database)],
                     env,
                     work / f"{slug}_worker{worker}.log",
                 )
             )
-        localizer = start(
+        localizer = start_logged(
             [*ros, "localize", "--db", str(database), *backend], env, work / f"{slug}_localize.log"
         )
         processes.append(localizer)
         wait_for_ready(work / f"{slug}_localize.log", localizer)
         summary_file = work / f"{slug}.json"
-        monitor = start(
+        monitor = start_logged(
             [*ros, "monitor", "--idle-exit", "3", "--json", str(summary_file)],
             env,
             work / f"{slug}_monitor.log",
@@ -160,7 +154,7 @@ def main() -> None:
     for variable in DISCOVERY_VARIABLES:
         env.pop(variable, None)  # the nodes' default: on loopback only
     # The master as docs/ros.md starts it: alone, on loopback.
-    roscore = start([*CLIS["ros"], "core", "--port", str(port)], env, work / "roscore.log")
+    roscore = start_logged([*CLIS["ros"], "core", "--port", str(port)], env, work / "roscore.log")
     results = {}
     try:
         time.sleep(3)

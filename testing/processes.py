@@ -7,6 +7,7 @@ import os
 import signal
 import socket
 import subprocess
+from pathlib import Path
 
 
 def free_port(host: str = "") -> int:
@@ -29,3 +30,19 @@ def stop_group(process: subprocess.Popen, first: int = signal.SIGTERM, wait_s: f
         with contextlib.suppress(ProcessLookupError):
             os.killpg(process.pid, signal.SIGKILL)
         process.wait(5)
+
+
+def start_logged(command: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
+    """Start ``command`` in a session of its own (``stop_group`` ends it and its children),
+    stdout and stderr to ``log``; the process keeps the path as ``log_path``."""
+    with open(log, "w") as handle:  # the child has its own copy of the descriptor
+        process = subprocess.Popen(
+            command,
+            env=env,
+            stdout=handle,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+    process.log_path = log  # type: ignore[attr-defined]
+    return process

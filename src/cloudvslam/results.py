@@ -23,7 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cloudvslam.datasets.base import format_timestamp, parse_timestamp_ns, read_text_file
+from cloudvslam.datasets.base import (
+    format_timestamp,
+    parse_timestamp_ns,
+    read_json_file,
+    read_text_file,
+)
 from cloudvslam.datasets.tum import read_trajectory, write_trajectory
 from cloudvslam.errors import DatasetError
 from cloudvslam.geometry import pose_from_tum, tum_from_pose
@@ -301,13 +306,7 @@ def read_json(path: Path) -> dict:
     Raises:
         DatasetError: If the file cannot be read, is not UTF-8, or is not a JSON object.
     """
-    text = read_text_file(Path(path), "JSON file")
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise DatasetError(f"{path}:{error.lineno}: not JSON ({error.msg})") from None
-    except (ValueError, RecursionError) as error:
-        raise DatasetError(f"{path}: not JSON ({str(error)[:200]})") from None
+    data = read_json_file(Path(path))
     if not isinstance(data, dict):
         raise DatasetError(f"{path}: expected a JSON object, got a {type(data).__name__}")
     return data

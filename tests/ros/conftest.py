@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 from ros_helpers import ROS_CLI
-from testing.processes import free_port, stop_group
+from testing.processes import free_port, start_logged, stop_group
 
 
 def skip_or_fail(config, reason: str) -> None:
@@ -132,16 +132,9 @@ class Nodes:
     def start(
         self, name: str, *arguments: str, command: list[str] | None = None, env: dict | None = None
     ):
-        log = open(self.logs / f"{name}.log", "w")  # noqa: SIM115 (the process owns it)
-        process = subprocess.Popen(
-            [*(command or ROS_CLI), *arguments],
-            env=env or self.roscore.env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
+        process = start_logged(
+            [*(command or ROS_CLI), *arguments], env or self.roscore.env, self.logs / f"{name}.log"
         )
-        process.log_path = self.logs / f"{name}.log"
         self.processes.append(process)
         return process
 

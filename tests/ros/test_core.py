@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from ros_helpers import ROS_CLI
-from testing.processes import free_port, stop_group
+from testing.processes import free_port, start_logged, stop_group
 
 from cloudvslam.errors import ConfigError
 from cloudvslam.ros.core import check_port_free, master_command, master_environment
@@ -64,15 +64,7 @@ def test_a_single_machine_run_listens_on_loopback_only(ros_installed, small_room
 
     def start(name: str, *arguments: str) -> subprocess.Popen:
         log = tmp_path / f"{name}.log"
-        with open(log, "w") as handle:
-            process = subprocess.Popen(
-                [*ROS_CLI, *arguments],
-                env=env,
-                stdout=handle,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                start_new_session=True,
-            )
+        process = start_logged([*ROS_CLI, *arguments], env, log)
         processes.append((name, process, log))
         return process
 

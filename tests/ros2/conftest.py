@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from testing.processes import stop_group
+from testing.processes import start_logged, stop_group
 
 from cloudvslam.ros2 import DISCOVERY_VARIABLES
 
@@ -91,17 +91,12 @@ class Nodes:
     processes: list[subprocess.Popen] = field(default_factory=list)
 
     def start(self, name: str, *arguments: str, probe: bool = False) -> subprocess.Popen:
-        log = open(self.logs / f"{name}.log", "w")  # noqa: SIM115 (the process owns it)
         command = self.ros2.probe if probe else self.ros2.cli
-        process = subprocess.Popen(
+        process = start_logged(
             [*command, *arguments],
-            env=self.ros2.probe_env if probe else self.ros2.env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
+            self.ros2.probe_env if probe else self.ros2.env,
+            self.logs / f"{name}.log",
         )
-        process.log_path = self.logs / f"{name}.log"
         self.processes.append(process)
         return process
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
@@ -164,6 +165,22 @@ def read_text_file(path: Path, what: str = "file") -> str:
             f"{path}:{line}: not UTF-8 text (byte {data[error.start]:#04x} at offset "
             f"{error.start}); expected a text {what}"
         ) from None
+
+
+def read_json_file(path: Path, what: str = "JSON file", problem: str = "not JSON") -> object:
+    """The JSON value of a UTF-8 text file.
+
+    Raises:
+        DatasetError: As ``read_text_file``, or ``path[:line]: {problem} (why)`` if the text
+            is not JSON (or nests too deep).
+    """
+    text = read_text_file(path, what)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as error:
+        raise DatasetError(f"{path}:{error.lineno}: {problem} ({error.msg})") from None
+    except (ValueError, RecursionError) as error:
+        raise DatasetError(f"{path}: {problem} ({str(error)[:200]})") from None
 
 
 def check_frame_size(image: np.ndarray, camera: Camera, source: str) -> None:

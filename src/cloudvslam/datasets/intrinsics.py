@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from cloudvslam.datasets.base import read_text_file
+from cloudvslam.datasets.base import read_json_file
 from cloudvslam.errors import DatasetError
 from cloudvslam.types import Camera
 
@@ -129,12 +129,7 @@ def read_camera_file(path: Path) -> Camera:
             finite ``k1``, ``k2``, ``p1``, ``p2``, ``k3``.
     """
     expected = "expected JSON with width, height, fx, fy, cx, cy"
-    text = read_text_file(path, "camera file")
-    try:
-        fields = json.loads(text)
-    except (ValueError, RecursionError) as error:
-        raise DatasetError(f"{path}: {expected} ({str(error)[:200]})") from None
-    return camera_from_fields(fields, str(path))
+    return camera_from_fields(read_json_file(path, "camera file", expected), str(path))
 
 
 def camera_from_fields(fields: object, where: str) -> Camera:

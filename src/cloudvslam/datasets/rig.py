@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cloudvslam.datasets.base import read_text_file
+from cloudvslam.datasets.base import read_json_file
 from cloudvslam.datasets.intrinsics import camera_fields, camera_from_fields
 from cloudvslam.errors import DatasetError
 from cloudvslam.types import POSES_OF, CameraRig
@@ -58,12 +58,7 @@ def read_rig_file(path: Path) -> CameraRig:
             (cameras as in ``camera.json``, a finite rigid 4 x 4 ``color_from_depth``,
             ``poses_of`` color or depth).
     """
-    text = read_text_file(Path(path), "rig file")
-    try:
-        fields = json.loads(text)
-    except (ValueError, RecursionError) as error:
-        raise DatasetError(f"{path}: not JSON ({str(error)[:200]})") from None
-    return rig_from_fields(fields, str(path))
+    return rig_from_fields(read_json_file(Path(path), "rig file"), str(path))
 
 
 def rig_from_fields(fields: object, where: str) -> CameraRig:

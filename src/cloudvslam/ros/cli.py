@@ -11,13 +11,17 @@ inside the commands only (``cloudvslam.ros.ros1``).
 
 from __future__ import annotations
 
-import sys
 from typing import Annotated
 
 import typer
 
-from cloudvslam.errors import CloudVslamError
-from cloudvslam.ros.common.commands import register_commands, ros_app, stop_on_sigterm
+from cloudvslam.ros.common.commands import (
+    register_commands,
+    ros_app,
+    run_app,
+    say,
+    stop_on_sigterm,
+)
 from cloudvslam.ros.core import DEFAULT_HOST, DEFAULT_PORT, run_master
 
 app = ros_app(
@@ -103,20 +107,12 @@ def core(
     ] = DEFAULT_HOST,
 ) -> None:
     """A ROS master alone (rosmaster --core, no rosout), on loopback unless --host says."""
-    from cloudvslam.ros.common.commands import say
-
     raise typer.Exit(run_master(host, port, say))
 
 
 def main() -> None:
     """Entry point of ``python -m cloudvslam.ros.cli`` (the sub-app is also ``cloudvslam ros``)."""
-    try:
-        app()
-    except CloudVslamError as error:
-        typer.echo(f"error: {error}", err=True)
-        sys.exit(1)
-    except KeyboardInterrupt:
-        sys.exit(130)
+    run_app(app)
 
 
 if __name__ == "__main__":

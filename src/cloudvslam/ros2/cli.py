@@ -12,16 +12,14 @@ setting came from. Everything after ``--ros-args`` goes to rclpy (remapping ``-r
 
 from __future__ import annotations
 
-import sys
 from typing import TYPE_CHECKING
-
-import typer
 
 from cloudvslam.errors import CloudVslamError
 from cloudvslam.ros.common.commands import (
     register_commands,
     register_record,
     ros_app,
+    run_app,
     say,
     stop_on_sigterm,
 )
@@ -112,13 +110,7 @@ register_record(app, _front)
 
 def main() -> None:
     """Entry point of ``python -m cloudvslam.ros2.cli``."""
-    try:
-        app()
-    except CloudVslamError as error:
-        typer.echo(f"error: {error}", err=True)
-        sys.exit(1)
-    except KeyboardInterrupt:
-        sys.exit(130)
+    run_app(app)
 
 
 if __name__ == "__main__":

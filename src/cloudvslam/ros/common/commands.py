@@ -19,7 +19,7 @@ from typing import Annotated, Any
 
 import typer
 
-from cloudvslam.errors import ConfigError
+from cloudvslam.errors import CloudVslamError, ConfigError
 from cloudvslam.flags import (
     FramesOption,
     IntrinsicsOption,
@@ -71,6 +71,17 @@ def ros_app(name: str, help_text: str) -> typer.Typer:
         )
 
     return app
+
+
+def run_app(app: typer.Typer) -> None:
+    """Run ``app`` as ``python -m``: errors as one line and exit code 1, Ctrl-C 130."""
+    try:
+        app()
+    except CloudVslamError as error:
+        typer.echo(f"error: {error}", err=True)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        sys.exit(130)
 
 
 def register_commands(app: typer.Typer, front: Any) -> None:
