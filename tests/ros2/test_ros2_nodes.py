@@ -118,7 +118,9 @@ def test_ros2_backend_with_three_worker_nodes_gives_the_same_poses(
         tmp_path,
         seven_scenes,
         ["--db", str(seven_scenes_db), *BACKEND, "--deadline-ms", "20000"],
-        rate=0.25,  # 533 ms apart: 3 workers, the localizer and the player share 2 cores
+        # 1.07 s apart: 3 workers, the localizer and the player share 2 cores; at 533 ms a
+        # frame was dropped in 2 of 5 runs on a busy machine (the poses were the same).
+        rate=0.125,
     )
     assert_matches_reference(records, reference)
     assert "ready: backend ros2 (3 workers live)" in log
