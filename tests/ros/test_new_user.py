@@ -106,12 +106,18 @@ def docs_run(roscore, module_nodes, seven_scenes, kitchen_map, tmp_path_factory)
     images = rospy.Publisher(COLOR_TOPIC, Image, queue_size=10)
     infos = rospy.Publisher(INFO_TOPIC, CameraInfo, queue_size=10)
     give_up = time.monotonic() + 30
-    while images.get_num_connections() < 2 and time.monotonic() < give_up:
+    while time.monotonic() < give_up and (
+        images.get_num_connections() < 2 or infos.get_num_connections() < 1
+    ):
         time.sleep(0.05)
     bad_camera = camera_info_message(Camera(640, 480, 525.0, 525.0, 319.5, 239.5), 1, "camera")
     bad_camera.K = [float("nan"), 0, 319.5, 0, 525.0, 239.5, 0, 0, 1]
-    infos.publish(bad_camera)
-    time.sleep(0.3)
+    # A connection counted by the publisher may not be read yet by the subscriber's thread
+    # (CI at 11bb663 lost the one message): publish until the localizer has logged it.
+    give_up = time.monotonic() + 20
+    while "ignoring an invalid camera" not in started.log(localizer) and time.monotonic() < give_up:
+        infos.publish(bad_camera)
+        time.sleep(0.3)
     frame = open_dataset(seven_scenes).load_frame(540, with_depth=False)
     rgb = np.ascontiguousarray(frame.color_bgr[:, :, ::-1])
     for message in (
