@@ -147,7 +147,7 @@ class FeatureExtractor:
         keypoints_uv = np.array([keypoint.pt for keypoint in keypoints], dtype=np.float32)
         if self.downscale != 1.0:
             # Pixel centres: full-resolution u = (u_small + 0.5) / factor - 0.5.
-            keypoints_uv = (keypoints_uv + 0.5) / np.float32(self.downscale) - 0.5
+            keypoints_uv = (keypoints_uv + 0.5) / np.float32(self.downscale) - np.float32(0.5)
         if camera is not None and camera.has_distortion:
             keypoints_uv = undistort_keypoints(keypoints_uv, camera)
         return Features(keypoints_uv=keypoints_uv, descriptors=np.ascontiguousarray(descriptors))

@@ -295,7 +295,8 @@ class LocalizerNode:
             return self.options.deadline_ms / 1e3
         period = None
         if len(self._stamps) >= 2:
-            period = float(np.median(np.diff(np.array(self._stamps, dtype=np.int64)))) / 1e9
+            gaps_ns = np.diff(np.array(self._stamps, dtype=np.int64)).astype(np.float64)
+            period = float(np.median(gaps_ns)) / 1e9
         # A live image stream is realtime by nature.
         return deadline_for(self.backend.networked, True, period)
 
