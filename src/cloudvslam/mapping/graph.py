@@ -7,7 +7,8 @@ from enum import StrEnum
 
 import numpy as np
 
-from cloudvslam.mapping.relative import Observation
+from cloudvslam.mapping.relative import Observation, RelativePose
+from cloudvslam.mapping.settings import PoseGraphSettings
 
 
 class EdgeKind(StrEnum):
@@ -53,6 +54,7 @@ class Edge:
         source_from_target: (4, 4) measured transform.
         information: (6, 6) inverse covariance for a right perturbation (rotation, translation).
         inliers: PnP inliers behind it (0 for a gap edge).
+        depth_pairs: Point pairs of the depth alignment that refined it (0: the PnP fit).
     """
 
     kind: EdgeKind
@@ -61,3 +63,26 @@ class Edge:
     source_from_target: np.ndarray
     information: np.ndarray
     inliers: int = 0
+    depth_pairs: int = 0
+
+
+def edge_from_pose(
+    kind: EdgeKind, source: int, target: int, pose: RelativePose, settings: PoseGraphSettings
+) -> Edge:
+    """The edge of a verified relative pose of keyframe ``target`` in keyframe ``source``.
+
+    A PnP fit's information is scaled down to ``settings.effective_points`` when that cap is
+    set; a depth alignment's is taken as it is (capped by its own settings).
+    """
+    information = pose.information
+    if not pose.depth_pairs and settings.effective_points:
+        information = information * min(1.0, settings.effective_points / pose.inliers)
+    return Edge(
+        kind,
+        source,
+        target,
+        pose.reference_from_query,
+        information,
+        pose.inliers,
+        pose.depth_pairs,
+    )

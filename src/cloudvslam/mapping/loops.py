@@ -18,13 +18,19 @@ import numpy as np
 
 from cloudvslam.config import VocabularySettings
 from cloudvslam.kernels import HammingKernel
-from cloudvslam.mapping.graph import Edge, EdgeKind, Keyframe
+from cloudvslam.mapping.graph import Edge, EdgeKind, Keyframe, edge_from_pose
 from cloudvslam.mapping.relative import (
     RelativePose,
     estimate_relative_pose,
     match_descriptors,
+    refine_by_depth,
 )
-from cloudvslam.mapping.settings import LoopSettings, PoseGraphSettings, RelativePoseSettings
+from cloudvslam.mapping.settings import (
+    DepthAlignmentSettings,
+    LoopSettings,
+    PoseGraphSettings,
+    RelativePoseSettings,
+)
 from cloudvslam.retrieval.index import BowIndex, WordHistogram
 from cloudvslam.retrieval.indexing import automatic_depth
 from cloudvslam.retrieval.vocabulary import Vocabulary, train_vocabulary
@@ -138,6 +144,7 @@ def detect_loops(
     relative: RelativePoseSettings,
     loops: LoopSettings,
     pose_graph: PoseGraphSettings,
+    depth: DepthAlignmentSettings,
     progress: LoopProgress | None = None,
 ) -> tuple[list[Edge], int]:
     """Loop edges of each keyframe of the new session against older or earlier-session ones.
@@ -147,14 +154,12 @@ def detect_loops(
             all added to ``index``.
         existing: Edges already in the graph (pairs they join are not candidates).
         index: Ranks candidates.
-        relative, loops, pose_graph: Settings.
+        relative, loops, pose_graph, depth: Settings.
         progress: Called as (keyframes done, total).
 
     Returns:
         The accepted loop edges and the number of candidates verified.
     """
-    from cloudvslam.mapping.pose_graph import edge_information
-
     joined = {(edge.source, edge.target) for edge in existing}
     joined |= {(target, source) for source, target in joined}
     new = [keyframe for keyframe in keyframes if keyframe.session == 1]
@@ -174,16 +179,8 @@ def detect_loops(
             pose = verify_loop(candidate, query, index.kernel, relative, loops)
             if pose is None:
                 continue
-            accepted.append(
-                Edge(
-                    EdgeKind.LOOP,
-                    candidate.id,
-                    query.id,
-                    pose.reference_from_query,
-                    edge_information(pose.information, pose.inliers, pose_graph),
-                    pose.inliers,
-                )
-            )
+            pose = refine_by_depth(candidate.observation, query.observation, pose, depth)
+            accepted.append(edge_from_pose(EdgeKind.LOOP, candidate.id, query.id, pose, pose_graph))
             joined |= {(candidate.id, query.id), (query.id, candidate.id)}
         if progress:
             progress(done, len(new))

@@ -90,6 +90,7 @@ class MappingSummary:
     keyframes: int
     tracking: TrackingStats
     edges: dict[str, int]
+    edges_refined_by_depth: int
     loops_verified: int
     loops_accepted: int
     loops_down_weighted: int
@@ -219,6 +220,7 @@ def map_sequence(
             settings.relative,
             settings.loops,
             settings.pose_graph,
+            settings.depth,
             progress=(lambda done, total: progress("loop detection", done, total))
             if progress
             else None,
@@ -251,6 +253,7 @@ def map_sequence(
         keyframes=len(new),
         tracking=tracker.stats,
         edges=counts,
+        edges_refined_by_depth=sum(1 for edge in edges if edge.depth_pairs),
         loops_verified=verified,
         loops_accepted=len(loops),
         loops_down_weighted=down_weighted,

@@ -21,14 +21,15 @@ import numpy as np
 from cloudvslam.features import FeatureExtractor, points_from_depth
 from cloudvslam.geometry import rotation_angle_deg
 from cloudvslam.kernels import HammingKernel
-from cloudvslam.mapping.graph import Edge, EdgeKind, Keyframe
+from cloudvslam.mapping.depth_alignment import subsample_depth
+from cloudvslam.mapping.graph import Edge, EdgeKind, Keyframe, edge_from_pose
 from cloudvslam.mapping.loops import KeyframeIndex
-from cloudvslam.mapping.pose_graph import edge_information
 from cloudvslam.mapping.relative import (
     Observation,
     RelativePose,
     estimate_relative_pose,
     match_descriptors,
+    refine_by_depth,
 )
 from cloudvslam.mapping.settings import MappingSettings
 from cloudvslam.types import Frame
@@ -123,6 +124,7 @@ class Tracker:
     def observe(self, frame: Frame) -> Observation:
         """Features of a frame and their camera-frame points (its ground truth is never read)."""
         features = self.extractor.extract(frame.color_bgr, source=frame.source, camera=frame.camera)
+        depth = None
         if frame.depth_m is None:
             points = np.full((len(features), 3), np.nan, np.float32)
         else:
@@ -134,7 +136,9 @@ class Tracker:
                 self.min_depth_m,
                 self.max_depth_m,
             )
-        return Observation(frame.index, frame.timestamp_ns, frame.camera, features, points)
+            if self.settings.depth.enabled:
+                depth = subsample_depth(frame.depth_m, frame.camera, self.settings.depth.step)
+        return Observation(frame.index, frame.timestamp_ns, frame.camera, features, points, depth)
 
     def track(self, frame: Frame) -> TrackStatus:
         """Track one frame; it may become a keyframe, be relocalized, or be lost."""
@@ -284,18 +288,12 @@ class Tracker:
         kind: EdgeKind = EdgeKind.ODOMETRY,
     ) -> Keyframe:
         keyframe = Keyframe(len(self.keyframes), observation, world_from_cam)
-        graph = self.settings.pose_graph
         if reference is not None and pose is not None:
-            information = edge_information(pose.information, pose.inliers, graph)
+            # The keyframe is placed by its edge: the PnP pose, refined on depth if it can be.
+            pose = refine_by_depth(reference.observation, observation, pose, self.settings.depth)
+            keyframe.world_from_cam = reference.world_from_cam @ pose.reference_from_query
             self.edges.append(
-                Edge(
-                    kind,
-                    reference.id,
-                    keyframe.id,
-                    pose.reference_from_query,
-                    information,
-                    pose.inliers,
-                )
+                edge_from_pose(kind, reference.id, keyframe.id, pose, self.settings.pose_graph)
             )
         self._add_local_edges(keyframe, reference)
         self.keyframes.append(keyframe)
@@ -325,7 +323,6 @@ class Tracker:
             [k.observation.features for k in earlier],
             self.settings.relative,
         )
-        graph = self.settings.pose_graph
         for older, older_matches in zip(earlier, matches, strict=True):
             pose = estimate_relative_pose(
                 older.observation,
@@ -336,13 +333,11 @@ class Tracker:
             )
             if self._accepted(pose):
                 assert pose is not None
+                pose = refine_by_depth(
+                    older.observation, keyframe.observation, pose, self.settings.depth
+                )
                 self.edges.append(
-                    Edge(
-                        EdgeKind.LOCAL,
-                        older.id,
-                        keyframe.id,
-                        pose.reference_from_query,
-                        edge_information(pose.information, pose.inliers, graph),
-                        pose.inliers,
+                    edge_from_pose(
+                        EdgeKind.LOCAL, older.id, keyframe.id, pose, self.settings.pose_graph
                     )
                 )

@@ -219,7 +219,7 @@ def _information_scale(
 ) -> float:
     """The factor that makes the PnP information matrices match the graph's residuals."""
     if settings.effective_points:
-        return 1.0  # each edge was capped when the graph was built (see ``edge_information``)
+        return 1.0  # each edge was capped when the graph was built (see ``graph.edge_from_pose``)
     redundant = [edge for edge in edges if edge.kind in (EdgeKind.ODOMETRY, EdgeKind.LOCAL)]
     local = [edge for edge in redundant if edge.kind is EdgeKind.LOCAL]
     if not local:
@@ -303,12 +303,3 @@ def _run(
     if progress:
         progress(settings.max_iterations, settings.max_iterations)
     return optimizer.values(), initial_error, iterations
-
-
-def edge_information(
-    information: np.ndarray, inliers: int, settings: PoseGraphSettings
-) -> np.ndarray:
-    """A PnP fit's information, scaled down to ``effective_points`` when that cap is set."""
-    if settings.effective_points and inliers > settings.effective_points:
-        return information * (settings.effective_points / inliers)
-    return information

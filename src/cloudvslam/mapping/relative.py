@@ -10,15 +10,19 @@ Geometry", 2nd ed., sec. 5.2).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from cloudvslam.geometry import invert_pose
 from cloudvslam.kernels import HammingKernel
-from cloudvslam.mapping.settings import RelativePoseSettings
+from cloudvslam.mapping.depth_alignment import DepthMap, align_depth
+from cloudvslam.mapping.settings import DepthAlignmentSettings, RelativePoseSettings
 from cloudvslam.matching import Matches, covered_cells, ratio_test, verify_pnp
 from cloudvslam.types import Camera, Features
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -32,6 +36,8 @@ class Observation:
         features: ORB keypoints (N, 2) and descriptors (N, 32).
         points_cam: (N, 3) float32 camera coordinates of each keypoint from depth, metres;
             rows of NaN where the depth is invalid.
+        depth: The subsampled depth image, for refining edges (None: not kept, as for the
+            keyframes of an existing database).
     """
 
     frame_index: int
@@ -39,6 +45,7 @@ class Observation:
     camera: Camera
     features: Features
     points_cam: np.ndarray
+    depth: DepthMap | None = None
 
     @property
     def valid_points(self) -> int:
@@ -57,6 +64,8 @@ class RelativePose:
         matches: Ratio-test matches.
         cells: Cells of an 8 x 8 grid over the query image holding an inlier.
         rms_px: Root-mean-square reprojection error of the inliers, pixels.
+        depth_pairs: When the pose and information are a depth alignment's
+            (``refine_by_depth``), its point pairs; 0 for the PnP fit.
     """
 
     reference_from_query: np.ndarray
@@ -65,6 +74,7 @@ class RelativePose:
     matches: int
     cells: int
     rms_px: float
+    depth_pairs: int = 0
 
     @property
     def inlier_ratio(self) -> float:
@@ -200,3 +210,30 @@ def pnp_information(
     variance = max(squared / max(2 * count - 6, 1), 1e-4)
     information = jacobian.T @ jacobian / variance
     return 0.5 * (information + information.T), float(np.sqrt(squared / count))
+
+
+def refine_by_depth(
+    reference: Observation,
+    query: Observation,
+    pose: RelativePose,
+    settings: DepthAlignmentSettings,
+) -> RelativePose:
+    """The PnP pose refined by point-to-plane ICP on both depth images, when they are kept
+    and the alignment is accepted (``depth_alignment.align_depth``); else ``pose`` itself."""
+    if not settings.enabled or reference.depth is None or query.depth is None:
+        return pose
+    fit = align_depth(reference.depth, query.depth, pose.reference_from_query, settings)
+    if fit.reference_from_query is None or fit.information is None:
+        logger.debug(
+            "frame %d against %d: depth alignment refused (%s); PnP pose kept",
+            query.frame_index,
+            reference.frame_index,
+            fit.problem,
+        )
+        return pose
+    return replace(
+        pose,
+        reference_from_query=fit.reference_from_query,
+        information=fit.information,
+        depth_pairs=fit.correspondences,
+    )

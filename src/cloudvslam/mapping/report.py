@@ -37,7 +37,8 @@ def summary_lines(result: MapResult) -> list[str]:
         f"loops: {summary.loops_accepted} accepted of {summary.loops_verified} candidates "
         f"verified, {summary.loops_down_weighted} down-weighted by the robust loss, "
         f"in {seconds.get('loop detection', 0.0):.1f} s",
-        f"pose graph: {edges}; information x{summary.information_scale:.3g}, "
+        f"pose graph: {edges} ({summary.edges_refined_by_depth} refined on depth); "
+        f"information x{summary.information_scale:.3g}, "
         f"{summary.optimization_iterations} iterations in "
         f"{seconds.get('optimization', 0.0):.2f} s",
     ]

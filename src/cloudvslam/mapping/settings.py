@@ -71,6 +71,57 @@ class TrackingSettings(_Settings):
     )
 
 
+class DepthAlignmentSettings(_Settings):
+    """Point-to-plane ICP refining every edge's PnP pose on the two keyframes' depth."""
+
+    # Measured on 7-Scenes 0:500 (keyframe ATE after the pose graph, docs/mapping.md):
+    # PnP edges 3.46 cm; ICP at every 4th pixel 3.14 cm, at every 2nd 2.79 cm.
+    enabled: bool = Field(True, description="refine edges on depth at all")
+    step: int = Field(2, ge=1, le=16, description="use every step-th pixel of the depth image")
+    iterations: int = Field(30, gt=0, description="Gauss-Newton iterations (at most)")
+    min_depth_m: float = Field(0.2, ge=0.0, description="nearer depth is not used")
+    max_depth_m: float = Field(4.0, gt=0.0, description="farther depth is not used")
+    max_depth_jump: float = Field(
+        0.05,
+        gt=0.0,
+        description="neighbours differing by more than this share of the depth: an edge, no normal",
+    )
+    max_distance_m: float = Field(0.05, gt=0.0, description="farther point pairs are not pairs")
+    min_normal_cosine: float = Field(
+        0.8, ge=-1.0, le=1.0, description="paired points' normals agree at least this much"
+    )
+    huber_scale: float = Field(
+        2.0, gt=0.0, description="Huber threshold in robust standard deviations of the residual"
+    )
+    min_correspondences: int = Field(1000, ge=6, description="fewer pairs: the PnP pose stands")
+    # On 7-Scenes 0:500 three loops' PnP poses were 10-17 cm off; ICP corrected them.
+    max_correction_m: float = Field(
+        0.25, gt=0.0, description="a fit moving the PnP pose farther is refused"
+    )
+    max_correction_deg: float = Field(
+        10.0, gt=0.0, description="a fit turning the PnP pose more is refused"
+    )
+    # On 7-Scenes 0:500: 100 to 1000 give 2.76-2.79 cm; uncapped (10,000 pixels and more)
+    # the robust loss rejects every loop (5.1 cm).
+    effective_points: int = Field(
+        300, gt=0, description="cap on the pairs a fit's information counts (they are correlated)"
+    )
+    min_residual_m: float = Field(
+        0.003,
+        gt=0.0,
+        description="floor of the residuals' standard deviation in the information (depth is "
+        "never exact: a synthetic scene's would otherwise make one edge outweigh the graph)",
+    )
+    # Weakest over strongest on 7-Scenes 0:500: 0.0065 to 0.027; a plane in the tests 0.0006.
+    min_constraint: float = Field(
+        2e-3,
+        ge=0.0,
+        lt=1.0,
+        description="a fit whose weakest direction of motion is constrained less than this "
+        "share of its strongest (rotations in metres at the scene's depth) is refused",
+    )
+
+
 class LoopSettings(_Settings):
     """Loop candidates from bag-of-words retrieval, verified geometrically."""
 
@@ -114,6 +165,7 @@ class MappingSettings(_Settings):
 
     relative: RelativePoseSettings = Field(default_factory=RelativePoseSettings)
     tracking: TrackingSettings = Field(default_factory=TrackingSettings)
+    depth: DepthAlignmentSettings = Field(default_factory=DepthAlignmentSettings)
     loops: LoopSettings = Field(default_factory=LoopSettings)
     pose_graph: PoseGraphSettings = Field(default_factory=PoseGraphSettings)
 
