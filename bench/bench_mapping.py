@@ -77,6 +77,7 @@ def map_run(dataset_path: Path, database: Path, frames: str, intrinsics: Intrins
         "mapping_s": result.summary.seconds,
         "keyframes": result.summary.keyframes,
         "edges": result.summary.edges,
+        "edges_refined_by_depth": result.summary.edges_refined_by_depth,
         "loops_accepted": result.summary.loops_accepted,
         "loops_down_weighted": result.summary.loops_down_weighted,
         "tracking_failures": result.summary.tracking.failures,
@@ -142,18 +143,47 @@ def second_session(dataset_path, database, frames, alignments) -> dict:
     summary = add_to_database(dataset, database, FrameSelection.parse(frames), poses="slam")
     result = summary.mapping
     truth = keyframe_truth(dataset, result)
+    wall = time.perf_counter() - started
     ates = {
         name: keyframe_errors(result.world_from_cam, truth, alignment)[0]
         for name, alignment in alignments.items()
     }
+    # The whole two-session map (the existing keyframes, found by their stamps, and the
+    # added ones) after one alignment of all its keyframes, as a user scoring an exported map.
+    index_of = {dataset.timestamp_ns(index): index for index in range(len(dataset))}
+    assert result.prior is not None
+    old_truth = np.array(
+        [
+            dataset.rig.color_pose(dataset.ground_truth(index_of[k.timestamp_ns]))
+            for k in result.prior.keyframes
+        ]
+    )
+    old = np.array([k.world_from_cam for k in result.prior.keyframes])
+    every, every_truth = (
+        np.concatenate([old, result.world_from_cam]),
+        np.concatenate([old_truth, truth]),
+    )
+    whole = align_rigid(every[:, :3, 3], every_truth[:, :3, 3])
+    residual = transform_points(whole, every[:, :3, 3]) - every_truth[:, :3, 3]
     return {
         "frames": frames,
-        "wall_s": time.perf_counter() - started,
+        "wall_s": wall,
         "keyframes": result.summary.keyframes,
         "edges": result.summary.edges,
+        "edges_refined_by_depth": result.summary.edges_refined_by_depth,
+        "loops_accepted": result.summary.loops_accepted,
+        "loops_down_weighted": result.summary.loops_down_weighted,
         "not_relocalized_frames": result.summary.tracking.not_relocalized,
+        "ate_odometry_m": keyframe_errors(
+            result.odometry_world_from_cam, truth, alignments["positions"]
+        )[0],
         "ate_m": ates["positions"],
         "ate_m_by_alignment": ates,
+        "whole_map_aligned_once": {
+            "ate_m": rmse(residual),
+            "ate_m_existing": rmse(residual[: len(old)]),
+            "ate_m_added": rmse(residual[len(old) :]),
+        },
     }
 
 
@@ -493,10 +523,20 @@ def main() -> None:
             "db add (same alignment)",
             session["frames"],
             str(session["keyframes"]),
-            "",
-            "",
+            f"{session['loops_accepted']} ({session['loops_down_weighted']})",
+            f"{session['ate_odometry_m'] * 100:.2f} cm",
             f"{session['ate_m'] * 100:.2f} cm",
             f"{session['wall_s']:.1f}",
+        )
+        whole = session["whole_map_aligned_once"]
+        table.add_row(
+            "both sessions, aligned once",
+            "0:1000",
+            str(session["keyframes"] + mapped["keyframes"]),
+            "",
+            "",
+            f"{whole['ate_m'] * 100:.2f} cm (added {whole['ate_m_added'] * 100:.2f})",
+            "",
         )
         console.print(table)
         table = Table(title="localization of 500:1000 (inline), after the map's alignment")
