@@ -165,6 +165,8 @@ def second_session(dataset_path, database, frames, alignments) -> dict:
     )
     whole = align_rigid(every[:, :3, 3], every_truth[:, :3, 3])
     residual = transform_points(whole, every[:, :3, 3]) - every_truth[:, :3, 3]
+    # The added keyframes' own shape: aligned on themselves.
+    alone = align_rigid(result.world_from_cam[:, :3, 3], truth[:, :3, 3])
     return {
         "frames": frames,
         "wall_s": wall,
@@ -184,6 +186,9 @@ def second_session(dataset_path, database, frames, alignments) -> dict:
             "ate_m_existing": rmse(residual[: len(old)]),
             "ate_m_added": rmse(residual[len(old) :]),
         },
+        "ate_m_aligned_on_itself": rmse(
+            transform_points(alone, result.world_from_cam[:, :3, 3]) - truth[:, :3, 3]
+        ),
     }
 
 
@@ -536,6 +541,15 @@ def main() -> None:
             "",
             "",
             f"{whole['ate_m'] * 100:.2f} cm (added {whole['ate_m_added'] * 100:.2f})",
+            "",
+        )
+        table.add_row(
+            "db add, aligned on itself",
+            session["frames"],
+            str(session["keyframes"]),
+            "",
+            "",
+            f"{session['ate_m_aligned_on_itself'] * 100:.2f} cm",
             "",
         )
         console.print(table)
