@@ -118,12 +118,17 @@ def _cloud(depth: DepthMap, settings: DepthAlignmentSettings) -> _Cloud:
     return _Cloud(points[valid], normals[valid], points, normals, valid)
 
 
+def _skew(vector: np.ndarray) -> np.ndarray:
+    """The matrix of the cross product with ``vector``: skew @ x = vector x x."""
+    return np.array(
+        [[0.0, -vector[2], vector[1]], [vector[2], 0.0, -vector[0]], [-vector[1], vector[0], 0.0]]
+    )
+
+
 def _rotation(omega: np.ndarray) -> np.ndarray:
     """Rodrigues' formula: the rotation by the vector ``omega`` (radians)."""
     angle = float(np.linalg.norm(omega))
-    skew = np.array(
-        [[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]]
-    )
+    skew = _skew(omega)
     if angle < 1e-12:
         return np.eye(3) + skew
     return (
@@ -252,13 +257,6 @@ def _right_information(
     left *= min(1.0, settings.effective_points / len(linear.residuals))
     # Exp(xi_left) T = T Exp(xi_right) with xi_left = Ad_T xi_right, Ad_T = [[R, 0], [t^ R, R]].
     rotation, translation = pose[:3, :3], pose[:3, 3]
-    skew = np.array(
-        [
-            [0.0, -translation[2], translation[1]],
-            [translation[2], 0.0, -translation[0]],
-            [-translation[1], translation[0], 0.0],
-        ]
-    )
-    adjoint = np.block([[rotation, np.zeros((3, 3))], [skew @ rotation, rotation]])
+    adjoint = np.block([[rotation, np.zeros((3, 3))], [_skew(translation) @ rotation, rotation]])
     right = adjoint.T @ left @ adjoint
     return 0.5 * (right + right.T)

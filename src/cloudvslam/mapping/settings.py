@@ -79,12 +79,13 @@ class DepthAlignmentSettings(_Settings):
     enabled: bool = Field(True, description="refine edges on depth at all")
     step: int = Field(2, ge=1, le=16, description="use every step-th pixel of the depth image")
     iterations: int = Field(30, gt=0, description="Gauss-Newton iterations (at most)")
-    min_depth_m: float = Field(0.2, ge=0.0, description="nearer depth is not used")
-    max_depth_m: float = Field(4.0, gt=0.0, description="farther depth is not used")
+    min_depth_m: float = Field(0.2, ge=0.0, description="nearer depth is not aligned")
+    max_depth_m: float = Field(4.0, gt=0.0, description="farther depth is not aligned")
     max_depth_jump: float = Field(
         0.05,
         gt=0.0,
-        description="neighbours differing by more than this share of the depth: an edge, no normal",
+        description="a pixel whose neighbours' depths differ by more than this share of its "
+        "own lies on an edge and gets no normal",
     )
     max_distance_m: float = Field(0.05, gt=0.0, description="farther point pairs are not pairs")
     min_normal_cosine: float = Field(
