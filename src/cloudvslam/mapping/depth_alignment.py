@@ -21,9 +21,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from cloudvslam.geometry import rotation_angle_deg
+from cloudvslam.geometry import pose_from_rt, rotation_angle_deg
 from cloudvslam.mapping.settings import DepthAlignmentSettings
 from cloudvslam.types import Camera
 
@@ -125,17 +126,6 @@ def _skew(vector: np.ndarray) -> np.ndarray:
     )
 
 
-def _rotation(omega: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula: the rotation by the vector ``omega`` (radians)."""
-    angle = float(np.linalg.norm(omega))
-    skew = _skew(omega)
-    if angle < 1e-12:
-        return np.eye(3) + skew
-    return (
-        np.eye(3) + np.sin(angle) / angle * skew + (1.0 - np.cos(angle)) / angle**2 * (skew @ skew)
-    )
-
-
 @dataclass(frozen=True)
 class _Linearized:
     jacobian: np.ndarray  # (M, 6) d residual / d (omega, v), left perturbation in the reference
@@ -211,9 +201,7 @@ def align_depth(
         # A little damping keeps an unconstrained direction still instead of wild.
         damping = 1e-9 * float(np.trace(hessian)) * np.eye(6)
         step = -np.linalg.solve(hessian + damping, gradient)
-        update = np.eye(4)
-        update[:3, :3], update[:3, 3] = _rotation(step[:3]), step[3:]
-        pose = update @ pose
+        pose = pose_from_rt(cv2.Rodrigues(step[:3].reshape(3, 1))[0], step[3:]) @ pose
         if np.linalg.norm(step[:3]) < _CONVERGED_RAD and np.linalg.norm(step[3:]) < _CONVERGED_M:
             break
     linear = _linearize(reference_cloud, reference.camera, query_cloud, pose, settings)
