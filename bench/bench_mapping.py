@@ -9,7 +9,8 @@ beside the map built from ground truth. Second session: ``db add --poses slam`` 
 the added keyframes scored after the same alignment. Every score is given after two
 alignments: the standard one on positions only, and one fitted on the keyframes' whole poses
 (``geometry.align_poses``), since the keyframes of 0:500 lie close to a line and positions
-alone leave the rotation about it to the noise.
+alone leave the rotation about it to the noise. Last, the synthetic corridor: loop drift
+before and after optimization, and a false loop added to its graph.
 
     python -m bench.bench_mapping --out bench/results/mapping.json
     python -m bench.bench_mapping --solvers-only       # gtsam vs pyceres vs symforce
@@ -189,6 +190,45 @@ def second_session(dataset_path, database, frames, alignments) -> dict:
         "ate_m_aligned_on_itself": rmse(
             transform_points(alone, result.world_from_cam[:, :3, 3]) - truth[:, :3, 3]
         ),
+    }
+
+
+def corridor_run(work: Path) -> dict:
+    """One lap of the synthetic corridor at 5 Hz (its path ends where it started): the drift
+    between the loop's two ends and the keyframe ATE, after odometry and after optimization;
+    then a false loop (the keyframes a quarter and three quarters round claimed to coincide,
+    with the information of the strongest true loop) added to the same graph."""
+    from testing.loops import add_false_loop, loop_drift
+
+    from cloudvslam.mapping import map_sequence
+    from cloudvslam.synth import SynthSettings, synthesize
+
+    folder = work / "corridor"
+    synthesize(folder, SynthSettings(scene="corridor", laps=1, fps=5.0), workers=2)
+    dataset = open_dataset(folder)
+    started = time.perf_counter()
+    result = map_sequence(dataset, None)  # the corridor's ground truth is read only below
+    wall = time.perf_counter() - started
+    truth = np.array([dataset.ground_truth(k.observation.frame_index) for k in result.keyframes])
+
+    def ate(positions: np.ndarray) -> float:
+        alignment = align_rigid(positions, truth[:, :3, 3])
+        return rmse(transform_points(alignment, positions) - truth[:, :3, 3])
+
+    false_loop = add_false_loop(result)
+    return {
+        "frames": len(dataset),
+        "keyframes": result.summary.keyframes,
+        "loops_accepted": result.summary.loops_accepted,
+        "edges_refined_by_depth": result.summary.edges_refined_by_depth,
+        "wall_s": wall,
+        "loop_drift_odometry_m": loop_drift(result.odometry_world_from_cam, truth),
+        "loop_drift_optimized_m": loop_drift(result.world_from_cam, truth),
+        "ate_odometry_m": ate(result.odometry_world_from_cam[:, :3, 3]),
+        "ate_m": ate(result.world_from_cam[:, :3, 3]),
+        "false_loop_weight": false_loop.weight,
+        "ate_clean_graph_m": ate(false_loop.clean_xyz),
+        "ate_with_false_loop_m": ate(false_loop.bent_xyz),
     }
 
 
@@ -589,6 +629,30 @@ def main() -> None:
         spread = ", ".join(f"{value:.3f}" for value in mapped["keyframe_spread_m"])
         console.print(f"keyframe positions, RMS extent along their principal axes (m): {spread}")
         console.print(f"mapping phases (s): {mapped['mapping_s']}")
+        corridor = corridor_run(work)
+        report["corridor"] = corridor
+        table = Table(title="synthetic corridor, one lap at 5 Hz (the loop's ends coincide)")
+        for column in (
+            "keyframes (loops)",
+            "loop drift odometry",
+            "loop drift optimized",
+            "ATE odometry",
+            "ATE optimized",
+            "false loop weight",
+            "ATE clean / with false loop",
+        ):
+            table.add_column(column, justify="right")
+        table.add_row(
+            f"{corridor['keyframes']} ({corridor['loops_accepted']})",
+            f"{corridor['loop_drift_odometry_m'] * 100:.2f} cm",
+            f"{corridor['loop_drift_optimized_m'] * 100:.2f} cm",
+            f"{corridor['ate_odometry_m'] * 100:.2f} cm",
+            f"{corridor['ate_m'] * 100:.2f} cm",
+            f"{corridor['false_loop_weight']:.3f}",
+            f"{corridor['ate_clean_graph_m'] * 100:.2f} / "
+            f"{corridor['ate_with_false_loop_m'] * 100:.2f} cm",
+        )
+        console.print(table)
     write_json(args.out, report)
     console.print(f"wrote {args.out}")
 
