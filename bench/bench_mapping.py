@@ -6,7 +6,8 @@ reads it afterwards to score). Keyframe ATE after one rigid alignment (Umeyama, 
 fitted between the optimized keyframes and ground truth, beside the odometry-only ATE.
 Localization of 500:1000 against that map (inline backend), scored after the same alignment,
 beside the map built from ground truth. Second session: ``db add --poses slam`` of 500:1000,
-the added keyframes scored after the same alignment. Every score is given after two
+the added keyframes scored after the same alignment, and the same run added to the map built
+from ground truth (no alignment needed). Every score is given after two
 alignments: the standard one on positions only, and one fitted on the keyframes' whole poses
 (``geometry.align_poses``), since the keyframes of 0:500 lie close to a line and positions
 alone leave the rotation about it to the noise. Last, the synthetic corridor: loop drift
@@ -33,7 +34,16 @@ from cloudvslam.config import LocalizationConfig
 from cloudvslam.database import add_to_database, build_database
 from cloudvslam.datasets import FrameSelection, Intrinsics, open_dataset
 from cloudvslam.evaluation import evaluate
-from cloudvslam.geometry import align_poses, align_rigid, pose_errors, transform_points
+from cloudvslam.geometry import (
+    align_poses,
+    align_rigid,
+    invert_pose,
+    pose_errors,
+    transform_points,
+)
+from cloudvslam.mapping.depth_alignment import alignment_residuals
+from cloudvslam.mapping.graph import EdgeKind
+from cloudvslam.mapping.settings import DepthAlignmentSettings
 from cloudvslam.pipeline import ground_truth_of, localize_dataset
 from cloudvslam.results import localized_trajectory
 
@@ -72,6 +82,7 @@ def map_run(dataset_path: Path, database: Path, frames: str, intrinsics: Intrins
     odometry_alignment = align_rigid(result.odometry_world_from_cam[:, :3, 3], truth[:, :3, 3])
     centred = truth[:, :3, 3] - truth[:, :3, 3].mean(axis=0)
     return {
+        "odometry_steps": odometry_steps(result, truth),
         "frames": frames,
         "intrinsics": None if intrinsics is None else vars(intrinsics),
         "wall_s": wall,
@@ -102,6 +113,34 @@ def map_run(dataset_path: Path, database: Path, frames: str, intrinsics: Intrins
             for name, alignment in alignments.items()
         },
     }, alignments
+
+
+def odometry_steps(result, truth: np.ndarray) -> dict:
+    """Each depth-refined odometry edge beside the published poses' step between the same two
+    keyframes: how far apart the two are, and the median point-to-plane distance each leaves
+    between the keyframes' depth images (the test of a step that needs no ground truth)."""
+    settings = DepthAlignmentSettings()
+    differences, published, mapped = [], [], []
+    for edge in result.edges:
+        if edge.kind is not EdgeKind.ODOMETRY or not edge.depth_pairs:
+            continue
+        source, target = result.keyframes[edge.source], result.keyframes[edge.target]
+        step = invert_pose(truth[edge.source]) @ truth[edge.target]
+        differences.append(pose_errors(edge.source_from_target, step))
+        for pose, out in ((step, published), (edge.source_from_target, mapped)):
+            residuals = alignment_residuals(
+                source.observation.depth, target.observation.depth, pose, settings
+            )
+            out.append(float(np.median(np.abs(residuals))))
+    differences_array = np.array(differences).reshape(-1, 2)
+    return {
+        "steps": len(differences),
+        "difference_m_median": float(np.median(differences_array[:, 0])),
+        "difference_deg_median": float(np.median(differences_array[:, 1])),
+        "residual_m_median_published": float(np.median(published)),
+        "residual_m_median_mapped": float(np.median(mapped)),
+        "steps_published_fits_better": int(np.sum(np.array(published) < np.array(mapped))),
+    }
 
 
 def keyframe_errors(poses: np.ndarray, truth: np.ndarray, truth_from_map: np.ndarray):
@@ -535,6 +574,13 @@ def main() -> None:
         }
         shutil.copy(slam_db, work / "two.db")
         session = second_session(args.dataset, work / "two.db", "500:1000", alignments)
+        # The same second run added to the map built from ground truth, which is already in
+        # the dataset's frame: its score needs no alignment, so it shows the second session's
+        # placement apart from how well the first map's alignment is determined.
+        shutil.copy(gt_db, work / "gt-two.db")
+        into_gt = second_session(
+            args.dataset, work / "gt-two.db", "500:1000", {"positions": np.eye(4)}
+        )
         report.update(
             mapping=mapped,
             mapping_intrinsics_525=mapped_525,
@@ -542,6 +588,7 @@ def main() -> None:
             localization_slam_map=against_slam["positions"],
             localization_slam_map_pose_aligned=against_slam["poses"],
             second_session=session,
+            second_session_into_gt_map=into_gt,
         )
         table = Table(title="7-Scenes redkitchen, --poses slam (ground truth only to score)")
         for column in (
@@ -572,6 +619,15 @@ def main() -> None:
             f"{session['ate_odometry_m'] * 100:.2f} cm",
             f"{session['ate_m'] * 100:.2f} cm",
             f"{session['wall_s']:.1f}",
+        )
+        table.add_row(
+            "db add into the GT map (no alignment)",
+            into_gt["frames"],
+            str(into_gt["keyframes"]),
+            f"{into_gt['loops_accepted']} ({into_gt['loops_down_weighted']})",
+            f"{into_gt['ate_odometry_m'] * 100:.2f} cm",
+            f"{into_gt['ate_m'] * 100:.2f} cm",
+            f"{into_gt['wall_s']:.1f}",
         )
         whole = session["whole_map_aligned_once"]
         table.add_row(
@@ -629,6 +685,15 @@ def main() -> None:
         spread = ", ".join(f"{value:.3f}" for value in mapped["keyframe_spread_m"])
         console.print(f"keyframe positions, RMS extent along their principal axes (m): {spread}")
         console.print(f"mapping phases (s): {mapped['mapping_s']}")
+        steps = mapped["odometry_steps"]
+        console.print(
+            f"{steps['steps']} depth-refined odometry steps of 0:500 beside the published poses' "
+            f"steps: {steps['difference_m_median'] * 100:.2f} cm, "
+            f"{steps['difference_deg_median']:.2f} deg apart (median); median point-to-plane "
+            f"distance between the two depth images {steps['residual_m_median_mapped'] * 1000:.2f}"
+            f" mm at the mapped step, {steps['residual_m_median_published'] * 1000:.2f} mm at the "
+            f"published one (published fits better in {steps['steps_published_fits_better']})"
+        )
         corridor = corridor_run(work)
         report["corridor"] = corridor
         table = Table(title="synthetic corridor, one lap at 5 Hz (the loop's ends coincide)")

@@ -6,7 +6,13 @@ import gtsam
 import numpy as np
 
 from cloudvslam.geometry import pose_errors, pose_from_rt, rotation_from_quat_xyzw
-from cloudvslam.mapping.depth_alignment import _cloud, _linearize, align_depth, subsample_depth
+from cloudvslam.mapping.depth_alignment import (
+    _cloud,
+    _linearize,
+    align_depth,
+    alignment_residuals,
+    subsample_depth,
+)
 from cloudvslam.mapping.settings import DepthAlignmentSettings
 from cloudvslam.types import Camera
 
@@ -77,6 +83,18 @@ def test_the_known_motion_is_recovered_from_a_pnp_like_start():
     translation_m, rotation_deg = pose_errors(fit.reference_from_query, motion())
     assert translation_m < 1e-3 and rotation_deg < 0.05
     assert fit.rms_m < 2e-3 and fit.correspondences > 5000
+
+
+def test_the_residuals_of_the_true_motion_are_the_depth_noise_and_a_wrong_one_larger():
+    reference, query = pair(ROOM, noise_m=0.001)
+    settings = DepthAlignmentSettings()
+    true = np.abs(alignment_residuals(reference, query, motion(), settings))
+    wrong = np.abs(alignment_residuals(reference, query, perturbed(motion()), settings))
+    # Two images' 1 mm noise along the rays: |N(0, sqrt(2) mm)| has median 0.95 mm, and
+    # less along a plane's normal where the plane is seen obliquely.
+    assert 0.3e-3 < np.median(true) < 0.95e-3
+    assert len(true) > 5000
+    assert np.median(wrong) > 10 * np.median(true)
 
 
 def test_one_plane_leaves_directions_free_and_is_refused():

@@ -114,3 +114,75 @@ def test_an_edge_to_an_unknown_keyframe_is_an_error():
     _, keyframes, edges, _ = graph()
     with pytest.raises(PoseGraphError, match="unknown keyframe"):
         optimize_pose_graph(keyframes[:3], edges, PoseGraphSettings())
+
+
+@pytest.mark.parametrize("fixed_end", ["source", "target"])
+def test_a_fixed_keyframes_uncertainty_widens_its_edge_as_sampling_it_does(fixed_end):
+    """The widened covariance minus the measurement's equals the covariance of the edge's
+    error when the fixed keyframe's pose is drawn from its uncertainty (sampled, not the
+    adjoint formula)."""
+    import gtsam
+
+    from cloudvslam.mapping.pose_graph import _weighted_edges
+
+    settings = PoseGraphSettings(fixed_sigma_m=0.01, fixed_sigma_deg=0.5)
+    measured = gtsam.Pose3.Expmap(np.array([0.2, -0.4, 0.5, 0.8, -0.3, 0.2])).matrix()
+    edge = Edge(EdgeKind.LOOP, 0, 1, measured, INFORMATION.copy(), 100)
+    fixed = {0} if fixed_end == "source" else {1}
+    (widened,) = _weighted_edges([edge], fixed, 1.0, settings)
+    added = np.linalg.inv(widened.information) - np.linalg.inv(INFORMATION)
+
+    rng = np.random.default_rng(3)
+    sigmas = np.array([np.radians(0.5)] * 3 + [0.01] * 3)
+    z = gtsam.Pose3(measured)
+    errors = []
+    for _ in range(20000):
+        moved = gtsam.Pose3.Expmap(rng.normal(0.0, sigmas))
+        # S Exp(d) makes the edge's estimate Exp(-d) Z; T Exp(d) makes it Z Exp(d).
+        estimate = moved.inverse().compose(z) if fixed_end == "source" else z.compose(moved)
+        errors.append(gtsam.Pose3.Logmap(z.between(estimate)))
+    sampled = np.cov(np.array(errors).T)
+    scale = np.sqrt(np.outer(np.diag(sampled), np.diag(sampled)))
+    np.testing.assert_allclose(added / scale, sampled / scale, atol=0.05)
+    if fixed_end == "source":  # the lever arm couples rotation into translation
+        assert added[3:, 3:].trace() > 1.2 * 3 * 0.01**2
+
+
+def test_loops_to_an_inexact_fixed_map_are_kept_and_pull_the_new_run_to_it():
+    """A second run with stiff, slightly biased odometry and true loops to a fixed map whose
+    keyframes are a centimetre off: taken as exact, the map rejects most loops; with its
+    uncertainty the loops hold and the run ends up nearer the truth."""
+    import gtsam
+
+    rng = np.random.default_rng(4)
+    truth = circle(40)
+    stiff = np.diag([1 / 0.0002**2] * 3 + [1 / 0.0005**2] * 3)
+    observation = Observation(0, 0, CAMERA, Features(np.zeros((0, 2)), np.zeros((0, 32))), None)
+    old = [
+        Keyframe(i, observation, truth[i] @ small_motion(rng), session=0, fixed=True)
+        for i in range(20)
+    ]
+    # The new run passes the same places (keyframes 20..39 at poses 0..19 again, shifted by
+    # a rotation bias in its odometry).
+    bias = pose_from_rt(rotation_z(0.003), [0.002, 0.0, 0.0])
+    edges, poses = [], [truth[0] @ small_motion(rng)]
+    for i in range(19):
+        measured = invert_pose(truth[i]) @ truth[i + 1] @ bias
+        edges.append(Edge(EdgeKind.ODOMETRY, 20 + i, 21 + i, measured, stiff.copy(), 300))
+        poses.append(poses[-1] @ measured)
+    new = [Keyframe(20 + i, observation, pose) for i, pose in enumerate(poses)]
+    # Loops as sure as the odometry (depth-refined), each right to a few millimetres.
+    loop_information = np.diag([1 / 0.001**2] * 3 + [1 / 0.002**2] * 3)
+    loops = []
+    for i in range(0, 20, 2):
+        noise = gtsam.Pose3.Expmap(rng.normal(0.0, [0.001] * 3 + [0.002] * 3)).matrix()
+        loops.append(Edge(EdgeKind.LOOP, i, 20 + i, noise, loop_information.copy(), 100))
+    errors, kept = {}, {}
+    for sigma in (0.0, 0.01):
+        settings = PoseGraphSettings(fixed_sigma_m=sigma, fixed_sigma_deg=50 * sigma)
+        result = optimize_pose_graph(old + new, edges + loops, settings)
+        moved = np.array([result.world_from_cam[k.id][:3, 3] for k in new])
+        errors[sigma] = float(np.sqrt(np.mean(np.sum((moved - truth[:20, :3, 3]) ** 2, axis=1))))
+        kept[sigma] = sum(w > 0.5 for w in result.edge_weights[len(edges) :])
+    assert kept[0.01] >= 8 > kept[0.0]
+    assert errors[0.01] < 0.7 * errors[0.0]

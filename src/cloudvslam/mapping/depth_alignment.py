@@ -225,6 +225,24 @@ def align_depth(
     return DepthFit(pose, information, count, rms)
 
 
+def alignment_residuals(
+    reference: DepthMap,
+    query: DepthMap,
+    reference_from_query: np.ndarray,
+    settings: DepthAlignmentSettings,
+) -> np.ndarray:
+    """The point-to-plane distances (metres) that a given pose leaves between two depth
+    images, with the alignment's own pairing: how well that pose explains both images."""
+    linear = _linearize(
+        _cloud(reference, settings),
+        reference.camera,
+        _cloud(query, settings),
+        np.asarray(reference_from_query, dtype=np.float64),
+        settings,
+    )
+    return linear.residuals
+
+
 def _weakest_constraint(information: np.ndarray, depth_m: float) -> float:
     """The smallest eigenvalue of the information over its largest, with rotations turned
     into metres at the scene's depth (so that both kinds of motion compare); 0 when some

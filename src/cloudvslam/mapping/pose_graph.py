@@ -13,13 +13,19 @@ estimate, as in geodetic network adjustment). Loop, local and relocalization edg
 a robust loss (Cauchy by default; G. Agamennoni et al., ICRA 2015; N. Sünderhauf and
 P. Protzel, IROS 2012, on why one false loop must not bend a map), so an edge whose residual
 is many standard deviations off has almost no weight.
+
+An existing map's keyframes are held fixed, but their poses are not exact: an edge to one of
+them is weighted as if it also carried that keyframe's uncertainty (``fixed_sigma_m``,
+``fixed_sigma_deg``), carried into the edge's frame by the adjoint. Without it, a second run's
+depth-refined odometry (millimetre information) and a loop to a map keyframe a centimetre off
+cannot both hold, and the robust loss rejects most loops to the old map.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Protocol, cast
 
 import numpy as np
@@ -114,18 +120,19 @@ def optimize_pose_graph(
         initial.insert(keyframe.id, gtsam.Pose3(keyframe.world_from_cam))
     fixed = [keyframe for keyframe in keyframes if keyframe.fixed] or [keyframes[0]]
     scale = _information_scale(keyframes, edges, fixed, settings, initial)
+    edges = _weighted_edges(edges, {k.id for k in keyframes if k.fixed}, scale, settings)
     weights = [1.0] * len(edges)
     if settings.robust_loss in GNC_LOSSES:
-        weights = _gnc_weights(edges, fixed, scale, settings, initial)
-        graph = _graph(edges, fixed, scale, settings, robust=False, weights=weights)
+        weights = _gnc_weights(edges, fixed, settings, initial)
+        graph = _graph(edges, fixed, settings, robust=False, weights=weights)
     else:
-        graph = _graph(edges, fixed, scale, settings, robust=True)
+        graph = _graph(edges, fixed, settings, robust=True)
     values, initial_error, iterations = _run(graph, initial, settings, progress)
     poses = {keyframe.id: values.atPose3(keyframe.id).matrix() for keyframe in keyframes}
     chi2 = []
     for index, edge in enumerate(edges):
         factor = _factor(graph, len(fixed) + index)
-        whitened = _whitened(factor, values, edge.information * scale)
+        whitened = _whitened(factor, values, edge.information)
         squared = float(whitened @ whitened)
         chi2.append(squared)
         robust = edge.kind in _ROBUST_KINDS and settings.robust_loss in M_ESTIMATORS
@@ -178,7 +185,6 @@ def _whitened(
 def _gnc_weights(
     edges: Sequence[Edge],
     fixed: Sequence[Keyframe],
-    scale: float,
     settings: PoseGraphSettings,
     initial: gtsam.Values,
 ) -> list[float]:
@@ -190,7 +196,7 @@ def _gnc_weights(
     """
     import gtsam
 
-    graph = _graph(edges, fixed, scale, settings, robust=False)
+    graph = _graph(edges, fixed, settings, robust=False)
     known = list(range(len(fixed)))
     known += [
         len(fixed) + index for index, edge in enumerate(edges) if edge.kind not in _ROBUST_KINDS
@@ -224,7 +230,7 @@ def _information_scale(
     local = [edge for edge in redundant if edge.kind is EdgeKind.LOCAL]
     if not local:
         return 1.0
-    graph = _graph(redundant, fixed, 1.0, settings, robust=False)
+    graph = _graph(redundant, fixed, settings, robust=False)
     values, _, _ = _run(graph, initial, settings, None)
     chi2 = []
     for index in range(len(redundant)):
@@ -238,10 +244,39 @@ def _information_scale(
     return float(min(scale, 1.0))
 
 
+def _weighted_edges(
+    edges: Sequence[Edge], fixed: set[int], scale: float, settings: PoseGraphSettings
+) -> list[Edge]:
+    """The edges with their information scaled, and widened where they touch a fixed keyframe.
+
+    gtsam's between-factor error is Log(Z^-1 S^-1 T) for a measurement Z of source S and
+    target T. A right perturbation T Exp(d) adds d to it; S Exp(d) adds -Ad(Z^-1) d. So a
+    fixed keyframe's covariance C (isotropic rotation and translation blocks) adds C to the
+    edge's covariance as its target, Ad(Z^-1) C Ad(Z^-1)^T as its source.
+    """
+    import gtsam
+
+    sigmas = [np.radians(settings.fixed_sigma_deg)] * 3 + [settings.fixed_sigma_m] * 3
+    fixed_covariance = np.diag(np.square(sigmas))
+    weighted = []
+    for edge in edges:
+        information = edge.information * scale
+        added = np.zeros((6, 6))
+        if edge.target in fixed:
+            added += fixed_covariance
+        if edge.source in fixed:
+            adjoint = gtsam.Pose3(edge.source_from_target).inverse().AdjointMap()
+            added += adjoint @ fixed_covariance @ adjoint.T
+        if added.any():
+            covariance = np.linalg.inv(information) + added
+            information = np.linalg.inv(0.5 * (covariance + covariance.T))
+        weighted.append(replace(edge, information=0.5 * (information + information.T)))
+    return weighted
+
+
 def _graph(
     edges: Sequence[Edge],
     fixed: Sequence[Keyframe],
-    scale: float,
     settings: PoseGraphSettings,
     robust: bool,
     weights: Sequence[float] | None = None,
@@ -256,7 +291,7 @@ def _graph(
         # A weight of exactly 0 would make the information singular; 1e-9 is as good as gone.
         weight = max(weights[index], 1e-9) if weights is not None else 1.0
         noise: gtsam.noiseModel.Base = gtsam.noiseModel.Gaussian.Information(
-            edge.information * scale * weight
+            edge.information * weight
         )
         if robust and edge.kind in _ROBUST_KINDS and settings.robust_loss in M_ESTIMATORS:
             noise = gtsam.noiseModel.Robust.Create(_m_estimator(settings), noise)

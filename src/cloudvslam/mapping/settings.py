@@ -157,6 +157,18 @@ class PoseGraphSettings(_Settings):
         description="cap on the points a PnP fit's information counts (its errors are "
         "correlated); 0 scales the information from the graph's own residuals instead",
     )
+    # db add of 7-Scenes 500:1000 into a map of 0:500 built from ground truth: 0 (exact)
+    # leaves 87 of 96 loops rejected and the added keyframes 4.3 cm off; 1 cm and 0.5 deg
+    # keep 90 and give 2.6 cm (docs/mapping.md, "Second session").
+    fixed_sigma_m: float = Field(
+        0.01,
+        ge=0.0,
+        description="position uncertainty of an existing map's (fixed) keyframe, metres, "
+        "added to every edge that touches one",
+    )
+    fixed_sigma_deg: float = Field(
+        0.5, ge=0.0, description="orientation uncertainty of an existing map's keyframe, degrees"
+    )
     max_iterations: int = Field(100, gt=0, description="Levenberg-Marquardt iterations (at most)")
     relative_tolerance: float = Field(1e-6, gt=0.0, description="stop when the error changes less")
 
