@@ -25,6 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 from rich.console import Console
 from rich.table import Table
@@ -39,11 +40,12 @@ from cloudvslam.geometry import (
     align_rigid,
     invert_pose,
     pose_errors,
+    rotation_angle_deg,
     transform_points,
 )
 from cloudvslam.mapping.depth_alignment import alignment_residuals
 from cloudvslam.mapping.graph import EdgeKind
-from cloudvslam.mapping.settings import DepthAlignmentSettings
+from cloudvslam.mapping.settings import DepthAlignmentSettings, MappingSettings
 from cloudvslam.pipeline import ground_truth_of, localize_dataset
 from cloudvslam.results import localized_trajectory
 
@@ -177,10 +179,33 @@ def localization_share(dataset_path, run, queries, truth_from_map=None) -> dict:
     }
 
 
-def second_session(dataset_path, database, frames, alignments) -> dict:
+def alignment_noise_effect(
+    old_truth: np.ndarray, new_truth: np.ndarray, rms_m: float, draws: int = 2000
+) -> dict:
+    """How far independent noise of ``rms_m`` on the first map's keyframe positions would move
+    the second session's keyframes through the alignment fitted on the first map alone."""
+    rng = np.random.default_rng(0)
+    moved = []
+    for _ in range(draws):
+        noisy = old_truth + rng.normal(0.0, rms_m / np.sqrt(3), old_truth.shape)
+        alignment = align_rigid(old_truth, noisy)
+        moved.append(rmse(transform_points(alignment, new_truth) - new_truth))
+    return {
+        "draws": draws,
+        "rms_m": rms_m,
+        "median_m": float(np.median(moved)),
+        "p90_m": float(np.percentile(moved, 90)),
+    }
+
+
+def second_session(
+    dataset_path, database, frames, alignments, mapping: MappingSettings | None = None
+) -> dict:
     dataset = open_dataset(dataset_path)
     started = time.perf_counter()
-    summary = add_to_database(dataset, database, FrameSelection.parse(frames), poses="slam")
+    summary = add_to_database(
+        dataset, database, FrameSelection.parse(frames), poses="slam", mapping=mapping
+    )
     result = summary.mapping
     truth = keyframe_truth(dataset, result)
     wall = time.perf_counter() - started
@@ -207,7 +232,20 @@ def second_session(dataset_path, database, frames, alignments) -> dict:
     residual = transform_points(whole, every[:, :3, 3]) - every_truth[:, :3, 3]
     # The added keyframes' own shape: aligned on themselves.
     alone = align_rigid(result.world_from_cam[:, :3, 3], truth[:, :3, 3])
+    between = alignments["positions"][:3, :3] @ whole[:3, :3].T
+    axes = np.linalg.svd(old_truth[:, :3, 3] - old_truth[:, :3, 3].mean(axis=0))[2]
+    first_map_ate = rmse(
+        transform_points(alignments["positions"], old[:, :3, 3]) - old_truth[:, :3, 3]
+    )
     return {
+        # The first map's alignment against the two-session one, and what noise alone on the
+        # first map (of its own ATE) would make of the second session through that alignment.
+        "alignment_rotation_deg": rotation_angle_deg(between),
+        # ... as a rotation vector along the first map's principal axes, the longest first.
+        "alignment_rotation_about_axes_deg": np.degrees(axes @ cv2.Rodrigues(between)[0].ravel()),
+        "alignment_noise_effect": alignment_noise_effect(
+            old_truth[:, :3, 3], truth[:, :3, 3], first_map_ate
+        ),
         "frames": frames,
         "wall_s": wall,
         "keyframes": result.summary.keyframes,
@@ -581,6 +619,14 @@ def main() -> None:
         into_gt = second_session(
             args.dataset, work / "gt-two.db", "500:1000", {"positions": np.eye(4)}
         )
+        # And with the old keyframes taken as exact (no widening of the edges to them).
+        shutil.copy(gt_db, work / "gt-exact.db")
+        exact = MappingSettings.model_validate(
+            {"pose_graph": {"fixed_sigma_m": 0.0, "fixed_sigma_deg": 0.0}}
+        )
+        into_gt_exact = second_session(
+            args.dataset, work / "gt-exact.db", "500:1000", {"positions": np.eye(4)}, exact
+        )
         report.update(
             mapping=mapped,
             mapping_intrinsics_525=mapped_525,
@@ -589,6 +635,7 @@ def main() -> None:
             localization_slam_map_pose_aligned=against_slam["poses"],
             second_session=session,
             second_session_into_gt_map=into_gt,
+            second_session_into_gt_map_exact=into_gt_exact,
         )
         table = Table(title="7-Scenes redkitchen, --poses slam (ground truth only to score)")
         for column in (
@@ -620,15 +667,19 @@ def main() -> None:
             f"{session['ate_m'] * 100:.2f} cm",
             f"{session['wall_s']:.1f}",
         )
-        table.add_row(
-            "db add into the GT map (no alignment)",
-            into_gt["frames"],
-            str(into_gt["keyframes"]),
-            f"{into_gt['loops_accepted']} ({into_gt['loops_down_weighted']})",
-            f"{into_gt['ate_odometry_m'] * 100:.2f} cm",
-            f"{into_gt['ate_m'] * 100:.2f} cm",
-            f"{into_gt['wall_s']:.1f}",
-        )
+        for name, row in (
+            ("db add into the GT map (no alignment)", into_gt),
+            ("  the same, old keyframes taken as exact", into_gt_exact),
+        ):
+            table.add_row(
+                name,
+                row["frames"],
+                str(row["keyframes"]),
+                f"{row['loops_accepted']} ({row['loops_down_weighted']})",
+                f"{row['ate_odometry_m'] * 100:.2f} cm",
+                f"{row['ate_m'] * 100:.2f} cm",
+                f"{row['wall_s']:.1f}",
+            )
         whole = session["whole_map_aligned_once"]
         table.add_row(
             "both sessions, aligned once",
@@ -684,6 +735,15 @@ def main() -> None:
         console.print(table)
         spread = ", ".join(f"{value:.3f}" for value in mapped["keyframe_spread_m"])
         console.print(f"keyframe positions, RMS extent along their principal axes (m): {spread}")
+        noise = session["alignment_noise_effect"]
+        console.print(
+            f"the first map's alignment is {session['alignment_rotation_deg']:.2f} deg from the "
+            "two-session one (about the first map's principal axes, longest first: "
+            + ", ".join(f"{v:.2f}" for v in session["alignment_rotation_about_axes_deg"])
+            + f" deg); {noise['rms_m'] * 100:.2f} cm of independent noise on the first "
+            f"map would move the added keyframes by {noise['median_m'] * 100:.2f} cm (median, "
+            f"90 %: {noise['p90_m'] * 100:.2f} cm, {noise['draws']} draws)"
+        )
         console.print(f"mapping phases (s): {mapped['mapping_s']}")
         steps = mapped["odometry_steps"]
         console.print(
