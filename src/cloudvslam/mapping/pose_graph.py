@@ -4,15 +4,17 @@ gtsam was chosen by a short measurement against pyceres and symforce on the same
 (``python -m bench.bench_mapping --solvers``; numbers in docs/mapping.md): it has SE(3)
 between-factors and robust M-estimators built in, so nothing runs in Python per residual.
 
-Information matrices come from the PnP fits. Their shape is right but their scale is not:
-the reprojection errors of one fit are correlated (depth bias, blur), so N inliers do not
-give N independent looks. Unless a cap on the effective points is set, the scale is taken
-from the graph itself: the median chi-square of the redundant non-loop edges after a first
-optimization is made to match that of a 6-dof Gaussian (a robust variance-of-unit-weight
-estimate, as in geodetic network adjustment). Loop, local and relocalization edges then get
-a robust loss (Cauchy by default; G. Agamennoni et al., ICRA 2015; N. Sünderhauf and
-P. Protzel, IROS 2012, on why one false loop must not bend a map), so an edge whose residual
-is many standard deviations off has almost no weight.
+Information matrices come from the fits (depth ICP, else PnP). Their shape is right but
+their scale is not: the errors of one fit are correlated (depth bias, blur), so N inliers do
+not give N independent looks. A depth fit's is capped where it is made; a PnP fit's is capped
+to ``effective_points`` when that is set, else scaled from the graph itself: the median
+chi-square of the redundant non-loop edges after a first optimization is made to match that
+of a 6-dof Gaussian (a robust variance-of-unit-weight estimate, as in geodetic network
+adjustment). Loop, local and relocalization edges then get a robust loss (graduated
+non-convexity with a truncated least-squares loss by default, H. Yang et al., RA-L 2020;
+M-estimators as in G. Agamennoni et al., ICRA 2015; N. Sünderhauf and P. Protzel, IROS 2012,
+on why one false loop must not bend a map), so an edge whose residual is many standard
+deviations off has almost no weight.
 
 An existing map's keyframes are held fixed, but their poses are not exact: an edge to one of
 them is weighted as if it also carried that keyframe's uncertainty (``fixed_sigma_m``,

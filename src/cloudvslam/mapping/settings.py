@@ -158,8 +158,8 @@ class PoseGraphSettings(_Settings):
         "correlated); 0 scales the information from the graph's own residuals instead",
     )
     # db add of 7-Scenes 500:1000 into a map of 0:500 built from ground truth: 0 (exact)
-    # leaves 87 of 96 loops rejected and the added keyframes 4.3 cm off; 1 cm and 0.5 deg
-    # keep 90 and give 2.6 cm (docs/mapping.md, "Second session").
+    # leaves 87 of 96 loops down-weighted and the added keyframes 4.30 cm off; 1 cm and
+    # 0.5 deg, 5 and 2.81 cm (bench_mapping at 5541922).
     fixed_sigma_m: float = Field(
         0.01,
         ge=0.0,
