@@ -648,26 +648,10 @@ def main() -> None:
             "wall s",
         ):
             table.add_column(column, justify="right")
-        for name, row in (("map (default rig)", mapped), ("map, colour 525 px", mapped_525)):
-            table.add_row(
-                name,
-                row["frames"],
-                str(row["keyframes"]),
-                f"{row['loops_accepted']} ({row['loops_down_weighted']})",
-                f"{row['ate_odometry_m'] * 100:.2f} cm",
-                f"{row['ate_m'] * 100:.2f} cm",
-                f"{row['wall_s']:.1f}",
-            )
-        table.add_row(
-            "db add (same alignment)",
-            session["frames"],
-            str(session["keyframes"]),
-            f"{session['loops_accepted']} ({session['loops_down_weighted']})",
-            f"{session['ate_odometry_m'] * 100:.2f} cm",
-            f"{session['ate_m'] * 100:.2f} cm",
-            f"{session['wall_s']:.1f}",
-        )
         for name, row in (
+            ("map (default rig)", mapped),
+            ("map, colour 525 px", mapped_525),
+            ("db add (same alignment)", session),
             ("db add into the GT map (no alignment)", into_gt),
             ("  the same, old keyframes taken as exact", into_gt_exact),
         ):
