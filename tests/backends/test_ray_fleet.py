@@ -70,9 +70,12 @@ def test_a_realtime_fleet_reports_each_robots_drops(
         assert sum(statuses.values()) == 60
         assert run.evaluation.dropped == statuses.get("dropped", 0)
         assert run.evaluation.dropped_share == run.evaluation.dropped / 60
-        # How many are served at 30 Hz depends on the machine's load (CI at 9b9b219: 19 of 60
-        # for one robot); bench_offload measures that. Here: each robot was served at all.
-        assert run.evaluation.localized >= 1, run.robot.name
+        # How many are served in time at 30 Hz depends on the machine's load, and how many of
+        # those localize too (CI at 9b9b219: 19 of 60 localized for one robot; at b1b5415, with
+        # a quarter of the VM's CPU stolen by its host, 16 served, all past the workers'
+        # deadline, none localized); bench_offload measures that. Here: each robot was served.
+        served = run.evaluation.queries - run.evaluation.dropped
+        assert served >= 1, run.robot.name
 
 
 def test_two_drivers_share_one_cluster(ray_cluster, seven_scenes, seven_scenes_db, tmp_path):

@@ -57,6 +57,5 @@ def test_seven_scenes_map_without_ground_truth(seven_scenes):
     )
     assert result.summary.tracking.lost == 0
     assert optimized < odometry
-    # Issue 11's target is 3 cm; with the Kinect rig model (issue 9) this map measures 3.46 cm
-    # (2.99 cm before): the target is missed, and this guards the measured value.
-    assert optimized <= 0.036
+    # Issue 11's target: 3 cm (2.72 cm with depth ICP, bench_mapping at 5541922).
+    assert optimized <= 0.03
