@@ -10,6 +10,7 @@ from cloudvslam.geometry import (
     quat_xyzw_from_rotation,
     rotation_angle_deg,
     rotation_from_quat_xyzw,
+    se3_adjoint,
     transform_points,
 )
 
@@ -80,3 +81,22 @@ def test_align_poses_pins_the_rotation_about_a_straight_path():
     assert angle_poses < 0.5 < angle_positions, (angle_poses, angle_positions)
     # A weight of 0 is the position-only fit.
     np.testing.assert_allclose(align_poses(noisy, target, 0.0), positions_only, atol=1e-9)
+
+
+def test_se3_adjoint_conjugates_a_twist():
+    """By definition T hat(xi) T^-1 = hat(Ad_T xi), for twists xi = (rotation, translation)."""
+
+    def hat(xi: np.ndarray) -> np.ndarray:
+        w, v = xi[:3], xi[3:]
+        matrix = np.zeros((4, 4))
+        matrix[:3, :3] = [[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]]
+        matrix[:3, 3] = v
+        return matrix
+
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        pose = pose_from_rt(random_rotation(rng), rng.normal(size=3))
+        xi = rng.normal(size=6)
+        np.testing.assert_allclose(
+            pose @ hat(xi) @ invert_pose(pose), hat(se3_adjoint(pose) @ xi), atol=1e-12
+        )

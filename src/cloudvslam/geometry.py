@@ -22,6 +22,14 @@ def pose_from_rt(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     return pose
 
 
+def se3_adjoint(pose: np.ndarray) -> np.ndarray:
+    """The (6, 6) adjoint of a 4x4 rigid transform for twists ordered (rotation, translation),
+    as gtsam orders them: Exp(Ad_T xi) T = T Exp(xi), Ad_T = [[R, 0], [t^ R, R]]."""
+    rotation, t = pose[:3, :3], pose[:3, 3]
+    skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    return np.block([[rotation, np.zeros((3, 3))], [skew @ rotation, rotation]])
+
+
 def quat_xyzw_from_rotation(rotation: np.ndarray) -> np.ndarray:
     """Unit quaternion (x, y, z, w) with w >= 0 of a rotation matrix (Shepperd's method)."""
     m = rotation

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from cloudvslam.geometry import pose_from_rt, rotation_angle_deg
+from cloudvslam.geometry import pose_from_rt, rotation_angle_deg, se3_adjoint
 from cloudvslam.mapping.settings import DepthAlignmentSettings
 from cloudvslam.types import Camera
 
@@ -117,13 +117,6 @@ def _cloud(depth: DepthMap, settings: DepthAlignmentSettings) -> _Cloud:
         normals[1:-1, 1:-1] = normal
         valid[1:-1, 1:-1] = inner
     return _Cloud(points[valid], normals[valid], points, normals, valid)
-
-
-def _skew(vector: np.ndarray) -> np.ndarray:
-    """The matrix of the cross product with ``vector``: skew @ x = vector x x."""
-    return np.array(
-        [[0.0, -vector[2], vector[1]], [vector[2], 0.0, -vector[0]], [-vector[1], vector[0], 0.0]]
-    )
 
 
 @dataclass(frozen=True)
@@ -261,8 +254,7 @@ def _right_information(
     weighted = linear.jacobian * weights[:, None]
     left = weighted.T @ linear.jacobian / max(variance, settings.min_residual_m**2)
     left *= min(1.0, settings.effective_points / len(linear.residuals))
-    # Exp(xi_left) T = T Exp(xi_right) with xi_left = Ad_T xi_right, Ad_T = [[R, 0], [t^ R, R]].
-    rotation, translation = pose[:3, :3], pose[:3, 3]
-    adjoint = np.block([[rotation, np.zeros((3, 3))], [_skew(translation) @ rotation, rotation]])
+    # Exp(xi_left) T = T Exp(xi_right) with xi_left = Ad_T xi_right.
+    adjoint = se3_adjoint(pose)
     right = adjoint.T @ left @ adjoint
     return 0.5 * (right + right.T)

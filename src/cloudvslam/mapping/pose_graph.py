@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Protocol, cast
 import numpy as np
 
 from cloudvslam.errors import CloudVslamError
+from cloudvslam.geometry import invert_pose, se3_adjoint
 from cloudvslam.mapping.graph import Edge, EdgeKind, Keyframe
 from cloudvslam.mapping.settings import PoseGraphSettings
 
@@ -256,8 +257,6 @@ def _weighted_edges(
     fixed keyframe's covariance C (isotropic rotation and translation blocks) adds C to the
     edge's covariance as its target, Ad(Z^-1) C Ad(Z^-1)^T as its source.
     """
-    import gtsam
-
     sigmas = [np.radians(settings.fixed_sigma_deg)] * 3 + [settings.fixed_sigma_m] * 3
     fixed_covariance = np.diag(np.square(sigmas))
     weighted = []
@@ -267,7 +266,7 @@ def _weighted_edges(
         if edge.target in fixed:
             added += fixed_covariance
         if edge.source in fixed:
-            adjoint = gtsam.Pose3(edge.source_from_target).inverse().AdjointMap()
+            adjoint = se3_adjoint(invert_pose(edge.source_from_target))
             added += adjoint @ fixed_covariance @ adjoint.T
         if added.any():
             covariance = np.linalg.inv(information) + added
