@@ -270,7 +270,11 @@ def test_the_ray_backend_takes_every_backend_option_and_sigterm_writes_results(
     )
     assert player.wait(timeout=120) == 0, nodes.log(player)
     wait_for_line(nodes, localizer, r"^stats: 3 images received", 60)
-    nodes.stop(localizer, signal.SIGTERM)
+    # SIGTERM to the node alone, as `kill` and roslaunch send it. (To its whole process group,
+    # Ray's raylet dies with it, and Ray's driver may then exit the process before the results
+    # are written: seen in CI at 226233b; see docs/ros.md.)
+    localizer.send_signal(signal.SIGTERM)
+    localizer.wait(timeout=60)
     assert (out / "frames.csv").is_file(), nodes.log(localizer)
     config = json.loads((out / "config.json").read_text())
     assert config["localization"]["backend"]["name"] == "ray"
