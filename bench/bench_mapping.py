@@ -70,12 +70,18 @@ def aligned(poses: np.ndarray, truth_from_map: np.ndarray) -> np.ndarray:
     return np.einsum("ij,njk->nik", truth_from_map, poses)
 
 
-def map_run(dataset_path: Path, database: Path, frames: str, intrinsics: Intrinsics | None):
+def map_run(
+    dataset_path: Path,
+    database: Path,
+    frames: str,
+    intrinsics: Intrinsics | None,
+    mapping: MappingSettings | None = None,
+):
     """Map the frames; score the keyframes after each alignment; return the alignments too."""
     dataset = open_dataset(dataset_path, intrinsics)
     started = time.perf_counter()
     summary = build_database(
-        dataset, database, selection=FrameSelection.parse(frames), poses="slam"
+        dataset, database, selection=FrameSelection.parse(frames), poses="slam", mapping=mapping
     )
     wall = time.perf_counter() - started
     result = summary.mapping
@@ -96,6 +102,7 @@ def map_run(dataset_path: Path, database: Path, frames: str, intrinsics: Intrins
         "loops_down_weighted": result.summary.loops_down_weighted,
         "tracking_failures": result.summary.tracking.failures,
         "lost": result.summary.tracking.lost,
+        "repeated_images": result.summary.tracking.repeated_images,
         # RMS extent of the keyframes along their principal axes: a thin third axis leaves
         # the position-only alignment's rotation about the path ill-conditioned.
         "keyframe_spread_m": np.linalg.svd(centred, compute_uv=False) / np.sqrt(len(centred)),
@@ -602,6 +609,14 @@ def main() -> None:
         mapped_525, _ = map_run(
             args.dataset, work / "slam525.db", "0:500", Intrinsics(525, 525, 320, 240)
         )
+        # Before 7-Scenes' repeated images were kept from becoming keyframes.
+        mapped_repeats, _ = map_run(
+            args.dataset,
+            work / "slam-repeats.db",
+            "0:500",
+            None,
+            MappingSettings.model_validate({"tracking": {"keyframes_from_repeated_images": True}}),
+        )
         build_database(open_dataset(args.dataset), gt_db, selection=FrameSelection(0, 500))
         gt_run = localize_queries(args.dataset, gt_db, work / "run-gt", "500:1000")
         against_gt = localization_share(args.dataset, gt_run, "500:1000")
@@ -630,6 +645,7 @@ def main() -> None:
         report.update(
             mapping=mapped,
             mapping_intrinsics_525=mapped_525,
+            mapping_repeated_images_as_keyframes=mapped_repeats,
             localization_gt_map=against_gt,
             localization_slam_map=against_slam["positions"],
             localization_slam_map_pose_aligned=against_slam["poses"],
@@ -651,6 +667,7 @@ def main() -> None:
         for name, row in (
             ("map (default rig)", mapped),
             ("map, colour 525 px", mapped_525),
+            ("map, repeated images as keyframes", mapped_repeats),
             ("db add (same alignment)", session),
             ("db add into the GT map (no alignment)", into_gt),
             ("  the same, old keyframes taken as exact", into_gt_exact),

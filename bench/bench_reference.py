@@ -9,12 +9,16 @@ camera) starts at the published relative pose and goes to the pose the two depth
 on best. Reported per step: how far apart the published step and the depth's are, and the
 median point-to-plane distance between the two depth images at each.
 
-1. Consecutive frames (33 ms): the distribution over the whole sequence, and the largest
+1. Repeated images: frames whose colour or depth image is an exact copy of the previous
+   frame's (a recorder filling dropped frames), for each stream, and where only one of the
+   two repeats (there colour and depth are of different instants). The published poses move
+   on through them; the depth's step is zero there.
+2. Consecutive frames (33 ms): the distribution over the whole sequence, and the largest
    disagreements with the camera's acceleration there (the second difference of the
    published positions): a hand-held camera does not jump 3 cm in one frame.
-2. The mapper's keyframe steps of 0:500 (every 15th frame, as ``--poses slam`` picks them on
-   redkitchen): the same; ICP started at the published step ends where the mapper's own
-   odometry edge is (docs/mapping.md compares those).
+3. Keyframe steps of 0:500, every 15th frame (near where ``--poses slam`` puts its
+   keyframes on redkitchen): the same; ICP started at the published step ends near the
+   mapper's own odometry edge (docs/mapping.md compares those).
 
     python -m bench.bench_reference --out bench/results/reference.json \
         --plot bench/results/reference_steps.png
@@ -33,7 +37,7 @@ from rich.table import Table
 
 from bench.common import provenance, write_json
 from cloudvslam.datasets import open_dataset
-from cloudvslam.datasets.base import read_depth
+from cloudvslam.datasets.base import read_color, read_depth
 from cloudvslam.datasets.seven_scenes import DEPTH_UNITS_PER_METRE, INVALID_DEPTH
 from cloudvslam.geometry import invert_pose, rotation_angle_deg
 from cloudvslam.mapping.depth_alignment import (
@@ -67,6 +71,34 @@ class DepthImages:
             for old in [key for key in self.kept if key < index - KEYFRAME_STEP]:
                 del self.kept[old]
         return self.kept[index]
+
+
+def repeated_images(dataset, frames: int, console: Console) -> dict:
+    """Frames whose colour or depth image equals the previous frame's, pixel for pixel."""
+    repeats: dict[str, list[int]] = {"colour": [], "depth": []}
+    previous: dict[str, np.ndarray] = {}
+    for index in track(range(frames), description="repeated images", console=console):
+        stem = dataset.path / f"frame-{index:06d}"
+        colour_files = sorted(dataset.path.glob(f"{stem.name}.color.*"))
+        images = {
+            "colour": read_color(colour_files[0]),
+            "depth": read_depth(
+                stem.with_name(f"{stem.name}.depth.png"), DEPTH_UNITS_PER_METRE, INVALID_DEPTH
+            ),
+        }
+        for name, image in images.items():
+            if name in previous and np.array_equal(image, previous[name], equal_nan=True):
+                repeats[name].append(index)
+        previous = images
+    colour, depth = set(repeats["colour"]), set(repeats["depth"])
+    return {
+        "colour_frames": repeats["colour"],
+        "depth_frames": repeats["depth"],
+        "colour": len(colour),
+        "depth": len(depth),
+        "either": len(colour | depth),
+        "only_one_stream": len(colour ^ depth),
+    }
 
 
 def step_against_depth(
@@ -214,6 +246,7 @@ def main() -> None:
     settings = DepthAlignmentSettings()
     images = DepthImages(dataset, settings)
     frames = len(dataset)
+    repeats = repeated_images(dataset, frames, console)
     consecutive = [
         step_against_depth(dataset, images, index, index + 1, settings)
         for index in track(range(frames - 1), description="consecutive frames", console=console)
@@ -228,6 +261,9 @@ def main() -> None:
         (row for row in consecutive if "apart_m" in row), key=lambda row: -row["apart_m"]
     )[:LARGEST]
     results = {
+        "repeated_images": {
+            name: value for name, value in repeats.items() if not name.endswith("_frames")
+        },
         "consecutive": summary(consecutive),
         "keyframe_steps": summary(keyframe_steps),
         "published_acceleration_m_s2_median": float(np.median(acceleration[1:-1])),
@@ -248,6 +284,8 @@ def main() -> None:
             **provenance(),
             "dataset": str(args.dataset),
             **results,
+            "repeated_colour_frames": repeats["colour_frames"],
+            "repeated_depth_frames": repeats["depth_frames"],
             "largest": largest,
             "keyframe_step_rows": keyframe_steps,
             "consecutive_rows": consecutive,

@@ -72,6 +72,43 @@ def test_auto_chooses_ground_truth_where_there_is_some(small_room):
         resolve_pose_source(dataset, None, "lidar")
 
 
+class RepeatedImages(NoTruth):
+    """The room with some frames' colour or depth image replaced by the previous frame's, as
+    a recorder fills dropped frames (7-Scenes redkitchen has 90 colour and 91 depth copies)."""
+
+    def __init__(self, inner, colour: set[int], depth: set[int]) -> None:
+        super().__init__(inner)
+        self.colour, self.depth = colour, depth
+
+    def load_frame(self, index: int, *, with_depth: bool = True):
+        frame = self.inner.load_frame(index, with_depth=with_depth)
+        if index in self.colour or index in self.depth:
+            previous = self.inner.load_frame(index - 1, with_depth=with_depth)
+            if index in self.colour:
+                frame.color_bgr = previous.color_bgr.copy()
+            if index in self.depth and with_depth:
+                frame.depth_m = previous.depth_m.copy()
+        return frame
+
+
+def test_a_frame_repeating_the_previous_image_is_never_a_keyframe(small_room):
+    from cloudvslam.mapping import map_sequence
+    from cloudvslam.mapping.settings import MappingSettings
+
+    # At 10 Hz the 2 Hz keyframes fall on about every 5th frame: the copies are put there.
+    colour, depth = {5, 15, 25}, {10, 20}
+    dataset = RepeatedImages(open_dataset(small_room), colour, depth)
+    result = map_sequence(dataset, FrameSelection(0, 30))
+    frames = [k.observation.frame_index for k in result.keyframes]
+    assert not set(frames) & (colour | depth)
+    assert result.summary.tracking.repeated_images == len(colour | depth)
+    # The next frame with fresh images takes the keyframe's place.
+    assert {6, 11, 16, 21, 26} <= set(frames)
+    allowed = MappingSettings.model_validate({"tracking": {"keyframes_from_repeated_images": True}})
+    old = map_sequence(dataset, FrameSelection(0, 30), allowed)
+    assert {k.observation.frame_index for k in old.keyframes} & (colour | depth)
+
+
 def interrupt_at(phase: str, after: int = 1):
     def progress(current: str, done: int, total: int) -> None:
         if current == phase and done >= after:

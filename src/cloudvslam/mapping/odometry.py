@@ -4,10 +4,12 @@ Each frame's ORB keypoints are matched to the reference keyframe and placed by R
 (``relative.estimate_relative_pose``). A frame becomes a keyframe at the database's rate,
 when the camera moved or turned far enough since the reference, or when tracking gets weak.
 A new keyframe is tied to its reference (an odometry edge) and to a few earlier keyframes
-(local edges). When a frame cannot be tracked, the last tracked frame is promoted to a
-keyframe and tried as the reference; if that fails too, the frame is relocalized against
-every keyframe so far (and an existing map's); a frame that still fails is reported lost,
-and after many lost frames a new keyframe starts from the last pose with a weak edge.
+(local edges). A frame whose colour or depth image repeats the previous frame's (a recorder
+filling a dropped frame with a copy) is tracked but never made a keyframe: its image is of an
+earlier instant than its stamp. When a frame cannot be tracked, the last tracked frame is
+promoted to a keyframe and tried as the reference; if that fails too, the frame is relocalized
+against every keyframe so far (and an existing map's); a frame that still fails is reported
+lost, and after many lost frames a new keyframe starts from the last pose with a weak edge.
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ class TrackingStats:
     lost: int = 0
     gaps: int = 0
     not_relocalized: int = 0
+    repeated_images: int = 0
     lost_frames: list[int] = field(default_factory=list)
 
 
@@ -116,6 +119,7 @@ class Tracker:
         self._reference: Keyframe | None = None
         self._last_tracked: _Tracked | None = None
         self._lost_in_a_row = 0
+        self._previous_frame: Frame | None = None
 
     @property
     def session_keyframes(self) -> list[Keyframe]:
@@ -143,6 +147,7 @@ class Tracker:
     def track(self, frame: Frame) -> TrackStatus:
         """Track one frame; it may become a keyframe, be relocalized, or be lost."""
         self.stats.frames += 1
+        repeated = self._repeats_previous(frame)
         observation = self.observe(frame)
         if len(observation.features) == 0:
             self.stats.lost += 1
@@ -165,6 +170,8 @@ class Tracker:
         self.stats.tracked += 1
         reference = self._reference
         world_from_cam = reference.world_from_cam @ pose.reference_from_query
+        if repeated and not self.settings.tracking.keyframes_from_repeated_images:
+            return TrackStatus.TRACKED  # neither a keyframe nor the candidate for promotion
         if self._keyframe_due(reference, observation, pose):
             self._add_keyframe(observation, world_from_cam, reference, pose)
             return TrackStatus.KEYFRAME
@@ -172,6 +179,20 @@ class Tracker:
         return TrackStatus.TRACKED
 
     # Decisions.
+
+    def _repeats_previous(self, frame: Frame) -> bool:
+        """Whether the frame's colour or depth image is an exact copy of the previous frame's
+        (the frame before it in this run); counted in the statistics."""
+        previous, self._previous_frame = self._previous_frame, frame
+        if previous is None:
+            return False
+        repeated = np.array_equal(frame.color_bgr, previous.color_bgr) or (
+            frame.depth_m is not None
+            and previous.depth_m is not None
+            and np.array_equal(frame.depth_m, previous.depth_m, equal_nan=True)
+        )
+        self.stats.repeated_images += int(repeated)
+        return repeated
 
     def _keyframe_due(
         self, reference: Keyframe, observation: Observation, pose: RelativePose

@@ -33,7 +33,8 @@ def summary_lines(result: MapResult) -> list[str]:
         f"tracking: {summary.frames} frames, {summary.keyframes} keyframes, "
         f"{tracking.failures} tracking failures ({tracking.recovered_by_promotion} recovered "
         f"by a new keyframe, {tracking.relocalized} relocalized), {tracking.lost} lost, "
-        f"{tracking.gaps} gaps in {seconds.get('tracking', 0.0):.1f} s",
+        f"{tracking.gaps} gaps, {tracking.repeated_images} repeated images (no keyframes) "
+        f"in {seconds.get('tracking', 0.0):.1f} s",
         f"loops: {summary.loops_accepted} accepted of {summary.loops_verified} candidates "
         f"verified, {summary.loops_down_weighted} down-weighted by the robust loss, "
         f"in {seconds.get('loop detection', 0.0):.1f} s",

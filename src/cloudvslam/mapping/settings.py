@@ -63,6 +63,15 @@ class TrackingSettings(_Settings):
     relocalization_candidates: int = Field(
         5, ge=1, description="keyframes verified when relocalizing a lost frame"
     )
+    # 7-Scenes redkitchen repeats the previous frame's colour image 90 times in 1000 frames
+    # and its depth image 91 times (dropped frames filled with copies, at slightly different
+    # frames for the two streams: bench/bench_reference.py); the poses move on regardless.
+    # Such a keyframe's points mix two instants.
+    keyframes_from_repeated_images: bool = Field(
+        False,
+        description="let a frame whose colour or depth image repeats the previous frame's "
+        "(a dropped frame filled with a copy) become a keyframe",
+    )
     max_lost_frames: int = Field(
         30,
         ge=1,
