@@ -39,15 +39,20 @@ class NoTruth:
         return frame
 
 
-def positions_of(dataset, result) -> np.ndarray:
-    """(K, 3) ground-truth positions of a mapping result's keyframes (read by the test), of
+def poses_of(dataset, result) -> np.ndarray:
+    """(K, 4, 4) ground-truth poses of a mapping result's keyframes (read by the test), of
     the colour camera (mapping estimates colour-camera poses)."""
     return np.array(
         [
-            dataset.rig.color_pose(dataset.ground_truth(k.observation.frame_index))[:3, 3]
+            dataset.rig.color_pose(dataset.ground_truth(k.observation.frame_index))
             for k in result.keyframes
         ]
     )
+
+
+def positions_of(dataset, result) -> np.ndarray:
+    """(K, 3) ground-truth positions of a mapping result's keyframes (colour camera)."""
+    return poses_of(dataset, result)[:, :3, 3]
 
 
 def aligned_ate(estimate_xyz: np.ndarray, truth_xyz: np.ndarray) -> tuple[float, np.ndarray]:
