@@ -296,6 +296,87 @@ def test_matches_evo_on_a_small_trajectory(tmp_path):
     assert per_frame.rotation_deg.median == pytest.approx(rpe_angle["median"], abs=1e-3)
 
 
+def nearly_straight_path(seed: int = 3):
+    """A path along x with 3 mm of lateral noise on the estimate and exact orientations, and
+    the same path seen in a frame turned by 20 degrees about x (the path's own axis)."""
+    rng = np.random.default_rng(seed)
+    count = 40
+    positions = np.column_stack([np.linspace(0, 2, count), np.zeros(count), np.zeros(count)])
+    rotations = [about_axis(rng.normal(size=3), rng.uniform(0, 30)) for _ in range(count)]
+    truth = poses_at(list(positions), rotations)
+    offset = pose_from_rt(about_axis([1, 0, 0], 20.0), [0.1, 0.2, 0.3])
+    estimate = offset @ truth
+    estimate[:, :3, 3] += rng.normal(0, 0.003, (count, 3))
+    return np.arange(count) * 100_000_000, estimate, truth, offset
+
+
+def test_a_fit_on_whole_poses_pins_the_rotation_about_a_straight_path():
+    stamps, estimate, truth, offset = nearly_straight_path()
+    on_positions = evaluate(stamps, estimate, stamps, truth, align=True)
+    on_poses = evaluate(stamps, estimate, stamps, truth, align=True, align_on="poses")
+    assert (on_positions.alignment_fit, on_poses.alignment_fit) == ("positions", "poses")
+
+    def turned_from_truth(evaluation) -> float:
+        residual = np.array(evaluation.truth_from_estimate) @ offset
+        return float(rotation_errors_deg(residual[None, :3, :3], np.eye(3)[None])[0])
+
+    # Positions on a line say nothing about the turn about it; the orientations do.
+    assert turned_from_truth(on_poses) < 0.5
+    assert turned_from_truth(on_positions) > 5.0
+    assert on_poses.rotation_deg.max < 0.5 < on_positions.rotation_deg.median
+    # Either fit leaves the positions within their noise (the turn about x does not move
+    # points on the x axis).
+    assert on_poses.ate_aligned_rmse_m < 0.01 and on_positions.ate_aligned_rmse_m < 0.01
+    with pytest.raises(ValueError, match="align_on 'scale'"):
+        evaluate(stamps, estimate, stamps, truth, align_on="scale")
+
+
+def test_the_evaluate_command_fits_on_whole_poses_on_request(tmp_path):
+    from typer.testing import CliRunner
+
+    from cloudvslam.cli import app
+    from cloudvslam.datasets.tum import write_trajectory
+
+    stamps, estimate, truth, _ = nearly_straight_path()
+    write_trajectory(tmp_path / "truth.txt", stamps, truth)
+    write_trajectory(tmp_path / "estimate.txt", stamps, estimate)
+    shares = {}
+    for fit in ("positions", "poses"):
+        out = tmp_path / f"{fit}.json"
+        result = CliRunner().invoke(
+            app,
+            [
+                "evaluate",
+                str(tmp_path / "estimate.txt"),
+                "--gt",
+                str(tmp_path / "truth.txt"),
+                "--align",
+                "--align-on",
+                fit,
+                "--json",
+                str(out),
+            ],
+        )
+        assert result.exit_code == 0, result.output
+        assert f"SE(3)-aligned on {fit}" in result.output
+        metrics = json.loads(out.read_text())
+        assert metrics["alignment_fit"] == fit
+        shares[fit] = metrics["success_of_queries"]["5cm_5deg"]
+    assert shares["poses"] == 1.0 > shares["positions"]
+    wrong = CliRunner().invoke(
+        app,
+        [
+            "evaluate",
+            str(tmp_path / "estimate.txt"),
+            "--gt",
+            str(tmp_path / "truth.txt"),
+            "--align-on",
+            "scale",
+        ],
+    )
+    assert wrong.exit_code != 0 and "scale" in wrong.output
+
+
 def test_the_evaluate_command_aligns_on_request_and_prints_the_rpe(tmp_path):
     from typer.testing import CliRunner
 

@@ -3,7 +3,10 @@
 The map and the ground truth share a frame (the database was built from ground-truth poses),
 so the headline absolute trajectory error (ATE) is computed without any alignment; the
 SE(3)-aligned ATE (Umeyama, no scale) is reported beside it as the usual SLAM-style number,
-and ``align=True`` scores every metric after that one rigid alignment. ATE and RPE as defined
+and ``align=True`` scores every metric after that one rigid alignment. The fit is on positions
+(``align_on="positions"``, as TUM's ATE and evo) or on whole poses (``"poses"``,
+``geometry.align_poses``), which a nearly straight path needs: positions alone leave the
+rotation about it to their noise. ATE and RPE as defined
 by J. Sturm et al., "A Benchmark for the Evaluation of RGB-D SLAM Systems", IROS 2012 (RPE:
 the error of the estimated relative motion against the ground truth's, over a fixed interval).
 
@@ -25,6 +28,7 @@ import numpy as np
 from cloudvslam.datasets.tum import MAX_ASSOCIATION_NS, associate_nearest
 from cloudvslam.errors import DatasetError
 from cloudvslam.geometry import (
+    align_poses,
     align_rigid,
     invert_pose,
     nearest_rotation,
@@ -36,6 +40,8 @@ from cloudvslam.types import TIMING_STAGES, LocalizationResult, Stage, Status
 SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.10, 10.0), (0.50, 20.0))
 # RPE over this interval (TUM's evaluate_rpe.py default unit: one second).
 RPE_DELTA_S = 1.0
+# What the rigid alignment is fitted on.
+ALIGNMENT_FITS = ("positions", "poses")
 # A pair for the per-second RPE is taken when its interval is off the delta by less than this share.
 RPE_DELTA_TOLERANCE = 0.1
 
@@ -99,7 +105,8 @@ class Evaluation:
     as evo's ``evo_rpe --delta 1 --delta_unit f``); ``rpe_per_second`` pairs each estimate with
     the one closest to one second later (TUM's evaluate_rpe.py). ``aligned`` says whether all
     pose errors were computed after one rigid alignment of the estimate onto the ground truth
-    (``truth_from_estimate``, row-major (4, 4), else None).
+    (``truth_from_estimate``, row-major (4, 4), else None), fitted on ``alignment_fit`` (one
+    of ``ALIGNMENT_FITS``), which also gives ``ate_aligned_rmse_m``.
     """
 
     queries: int
@@ -118,6 +125,7 @@ class Evaluation:
     rpe_per_second: RelativePoseError = field(default_factory=RelativePoseError)
     aligned: bool = False
     truth_from_estimate: list[list[float]] | None = None
+    alignment_fit: str = "positions"
     statuses: dict[str, int] = field(default_factory=dict)
     stages_of_localized: dict[str, float | None] = field(default_factory=dict)
     pose_sources: dict[str, int] = field(default_factory=dict)
@@ -145,6 +153,7 @@ def evaluate(
     max_difference_ns: int = MAX_ASSOCIATION_NS,
     align: bool = False,
     rpe_delta_s: float = RPE_DELTA_S,
+    align_on: str = "positions",
 ) -> Evaluation:
     """Compare an estimated trajectory with ground truth.
 
@@ -156,14 +165,19 @@ def evaluate(
             number of queries is taken to be the number of estimates.
         wall_s: Duration of the run, for throughput.
         max_difference_ns: Association tolerance between estimate and truth timestamps.
-        align: Fit one rigid transform of the estimate onto the ground truth (Umeyama, no
-            scale, on the positions) and score every pose error after it.
+        align: Fit one rigid transform of the estimate onto the ground truth (no scale) and
+            score every pose error after it.
         rpe_delta_s: Interval of ``rpe_per_second``, in seconds.
+        align_on: What that fit (and the aligned ATE) uses: "positions" (Umeyama) or
+            "poses" (positions and orientations, ``geometry.align_poses``).
 
     Raises:
+        ValueError: If ``align_on`` is not one of ``ALIGNMENT_FITS``.
         DatasetError: If there is no ground truth, nothing to evaluate, or estimates of which
             none has a ground-truth pose within ``max_difference_ns``.
     """
+    if align_on not in ALIGNMENT_FITS:
+        raise ValueError(f"align_on {align_on!r} is not one of {', '.join(ALIGNMENT_FITS)}")
     estimate_ns = np.asarray(estimate_ns, dtype=np.int64).reshape(-1)
     truth_ns = np.asarray(truth_ns, dtype=np.int64).reshape(-1)
     estimate_poses = np.asarray(estimate_poses, dtype=np.float64).reshape(-1, 4, 4)
@@ -188,7 +202,11 @@ def evaluate(
 
     aligned_rmse, truth_from_estimate = None, None
     if len(estimates) >= 3:
-        truth_from_estimate = align_rigid(estimates[:, :3, 3], truths[:, :3, 3])
+        truth_from_estimate = (
+            align_poses(estimates, truths)
+            if align_on == "poses"
+            else align_rigid(estimates[:, :3, 3], truths[:, :3, 3])
+        )
         residual = transform_points(truth_from_estimate, estimates[:, :3, 3]) - truths[:, :3, 3]
         aligned_rmse = float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
     if align:
@@ -232,6 +250,7 @@ def evaluate(
         ),
         aligned=align,
         truth_from_estimate=None if truth_from_estimate is None else truth_from_estimate.tolist(),
+        alignment_fit=align_on,
     )
     if frame_log is not None:
         _add_run_statistics(evaluation, frame_log, wall_s)

@@ -278,10 +278,15 @@ def plot_run(
 
 
 def evaluate_path(
-    run_path: Path, truth_path: Path, intrinsics: Intrinsics | None = None, align: bool = False
+    run_path: Path,
+    truth_path: Path,
+    intrinsics: Intrinsics | None = None,
+    align: bool = False,
+    align_on: str = "positions",
 ) -> Evaluation:
     """Evaluate a results folder or TUM trajectory against a dataset or a ground-truth file;
-    ``align`` scores every error after one rigid fit of the estimate onto the ground truth.
+    ``align`` scores every error after one rigid fit of the estimate onto the ground truth,
+    fitted on ``align_on`` (``evaluation.ALIGNMENT_FITS``).
 
     Raises:
         DatasetError: If either path is missing or malformed.
@@ -295,7 +300,9 @@ def evaluate_path(
     else:
         truth_ns, truth_poses = read_trajectory(truth_path)
     wall_s = metrics.get("run", {}).get("wall_s")
-    return evaluate(stamps, poses, truth_ns, truth_poses, log, wall_s, align=align)
+    return evaluate(
+        stamps, poses, truth_ns, truth_poses, log, wall_s, align=align, align_on=align_on
+    )
 
 
 def _is_dataset(path: Path) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -30,6 +31,14 @@ from cloudvslam.flags import (
 
 if TYPE_CHECKING:
     from cloudvslam.evaluation import Evaluation
+
+
+class AlignmentFit(StrEnum):
+    """``evaluation.ALIGNMENT_FITS`` as the choices of ``--align-on`` (the evaluation module
+    itself is imported only when a command runs)."""
+
+    positions = "positions"
+    poses = "poses"
 
 
 @localization_options
@@ -120,12 +129,21 @@ def evaluate(
             "(for maps whose frame is arbitrary).",
         ),
     ] = False,
+    align_on: Annotated[
+        AlignmentFit,
+        typer.Option(
+            "--align-on",
+            help="What the rigid fit (and the aligned ATE) uses: positions (Umeyama, as TUM's "
+            "ATE and evo) or whole poses (positions and orientations; for a nearly straight "
+            "path, whose rotation about itself positions leave to their noise).",
+        ),
+    ] = AlignmentFit.positions,
 ) -> None:
     """Compare a run with ground truth: errors, RPE, success rates, latency, throughput, drops."""
     from cloudvslam.pipeline import evaluate_path
     from cloudvslam.results import write_json
 
-    evaluation = evaluate_path(run, gt, parse_intrinsics(intrinsics), align)
+    evaluation = evaluate_path(run, gt, parse_intrinsics(intrinsics), align, align_on.value)
     print_evaluation(evaluation, title=f"{run} against {gt}")
     if json_out:
         write_json(json_out, evaluation.to_dict())
@@ -146,7 +164,10 @@ def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
     add("translation error median / mean / RMSE (m)", _triple(evaluation.translation_m, "{:.3f}"))
     add("rotation error median / mean / RMSE (deg)", _triple(evaluation.rotation_deg, "{:.2f}"))
     add("ATE RMSE, no alignment (m)", value_text(evaluation.ate_rmse_m, "{:.3f}"))
-    add("ATE RMSE, SE(3)-aligned (m)", value_text(evaluation.ate_aligned_rmse_m, "{:.3f}"))
+    add(
+        f"ATE RMSE, SE(3)-aligned on {evaluation.alignment_fit} (m)",
+        value_text(evaluation.ate_aligned_rmse_m, "{:.3f}"),
+    )
     for name, share in evaluation.success_of_queries.items():
         add(f"within {name.replace('_', ', ')} (of queries)", value_text(share, "{:.1%}"))
     add(
@@ -163,7 +184,7 @@ def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
             f"{value_text(rpe.rotation_deg.median, '{:.2f}')}, {rpe.pairs}",
         )
     if evaluation.aligned:
-        add("scored after one rigid alignment", "yes")
+        add("scored after one rigid alignment", f"yes, fitted on {evaluation.alignment_fit}")
     if evaluation.statuses:
         add("statuses", ", ".join(f"{k} {v}" for k, v in sorted(evaluation.statuses.items())))
         add(
