@@ -101,6 +101,18 @@ def repeated_images(dataset, frames: int, console: Console) -> dict:
     }
 
 
+def median_residual(
+    images: DepthImages,
+    first: int,
+    second: int,
+    pose: np.ndarray,
+    settings: DepthAlignmentSettings,
+) -> float:
+    """Median point-to-plane distance (metres) between two frames' depth placed by ``pose``."""
+    residuals = alignment_residuals(images[first], images[second], pose, settings)
+    return float(np.median(np.abs(residuals)))
+
+
 def step_against_depth(
     dataset, images: DepthImages, first: int, second: int, settings: DepthAlignmentSettings
 ) -> dict:
@@ -111,11 +123,7 @@ def step_against_depth(
         "first": first,
         "second": second,
         "published_step_m": float(np.linalg.norm(published[:3, 3])),
-        "residual_published_m": float(
-            np.median(
-                np.abs(alignment_residuals(images[first], images[second], published, settings))
-            )
-        ),
+        "residual_published_m": median_residual(images, first, second, published, settings),
         "refused": fit.problem,
     }
     if fit.reference_from_query is None:
@@ -126,14 +134,8 @@ def step_against_depth(
         "depth_step_m": float(np.linalg.norm(fit.reference_from_query[:3, 3])),
         "apart_m": float(np.linalg.norm(apart[:3, 3])),
         "apart_deg": rotation_angle_deg(apart[:3, :3]),
-        "residual_depth_m": float(
-            np.median(
-                np.abs(
-                    alignment_residuals(
-                        images[first], images[second], fit.reference_from_query, settings
-                    )
-                )
-            )
+        "residual_depth_m": median_residual(
+            images, first, second, fit.reference_from_query, settings
         ),
     }
 

@@ -55,8 +55,13 @@ def positions_of(dataset, result) -> np.ndarray:
     return poses_of(dataset, result)[:, :3, 3]
 
 
+def ate_after(alignment: np.ndarray, estimate_xyz: np.ndarray, truth_xyz: np.ndarray) -> float:
+    """RMSE of the positions after a given alignment ``truth_from_estimate``."""
+    residual = transform_points(alignment, estimate_xyz) - truth_xyz
+    return float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
+
+
 def aligned_ate(estimate_xyz: np.ndarray, truth_xyz: np.ndarray) -> tuple[float, np.ndarray]:
     """RMSE after one rigid alignment, and that alignment ``truth_from_estimate``."""
     alignment = align_rigid(estimate_xyz, truth_xyz)
-    residual = transform_points(alignment, estimate_xyz) - truth_xyz
-    return float(np.sqrt(np.mean(np.sum(residual**2, axis=1)))), alignment
+    return ate_after(alignment, estimate_xyz, truth_xyz), alignment

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from mapping_helpers import NoTruth, aligned_ate, poses_of
+from mapping_helpers import NoTruth, aligned_ate, ate_after, poses_of
 from testing.loops import add_false_loop, loop_drift
 
 from cloudvslam.database import add_to_database, build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
-from cloudvslam.geometry import align_poses, align_rigid, transform_points
+from cloudvslam.geometry import align_poses
 from cloudvslam.mapping import map_sequence
 
 
@@ -46,11 +46,6 @@ def test_a_closed_loop_removes_drift_and_survives_a_false_loop(corridor):
     )
 
 
-def ate_after(alignment: np.ndarray, poses: np.ndarray, truth: np.ndarray) -> float:
-    residual = transform_points(alignment, poses[:, :3, 3]) - truth[:, :3, 3]
-    return float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
-
-
 @pytest.mark.slow
 def test_seven_scenes_two_sessions_without_ground_truth(seven_scenes, tmp_path):
     """Issue 11 on 7-Scenes: the map of 0:500, then ``db add`` of 500:1000 into it."""
@@ -61,7 +56,7 @@ def test_seven_scenes_two_sessions_without_ground_truth(seven_scenes, tmp_path):
     ).mapping
     truth = poses_of(dataset, first)
     odometry, _ = aligned_ate(first.odometry_world_from_cam[:, :3, 3], truth[:, :3, 3])
-    optimized, _ = aligned_ate(first.world_from_cam[:, :3, 3], truth[:, :3, 3])
+    optimized, positions = aligned_ate(first.world_from_cam[:, :3, 3], truth[:, :3, 3])
     assert first.summary.tracking.lost == 0
     assert optimized < odometry
     # Issue 11's target: 3 cm (2.27 cm, bench_mapping at f1b8e87).
@@ -72,14 +67,14 @@ def test_seven_scenes_two_sessions_without_ground_truth(seven_scenes, tmp_path):
     # The first map's alignment on whole poses (positions alone leave the rotation about its
     # nearly straight path to the noise, docs/mapping.md), carried over to the added keyframes.
     alignment = align_poses(first.world_from_cam, truth)
-    first_ate = ate_after(alignment, first.world_from_cam, truth)
-    added_ate = ate_after(alignment, added, added_truth)
-    positions = align_rigid(first.world_from_cam[:, :3, 3], truth[:, :3, 3])
+    first_ate = ate_after(alignment, first.world_from_cam[:, :3, 3], truth[:, :3, 3])
+    added_ate = ate_after(alignment, added[:, :3, 3], added_truth[:, :3, 3])
+    added_by_positions = ate_after(positions, added[:, :3, 3], added_truth[:, :3, 3])
     print(
         f"7-Scenes 0:500 keyframe ATE: odometry {odometry * 100:.2f} cm, optimized "
         f"{optimized * 100:.2f} cm, {first.summary.keyframes} keyframes; after the whole-pose "
         f"alignment {first_ate * 100:.2f} cm, db add 500:1000 {added_ate * 100:.2f} cm "
-        f"(after the position-only one {ate_after(positions, added, added_truth) * 100:.2f} cm)"
+        f"(after the position-only one {added_by_positions * 100:.2f} cm)"
     )
     assert second.mapping.summary.tracking.relocalized >= 1
     # Issue 11's targets under that one alignment (2.73 and 2.29 cm at f1b8e87).
