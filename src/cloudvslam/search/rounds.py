@@ -7,6 +7,10 @@ per part until the deadline:
 - a worker reported lost has its missing parts re-sent to live workers (retries);
 - a worker that is no longer live (a transport's liveness: heartbeats, health checks) loses
   its missing parts the same way;
+- a part that is late against the parts of its round that came back (``late_factor`` times
+  the slowest of them, at least ``late_min_s``) is also sent to a worker with nothing left to
+  do in this round, and the first answer wins: a worker that died silently (no connection
+  closes over DDS, a stopped process) costs a frame that much, not a liveness timeout;
 - halfway to the deadline (``hedge_after``), missing parts are also sent to workers with
   nothing left to do in this round (hedging), and the first answer wins;
 - at the deadline the round is answered from the parts that came back and flagged partial,
@@ -112,6 +116,7 @@ class SearchRound:
         partial: True when some task got no answer before the deadline or from any worker.
         missing_parts: Parts without an answer.
         retries: Tasks re-sent to another worker in this round.
+        late_copies: Late tasks also sent to an idle worker (see ``RoundSettings.late_factor``).
         elapsed_ms: Wall time of the round at the master.
     """
 
@@ -119,6 +124,7 @@ class SearchRound:
     partial: bool = False
     missing_parts: list[int] = field(default_factory=list)
     retries: int = 0
+    late_copies: int = 0
     elapsed_ms: float = 0.0
 
 
@@ -129,11 +135,17 @@ class RoundSettings:
     Attributes:
         hedge_after: Share of the deadline after which missing parts also go to idle workers;
             0 disables hedging. Only rounds with a deadline hedge.
+        late_factor: A part still missing this many times the slowest answer of its round so
+            far is late: it is also sent to an idle worker (with or without a deadline);
+            0 disables this. The tasks are deterministic, so a copy changes no answer.
+        late_min_s: A part is never late sooner than this after it was sent.
         start_timeout_s: Without a deadline, how long a round waits for any worker to come up.
         poll_s: Longest wait in one poll, so that liveness changes are noticed this often.
     """
 
     hedge_after: float = 0.5
+    late_factor: float = 4.0
+    late_min_s: float = 0.05
     start_timeout_s: float = 120.0
     poll_s: float = 0.02
 
@@ -147,6 +159,9 @@ class _Round:
     results: dict[int, TaskResult] = field(default_factory=dict)
     retries: Counter[int] = field(default_factory=Counter)
     lost: list[WorkerKey] = field(default_factory=list)
+    sent_at: dict[int, float] = field(default_factory=dict)  # part -> its last send
+    slowest_answer_s: float = 0.0  # of the parts answered so far, since their send
+    late_copied: set[int] = field(default_factory=set)  # parts copied for lateness
 
 
 class RoundEngine:
@@ -202,6 +217,7 @@ class RoundEngine:
                 partial = bool(current.pending)
                 self._counts["partial_rounds"] += partial
                 self._counts["retries"] += sum(current.retries.values())
+                self._counts["late_copies"] += len(current.late_copied)
             if unanswered:
                 self.transport.abandon(key, unanswered)
         return SearchRound(
@@ -209,6 +225,7 @@ class RoundEngine:
             partial=partial,
             missing_parts=sorted(current.pending),
             retries=sum(current.retries.values()),
+            late_copies=len(current.late_copied),
             elapsed_ms=(time.perf_counter() - started) * 1e3,
         )
 
@@ -234,7 +251,8 @@ class RoundEngine:
             if hedge_at is not None and now >= hedge_at:
                 hedge_at = None
                 self._hedge(current)
-            limits = [limit - now for limit in (deadline, hedge_at) if limit is not None]
+            late_at = self._copy_late_parts(current, now)
+            limits = [limit - now for limit in (deadline, hedge_at, late_at) if limit is not None]
             self._wait(current, max(0.0, min([*limits, self.settings.poll_s])))
             self._reassign_orphans(current, deadline)
 
@@ -248,25 +266,59 @@ class RoundEngine:
                 if task.part in current.owner:
                     current.retries[task.part] += 1
                 current.owner[task.part] = worker
+                current.sent_at[task.part] = time.perf_counter()
                 work.setdefault(worker, []).append(task)
         if work:
             self.transport.send(current.key, current.query, work)
 
-    def _hedge(self, current: _Round) -> None:
+    def _idle_workers(self, current: _Round) -> list[WorkerKey]:
+        """Usable workers that owe this round nothing."""
         with self._lock:
             busy = {current.owner[part] for part in current.pending}
+        return [worker for worker in self.transport.workers() if worker not in busy]
+
+    def _send_copies(
+        self, current: _Round, tasks: list[SearchTask], idle: list[WorkerKey], late: bool
+    ) -> None:
+        """Send ``tasks`` to ``idle`` workers as well; they stay owned by their first worker,
+        and whichever answers first wins."""
+        work: dict[WorkerKey, list[SearchTask]] = {}
+        with self._lock:
+            for position, task in enumerate(tasks):
+                if late:
+                    current.late_copied.add(task.part)
+                else:
+                    current.retries[task.part] += 1
+                work.setdefault(idle[position % len(idle)], []).append(task)
+        self.transport.send(current.key, current.query, work)
+
+    def _hedge(self, current: _Round) -> None:
+        with self._lock:
             missing = [current.pending[part] for part in sorted(current.pending)]
-        idle = [worker for worker in self.transport.workers() if worker not in busy]
+        idle = self._idle_workers(current)
         if missing and idle:
             with self._lock:
                 self._counts["hedged_parts"] += len(missing)
-            # The parts stay owned by their first worker too: whichever answers first wins.
-            work: dict[WorkerKey, list[SearchTask]] = {}
-            with self._lock:
-                for position, task in enumerate(missing):
-                    current.retries[task.part] += 1
-                    work.setdefault(idle[position % len(idle)], []).append(task)
-            self.transport.send(current.key, current.query, work)
+            self._send_copies(current, missing, idle, late=False)
+
+    def _copy_late_parts(self, current: _Round, now: float) -> float | None:
+        """Copy the round's late parts to idle workers; return when the next part is late
+        (None: no part can be late yet, or none is left to copy)."""
+        factor = self.settings.late_factor
+        with self._lock:
+            if factor <= 0 or not current.results:
+                return None
+            patience = max(self.settings.late_min_s, factor * current.slowest_answer_s)
+            due = {
+                part: current.sent_at[part] + patience
+                for part in current.pending
+                if part not in current.late_copied and part in current.sent_at
+            }
+        late = [current.pending[part] for part, at in sorted(due.items()) if at <= now]
+        if late and (idle := self._idle_workers(current)):
+            self._send_copies(current, late, idle, late=True)
+            due = {part: at for part, at in due.items() if at > now}
+        return min(due.values(), default=None)
 
     def _reassign_orphans(self, current: _Round, deadline: float | None) -> None:
         """Parts whose worker was lost or is no longer usable go to usable workers."""
@@ -338,11 +390,14 @@ class RoundEngine:
             if target is None:
                 self._counts["stale_answers"] += 1
                 continue
+            now = time.perf_counter()
             for result in event.results:
                 if result.part in target.pending:
                     result.retries = target.retries.get(result.part, 0)
                     target.results[result.part] = result
                     del target.pending[result.part]
+                    sent = target.sent_at.get(result.part, now)
+                    target.slowest_answer_s = max(target.slowest_answer_s, now - sent)
 
     def close(self) -> None:
         self.transport.close()
