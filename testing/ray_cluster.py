@@ -132,13 +132,19 @@ class LoopbackCluster:
         )
 
     def add_node(
-        self, num_cpus: int = 1, resources: dict | None = None, ray_executable: Path | None = None
+        self,
+        num_cpus: int = 1,
+        resources: dict | None = None,
+        ray_executable: Path | None = None,
+        ip: str | None = None,
     ) -> LoopbackNode:
         """Start one more node joining the head.
 
         Args:
             ray_executable: This node's ``ray`` command (another Python environment), if not
                 the cluster's.
+            ip: The node's address; by default the next free one. An address already in use
+                gives two nodes on one address (as two ``ray start`` on one machine do).
 
         Raises:
             BackendError: If it does not come up (its log is quoted).
@@ -146,7 +152,7 @@ class LoopbackCluster:
         if not self.nodes:
             raise BackendError("start the head node first")
         used = {node.ip for node in self.nodes}
-        ip = next(f"127.0.0.{n}" for n in range(3, 250) if f"127.0.0.{n}" not in used)
+        ip = ip or next(f"127.0.0.{n}" for n in range(3, 250) if f"127.0.0.{n}" not in used)
         return self._start_node(
             ip, [f"--address={self.address}"], num_cpus, resources or {}, ray=ray_executable
         )
@@ -160,9 +166,13 @@ class LoopbackCluster:
         head: bool = False,
         ray: Path | None = None,
     ) -> LoopbackNode:
-        temp_dir = self.root / ip.replace(".", "_")
+        # Nodes sharing an address get folders and logs of their own.
+        name = ip.replace(".", "_")
+        if any(node.ip == ip for node in self.nodes):
+            name += f"_{len(self.nodes)}"
+        temp_dir = self.root / name
         temp_dir.mkdir(parents=True, exist_ok=True)
-        log = self.root / f"{ip}.log"
+        log = self.root / f"{name}.log"
         command = [
             *self.command_prefix,
             str(ray or self.ray),

@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -441,10 +442,15 @@ def test_a_lost_node_is_survived_and_its_workers_move(
 ):
     victim = ray_cluster.add_node(num_cpus=1, resources={"victim": 1})
     backend = ray_backend(ray_cluster, seven_scenes_db, workers=9, unresponsive_s=10.0)
+    killer = threading.Timer(0.01, ray_cluster.kill_node, [victim])
 
     def kill_the_node(position):
         if position == 60:
-            threading.Timer(0.01, ray_cluster.kill_node, [victim]).start()
+            killer.start()  # during frame 60's rounds
+        if position == 61:  # frame 61 starts once the node's raylet is gone
+            killer.join()
+            while victim.raylet_pid() is not None:
+                time.sleep(0.01)
 
     try:
         placed = {worker["worker"]: worker["node"] for worker in backend.describe()["workers"]}
@@ -466,10 +472,11 @@ def test_a_lost_node_is_survived_and_its_workers_move(
             assert worker["node"] != victim.ip
         assert worker["alive"], worker
     assert description["replacements"] >= 1
-    # The node's actor processes die when their raylet's death reaches them (about a second):
-    # until then they may answer; from the replacement on, nothing runs there.
+    # The node's actor processes outlive their raylet until they notice (a second or more);
+    # they end themselves at their next call instead, so nothing sent after the raylet's
+    # death runs there, however fast the frames.
     assert victim.ip in nodes_used(results[:60])
-    assert victim.ip not in nodes_used(results[-60:])
+    assert victim.ip not in nodes_used(results[61:])
     assert_accuracy_kept("killed node", results, inline_every_second, dataset)
 
 
@@ -570,3 +577,28 @@ def test_a_local_ray_listens_on_nothing_outside():
     finally:
         if child.poll() is None:
             child.kill()
+
+
+def test_two_nodes_on_one_address_each_get_an_actor(seven_scenes_db, dataset, monkeypatch):
+    """Two `ray start` on one machine with one --node-ip-address: actor names used to clash
+    (ActorAlreadyExistsError); they are named by node id."""
+    from testing.ray_cluster import LoopbackCluster
+
+    if ray.is_initialized():  # attached to the module's cluster by an earlier test
+        ray.shutdown()
+    monkeypatch.setenv("RAY_AUTH_TOKEN", SESSION_TOKEN)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    with LoopbackCluster(token=SESSION_TOKEN) as cluster:
+        cluster.start(num_cpus=1)
+        twin = cluster.add_node(num_cpus=1, ip=cluster.nodes[0].ip)
+        assert twin.ip == cluster.nodes[0].ip
+        backend = ray_backend(cluster, seven_scenes_db, workers=4)
+        try:
+            description = backend.describe()
+            results = run_frames(backend, seven_scenes_db, dataset, FrameSelection(500, 520, 4))
+        finally:
+            backend.close()
+    actors = description["actors"]
+    assert len(actors) == 2 and len({actor["name"] for actor in actors}) == 2
+    assert {actor["node"] for actor in actors} == {twin.ip}
+    assert all(result.status is Status.OK for result in results)

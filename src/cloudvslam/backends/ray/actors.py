@@ -45,6 +45,7 @@ UNRESPONSIVE_S = 5.0  # an actor that leaves a health check unanswered this long
 STUCK_CALL_S = 120.0  # an actor whose late call runs this long is replaced
 RETRY_START_S = 2.0  # wait before starting an actor again after a failed start
 SUSPECT_NODE_S = 60.0  # a node that lost an actor gets no replacement for this long
+NODE_ID_CHARS = 16  # of a node's hex id in its actor's name
 
 
 @dataclass
@@ -208,7 +209,11 @@ class ActorPool:
 
     def _start(self, actor: NodeActor) -> None:
         node = actor.node
-        actor.name = f"{ACTOR_PREFIX}-{self._run_id}-node-{node.ip}-g{actor.generation}"
+        # Named by node id, not address: several nodes may share one (two `ray start` on one
+        # machine, a NAT), and names must be unique.
+        actor.name = (
+            f"{ACTOR_PREFIX}-{self._run_id}-node-{node.node_id[:NODE_ID_CHARS]}-g{actor.generation}"
+        )
         landmark_map, source = self._map_for(node)
         options: dict[str, Any] = {
             "name": actor.name,

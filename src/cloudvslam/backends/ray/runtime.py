@@ -20,7 +20,7 @@ from cloudvslam.errors import BackendError, ConfigError
 logger = logging.getLogger(__name__)
 
 NAMESPACE = "cloudvslam"
-ACTOR_PREFIX = "cloudvslam"  # named actors: cloudvslam-<run>-worker-<index>-g<generation>
+ACTOR_PREFIX = "cloudvslam"  # named actors: cloudvslam-<run>-node-<node id>-g<generation>
 REACH_TIMEOUT_S = 5.0
 LOCAL_ADDRESS = "127.0.0.1"
 

@@ -5,6 +5,12 @@ its threads): one call per node and round carries all the parts of that node's w
 the actor runs them in parallel on its threads. One call per node instead of one per worker is
 what keeps a round's fan-out at about one actor call (see ``bench/bench_ray.py``).
 
+A node whose raylet dies (a lost VM, a crash) leaves its worker processes running until they
+notice, about a second later, or longer where Ray's health checks are slow: they would go on
+answering from a node the cluster has lost. So every call first checks that this actor's raylet
+(its parent process) is still there, and the actor ends itself if not; the master then sees the
+actor die and moves its workers.
+
 The map arrives as an object of Ray's object store: numpy arrays there are read-only views of
 the node's shared memory, so the map is held once per node. That object comes either from the
 master (``ray.put`` once) or from ``load_map_on_node``, a task run once per node that reads the
@@ -96,6 +102,7 @@ class NodeWorker:
         map_source: str,
     ) -> None:
         started = time.perf_counter()
+        self._raylet_pid = os.getppid()
         os.environ.update(WORKER_ENV)
         import cv2
 
@@ -132,6 +139,11 @@ class NodeWorker:
         self._skipped = 0
         self._info["load_ms"] = (time.perf_counter() - started) * 1e3
 
+    def _end_if_orphaned(self) -> None:
+        """End this process if its raylet is gone (it was reparented): its node is lost."""
+        if os.getppid() != self._raylet_pid:
+            os._exit(1)
+
     def _runner(self, slot: int) -> TaskRunner:
         if slot not in self._runners:
             self._runners[slot] = TaskRunner(
@@ -146,6 +158,7 @@ class NodeWorker:
         Args:
             threads: A new number of parts run at once (when workers moved here).
         """
+        self._end_if_orphaned()
         if threads is not None and threads != self._threads:
             self._threads = max(1, threads)
             self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="cloudvslam-search")
@@ -172,6 +185,7 @@ class NodeWorker:
             The round key and (slot, result) of each part run; parts of a round the master
             abandoned meanwhile are skipped.
         """
+        self._end_if_orphaned()
         started = time.perf_counter()
         frame_index, timestamp_ns, camera = header
         query = QueryFeatures(
@@ -211,6 +225,7 @@ class NodeWorker:
     @ray.method(concurrency_group="control")
     def stats(self) -> dict:
         """Holdings, placement, load and recent latency (per task and per call)."""
+        self._end_if_orphaned()
         with self._lock:
             stats = dict(self._info)
             stats.update(
