@@ -24,10 +24,12 @@ fi
 if [ ! -x .venv/bin/python ]; then
   "$python" -m venv .venv
 fi
-.venv/bin/python -m pip install --quiet --upgrade pip
+# Exact versions from constraints.txt (scripts/lock.sh refreshes it), so that every machine
+# and CI install the same releases.
+.venv/bin/python -m pip install --quiet --upgrade pip -c constraints.txt
 extras=""
 [ "$want_test" = 1 ] && extras="[test]"
-.venv/bin/python -m pip install --quiet -e ".${extras}"
+.venv/bin/python -m pip install --quiet -e ".${extras}" -c constraints.txt
 if [ "$want_test" = 1 ] && [ -x scripts/setup_ros.sh ]; then
   # ROS 1 from Debian's packages, made importable from the venv (tests against a real roscore).
   scripts/setup_ros.sh
@@ -38,17 +40,20 @@ if [ "$want_test" = 1 ] || [ "$want_ros2" = 1 ]; then
 fi
 if [ "$want_test" = 1 ]; then
   # The robot emulation (scripts/emulate_robot.sh): iproute2 for namespaces and tc, iptables
-  # for the packet-delay queue where the kernel has no netem, util-linux for nsenter.
+  # for the packet-delay queue where the kernel has no netem, util-linux for nsenter. The
+  # Hamming kernel's NEON path, cross-compiled for aarch64 and run under qemu (tests/kernels).
   tools=()
   command -v ip >/dev/null || tools+=(iproute2)
   command -v iptables >/dev/null || tools+=(iptables)
   command -v nsenter >/dev/null || tools+=(util-linux)
+  command -v aarch64-linux-gnu-gcc >/dev/null || tools+=(gcc-aarch64-linux-gnu libc6-dev-arm64-cross)
+  command -v qemu-aarch64 >/dev/null || command -v qemu-aarch64-static >/dev/null || tools+=(qemu-user)
   if [ "${#tools[@]}" -gt 0 ]; then
     if [ "$(id -u)" = 0 ]; then
       apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
         --no-install-recommends "${tools[@]}" >/dev/null
     else
-      echo "the robot emulation tests need: sudo apt-get install ${tools[*]}"
+      echo "the robot emulation and kernel tests need: sudo apt-get install ${tools[*]}"
     fi
   fi
 fi

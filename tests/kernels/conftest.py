@@ -116,6 +116,26 @@ _SEEDS = {
 CASES = list(_SEEDS)
 
 
+def make_stress_case(
+    query_count: int, sizes: list[int], seed: int, pool: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(query, train, offsets) for the vector paths' blocking: `query_count` queries against
+    segments of `sizes` rows. With `pool` > 0 the rows repeat `pool` distinct descriptors and
+    the queries are those, near copies (a few bits flipped) and random ones, so that most
+    distances tie; otherwise all are random."""
+    rng = np.random.default_rng(seed)
+    if pool == 0:
+        return _problem(rng, query_count, sizes)
+    rows = random_descriptors(rng, pool)
+    train = rows[rng.integers(0, pool, size=sum(sizes))]
+    query = rows[rng.integers(0, pool, size=query_count)]
+    flips = np.packbits(rng.random((query_count, 256)) < 1 / 32, axis=1)  # about 8 bits
+    kind = rng.integers(0, 3, size=query_count)[:, None]  # copy, near copy, random
+    query = np.where(kind == 0, query, np.where(kind == 1, query ^ flips, 0))
+    query[kind[:, 0] == 2] = random_descriptors(rng, int(np.sum(kind == 2)))
+    return query.astype(np.uint8), train, offsets_from_sizes(sizes)
+
+
 def assert_equals_reference(result, query, train, offsets) -> None:
     best_index, best_distance, second_distance = reference_knn2(query, train, offsets)
     for field, expected in (
@@ -132,6 +152,11 @@ def assert_equals_reference(result, query, train, offsets) -> None:
 @pytest.fixture
 def make_problem() -> Callable[[str], tuple[np.ndarray, np.ndarray, np.ndarray]]:
     return make_case
+
+
+@pytest.fixture
+def make_stress_problem() -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    return make_stress_case
 
 
 @pytest.fixture

@@ -8,10 +8,12 @@ from cloudvslam.kernels import (
     KERNELS,
     NativeKernel,
     OpencvKernel,
+    auto_kernel_name,
     available_kernels,
     make_kernel,
     supported_paths,
 )
+from cloudvslam.kernels import native as native_module
 
 CASES = [
     "no_queries",
@@ -115,10 +117,21 @@ def test_registry_and_auto():
     assert "numpy" in available_kernels()
     auto = make_kernel("auto")
     assert auto.exact
-    if NativeKernel.is_available() and "avx512" in supported_paths():
+    assert auto.name == auto_kernel_name()
+    if NativeKernel.is_available() and supported_paths()[0] in ("avx512", "avx2", "neon"):
         assert auto.name == "native"
     elif "faiss" in available_kernels():
         assert auto.name == "faiss"
+    else:
+        assert auto.name == "numpy"
+
+
+def test_auto_skips_native_without_a_vector_path(monkeypatch, kernel_available):
+    kernel_available("native")
+    monkeypatch.setattr(native_module._hamming, "supported_paths", lambda: ("popcnt", "scalar"))
+    assert auto_kernel_name() == ("faiss" if "faiss" in available_kernels() else "numpy")
+    monkeypatch.setattr(native_module._hamming, "supported_paths", lambda: ("neon", "scalar"))
+    assert auto_kernel_name() == "native"
 
 
 def test_opencv_splits_long_segments(make_problem, check_result, kernel_available):

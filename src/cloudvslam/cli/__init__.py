@@ -16,7 +16,7 @@ from typing import Annotated
 import typer
 
 from cloudvslam.backends.ray.cli import app as cluster_app
-from cloudvslam.cli import cloud, data, run
+from cloudvslam.cli import cloud, data, doctor, run
 from cloudvslam.cli.apps import app, db_app
 from cloudvslam.cli.common import error_console, say
 from cloudvslam.errors import CloudVslamError
@@ -36,6 +36,7 @@ app.command()(run.demo)
 app.command()(run.fleet)
 app.command()(cloud.serve)
 app.command()(cloud.camera)
+app.command()(doctor.doctor)
 # Front-ends in their own modules; importing them imports neither rospy nor ray.
 app.add_typer(ros_app, name="ros")
 app.add_typer(ros2_app, name="ros2")

@@ -2,7 +2,8 @@
 
 Several implementations sit behind one interface (``HammingKernel``) and return identical
 arrays, ties included: ``numpy`` (the reference), ``faiss``, ``opencv`` and ``native`` (a C
-extension with an AVX-512 path). ``make_kernel("auto")`` picks the fastest one available.
+extension with AVX-512, AVX2 and NEON paths). ``make_kernel("auto")`` picks the fastest one
+available.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from cloudvslam.kernels.base import (
     check_knn2_inputs,
 )
 from cloudvslam.kernels.faiss_kernel import FaissKernel
-from cloudvslam.kernels.native import NativeKernel, supported_paths
+from cloudvslam.kernels.native import VECTOR_PATHS, NativeKernel, supported_paths
 from cloudvslam.kernels.numpy_kernel import NumpyKernel
 from cloudvslam.kernels.opencv_kernel import OpencvKernel
 
@@ -46,10 +47,19 @@ def available_kernels() -> list[str]:
     return [name for name, kernel in KERNELS.items() if kernel.is_available()]
 
 
-def _auto_kernel_name() -> str:
-    # The native scalar fallback is slower than faiss's SIMD code, so native is chosen only
-    # where its vector path runs.
-    if NativeKernel.is_available() and "avx512" in supported_paths():
+def auto_kernel_name() -> str:
+    """The kernel ``make_kernel("auto")`` creates here.
+
+    Native wherever its fastest path is a vector path (AVX-512, AVX2, NEON): there
+    bench/bench_kernels.py measured it well ahead of faiss, the next fastest exact option
+    (AVX-512 on Sapphire Rapids: 4.8x faiss's IndexBinaryFlat on one thread; AVX2 on Zen 3:
+    3.3x, and 4.7x the faiss kernel, which also pays for its tie fix-up). Native's POPCNT loop
+    beat faiss on Zen 3 too (1.7x), but the CPUs where it is the fastest path (POPCNT without
+    AVX2) were not measured, and its portable loop is slower than faiss, so those keep faiss.
+    Without faiss, numpy.
+    """
+    paths = supported_paths()
+    if NativeKernel.is_available() and paths and paths[0] in VECTOR_PATHS:
         return NativeKernel.name
     if FaissKernel.is_available():
         return FaissKernel.name
@@ -61,7 +71,8 @@ def make_kernel(name: str = "auto", threads: int = 1) -> HammingKernel:
 
     Args:
         name: A key of ``KERNELS``, or "auto" for the fastest available exact kernel
-            (native if built and the CPU has AVX-512 VPOPCNTDQ, else faiss, else numpy).
+            (``auto_kernel_name()``: native if built with a vector path for this CPU, else
+            faiss, else numpy).
         threads: Threads the kernel may use (>= 1).
 
     Raises:
@@ -70,7 +81,7 @@ def make_kernel(name: str = "auto", threads: int = 1) -> HammingKernel:
     if not isinstance(threads, int) or threads < 1:
         raise ConfigError(f"kernel threads must be a positive integer, got {threads!r}")
     if name == "auto":
-        name = _auto_kernel_name()
+        name = auto_kernel_name()
     if name not in KERNELS:
         raise ConfigError(f"unknown Hamming kernel {name!r}; known: auto, {', '.join(KERNELS)}")
     kernel = KERNELS[name]
@@ -93,6 +104,7 @@ __all__ = [
     "NativeKernel",
     "NumpyKernel",
     "OpencvKernel",
+    "auto_kernel_name",
     "available_kernels",
     "check_knn2_inputs",
     "make_kernel",
