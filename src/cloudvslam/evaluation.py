@@ -133,6 +133,7 @@ class Evaluation:
     end_to_end_ms: dict[str, float | None] = field(default_factory=dict)
     stage_ms: dict[str, float | None] = field(default_factory=dict)
     landmarks_searched_mean: float | None = None
+    descriptor_pairs_mean: float | None = None
     throughput_hz: float | None = None
     dropped: int = 0
     dropped_share: float = 0.0
@@ -343,6 +344,8 @@ def _add_run_statistics(
         result.landmarks_searched for result in processed if result.status is not Status.ERROR
     ]
     evaluation.landmarks_searched_mean = float(np.mean(searched)) if searched else None
+    pairs = [result.descriptor_pairs for result in processed if result.status is not Status.ERROR]
+    evaluation.descriptor_pairs_mean = float(np.mean(pairs)) if pairs else None
     evaluation.dropped = statuses.get(Status.DROPPED.value, 0)
     evaluation.dropped_share = evaluation.dropped / len(frame_log) if frame_log else 0.0
     evaluation.partial = sum(result.partial for result in frame_log)

@@ -57,6 +57,7 @@ FRAME_LOG_COLUMNS = (
     "stage",
     "rounds",
     "landmarks_searched",
+    "pairs",
     "best_landmark",
     "inliers",
     "matches",
@@ -70,6 +71,7 @@ FRAME_LOG_COLUMNS = (
     "workers",
     "message",
 )
+OPTIONAL_COLUMNS = ("pairs",)  # absent from logs written before it existed
 
 
 def write_frame_log(
@@ -97,6 +99,7 @@ def write_frame_log(
                     result.stage.value,
                     result.rounds,
                     result.landmarks_searched,
+                    result.descriptor_pairs,
                     "" if result.best_landmark_id is None else result.best_landmark_id,
                     result.inliers,
                     result.matches,
@@ -127,7 +130,7 @@ def read_frame_log(path: Path) -> list[LocalizationResult]:
         fieldnames = reader.fieldnames or ()
     except csv.Error as error:
         raise DatasetError(f"{path}:1: not a CSV header ({error})") from None
-    missing = set(FRAME_LOG_COLUMNS) - set(fieldnames)
+    missing = set(FRAME_LOG_COLUMNS) - set(fieldnames) - set(OPTIONAL_COLUMNS)
     if missing:
         raise DatasetError(
             f"{path}: not a cloudvslam frame log (missing {', '.join(sorted(missing))})"
@@ -160,6 +163,7 @@ def _parse_row(raw: dict[str, str | None]) -> LocalizationResult:
         stage=Stage(row["stage"]),
         rounds=_integer(row["rounds"], "rounds"),
         landmarks_searched=_integer(row["landmarks_searched"], "landmarks_searched"),
+        descriptor_pairs=_integer(row.get("pairs") or "0", "pairs"),
         best_landmark_id=_integer(row["best_landmark"], "best_landmark")
         if row["best_landmark"]
         else None,

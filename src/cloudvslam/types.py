@@ -341,6 +341,8 @@ class TaskResult:
         landmarks_searched: Landmarks actually matched.
         error: Why the task failed, or None.
         retries: How many times it was re-sent to another worker.
+        pairs: Query-landmark descriptor pairs whose distance was computed (the matching
+            work: every pair for brute force, those sharing a vocabulary node otherwise).
     """
 
     part: int
@@ -352,6 +354,7 @@ class TaskResult:
     landmarks_searched: int = 0
     error: str | None = None
     retries: int = 0
+    pairs: int = 0
 
 
 # Per-frame processing stages timed in ``LocalizationResult.timings_ms`` (milliseconds).
@@ -408,6 +411,7 @@ class LocalizationResult:
     stage: Stage = Stage.NONE
     rounds: int = 0
     landmarks_searched: int = 0
+    descriptor_pairs: int = 0  # matching work, over the frame's tasks (TaskResult.pairs)
     best_landmark_id: int | None = None
     inliers: int = 0
     matches: int = 0

@@ -42,6 +42,8 @@ _MAP_FIELDS = (
     "descriptors",
     "points_world",
     "has_points",
+    "descriptor_nodes",
+    "node_centroids",
 )
 _ALIGNMENT = 64
 _SLOT_HEAD = struct.Struct("<QI")  # sequence, number of features

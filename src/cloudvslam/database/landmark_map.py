@@ -15,7 +15,12 @@ import numpy as np
 
 from cloudvslam.database.store import LandmarkDatabase
 from cloudvslam.errors import DatabaseError
+from cloudvslam.retrieval.vocabulary import Vocabulary
 from cloudvslam.types import DESCRIPTOR_BYTES, Camera, Features, Landmark
+
+MATCHING_LEVEL = 2
+"""Vocabulary-guided matching compares a query descriptor only with map descriptors in the
+tree nodes of this level nearest to it (with k = 10, about 100 nodes)."""
 
 
 @dataclass
@@ -33,6 +38,10 @@ class LandmarkMap:
         descriptors: (M, 32) uint8.
         points_world: (M, 3) float32, NaN rows where there is no depth.
         has_points: (L,) bool, whether the landmark came with depth.
+        descriptor_nodes: (M,) int32, the node of the database's vocabulary that each
+            descriptor reaches at ``MATCHING_LEVEL`` (an index into ``node_centroids``), which
+            vocabulary-guided matching compares within; empty without a vocabulary.
+        node_centroids: (N, 32) uint8 centroids of those nodes; empty without a vocabulary.
     """
 
     ids: np.ndarray
@@ -45,6 +54,10 @@ class LandmarkMap:
     descriptors: np.ndarray
     points_world: np.ndarray
     has_points: np.ndarray
+    descriptor_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    node_centroids: np.ndarray = field(
+        default_factory=lambda: np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
+    )
     _row_of: dict[int, int] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -96,9 +109,21 @@ class LandmarkMap:
 
     @classmethod
     def load(cls, path: Path) -> LandmarkMap:
-        """Read every landmark of a database file into memory."""
+        """Read every landmark of a database file into memory, with each descriptor's node of
+        the database's vocabulary (if it has one)."""
         with LandmarkDatabase(path) as database:
-            return cls.from_landmarks(database.iter_landmarks())
+            landmark_map = cls.from_landmarks(database.iter_landmarks())
+            vocabulary = database.vocabulary()
+        if vocabulary is not None:
+            landmark_map.descriptor_nodes, landmark_map.node_centroids = vocabulary_nodes(
+                landmark_map.descriptors, vocabulary
+            )
+        return landmark_map
+
+    @property
+    def has_vocabulary_nodes(self) -> bool:
+        """Whether vocabulary-guided matching can run on this map."""
+        return len(self.node_centroids) > 0 and len(self.descriptor_nodes) == len(self.descriptors)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -127,16 +152,26 @@ class LandmarkMap:
             descriptors (K, 32) uint8 (a view when the rows are consecutive) and (len(rows) + 1,)
             int64 offsets into it.
         """
+        selection, local = self._block(rows)
+        return self.descriptors[selection], local
+
+    def gather_nodes(self, rows: np.ndarray) -> np.ndarray:
+        """``descriptor_nodes`` of the given landmark rows, in ``gather``'s order."""
+        return self.descriptor_nodes[self._block(rows)[0]]
+
+    def _block(self, rows: np.ndarray) -> tuple[slice | np.ndarray, np.ndarray]:
+        """Which descriptor rows the landmark rows hold (a slice when consecutive), and the
+        block's (len(rows) + 1,) offsets."""
         starts, stops = self.offsets[rows], self.offsets[rows + 1]
         local = np.concatenate([[0], np.cumsum(stops - starts)]).astype(np.int64)
         if len(rows) and np.all(np.diff(rows) == 1):
-            return self.descriptors[starts[0] : stops[-1]], local
+            return slice(int(starts[0]), int(stops[-1])), local
         if not len(rows):
-            return self.descriptors[:0], local
+            return slice(0, 0), local
         index = np.concatenate(
             [np.arange(start, stop) for start, stop in zip(starts, stops, strict=True)]
         )
-        return self.descriptors[index], local
+        return index, local
 
     def landmark(self, landmark_id: int) -> Landmark:
         """A view of one landmark (arrays are slices of the map's arrays)."""
@@ -160,5 +195,22 @@ class LandmarkMap:
             self.keypoints_uv,
             self.descriptors,
             self.points_world,
+            self.descriptor_nodes,
         )
         return int(sum(array.nbytes for array in arrays))
+
+
+def vocabulary_nodes(
+    descriptors: np.ndarray, vocabulary: Vocabulary
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each descriptor's node at ``MATCHING_LEVEL`` (as an index into the returned centroids)
+    and the (N, 32) centroids of every node of that level.
+
+    Args:
+        descriptors: (M, 32) uint8.
+    """
+    level = min(MATCHING_LEVEL, vocabulary.depth)
+    nodes = vocabulary.nodes_at(level)
+    reached = vocabulary.descend(descriptors, level)
+    local = np.searchsorted(nodes, reached).astype(np.int32)
+    return local, np.ascontiguousarray(vocabulary.centroids[nodes])

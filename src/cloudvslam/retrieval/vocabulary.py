@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cloudvslam.kernels.probed import descend_tree
 from cloudvslam.types import DESCRIPTOR_BYTES
 
 logger = logging.getLogger(__name__)
@@ -53,13 +54,28 @@ class Vocabulary:
         Returns:
             (N,) int32 word ids.
         """
+        return self.word_of_node[self.descend(descriptors, self.depth)]
+
+    def descend(self, descriptors: np.ndarray, levels: int) -> np.ndarray:
+        """The node each descriptor reaches after ``levels`` steps down the tree (to the
+        nearest child, the first on a tie), stopping early at a leaf.
+
+        Args:
+            descriptors: (N, 32) uint8.
+
+        Returns:
+            (N,) int32 node ids, among ``nodes_at(levels)``.
+        """
         descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8)
-        words = np.empty(len(descriptors), dtype=np.int32)
+        compiled = descend_tree(descriptors, self.centroids, self.children, levels)
+        if compiled is not None:
+            return compiled
+        nodes = np.zeros(len(descriptors), dtype=np.int32)
         centroid_words = np.ascontiguousarray(self.centroids).view(np.uint64)
         for start in range(0, len(descriptors), _QUANTIZE_CHUNK):
             chunk = descriptors[start : start + _QUANTIZE_CHUNK].view(np.uint64)
             node = np.zeros(len(chunk), dtype=np.int32)
-            for _ in range(self.depth):
+            for _ in range(levels):
                 children = self.children[node]  # (n, k)
                 inner = children[:, 0] >= 0
                 if not inner.any():
@@ -73,8 +89,21 @@ class Vocabulary:
                 ).sum(axis=2, dtype=np.int32)
                 distances[candidates < 0] = 1 << 20
                 node[rows] = candidates[np.arange(len(rows)), np.argmin(distances, axis=1)]
-            words[start : start + len(chunk)] = self.word_of_node[node]
-        return words
+            nodes[start : start + len(chunk)] = node
+        return nodes
+
+    def nodes_at(self, levels: int) -> np.ndarray:
+        """Every node a descent of ``levels`` steps can end at (the nodes of that level and
+        the leaves above it), ascending."""
+        nodes = np.array([0], dtype=np.int32)
+        for _ in range(levels):
+            children = self.children[nodes]
+            inner = children[:, 0] >= 0
+            if not inner.any():
+                break
+            below = children[inner].ravel()
+            nodes = np.concatenate([nodes[~inner], below[below >= 0]])
+        return np.sort(nodes).astype(np.int32)
 
 
 def train_vocabulary(

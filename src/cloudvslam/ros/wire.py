@@ -21,7 +21,7 @@ Assignment (``CVQA``, master to all workers; each takes the entries with its id)
 Result (``CVQR``, one worker to the master, one message per task)::
 
     magic 4s | version u8 | session u64 | round u64 | worker u32 | part i32 | attempt u32
-    landmarks_searched u32 | matching_ms f64 | verification_ms f64
+    landmarks_searched u32 | matching_ms f64 | verification_ms f64 | pairs u64
     node_length u16 | node utf-8 | error_length u16 | error utf-8 (0xFFFF: no error)
     candidates u32 | candidates x (landmark_id i64 | inliers i32 | matches i32 | k u32
         | has_pose u8 | query_indices i32[k] | landmark_indices i32[k]
@@ -49,7 +49,7 @@ from cloudvslam.types import (
     TaskResult,
 )
 
-VERSION = 1
+VERSION = 2  # 2: results carry the descriptor pairs compared
 FEATURES_MAGIC = b"CVQF"
 ASSIGNMENT_MAGIC = b"CVQA"
 RESULT_MAGIC = b"CVQR"
@@ -58,7 +58,7 @@ _NO_ERROR = 0xFFFF
 _FEATURES_HEAD = struct.Struct("<4sBQQqqIIddddI")
 _ASSIGNMENT_HEAD = struct.Struct("<4sBQQI")
 _ENTRY_HEAD = struct.Struct("<IiII")
-_RESULT_HEAD = struct.Struct("<4sBQQIiIIdd")
+_RESULT_HEAD = struct.Struct("<4sBQQIiIIddQ")
 _CANDIDATE_HEAD = struct.Struct("<qiiIB")
 _LENGTH = struct.Struct("<H")
 _COUNT = struct.Struct("<I")
@@ -257,6 +257,7 @@ def encode_result(round_id: RoundId, worker: int, attempt: int, result: TaskResu
             result.landmarks_searched,
             result.matching_ms,
             result.verification_ms,
+            result.pairs,
         ),
         _LENGTH.pack(len(node)),
         node,
@@ -293,9 +294,19 @@ def decode_result(data: bytes, worker_label: str = "") -> WorkerResult:
         WireError: For a truncated or foreign record.
     """
     reader = _Reader(data, RESULT_MAGIC, "result")
-    (_, _, session, round_number, worker, part, attempt, searched, matching_ms, verification_ms) = (
-        reader.unpack(_RESULT_HEAD)
-    )
+    (
+        _,
+        _,
+        session,
+        round_number,
+        worker,
+        part,
+        attempt,
+        searched,
+        matching_ms,
+        verification_ms,
+        pairs,
+    ) = reader.unpack(_RESULT_HEAD)
     node = reader.text()
     (error_length,) = reader.unpack(_LENGTH)
     error = (
@@ -327,6 +338,7 @@ def decode_result(data: bytes, worker_label: str = "") -> WorkerResult:
         verification_ms=verification_ms,
         landmarks_searched=searched,
         error=error,
+        pairs=pairs,
     )
     return WorkerResult(RoundId(session, round_number), worker, attempt, result)
 

@@ -47,6 +47,7 @@ class SearchOutcome:
         stage: The last stage searched.
         rounds: Rounds run.
         landmarks_searched: Landmarks matched, over all rounds.
+        descriptor_pairs: Descriptor pairs compared, over all rounds.
         partial: Some part got no answer (deadline, or no worker).
         out_of_time: A round was not run for lack of time.
         retries: Parts re-sent to another worker.
@@ -59,6 +60,7 @@ class SearchOutcome:
     stage: Stage = Stage.NONE
     rounds: int = 0
     landmarks_searched: int = 0
+    descriptor_pairs: int = 0
     partial: bool = False
     out_of_time: bool = False
     retries: int = 0
@@ -149,6 +151,7 @@ class FrameSearch:
             timings["matching"] += result.matching_ms
             timings["verification"] += result.verification_ms
             outcome.landmarks_searched += result.landmarks_searched
+            outcome.descriptor_pairs += result.pairs
             candidates.extend(result.candidates)
             outcome.assignments.append(
                 f"{stage.value[0]}{result.part}:{result.worker}@{result.node}"

@@ -11,7 +11,8 @@ import numpy as np
 from cloudvslam.config import MatchSettings, SearchSettings, VerifySettings
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import CloudVslamError
-from cloudvslam.kernels import HammingKernel, make_kernel
+from cloudvslam.kernels import HammingKernel, Knn2Result, make_kernel
+from cloudvslam.kernels.probed import ProbedQuery, knn2_probed, nearest_nodes, probed_pairs
 from cloudvslam.matching import (
     Matches,
     covered_cells,
@@ -63,6 +64,10 @@ class TaskRunner:
         self.kernel = kernel or make_kernel(settings.match.kernel)
         self.worker = worker
         self.node = node
+        self.vocabulary_guided = (
+            settings.match.strategy == "vocabulary" and landmark_map.has_vocabulary_nodes
+        )
+        self._probes: tuple[bytes, ProbedQuery] | None = None  # the last query's
 
     def run(self, query: QueryFeatures, task: SearchTask) -> TaskResult:
         """Search one task. Known errors (an id this worker lacks) become ``TaskResult.error``."""
@@ -76,7 +81,7 @@ class TaskRunner:
         started = time.perf_counter()
         rows = self.map.rows(task.landmark_ids)
         descriptors, offsets = self.map.gather(rows)
-        knn = self.kernel.knn2(query.features.descriptors, descriptors, offsets)
+        knn, pairs = self._nearest(query, rows, descriptors, offsets)
         per_landmark: list[tuple[int, Matches]] = []
         for segment, row in enumerate(rows):
             matches = ratio_test(
@@ -89,6 +94,9 @@ class TaskRunner:
             )
             if match.mutual and len(matches):
                 matches = self._mutual(query, row, matches)
+                pairs += len(query.features) * int(
+                    self.map.offsets[row + 1] - self.map.offsets[row]
+                )
             per_landmark.append((int(row), matches))
         matched = time.perf_counter()
 
@@ -113,7 +121,33 @@ class TaskRunner:
             matching_ms=(matched - started) * 1e3,
             verification_ms=(finished - matched) * 1e3,
             landmarks_searched=len(rows),
+            pairs=pairs,
         )
+
+    def _nearest(
+        self, query: QueryFeatures, rows: np.ndarray, descriptors: np.ndarray, offsets: np.ndarray
+    ) -> tuple[Knn2Result, int]:
+        """The two nearest landmark descriptors of each query descriptor, per landmark: among
+        all of them (brute force), or in the query descriptor's nearest vocabulary nodes; and
+        how many pairs that compared."""
+        if not self.vocabulary_guided:
+            knn = self.kernel.knn2(query.features.descriptors, descriptors, offsets)
+            return knn, len(query.features) * len(descriptors)
+        probed, train_nodes = self._probed_query(query), self.map.gather_nodes(rows)
+        knn = knn2_probed(self.kernel, probed, descriptors, offsets, train_nodes)
+        return knn, probed_pairs(probed.nodes, train_nodes)
+
+    def _probed_query(self, query: QueryFeatures) -> ProbedQuery:
+        """The query's nearest vocabulary nodes, arranged for matching (kept for the tasks of
+        the same query)."""
+        descriptors = query.features.descriptors
+        if self._probes is None or self._probes[0] != descriptors.tobytes():
+            nodes = nearest_nodes(
+                descriptors, self.map.node_centroids, self.settings.match.vocabulary_probes
+            )
+            probed = ProbedQuery.build(descriptors, nodes, len(self.map.node_centroids))
+            self._probes = (descriptors.tobytes(), probed)
+        return self._probes[1]
 
     def _mutual(self, query: QueryFeatures, row: int, matches: Matches) -> Matches:
         start, stop = self.map.offsets[row], self.map.offsets[row + 1]

@@ -1,0 +1,171 @@
+"""Vocabulary-guided 2-NN: the node-by-node implementation over every kernel equals the numpy
+definition, which in turn equals brute force restricted by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from testing.requirements import skip_or_fail
+
+from cloudvslam.kernels import available_kernels, make_kernel
+from cloudvslam.kernels.probed import (
+    NO_NODE,
+    ProbedQuery,
+    knn2_probed,
+    knn2_probed_by_node,
+    nearest_nodes,
+    probed_pairs,
+    reference_knn2_probed,
+)
+
+
+def problem(seed: int, queries: int, sizes: list[int], nodes: int, probes: int, ties: bool):
+    rng = np.random.default_rng(seed)
+    train = rng.integers(0, 256, size=(sum(sizes), 32), dtype=np.uint8)
+    query = rng.integers(0, 256, size=(queries, 32), dtype=np.uint8)
+    if ties and len(train):
+        # Duplicated rows and queries equal to rows: equal distances everywhere.
+        train[1::3] = train[0]
+        query[::2] = train[rng.integers(0, len(train), size=len(query[::2]))]
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    train_nodes = rng.integers(0, nodes, size=len(train)).astype(np.int32)
+    query_nodes = np.array(
+        [rng.choice(nodes, size=min(probes, nodes), replace=False) for _ in range(queries)],
+        dtype=np.int32,
+    ).reshape(queries, min(probes, nodes))
+    if queries:
+        query_nodes[0, 1:] = NO_NODE  # a query that probes one node only
+    return query, query_nodes, train, offsets, train_nodes
+
+
+CASES = {
+    "plain": (0, 50, [40, 60, 1, 0, 33], 6, 2, False),
+    "ties": (1, 41, [30, 30, 7, 2], 4, 3, True),
+    "one node": (2, 17, [20, 5], 1, 1, True),
+    "many nodes": (3, 64, [100, 90, 80], 40, 5, False),
+    "no queries": (4, 0, [10, 10], 3, 2, False),
+    "no rows": (5, 9, [0, 0], 3, 2, False),
+}
+
+
+def brute_force_restricted(query, query_nodes, train, offsets, train_nodes):
+    """By hand: every (segment, query) pair scanned row by row, with the tie rule."""
+    segments, queries = len(offsets) - 1, len(query)
+    best = np.full((segments, queries), -1)
+    best_distance = np.full((segments, queries), 257)
+    second = np.full((segments, queries), 257)
+    bits_q = np.unpackbits(query, axis=1).astype(int)
+    bits_t = np.unpackbits(train, axis=1).astype(int)
+    for s in range(segments):
+        for q in range(queries):
+            wanted = set(query_nodes[q][query_nodes[q] >= 0].tolist())
+            distances = []
+            for row in range(offsets[s], offsets[s + 1]):
+                if train_nodes[row] in wanted:
+                    distance = int(np.sum(bits_q[q] != bits_t[row]))
+                    distances.append(distance)
+                    if distance < best_distance[s, q]:
+                        best[s, q], best_distance[s, q] = row, distance
+            if len(distances) >= 2:
+                second[s, q] = sorted(distances)[1]
+    return best, best_distance, second
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_the_numpy_definition_equals_a_restricted_scan(case):
+    inputs = problem(*CASES[case])
+    result = reference_knn2_probed(*inputs)
+    expected = brute_force_restricted(*inputs)
+    np.testing.assert_array_equal(result.best_index, expected[0])
+    np.testing.assert_array_equal(result.best_distance, expected[1])
+    np.testing.assert_array_equal(result.second_distance, expected[2])
+
+
+@pytest.mark.parametrize("kernel_name", available_kernels())
+@pytest.mark.parametrize("case", CASES)
+def test_node_by_node_over_every_kernel_equals_the_definition(kernel_name, case):
+    inputs = problem(*CASES[case])
+    expected = reference_knn2_probed(*inputs)
+    result = knn2_probed_by_node(make_kernel(kernel_name), *inputs)
+    for name in ("best_index", "best_distance", "second_distance"):
+        np.testing.assert_array_equal(getattr(result, name), getattr(expected, name), name)
+
+
+def test_nearest_nodes_are_ordered_by_distance_then_index():
+    centroids = np.zeros((5, 32), dtype=np.uint8)
+    centroids[1, 0] = 0b1  # distance 1 from a zero descriptor
+    centroids[2, 0] = 0b11  # 2
+    centroids[3, 0] = 0b1  # 1, a tie with centroid 1
+    centroids[4, :] = 255  # 256
+    query = np.zeros((1, 32), dtype=np.uint8)
+    assert nearest_nodes(query, centroids, 4).tolist() == [[0, 1, 3, 2]]
+    assert nearest_nodes(query, centroids[:2], 3).tolist() == [[0, 1, NO_NODE]]
+
+
+def test_the_compiled_path_is_built_and_equals_the_definition():
+    from cloudvslam.kernels import probed
+
+    if probed._probed is None:
+        skip_or_fail("the vocabulary-guided kernel (cloudvslam.kernels._probed) is not built")
+    for case in CASES.values():
+        query, query_nodes, train, offsets, train_nodes = problem(*case)
+        expected = reference_knn2_probed(query, query_nodes, train, offsets, train_nodes)
+        prepared = ProbedQuery.build(query, query_nodes, case[3])
+        result = knn2_probed(make_kernel("numpy"), prepared, train, offsets, train_nodes)
+        for name in ("best_index", "best_distance", "second_distance"):
+            np.testing.assert_array_equal(getattr(result, name), getattr(expected, name), name)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_the_pairs_counted_are_the_pairs_a_restricted_scan_compares(case):
+    query, query_nodes, train, _, train_nodes = problem(*CASES[case])
+    by_hand = sum(
+        int(train_nodes[row] in set(query_nodes[q][query_nodes[q] >= 0].tolist()))
+        for q in range(len(query))
+        for row in range(len(train))
+    )
+    assert probed_pairs(query_nodes, train_nodes) == by_hand
+
+
+def test_the_compiled_tree_descent_equals_numpy(monkeypatch):
+    from cloudvslam.kernels import probed
+    from cloudvslam.retrieval import train_vocabulary
+
+    if probed._probed is None:
+        skip_or_fail("the vocabulary-guided kernel (cloudvslam.kernels._probed) is not built")
+    rng = np.random.default_rng(5)
+    vocabulary = train_vocabulary(rng.integers(0, 256, (3000, 32), dtype=np.uint8), 4, 3)
+    descriptors = rng.integers(0, 256, (500, 32), dtype=np.uint8)
+    descriptors[:40] = vocabulary.centroids[1:41]  # on centroids: ties between siblings
+    compiled = {levels: vocabulary.descend(descriptors, levels) for levels in range(5)}
+    monkeypatch.setattr(probed, "_probed", None)
+    for levels, nodes in compiled.items():
+        np.testing.assert_array_equal(nodes, vocabulary.descend(descriptors, levels))
+
+
+STRESS = {
+    "partial blocks": (10, 13, [9, 17, 1, 40], 3, 2, True),
+    "large": (11, 300, [500, 700, 0, 3, 1200], 50, 8, False),
+    "ties everywhere": (12, 64, [64, 64, 64], 2, 2, True),
+    "a block per query": (13, 7, [33, 8, 9], 7, 7, True),
+}
+
+
+@pytest.mark.parametrize("scan", ["auto", "popcnt"])
+@pytest.mark.parametrize("case", {**CASES, **STRESS})
+def test_each_compiled_scan_equals_the_definition(case, scan, monkeypatch):
+    """The AVX2 scan (where the CPU has it) and the scalar one (with the native path forced
+    to popcnt, as CLOUDVSLAM_NATIVE_PATH does for the whole matching)."""
+    from cloudvslam.kernels import probed
+
+    if probed._probed is None:
+        skip_or_fail("the vocabulary-guided kernel (cloudvslam.kernels._probed) is not built")
+    if scan != "auto":
+        monkeypatch.setenv("CLOUDVSLAM_NATIVE_PATH", scan)
+    parameters = {**CASES, **STRESS}[case]
+    query, query_nodes, train, offsets, train_nodes = problem(*parameters)
+    expected = reference_knn2_probed(query, query_nodes, train, offsets, train_nodes)
+    prepared = ProbedQuery.build(query, query_nodes, parameters[3])
+    result = knn2_probed(make_kernel("numpy"), prepared, train, offsets, train_nodes)
+    for name in ("best_index", "best_distance", "second_distance"):
+        np.testing.assert_array_equal(getattr(result, name), getattr(expected, name), name)
