@@ -8,6 +8,7 @@ projection (R. Mur-Artal et al., IEEE T-RO 2015).
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -17,6 +18,11 @@ from scipy.spatial import cKDTree
 
 from cloudvslam.geometry import invert_pose, pose_from_rt
 from cloudvslam.types import Camera, Features, Landmark
+
+try:
+    from cloudvslam import _pose_kernels  # type: ignore[attr-defined]  # C extension, no stub
+except ImportError:  # optional: absent where it could not be compiled
+    _pose_kernels = None
 
 PNP_SOLVERS = {
     "ap3p": cv2.SOLVEPNP_AP3P,
@@ -287,9 +293,7 @@ def refine_pose(
         translation,
     )
     best = pose_from_rt(cv2.Rodrigues(rotation_vector)[0], translation)
-    best_count = int(
-        reprojection_inliers(seed_points, seed_uv, best, camera, reprojection_px).sum()
-    )
+    best_count = int(_refinement_inliers(seed_points, seed_uv, best, camera, reprojection_px).sum())
     if matcher is None:
         map_points, map_descriptors, _ = stack_landmark_points(landmarks)
         matcher = GuidedMatcher(query, camera, map_points, map_descriptors)
@@ -301,7 +305,7 @@ def refine_pose(
         image_uv = query.keypoints_uv[query_rows].astype(np.float64)
         if len(points) < 6:
             break
-        inliers = reprojection_inliers(points, image_uv, best, camera, reprojection_px)
+        inliers = _refinement_inliers(points, image_uv, best, camera, reprojection_px)
         if inliers.sum() <= best_count:
             break
         rotation_vector = cv2.Rodrigues(best[:3, :3])[0]
@@ -310,13 +314,49 @@ def refine_pose(
             points[inliers], image_uv[inliers], matrix, None, rotation_vector, translation
         )
         candidate = pose_from_rt(cv2.Rodrigues(rotation_vector)[0], translation)
-        count = int(
-            reprojection_inliers(points, image_uv, candidate, camera, reprojection_px).sum()
-        )
+        count = int(_refinement_inliers(points, image_uv, candidate, camera, reprojection_px).sum())
         if count < best_count:
             break
         best, best_count = candidate, count
     return PoseEstimate(invert_pose(best), best_count)
+
+
+def _project_native(
+    points_world: np.ndarray, cam_from_world: np.ndarray, camera: Camera
+) -> tuple[np.ndarray, np.ndarray]:
+    """``project_points`` in C (the same operations; no BLAS call for a product this small)."""
+    assert _pose_kernels is not None
+    projected = np.empty((len(points_world), 2))
+    in_front = np.empty(len(points_world), dtype=bool)
+    _pose_kernels.project_points(
+        np.ascontiguousarray(points_world, dtype=np.float64),
+        np.ascontiguousarray(cam_from_world, dtype=np.float64),
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        projected,
+        in_front,
+    )
+    return projected, in_front
+
+
+def _refinement_inliers(
+    points_world: np.ndarray,
+    image_uv: np.ndarray,
+    cam_from_world: np.ndarray,
+    camera: Camera,
+    threshold_px: float,
+) -> np.ndarray:
+    """``reprojection_inliers`` for ``refine_pose``: the projection in C where it is built,
+    the error as ``np.linalg.norm`` computes it (``reprojection_inliers`` itself stays as it
+    is: the search's verification uses it)."""
+    if _pose_kernels is None:
+        return reprojection_inliers(points_world, image_uv, cam_from_world, camera, threshold_px)
+    projected, in_front = _project_native(points_world, cam_from_world, camera)
+    offsets = projected - image_uv
+    error = np.sqrt(offsets[:, 0] * offsets[:, 0] + offsets[:, 1] * offsets[:, 1])
+    return in_front & (error < threshold_px)
 
 
 def stack_landmark_points(landmarks: Sequence[Landmark]) -> tuple[np.ndarray, np.ndarray, int]:
@@ -344,10 +384,17 @@ class GuidedMatcher:
     descriptor space (then the lowest point row).
 
     A frame's pose is refined in several rounds that move the projections by a pixel or two,
-    so the nearest-keypoint search (a k-d tree) runs once: it keeps each point's
-    ``neighbours + spare`` nearest keypoints within ``radius + margin`` of its projection,
-    and their descriptor distances; a later round only re-measures pixel distances to those
-    candidates. When any projection moves by more than the margin, the search runs again.
+    so the nearest-keypoint search runs once: it keeps each point's ``neighbours + spare``
+    nearest keypoints within ``radius + margin`` of its projection, and their descriptor
+    distances; a later round only re-projects those points and re-measures pixel distances
+    to their candidates. When any projection moves by more than the margin, the search runs
+    again.
+
+    The search and the choice run in C (``pose_kernels.c``: a grid of the keypoints instead
+    of the k-d tree) where the extension is built, else in numpy; both give the k-d tree's
+    answer. Keypoints at the very same distance from a projection (ORB puts some keypoints
+    at one position) are ordered by the k-d tree's traversal, so the rows where that happens
+    are asked of the k-d tree itself.
 
     Args:
         query: The query's features (undistorted keypoints).
@@ -358,6 +405,8 @@ class GuidedMatcher:
 
     MARGIN_PX = 6.0
     SPARE = 4
+    # The C search's code path: "auto" (AVX2 where the CPU has it), "avx2" or "portable".
+    SEARCH_PATH = "auto"
 
     def __init__(
         self, query: Features, camera: Camera, points: np.ndarray, words: np.ndarray
@@ -365,11 +414,17 @@ class GuidedMatcher:
         self.query = query
         self.camera = camera
         self.points = points
-        self.words = words
-        self._tree = cKDTree(query.keypoints_uv) if len(query) else None
-        self._query_uv = np.asarray(query.keypoints_uv, dtype=np.float64)
-        self._query_words = query.descriptors.view(np.uint64)
-        self._cache: tuple | None = None  # radius, rows, projected, candidates, hamming
+        self.words = np.ascontiguousarray(words)
+        self._keypoints = _QueryKeypoints(query)
+        self._cache: _Candidates | None = None
+
+    def with_points(self, points: np.ndarray, words: np.ndarray) -> GuidedMatcher:
+        """A matcher of other map points against the same query (sharing its keypoint
+        index)."""
+        matcher = copy.copy(self)
+        matcher.points, matcher.words = points, np.ascontiguousarray(words)
+        matcher._cache = None
+        return matcher
 
     def match(
         self,
@@ -387,35 +442,55 @@ class GuidedMatcher:
             max_distance: Largest Hamming distance of a match.
             neighbours: Query keypoints considered per point (the nearest within the radius).
         """
-        empty = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        if self._tree is None or not len(self.points):
-            return empty
-        projected, in_front = self._project(cam_from_world)
+        if not len(self._keypoints.uv) or not len(self.points):
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         cache = self._cache
-        if cache is not None and cache[0] == (radius_px, neighbours):
-            rows = cache[1]
-            moved = np.abs(projected[rows] - cache[2]).max(initial=0.0)
-            if not np.all(in_front[rows]) or moved > self.MARGIN_PX:
-                cache = None
-        else:
-            cache = None
-        if cache is None:
-            cache = self._search(projected, in_front, radius_px, neighbours)
+        projected = None
+        if cache is not None and cache.key == (radius_px, neighbours):
+            projected, in_front = self._project(cache.points, cam_from_world)
+            moved = np.abs(projected - cache.projected).max(initial=0.0)
+            if not np.all(in_front) or moved > self.MARGIN_PX:
+                projected = None
+        if projected is None:
+            projected_all, in_front_all = self._project(self.points, cam_from_world)
+            cache = self._search(projected_all, in_front_all, radius_px, neighbours)
             self._cache = cache
-        _, rows, _, candidates, hamming = cache
+            projected = cache.projected
+        assert cache is not None
+        if _pose_kernels is not None and max_distance < _NO_MATCH:
+            return self._select_native(cache, projected, radius_px, max_distance)
+        return self._select(cache, projected, radius_px, max_distance)
+
+    def _project(
+        self, points: np.ndarray, cam_from_world: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``project_points``, in C where it is built."""
+        if _pose_kernels is None:
+            return project_points(points, cam_from_world, self.camera)
+        return _project_native(points, cam_from_world, self.camera)
+
+    def _select(
+        self, cache: _Candidates, projected: np.ndarray, radius_px: float, max_distance: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The choice among the candidates, in numpy."""
+        rows, candidates, hamming = cache.rows, cache.candidates, cache.hamming
         camera = self.camera
-        inside = (projected[rows, 0] >= 0) & (projected[rows, 0] < camera.width)
-        inside &= (projected[rows, 1] >= 0) & (projected[rows, 1] < camera.height)
+        inside = (projected[:, 0] >= 0) & (projected[:, 0] < camera.width)
+        inside &= (projected[:, 1] >= 0) & (projected[:, 1] < camera.height)
         # Pixel distances to the candidates now; those beyond the radius drop out. The best
         # descriptor wins, the nearer keypoint on a tie (distance / (2 radius) < 1).
-        offsets = self._query_uv[candidates] - projected[rows][:, None, :]
+        offsets = self._keypoints.uv[candidates] - projected[:, None, :]
         distance = np.hypot(offsets[..., 0], offsets[..., 1])
         usable = (candidates >= 0) & (distance <= radius_px) & inside[:, None]
         score = np.where(usable, hamming + distance / (2.0 * radius_px), np.inf)
         choice = np.argmin(score, axis=1)
         picked = np.arange(len(rows))
-        best_hamming = np.where(np.isfinite(score[picked, choice]), hamming[picked, choice], 10_000)
-        query_index = candidates[picked, choice]
+        finite = np.isfinite(score[picked, choice])
+        best_hamming = np.where(finite, hamming[picked, choice], _NO_MATCH)
+        # A row without a keypoint in reach (kept only when max_distance admits "none")
+        # takes its nearest keypoint, as argmin over all-inf scores picks the first column
+        # of candidates in distance order.
+        query_index = np.where(finite, candidates[picked, choice], cache.nearest)
         keep = best_hamming <= max_distance
         point_rows, best_hamming, query_index = rows[keep], best_hamming[keep], query_index[keep]
         # Each query keypoint is used once: the closest descriptor wins, then the lowest row.
@@ -425,34 +500,169 @@ class GuidedMatcher:
         chosen = np.sort(order[first])
         return point_rows[chosen].astype(np.int64), query_index[chosen].astype(np.int64)
 
-    def _project(self, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return project_points(self.points, cam_from_world, self.camera)
+    def _select_native(
+        self, cache: _Candidates, projected: np.ndarray, radius_px: float, max_distance: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``_select`` in C (the same operations, in one pass)."""
+        assert _pose_kernels is not None
+        point_rows = np.empty(len(cache.rows), dtype=np.int64)
+        query_rows = np.empty(len(cache.rows), dtype=np.int64)
+        count = _pose_kernels.guided_select(
+            np.ascontiguousarray(projected),
+            cache.candidates,
+            cache.hamming,
+            cache.rows,
+            self._keypoints.uv,
+            float(radius_px),
+            int(max_distance),
+            float(self.camera.width),
+            float(self.camera.height),
+            point_rows,
+            query_rows,
+        )
+        return point_rows[:count], query_rows[:count]
 
     def _search(
         self, projected: np.ndarray, in_front: np.ndarray, radius_px: float, neighbours: int
-    ) -> tuple:
-        """The k-d tree search: candidates (R, k) (-1: none) and their Hamming distances of
-        the points (R,) that project near the image."""
-        assert self._tree is not None
-        camera, margin = self.camera, self.MARGIN_PX
-        near_image = in_front & (projected[:, 0] >= -margin)
-        near_image &= projected[:, 0] < camera.width + margin
-        near_image &= (projected[:, 1] >= -margin) & (projected[:, 1] < camera.height + margin)
-        rows = np.nonzero(near_image)[0]
-        k = min(neighbours + self.SPARE, len(self._query_words))
-        _, nearest = self._tree.query(projected[rows], k=k, distance_upper_bound=radius_px + margin)
-        nearest = np.asarray(nearest).reshape(len(rows), k)
-        found = nearest < len(self._query_words)  # missing neighbours come as n
-        # Points without a keypoint near them cannot match in any later round either.
-        any_found = found.any(axis=1)
-        rows, nearest, found = rows[any_found], nearest[any_found], found[any_found]
-        candidates = np.where(found, nearest, -1)
-        hamming = np.full((len(rows), k), 10_000, dtype=np.int32)
+    ) -> _Candidates:
+        """The nearest-keypoint search over all points: candidates (R, k) (-1: none) and
+        their Hamming distances, of the points (R,) that project near the image and have a
+        keypoint near them (the others cannot match in any later round either)."""
+        k = min(neighbours + self.SPARE, len(self._keypoints.uv))
+        bound = radius_px + self.MARGIN_PX
+        if _pose_kernels is not None and k <= _MAX_NATIVE_NEIGHBOURS:
+            rows, candidates, hamming, nearest = self._search_native(projected, in_front, bound, k)
+        else:
+            camera, margin = self.camera, self.MARGIN_PX
+            near_image = in_front & (projected[:, 0] >= -margin)
+            near_image &= projected[:, 0] < camera.width + margin
+            near_image &= (projected[:, 1] >= -margin) & (projected[:, 1] < camera.height + margin)
+            rows = np.nonzero(near_image)[0]
+            candidates, hamming = self._tree_candidates(rows, projected[rows], bound, k)
+            any_found = (candidates >= 0).any(axis=1)
+            rows, candidates, hamming = rows[any_found], candidates[any_found], hamming[any_found]
+            nearest = candidates[:, 0]
+        points = np.ascontiguousarray(self.points[rows])
+        return _Candidates(
+            (radius_px, neighbours), rows, points, projected[rows], candidates, hamming, nearest
+        )
+
+    def _search_native(
+        self, projected: np.ndarray, in_front: np.ndarray, bound: float, k: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The search in C, each row's candidates by Hamming distance (stably: the choice
+        picks the same), and each row's nearest keypoint; rows where keypoints at equal
+        distances make the k-d tree's order matter are asked of the k-d tree."""
+        assert _pose_kernels is not None
+        count = len(self.points)
+        rows = np.empty(count, dtype=np.int64)
+        candidates = np.empty((count, k), dtype=np.int64)
+        hamming = np.empty((count, k), dtype=np.int32)
+        nearest = np.empty(count, dtype=np.int64)
+        tied = np.empty(count, dtype=bool)
+        found = _pose_kernels.guided_search(
+            np.ascontiguousarray(projected),
+            np.ascontiguousarray(in_front),
+            self._keypoints.uv,
+            self._keypoints.words,
+            self.words,
+            float(self.camera.width),
+            float(self.camera.height),
+            self.MARGIN_PX,
+            float(bound),
+            k,
+            rows,
+            candidates,
+            hamming,
+            nearest,
+            tied,
+            self.SEARCH_PATH,
+        )
+        rows, candidates, hamming, nearest, tied = (
+            rows[:found],
+            candidates[:found],
+            hamming[:found],
+            nearest[:found],
+            tied[:found],
+        )
+        if tied.any():
+            tied_rows = rows[tied]
+            tree_candidates = self._tree_nearest(projected[tied_rows], bound, k)
+            nearest[tied] = tree_candidates[:, 0]
+            tree_hamming = np.empty(tree_candidates.shape, dtype=np.int32)
+            _pose_kernels.guided_rank(
+                tree_candidates, tied_rows, self._keypoints.words, self.words, tree_hamming
+            )
+            candidates[tied], hamming[tied] = tree_candidates, tree_hamming
+        return rows, candidates, hamming, nearest
+
+    def _tree_nearest(self, projected: np.ndarray, bound: float, k: int) -> np.ndarray:
+        """(R, k) int64 the k-d tree's k nearest keypoints closer than ``bound`` to (R, 2)
+        projections, nearest first (-1: none)."""
+        keypoints = self._keypoints
+        _, nearest = keypoints.tree().query(projected, k=k, distance_upper_bound=bound)
+        nearest = np.asarray(nearest, dtype=np.int64).reshape(len(projected), k)
+        return np.where(nearest < len(keypoints.uv), nearest, -1)  # missing ones come as n
+
+    def _tree_candidates(
+        self, rows: np.ndarray, projected: np.ndarray, bound: float, k: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The k-d tree's k nearest keypoints closer than ``bound`` to (R, 2) projections of
+        the points ``rows``: (R, k) keypoints (-1: none) and their Hamming distances."""
+        keypoints = self._keypoints
+        candidates = self._tree_nearest(projected, bound, k)
+        found = candidates >= 0
+        hamming = np.full((len(rows), k), _NO_MATCH, dtype=np.int32)
         slot_rows, slot_columns = np.nonzero(found)
         hamming[slot_rows, slot_columns] = np.bitwise_count(
             np.bitwise_xor(
-                self._query_words[candidates[slot_rows, slot_columns]],
+                keypoints.words[candidates[slot_rows, slot_columns]],
                 self.words[rows[slot_rows]],
             )
         ).sum(axis=1, dtype=np.int32)
-        return (radius_px, neighbours), rows, projected[rows].copy(), candidates, hamming
+        return candidates, hamming
+
+
+# The Hamming distance of "no candidate"; any real one is at most 256.
+_NO_MATCH = 10_000
+_MAX_NATIVE_NEIGHBOURS = 64
+
+
+class _QueryKeypoints:
+    """A query's keypoints as the guided matchers of its frame search them: float64 pixels,
+    descriptor words, and a k-d tree built on first use."""
+
+    def __init__(self, query: Features) -> None:
+        self.uv = np.ascontiguousarray(query.keypoints_uv, dtype=np.float64)
+        self.words = np.ascontiguousarray(query.descriptors).view(np.uint64)
+        self._source = query.keypoints_uv
+        self._tree: cKDTree | None = None
+
+    def tree(self) -> cKDTree:
+        if self._tree is None:
+            self._tree = cKDTree(self._source)
+        return self._tree
+
+
+@dataclass
+class _Candidates:
+    """What a guided matcher's search found, for its later rounds.
+
+    Attributes:
+        key: (radius, neighbours) the search ran with.
+        rows: (R,) int64 points with a keypoint near their projection.
+        points: (R, 3) those points.
+        projected: (R, 2) where they projected at the search.
+        candidates: (R, k) int64 their nearest keypoints (-1: none), nearest first, or (from
+            the C search) by descriptor distance, stably: the choice is the same.
+        hamming: (R, k) int32 the descriptor distances to those (10,000: none).
+        nearest: (R,) int64 the nearest keypoint of each.
+    """
+
+    key: tuple[float, int]
+    rows: np.ndarray
+    points: np.ndarray
+    projected: np.ndarray
+    candidates: np.ndarray
+    hamming: np.ndarray
+    nearest: np.ndarray

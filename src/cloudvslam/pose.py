@@ -120,6 +120,9 @@ class PoseEstimator:
         self.reprojection_px = reprojection_px
         self._track: deque[_Tracked] = deque(maxlen=2)
         self._last_frame: _PreviousFrame | None = None
+        # The helpers' stacked points of the last frame: consecutive frames often have the
+        # same best landmarks (the map does not change under an estimator).
+        self._stacked: tuple[tuple[int, ...], np.ndarray, np.ndarray] | None = None
 
     @property
     def needs_depth(self) -> bool:
@@ -166,7 +169,7 @@ class PoseEstimator:
             if helper.points_world is not None
         ]
         # One guided matcher over the helpers' points serves every refinement of the frame.
-        matcher = GuidedMatcher(query.features, query.camera, *stack_landmark_points(helpers)[:2])
+        matcher = GuidedMatcher(query.features, query.camera, *self._stacked_points(helpers))
         estimate = refine_pose(
             query.features,
             query.camera,
@@ -194,6 +197,15 @@ class PoseEstimator:
             previous,
         )
         return invert_pose(cam_from_world), PoseSource.RGBD
+
+    def _stacked_points(self, helpers: Sequence[Landmark]) -> tuple[np.ndarray, np.ndarray]:
+        """``stack_landmark_points`` of the helpers (points and descriptor words), kept for
+        the next frame with the same helpers."""
+        key = tuple(helper.id for helper in helpers)
+        if self._stacked is None or self._stacked[0] != key:
+            points, words, _ = stack_landmark_points(helpers)
+            self._stacked = (key, points, words)
+        return self._stacked[1], self._stacked[2]
 
     def _prediction(self, timestamp_ns: int) -> np.ndarray | None:
         """The constant-velocity prediction of ``world_from_cam`` from the last two RGB-D
@@ -229,9 +241,7 @@ class PoseEstimator:
         settings = self.settings
         radius, max_distance = settings.guided_radius_px, settings.guided_max_distance
         previous_matcher = (
-            None
-            if previous is None
-            else GuidedMatcher(query.features, query.camera, previous.points_world, previous.words)
+            None if previous is None else matcher.with_points(previous.points_world, previous.words)
         )
         matched_before = 0
         last_round = None

@@ -28,9 +28,18 @@ import numpy as np
 
 from cloudvslam.types import Camera, CameraRig
 
+try:
+    from cloudvslam import _pose_kernels  # type: ignore[attr-defined]  # C extension, no stub
+except ImportError:  # optional: absent where it could not be compiled
+    _pose_kernels = None
+
 
 class DepthRegistration:
     """Registers depth maps of one fixed rig; the depth camera's rays are computed once.
+
+    The z-buffer runs in C (``pose_kernels.c``, one pass, the numpy code's float32
+    operations in its order: the same map bit for bit) where the extension is built, else
+    in numpy.
 
     Args:
         depth_camera: Intrinsics of the depth image (its width and height must match the
@@ -78,13 +87,34 @@ class DepthRegistration:
         Raises:
             ValueError: If the depth map's size is not the depth camera's.
         """
-        depth_camera, color_camera = self.depth_camera, self.color_camera
+        depth_camera = self.depth_camera
         if depth_m.shape != (depth_camera.height, depth_camera.width):
             raise ValueError(
                 f"depth map is {depth_m.shape[1]}x{depth_m.shape[0]}, the depth camera "
                 f"{depth_camera.width}x{depth_camera.height}"
             )
-        z = np.asarray(depth_m, dtype=np.float32)
+        if _pose_kernels is not None:
+            return self._register_native(np.ascontiguousarray(depth_m, dtype=np.float32))
+        return self._register_numpy(np.asarray(depth_m, dtype=np.float32))
+
+    def _register_native(self, depth_m: np.ndarray) -> np.ndarray:
+        """``register`` in C: the numpy code's float32 operations in its order, one pass."""
+        assert _pose_kernels is not None
+        color_camera = self.color_camera
+        registered = np.empty((color_camera.height, color_camera.width), dtype=np.float32)
+        _pose_kernels.register_depth(
+            depth_m,
+            *self._direction,
+            tuple(float(value) for value in self._translation),
+            (color_camera.fx, color_camera.fy, color_camera.cx, color_camera.cy),
+            color_camera.width,
+            color_camera.height,
+            registered,
+        )
+        return registered
+
+    def _register_numpy(self, z: np.ndarray) -> np.ndarray:
+        color_camera = self.color_camera
         with np.errstate(invalid="ignore"):
             z = np.where(np.isfinite(z) & (z > 0), z, np.float32(np.nan))
         direction, translation = self._direction, self._translation

@@ -13,6 +13,7 @@ depth counts less than a near one's. The refinement is Gauss-Newton with Huber w
 C. Kerl et al., "Robust Odometry Estimation for RGB-D Cameras", ICRA 2013).
 
 All functions are pure: arrays in, arrays out; poses are ``cam_from_world`` (4, 4) float64.
+The refinement's iterations run in C (``pose_kernels.c``) where the extension is built.
 """
 
 from __future__ import annotations
@@ -24,6 +25,11 @@ import numpy as np
 
 from cloudvslam.geometry import align_rigid, invert_pose, pose_from_rt
 from cloudvslam.types import Camera
+
+try:
+    from cloudvslam import _pose_kernels  # type: ignore[attr-defined]  # C extension, no stub
+except ImportError:  # optional: absent where it could not be compiled
+    _pose_kernels = None
 
 # Depth noise model sigma(z) = DEPTH_SIGMA_BASE_M + DEPTH_SIGMA_QUADRATIC * z**2 (metres):
 # Khoshelham and Elberink (2012) for the Kinect v1, plus a floor for quantisation and for the
@@ -243,73 +249,27 @@ def refine_rgbd(
         The refined pose and its inlier masks. The initial pose is returned unchanged when
         fewer than 6 correspondences lie in front of the camera.
     """
-    points_world = np.asarray(points_world, dtype=np.float64)
-    keypoints_uv = np.asarray(keypoints_uv, dtype=np.float64)
+    points_world = np.ascontiguousarray(points_world, dtype=np.float64)
+    keypoints_uv = np.ascontiguousarray(keypoints_uv, dtype=np.float64)
     measured = np.asarray(keypoint_depth_m, dtype=np.float64)
-    usable = np.isfinite(points_world).all(axis=1)
-    has_depth = usable & np.isfinite(measured) & (depth_weight > 0)
-    depth_scale = np.where(has_depth, depth_weight / depth_sigma_m(np.nan_to_num(measured)), 0.0)
     measured_or_zero = np.nan_to_num(measured)
+    usable = _finite_rows(points_world)
+    has_depth = usable & np.isfinite(measured) & (depth_weight > 0)
+    depth_scale = np.where(has_depth, depth_weight / depth_sigma_m(measured_or_zero), 0.0)
     row_weights = np.ones(len(points_world)) if weights is None else np.asarray(weights, float)
-    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
-    pose = np.array(cam_from_world, dtype=np.float64)
-    steps = 0
-    for _ in range(iterations):
-        points_cam = points_world @ pose[:3, :3].T + pose[:3, 3]
-        front = usable & (points_cam[:, 2] > 1e-3)
-        if front.sum() < 6:
-            break
-        x, y, z = points_cam[front].T
-        inverse = 1.0 / z
-        a, b = fx * inverse, fy * inverse
-        c, e = -a * x * inverse, -b * y * inverse
-        rows_uv = keypoints_uv[front]
-        residual_u = (fx * x * inverse + cx - rows_uv[:, 0]) / pixel_sigma
-        residual_v = (fy * y * inverse + cy - rows_uv[:, 1]) / pixel_sigma
-        scale_z = depth_scale[front]
-        residual_z = (z - measured_or_zero[front]) * scale_z
-        # Jacobians of (u, v, z) with respect to a left perturbation exp([omega, t]) of
-        # cam_from_world (d point = omega x point + t): d/d omega = point x (d/d point).
-        count = len(z)
-        jacobian_u = np.empty((count, 6))
-        jacobian_u[:, 0], jacobian_u[:, 1], jacobian_u[:, 2] = y * c, z * a - x * c, -y * a
-        jacobian_u[:, 3], jacobian_u[:, 4], jacobian_u[:, 5] = a, 0.0, c
-        jacobian_v = np.empty((count, 6))
-        jacobian_v[:, 0], jacobian_v[:, 1], jacobian_v[:, 2] = y * e - z * b, -x * e, x * b
-        jacobian_v[:, 3], jacobian_v[:, 4], jacobian_v[:, 5] = 0.0, b, e
-        jacobian_z = np.zeros((count, 6))
-        jacobian_z[:, 0], jacobian_z[:, 1], jacobian_z[:, 5] = y, -x, 1.0
-        # Huber weights: a match is downweighted by its reprojection error as a whole.
-        pixel_error = np.hypot(residual_u, residual_v)
-        weight_uv = np.where(pixel_error <= huber, 1.0, huber / np.maximum(pixel_error, 1e-12))
-        magnitude_z = np.abs(residual_z)
-        weight_z = np.where(magnitude_z <= huber, 1.0, huber / np.maximum(magnitude_z, 1e-12))
-        weight_uv = weight_uv * row_weights[front] / pixel_sigma**2
-        weight_z = weight_z * row_weights[front] * scale_z**2
-        weighted_u = jacobian_u * weight_uv[:, None]
-        weighted_v = jacobian_v * weight_uv[:, None]
-        weighted_z = jacobian_z * weight_z[:, None]
-        normal = weighted_u.T @ jacobian_u + weighted_v.T @ jacobian_v + weighted_z.T @ jacobian_z
-        # The weights hold both factors of 1 / sigma: the residuals enter unscaled.
-        gradient = (
-            weighted_u.T @ (residual_u * pixel_sigma)
-            + weighted_v.T @ (residual_v * pixel_sigma)
-            + weighted_z.T @ (z - measured_or_zero[front])
-        )
-        if prior is not None:
-            prior_normal, prior_gradient = _prior_terms(pose, prior)
-            normal = normal + prior_normal
-            gradient = gradient + prior_gradient
-        try:
-            step = -np.linalg.solve(normal + 1e-9 * np.eye(6), gradient)
-        except np.linalg.LinAlgError:
-            break
-        update = pose_from_rt(cv2.Rodrigues(step[:3].reshape(3, 1))[0], step[3:])
-        pose = update @ pose
-        steps += 1
-        if np.linalg.norm(step[:3]) < tolerance and np.linalg.norm(step[3:]) < tolerance:
-            break
-    points_cam = points_world @ pose[:3, :3].T + pose[:3, 3]
+    system = _RgbdSystem(
+        points_world,
+        keypoints_uv,
+        measured_or_zero,
+        depth_scale,
+        row_weights,
+        usable,
+        camera,
+        pixel_sigma,
+        huber,
+    )
+    pose, steps = system.refine(cam_from_world, iterations, tolerance, prior)
+    points_cam = _camera_points(points_world, pose)
     front = usable & (points_cam[:, 2] > 1e-3)
     safe = np.where(front, points_cam[:, 2], 1.0)
     projected = np.column_stack(
@@ -326,6 +286,189 @@ def refine_rgbd(
             & (np.abs(points_cam[:, 2] - measured) < inlier_sigmas * depth_sigma_m(measured))
         )
     return RefinedPose(pose, reprojection, depth_ok, steps)
+
+
+def _finite_rows(points: np.ndarray) -> np.ndarray:
+    """(N,) whether each row of (N, 3) points is finite (column by column: a reduction along
+    the short axis is slow in numpy)."""
+    return np.isfinite(points[:, 0]) & np.isfinite(points[:, 1]) & np.isfinite(points[:, 2])
+
+
+def _camera_points(points_world: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+    """(N, 3) points in the camera; in C where it is built (a BLAS call would wake its
+    threads for a product this small)."""
+    if _pose_kernels is None:
+        return points_world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    points_cam = np.empty((len(points_world), 3))
+    _pose_kernels.transform_points(
+        np.ascontiguousarray(points_world, dtype=np.float64),
+        np.ascontiguousarray(cam_from_world, dtype=np.float64),
+        points_cam,
+    )
+    return points_cam
+
+
+class _RgbdSystem:
+    """The Gauss-Newton system of ``refine_rgbd`` at a pose: what does not change between
+    iterations is kept, each call forms the (6, 6) normal matrix and the (6,) gradient.
+
+    The residuals of a correspondence are ``(u, v, z)``; their Jacobians with respect to a
+    left perturbation ``exp([omega, t])`` of ``cam_from_world`` (``d point = omega x point +
+    t``) are the projection's Jacobian times ``d point / d (omega, t) = [-[point]_x | I]``.
+    Huber weights act on the reprojection error as a whole and on the depth error. In C
+    (``pose_kernels.c``) where it is built, else one (3N, 6) system in numpy.
+    """
+
+    # The C code path: "auto" (AVX2 where the CPU has it), "avx2" or "portable".
+    PATH = "auto"
+
+    def __init__(
+        self,
+        points_world: np.ndarray,
+        keypoints_uv: np.ndarray,
+        measured_or_zero: np.ndarray,
+        depth_scale: np.ndarray,
+        weights: np.ndarray,
+        usable: np.ndarray,
+        camera: Camera,
+        pixel_sigma: float,
+        huber: float,
+    ) -> None:
+        self.camera, self.pixel_sigma, self.huber = camera, pixel_sigma, huber
+        self.native = _pose_kernels is not None
+        if self.native:
+            self.points, self.keypoints_uv, self.usable = points_world, keypoints_uv, usable
+            self.measured = np.ascontiguousarray(measured_or_zero)
+            self.depth_scale = np.ascontiguousarray(depth_scale)
+            self.weights = np.ascontiguousarray(weights, dtype=np.float64)
+        else:  # the numpy path keeps only the rows with a finite point
+            self.points, self.keypoints_uv = points_world[usable], keypoints_uv[usable]
+            self.measured, self.depth_scale = measured_or_zero[usable], depth_scale[usable]
+            self.weights = weights[usable]
+
+    def refine(
+        self,
+        cam_from_world: np.ndarray,
+        iterations: int,
+        tolerance: float,
+        prior: PosePrior | None,
+    ) -> tuple[np.ndarray, int]:
+        """At most ``iterations`` Gauss-Newton steps from ``cam_from_world``: the refined
+        pose and the steps taken (all in C where it is built and there is no prior)."""
+        pose = np.array(cam_from_world, dtype=np.float64, order="C")
+        if self.native and prior is None:
+            assert _pose_kernels is not None
+            camera = self.camera
+            steps = _pose_kernels.rgbd_refine(
+                self.points,
+                self.keypoints_uv,
+                self.measured,
+                self.depth_scale,
+                self.weights,
+                self.usable,
+                camera.fx,
+                camera.fy,
+                camera.cx,
+                camera.cy,
+                float(self.pixel_sigma),
+                float(self.huber),
+                int(iterations),
+                float(tolerance),
+                pose,
+                self.PATH,
+            )
+            return pose, steps
+        damping = 1e-9 * np.eye(6)
+        steps = 0
+        for _ in range(iterations):
+            terms = self.normal_equations(pose)
+            if terms is None:
+                break
+            normal, gradient = terms
+            if prior is not None:
+                prior_normal, prior_gradient = _prior_terms(pose, prior)
+                normal = normal + prior_normal
+                gradient = gradient + prior_gradient
+            try:
+                step = -np.linalg.solve(normal + damping, gradient)
+            except np.linalg.LinAlgError:
+                break
+            update = pose_from_rt(cv2.Rodrigues(step[:3].reshape(3, 1))[0], step[3:])
+            pose = update @ pose
+            steps += 1
+            if np.linalg.norm(step[:3]) < tolerance and np.linalg.norm(step[3:]) < tolerance:
+                break
+        return pose, steps
+
+    def normal_equations(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(6, 6) normal matrix and (6,) gradient at ``pose``; None when fewer than 6
+        correspondences lie in front of the camera."""
+        if self.native:
+            return self._native(pose)
+        return self._numpy(pose)
+
+    def _native(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        assert _pose_kernels is not None
+        camera = self.camera
+        normal, gradient = np.empty((6, 6)), np.empty(6)
+        front = _pose_kernels.rgbd_normal_equations(
+            self.points,
+            np.ascontiguousarray(pose),
+            self.keypoints_uv,
+            self.measured,
+            self.depth_scale,
+            self.weights,
+            self.usable,
+            camera.fx,
+            camera.fy,
+            camera.cx,
+            camera.cy,
+            float(self.pixel_sigma),
+            float(self.huber),
+            normal,
+            gradient,
+            self.PATH,
+        )
+        return None if front < 6 else (normal, gradient)
+
+    def _numpy(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        camera, pixel_sigma, huber = self.camera, self.pixel_sigma, self.huber
+        points_cam = self.points @ pose[:3, :3].T + pose[:3, 3]
+        front = points_cam[:, 2] > 1e-3
+        count = int(np.count_nonzero(front))
+        if count < 6:
+            return None
+        x, y, z = points_cam[front].T
+        inverse = 1.0 / z
+        a, b = camera.fx * inverse, camera.fy * inverse
+        c, e = -a * x * inverse, -b * y * inverse
+        keypoints_uv = self.keypoints_uv[front]
+        residual = np.empty((count, 3))  # unscaled: the weights hold both factors of 1 / sigma
+        residual[:, 0] = camera.fx * x * inverse + camera.cx - keypoints_uv[:, 0]
+        residual[:, 1] = camera.fy * y * inverse + camera.cy - keypoints_uv[:, 1]
+        residual[:, 2] = z - self.measured[front]
+        scale_z = self.depth_scale[front]
+        # d point / d (omega, t), then the rows of (u, v) by the chain rule; z is its own.
+        jacobian = np.zeros((count, 3, 6))
+        jacobian[:, :, 3:] = np.eye(3)
+        jacobian[:, 0, 1], jacobian[:, 0, 2] = z, -y
+        jacobian[:, 1, 0], jacobian[:, 1, 2] = -z, x
+        jacobian[:, 2, 0], jacobian[:, 2, 1] = y, -x
+        jacobian[:, 0] = a[:, None] * jacobian[:, 0] + c[:, None] * jacobian[:, 2]
+        jacobian[:, 1] = b[:, None] * jacobian[:, 1] + e[:, None] * jacobian[:, 2]
+        pixel_error = np.hypot(residual[:, 0] / pixel_sigma, residual[:, 1] / pixel_sigma)
+        depth_error = np.abs(residual[:, 2] * scale_z)
+        weight = np.empty((count, 3))
+        weight[:, 0] = _huber_weights(pixel_error, huber) * self.weights[front] / pixel_sigma**2
+        weight[:, 1] = weight[:, 0]
+        weight[:, 2] = _huber_weights(depth_error, huber) * self.weights[front] * scale_z**2
+        rows = jacobian.reshape(-1, 6)
+        weighted = rows * weight.reshape(-1, 1)
+        return weighted.T @ rows, weighted.T @ residual.reshape(-1)
+
+
+def _huber_weights(magnitude: np.ndarray, huber: float) -> np.ndarray:
+    return np.where(magnitude <= huber, 1.0, huber / np.maximum(magnitude, 1e-12))
 
 
 def _prior_terms(pose: np.ndarray, prior: PosePrior) -> tuple[np.ndarray, np.ndarray]:

@@ -14,9 +14,16 @@ SETUP = Path(__file__).resolve().parents[2] / "setup.py"
 
 def test_setup_requires_the_extension_only_when_asked():
     setup = runpy.run_path(str(SETUP), run_name="setup_under_test")  # defines, does not build
-    assert setup["native_extension"]({}).optional is True  # machines without a compiler
-    assert setup["native_extension"]({"CLOUDVSLAM_REQUIRE_NATIVE": "0"}).optional is True
-    assert setup["native_extension"]({"CLOUDVSLAM_REQUIRE_NATIVE": "1"}).optional is False
+    names = [extension[0] for extension in setup["EXTENSIONS"]]
+    assert names == ["kernels._hamming", "kernels._probed", "_pose_kernels"]
+    for extension in setup["EXTENSIONS"]:
+
+        def make(environment, extension=extension):
+            return setup["native_extension"](*extension, environment=environment)
+
+        assert make({}).optional is True  # machines without a compiler
+        assert make({"CLOUDVSLAM_REQUIRE_NATIVE": "0"}).optional is True
+        assert make({"CLOUDVSLAM_REQUIRE_NATIVE": "1"}).optional is False
 
 
 def test_a_missing_extension_skips_locally_and_fails_under_ci(
