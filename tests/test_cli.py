@@ -181,3 +181,23 @@ def test_pnp_needs_depth(small_room, tmp_path):
     out = tmp_path / "auto"
     run("localize", colour_only, "--db", database, "--out", out, "--frames", "120:150:5")
     assert ",landmark," in (out / "frames.csv").read_text()  # auto falls back to the paper's pose
+
+
+def test_a_recording_without_ground_truth_is_localized_and_reported(
+    small_room, small_room_db, small_room_lap, tmp_path
+):
+    """A robot's own recording has no ground truth: the run is written and summarized."""
+    recording = tmp_path / "recording"
+    shutil.copytree(small_room, recording)
+    (recording / "groundtruth.txt").unlink()
+    out = tmp_path / "run"
+    selection = f"{small_room_lap}:{small_room_lap + 12}:3"
+    localized = run(
+        "localize", recording, "--db", small_room_db, "--out", out, "--frames", selection
+    )
+    assert "has no ground truth; ok 4" in localized.stdout
+    assert "ready in" in localized.stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["evaluation"] is None and metrics["run"]["statuses"] == {"ok": 4}
+    poses = [line for line in (out / "trajectory.txt").read_text().splitlines() if line[0] != "#"]
+    assert len(poses) == 4

@@ -8,7 +8,15 @@ from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import LandmarkMap
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.localization import Localizer
-from cloudvslam.types import Camera, Features, Landmark, QueryFeatures, Stage, Status
+from cloudvslam.types import (
+    Camera,
+    Features,
+    Landmark,
+    PoseSource,
+    QueryFeatures,
+    Stage,
+    Status,
+)
 
 CAMERA = Camera(640, 480, 525.0, 525.0, 319.5, 239.5)
 
@@ -89,6 +97,43 @@ def test_without_a_prior_the_whole_database_is_searched_at_once():
     result = localizer.localize_features(unmatchable_query())
     assert result.rounds == 1 and result.stage is Stage.FULL
     assert result.landmarks_searched == len(landmark_map)
+
+
+def landmark_copy_query(landmark_map, row=23):
+    """A query that sees exactly what landmark ``row`` saw, its 3D points made consistent."""
+    target = landmark_map.landmark(row)
+    rng = np.random.default_rng(1)
+    points_cam = rng.uniform([-1, -0.8, 2], [1, 0.8, 4], (200, 3))
+    uv = np.column_stack(
+        [
+            CAMERA.fx * points_cam[:, 0] / points_cam[:, 2] + CAMERA.cx,
+            CAMERA.fy * points_cam[:, 1] / points_cam[:, 2] + CAMERA.cy,
+        ]
+    )
+    landmark_map.points_world[landmark_map.offsets[row] : landmark_map.offsets[row + 1]] = (
+        points_cam + target.position_xyz
+    )
+    return QueryFeatures(
+        0, 0, CAMERA, Features(uv.astype(np.float32), target.features.descriptors.copy())
+    )
+
+
+def test_a_pose_that_is_not_finite_and_rigid_is_never_ok():
+    landmark_map = floor_map()
+    query = landmark_copy_query(landmark_map)
+    localizer = make_localizer(landmark_map, search={"radius_m": 0.6})
+    for broken in (np.full((4, 4), np.nan), np.diag([2.0, 1.0, 1.0, 1.0])):
+
+        def estimate(query, ranked, use_motion=True, pose=broken):
+            return pose, PoseSource.PNP
+
+        localizer.pose.estimate = estimate  # an estimator that degenerated
+        localizer.prior_xyz = np.array([1.4, 1.1, 1.2])
+        result = localizer.localize_features(query)
+        assert result.status is Status.LOST and result.world_from_cam is None
+        assert "not a finite rigid transform" in result.message
+        assert result.best_landmark_id == 23  # the search itself found the landmark
+        assert localizer.prior_xyz.tolist() == [1.4, 1.1, 1.2]  # the prior is kept
 
 
 def test_a_landmark_copy_is_found_in_the_first_neighbourhood():

@@ -144,7 +144,7 @@ class FeatureExtractor:
             ) from None
         if descriptors is None or len(keypoints) == 0:
             return empty_features()
-        keypoints_uv = np.array([keypoint.pt for keypoint in keypoints], dtype=np.float32)
+        keypoints_uv = np.asarray(cv2.KeyPoint.convert(keypoints), dtype=np.float32).reshape(-1, 2)
         if self.downscale != 1.0:
             # Pixel centres: full-resolution u = (u_small + 0.5) / factor - 0.5.
             keypoints_uv = (keypoints_uv + 0.5) / np.float32(self.downscale) - np.float32(0.5)

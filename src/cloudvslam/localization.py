@@ -8,6 +8,7 @@ For each frame: extract ORB, run the paper's search around the previous location
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -20,6 +21,7 @@ from cloudvslam.config import (
 )
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import FrameError
+from cloudvslam.geometry import is_rigid
 from cloudvslam.pose import PoseEstimator, resolve_pose_mode
 from cloudvslam.retrieval.retriever import Retriever
 from cloudvslam.rgbd_pose import keypoint_depths
@@ -37,6 +39,14 @@ from cloudvslam.types import (
     QueryFeatures,
     Status,
 )
+
+
+@dataclass(frozen=True)
+class PreparedQuery:
+    """A frame's query features, ready for the search, and what extracting them took."""
+
+    query: QueryFeatures
+    features_ms: float
 
 
 class FeatureExtraction(Protocol):
@@ -127,6 +137,12 @@ class Localizer:
         self, frame: Frame, deadline_s: float | None = None, use_prior: bool = True
     ) -> LocalizationResult:
         """Localize one frame; never raises for a bad frame (the result says what went wrong)."""
+        return self.localize_prepared(self.prepare(frame), deadline_s, use_prior)
+
+    def prepare(self, frame: Frame) -> PreparedQuery | LocalizationResult:
+        """The frame's features (and their depth, for the RGB-D pose): the part of a frame
+        that does not depend on the frames before it, so it may run ahead of them. A frame
+        whose image cannot be used gives its error result."""
         started = time.perf_counter()
         try:
             features = self.extractor.extract(
@@ -140,11 +156,24 @@ class Localizer:
         if self.pose.needs_depth and frame.depth_m is not None:
             depth = keypoint_depths(features.keypoints_uv, frame.depth_m, frame.camera)
         query = QueryFeatures(frame.index, frame.timestamp_ns, frame.camera, features, depth)
-        features_ms = (time.perf_counter() - started) * 1e3
+        return PreparedQuery(query, (time.perf_counter() - started) * 1e3)
+
+    def localize_prepared(
+        self,
+        prepared: PreparedQuery | LocalizationResult,
+        deadline_s: float | None = None,
+        use_prior: bool = True,
+    ) -> LocalizationResult:
+        """Search and pose a prepared frame (``prepare``), in frame order: each frame's pose is
+        the next one's prior. ``deadline_s`` counts the feature time already spent."""
+        if isinstance(prepared, LocalizationResult):
+            return prepared
+        features_ms = prepared.features_ms
         remaining = None if deadline_s is None else deadline_s - features_ms / 1e3
-        result = self.localize_features(query, remaining, use_prior)
+        started = time.perf_counter()
+        result = self.localize_features(prepared.query, remaining, use_prior)
         result.timings_ms["features"] = features_ms
-        result.timings_ms["total"] = (time.perf_counter() - started) * 1e3
+        result.timings_ms["total"] = features_ms + (time.perf_counter() - started) * 1e3
         return result
 
     def localize_features(
@@ -175,10 +204,14 @@ class Localizer:
             )
             return result
         pose_started = time.perf_counter()
-        result.world_from_cam, result.pose_source = self.pose.estimate(
+        world_from_cam, pose_source = self.pose.estimate(
             query, outcome.ranked, use_motion=use_prior
         )
         result.timings_ms["pose"] = (time.perf_counter() - pose_started) * 1e3
+        if not is_rigid(world_from_cam):  # a degenerate fit: never reported as a pose
+            result.message = f"the {pose_source.value} pose is not a finite rigid transform"
+            return result
+        result.world_from_cam, result.pose_source = world_from_cam, pose_source
         result.status = Status.OK
         self.prior_xyz = result.world_from_cam[:3, 3].copy()
         return result
@@ -189,6 +222,7 @@ def _record_search(result: LocalizationResult, outcome: SearchOutcome) -> None:
     result.stage = outcome.stage
     result.rounds = outcome.rounds
     result.landmarks_searched = outcome.landmarks_searched
+    result.descriptor_pairs = outcome.descriptor_pairs
     # A round not run for lack of time makes the answer partial, never silently lost.
     result.partial = outcome.partial or outcome.out_of_time
     result.retries = outcome.retries

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import platform
+import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ from cloudvslam.errors import ConfigError, DatasetError
 from cloudvslam.evaluation import Evaluation, evaluate
 from cloudvslam.geometry import pose_errors
 from cloudvslam.outputs import check_output, output_folder
+from cloudvslam.pipelining import PipelinedProcessor
 from cloudvslam.playback import (
     FrameProcessor,
     FrameProgress,
@@ -57,6 +59,7 @@ class LocalizationRun:
     out: Path
     plot: Path | None
     config: dict
+    metrics: dict  # metrics.json: the evaluation (if any) and the run's counts and times
 
 
 def ground_truth_of(
@@ -91,6 +94,7 @@ class RunTarget:
     landmark_positions: np.ndarray  # (L, 3), for the plot; empty when the map is elsewhere
     feature_settings: dict
     describe: Callable[[], dict]
+    ready_s: float = 0.0  # from the start to ready (map loaded, workers live and warmed)
 
 
 @contextlib.contextmanager
@@ -98,7 +102,11 @@ def started_target(
     config: LocalizationConfig, database_path: Path | None, waker: Waker
 ) -> Iterator[RunTarget]:
     """A localizer here over the configured backend, or a master in the cloud (``remote``,
-    or ``ray`` with ``extract_on = cloud``) to which this process only sends frames."""
+    or ``ray`` with ``extract_on = cloud``) to which this process only sends frames.
+
+    Playback starts only once the target is ready, so that start-up (loading the map,
+    starting and warming the workers) is reported as ``ready_s``, never as dropped frames."""
+    started = time.perf_counter()
     if wants_cloud_master(config):
         master, feature_settings = make_cloud_master(config, database_path, waker)
         try:
@@ -109,6 +117,7 @@ def started_target(
                 landmark_positions=np.zeros((0, 3)),
                 feature_settings=feature_settings,
                 describe=master.describe,
+                ready_s=time.perf_counter() - started,
             )
         finally:
             master.close()
@@ -118,14 +127,23 @@ def started_target(
     loaded = load_map(database_path)
     with started_backend(config, database_path, loaded) as backend:
         localizer = make_localizer(loaded, config, backend)
-        yield RunTarget(
-            LocalProcessor(localizer),
-            networked=backend.networked,
-            pose_mode=localizer.pose_mode.value,
-            landmark_positions=loaded.landmark_map.positions_xyz,
-            feature_settings=loaded.feature_settings.model_dump(),
-            describe=backend.describe,
+        processor: LocalProcessor | PipelinedProcessor = (
+            PipelinedProcessor(localizer, waker)
+            if config.playback.pipeline
+            else LocalProcessor(localizer)
         )
+        try:
+            yield RunTarget(
+                processor,
+                networked=backend.networked,
+                pose_mode=localizer.pose_mode.value,
+                landmark_positions=loaded.landmark_map.positions_xyz,
+                feature_settings=loaded.feature_settings.model_dump(),
+                describe=backend.describe,
+                ready_s=time.perf_counter() - started,
+            )
+        finally:
+            processor.close()
 
 
 def localize_dataset(
@@ -221,6 +239,7 @@ def localize_dataset(
         "evaluation": None if evaluation is None else evaluation.to_dict(),
         "run": {
             "statuses": dict(Counter(result.status.value for result in record.results)),
+            "ready_s": target.ready_s,
             "wall_s": record.wall_s,
             "throughput_hz": record.throughput_hz,
             "processed": record.processed,
@@ -239,7 +258,7 @@ def localize_dataset(
             truth_poses,
             title=f"{dataset_path} ({target.pose_mode})",
         )
-    return LocalizationRun(record, evaluation, out, out / PLOT_FILE, effective)
+    return LocalizationRun(record, evaluation, out, out / PLOT_FILE, effective, metrics)
 
 
 def plot_run(

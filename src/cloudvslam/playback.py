@@ -77,6 +77,9 @@ class LocalProcessor:
         done, self._done = self._done, []
         return done
 
+    def close(self) -> None:
+        pass  # nothing runs between calls
+
 
 @dataclass
 class Delivery:

@@ -10,8 +10,8 @@ from rich.console import Console
 from rich.text import Text
 
 # Markup off: messages hold paths, topics and settings with square brackets ("[search]").
-console = Console(markup=False, highlight=False)
-error_console = Console(stderr=True, markup=False, highlight=False)
+console = Console(markup=False, highlight=False, soft_wrap=True)
+error_console = Console(stderr=True, markup=False, highlight=False, soft_wrap=True)
 
 
 def say(console_: Console, label: str, style: str, text: str) -> None:

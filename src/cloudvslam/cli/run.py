@@ -102,8 +102,9 @@ def localize(
             force=force,
             open_options=reading.open_options(),
         )
+    console.print(f"ready in {run.metrics['run']['ready_s']:.1f} s (map loaded, workers warmed)")
     if run.evaluation is None:
-        statuses = ", ".join(f"{k} {v}" for k, v in sorted(run.config["run"]["statuses"].items()))
+        statuses = ", ".join(f"{k} {v}" for k, v in sorted(run.metrics["run"]["statuses"].items()))
         console.print(f"{dataset} has no ground truth; {statuses}")
     else:
         print_evaluation(
@@ -211,6 +212,10 @@ def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
         add(
             "landmarks searched per frame (mean)",
             value_text(evaluation.landmarks_searched_mean, "{:.1f}"),
+        )
+        add(
+            "descriptor pairs compared per frame (mean)",
+            value_text(evaluation.descriptor_pairs_mean, "{:.3g}"),
         )
         add("throughput (frames/s)", value_text(evaluation.throughput_hz, "{:.1f}"))
         add("dropped", f"{evaluation.dropped} ({evaluation.dropped_share:.1%})")

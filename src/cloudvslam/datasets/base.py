@@ -227,7 +227,8 @@ def read_depth(path: Path, units_per_metre: float, invalid: tuple[int, ...] = (0
             f"{path}: depth must be single-channel 16-bit, got {raw.dtype} {raw.shape}"
         )
     depth = raw.astype(np.float32) / np.float32(units_per_metre)
-    depth[np.isin(raw, invalid)] = np.nan
+    for value in invalid:  # one or two values: comparisons beat np.isin's sort by far
+        depth[raw == value] = np.nan
     return depth
 
 
