@@ -20,37 +20,55 @@ from cloudvslam.errors import ConfigError
 SettingsT = TypeVar("SettingsT", bound=BaseModel)
 
 
-class _Settings(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+class Settings(BaseModel):
+    """The base of every settings model: unknown keys are errors; values are of their exact
+    type (no ``true`` or ``"3"`` taken as a number); floats are finite; every number has a
+    declared range (``tests/test_config.py`` checks that each one does)."""
+
+    model_config = ConfigDict(
+        extra="forbid", validate_assignment=True, frozen=False, strict=True, allow_inf_nan=False
+    )
 
 
-class FeatureSettings(_Settings):
+class FeatureSettings(Settings):
     """ORB extraction (OpenCV's ORB; E. Rublee et al., ICCV 2011)."""
 
-    n_features: int = Field(2000, gt=0, description="keypoints kept per image")
-    scale_factor: float = Field(1.2, gt=1.0, description="pyramid scale between levels")
+    n_features: int = Field(2000, gt=0, le=100_000, description="keypoints kept per image")
+    scale_factor: float = Field(1.2, gt=1.0, le=4.0, description="pyramid scale between levels")
     n_levels: int = Field(8, gt=0, le=16, description="pyramid levels")
     fast_threshold: int = Field(20, gt=0, lt=255, description="FAST corner threshold")
-    edge_threshold: int = Field(31, gt=0, description="border without features, pixels")
+    edge_threshold: int = Field(31, gt=0, le=1000, description="border without features, pixels")
     downscale: float = Field(
         1.0, gt=0.0, le=1.0, description="resize images by this factor before extraction"
     )
 
 
-class KeyframeSettings(_Settings):
+class KeyframeSettings(Settings):
     """Which frames of the first pass become landmarks, and their 3D points."""
 
-    rate_hz: float = Field(2.0, gt=0.0, description="keyframes per second (the paper's 2 Hz)")
-    min_depth_m: float = Field(0.1, ge=0.0, description="nearer depth is treated as invalid")
-    max_depth_m: float = Field(10.0, gt=0.0, description="farther depth is treated as invalid")
+    rate_hz: float = Field(
+        2.0, gt=0.0, le=1000.0, description="keyframes per second (the paper's 2 Hz)"
+    )
+    min_depth_m: float = Field(
+        0.1, ge=0.0, le=100.0, description="nearer depth is treated as invalid"
+    )
+    max_depth_m: float = Field(
+        10.0, gt=0.0, le=1000.0, description="farther depth is treated as invalid"
+    )
     # Keyframes by motion instead of time (a robot standing still adds none): with either
     # threshold set, a frame is a keyframe when it moved or turned that much since the last
     # keyframe (by its pose), and rate_hz is not used.
     min_distance_m: float | None = Field(
-        None, gt=0.0, description="by motion: a keyframe after moving this far (None: unused)"
+        None,
+        gt=0.0,
+        le=1000.0,
+        description="by motion: a keyframe after moving this far (None: unused)",
     )
     min_angle_deg: float | None = Field(
-        None, gt=0.0, description="by motion: a keyframe after turning this much (None: unused)"
+        None,
+        gt=0.0,
+        le=180.0,
+        description="by motion: a keyframe after turning this much (None: unused)",
     )
 
     @property
@@ -59,42 +77,61 @@ class KeyframeSettings(_Settings):
         return self.min_distance_m is not None or self.min_angle_deg is not None
 
 
-class VocabularySettings(_Settings):
+class VocabularySettings(Settings):
     """The bag-of-words vocabulary trained on the map's own descriptors at build time."""
 
     enabled: bool = Field(True, description="train a vocabulary and index every landmark")
     branching: int = Field(10, ge=2, le=64, description="children per vocabulary node (k)")
     depth: int = Field(0, ge=0, le=8, description="levels (L); 0 picks one from the map size")
     max_training_descriptors: int = Field(
-        300_000, gt=0, description="training sample size (drawn with the seed)"
+        300_000, gt=0, le=100_000_000, description="training sample size (drawn with the seed)"
     )
-    iterations: int = Field(8, gt=0, description="k-majority iterations per node")
-    seed: int = Field(0, description="seed of the training sample and the seeding")
+    iterations: int = Field(8, gt=0, le=1000, description="k-majority iterations per node")
+    seed: int = Field(
+        0, ge=0, le=2**32 - 1, description="seed of the training sample and the seeding"
+    )
 
 
-class MatchSettings(_Settings):
+class MatchSettings(Settings):
     """Brute-force Hamming matching of the query against one landmark."""
 
     ratio: float = Field(0.8, gt=0.0, le=1.0, description="Lowe's ratio test threshold")
     max_distance: int = Field(64, gt=0, le=256, description="largest Hamming distance accepted")
     mutual: bool = Field(False, description="also require the landmark's best match back")
     kernel: str = Field("auto", description="Hamming kernel: auto, native, faiss, opencv, numpy")
+    # Probes chosen on the tuning split (7-Scenes map 0:250 at 2 Hz, queries 250:500; never
+    # the reported 500:1000): 2, 3, 5, 6 and 8 probes compared 2.2, 3.3, 5.4, 6.5 and 8.6 %
+    # of brute force's pairs; 8 scored closest to it (-0.4 and 0.0 points within 5 cm and
+    # 10 cm), under a tenth of its pairs (docs/results.md).
+    strategy: Literal["vocabulary", "brute_force"] = Field(
+        "vocabulary",
+        description="vocabulary: compare each query descriptor only with the landmark's "
+        "descriptors in the vocabulary nodes nearest to it (ORB-SLAM's search by bag of words; "
+        "brute force where the map has no vocabulary); brute_force: with all of them (the paper)",
+    )
+    vocabulary_probes: int = Field(
+        8, ge=1, le=64, description="vocabulary: nodes each query descriptor is compared in"
+    )
 
 
-class VerifySettings(_Settings):
+class VerifySettings(Settings):
     """Geometric verification of a landmark's matches."""
 
     method: Literal["auto", "pnp", "fundamental"] = Field(
         "auto", description="auto: PnP where the landmark has 3D points, else fundamental matrix"
     )
-    min_matches: int = Field(12, ge=6, description="fewer matches: the landmark scores 0")
+    min_matches: int = Field(
+        12, ge=6, le=10_000, description="fewer matches: the landmark scores 0"
+    )
     # With depth registered to the (calibrated, undistorted) colour image, map points are good
     # to a pixel or two; the threshold still has to take the slowly varying disagreement of
     # 7-Scenes' colour images with its depth-based poses (a few px). Measured on the 7-Scenes
     # split with the default pose, `python -m bench.bench_accuracy --sweep verification`
     # (docs/results.md): 8 px keeps >= 92 % within 10 cm, 10 deg and no error above 0.5 m.
-    reprojection_px: float = Field(8.0, gt=0.0, description="RANSAC inlier threshold, pixels")
-    iterations: int = Field(100, gt=0, description="RANSAC iterations (at most)")
+    reprojection_px: float = Field(
+        8.0, gt=0.0, le=100.0, description="RANSAC inlier threshold, pixels"
+    )
+    iterations: int = Field(100, gt=0, le=100_000, description="RANSAC iterations (at most)")
     pnp_solver: Literal[
         "ap3p", "p3p", "epnp", "sqpnp", "usac_fast", "usac_default", "usac_magsac"
     ] = Field("ap3p", description="minimal solver inside RANSAC PnP")
@@ -107,32 +144,45 @@ class VerifySettings(_Settings):
         "a pose supported by one small patch (a repeated poster) is not trusted",
     )
     verify_top: int = Field(
-        2, gt=0, description="per task, only the landmarks with most matches are verified"
+        2, gt=0, le=1000, description="per task, only the landmarks with most matches are verified"
     )
 
 
-class SearchSettings(_Settings):
+class SearchSettings(Settings):
     """The paper's 9-part neighbourhood search with expansion and full-database fallback."""
 
-    radius_m: float = Field(0.5, gt=0.0, description="half-size r of the first neighbourhood")
-    growth: float = Field(2.0, gt=1.0, description="r is multiplied by this on each failure")
-    max_failures: int = Field(
-        2, ge=1, description="neighbourhood rounds before the whole database is searched"
+    radius_m: float = Field(
+        0.5, gt=0.0, le=1000.0, description="half-size r of the first neighbourhood"
     )
-    min_inliers: int = Field(20, ge=6, description="the best candidate needs this many inliers")
+    growth: float = Field(
+        2.0, gt=1.0, le=100.0, description="r is multiplied by this on each failure"
+    )
+    max_failures: int = Field(
+        2, ge=1, le=100, description="neighbourhood rounds before the whole database is searched"
+    )
+    min_inliers: int = Field(
+        20, ge=6, le=10_000, description="the best candidate needs this many inliers"
+    )
     # A ratio test between places (Lowe's idea applied to landmarks): when a candidate whose
     # pose disagrees with the best one scores nearly as well, the frame is ambiguous (repeated
     # posters, screens) and reported lost rather than guessed.
     ambiguity_ratio: float = Field(
         0.8, ge=0.0, le=1.0, description="0 disables; see ambiguity_distance_m / _angle_deg"
     )
-    ambiguity_distance_m: float = Field(0.3, gt=0.0, description="poses further apart disagree")
-    ambiguity_angle_deg: float = Field(15.0, gt=0.0, description="poses turned more disagree")
-    candidates: int = Field(3, gt=0, description="ranked candidates each task returns")
-    grid: int = Field(3, ge=1, description="the neighbourhood is split into grid x grid parts")
+    ambiguity_distance_m: float = Field(
+        0.3, gt=0.0, le=1000.0, description="poses further apart disagree"
+    )
+    ambiguity_angle_deg: float = Field(
+        15.0, gt=0.0, le=180.0, description="poses turned more disagree"
+    )
+    candidates: int = Field(3, gt=0, le=100, description="ranked candidates each task returns")
+    grid: int = Field(
+        3, ge=1, le=16, description="the neighbourhood is split into grid x grid parts"
+    )
     full_parts: int = Field(
         9,
         ge=1,
+        le=1024,
         description="parts of the whole-database search; fixed, not the worker count, so that "
         "every backend verifies the same candidates and gives the same answer",
     )
@@ -141,7 +191,7 @@ class SearchSettings(_Settings):
     )
 
 
-class RetrievalSettings(_Settings):
+class RetrievalSettings(Settings):
     """Bag-of-words retrieval in front of brute-force matching, for large searches."""
 
     mode: Literal["auto", "always", "never"] = Field(
@@ -149,14 +199,19 @@ class RetrievalSettings(_Settings):
     )
     # Measured on 7-Scenes (with prior): keeping the 5 best of ~12 neighbourhood landmarks
     # gives 88.6 % within 10 cm against 87.6 % for all of them, at 60 % of the matching time.
-    top_k: int = Field(6, gt=0, description="landmarks a neighbourhood round keeps")
-    full_top_k: int = Field(20, gt=0, description="landmarks a whole-database round keeps")
+    top_k: int = Field(6, gt=0, le=10_000, description="landmarks a neighbourhood round keeps")
+    full_top_k: int = Field(
+        20, gt=0, le=100_000, description="landmarks a whole-database round keeps"
+    )
     brute_force_limit: int = Field(
-        6, gt=0, description="rounds with at most this many landmarks are matched exhaustively"
+        6,
+        gt=0,
+        le=100_000,
+        description="rounds with at most this many landmarks are matched exhaustively",
     )
 
 
-class PoseSettings(_Settings):
+class PoseSettings(Settings):
     """How the pose is produced from the best candidate."""
 
     mode: Literal["auto", "pnp", "rgbd", "landmark"] = Field(
@@ -166,40 +221,57 @@ class PoseSettings(_Settings):
         "else pnp where the map has 3D points, else landmark",
     )
     refine_landmarks: int = Field(
-        3, ge=1, description="landmarks whose 3D points refine the PnP pose (guided matching)"
+        3,
+        ge=1,
+        le=100,
+        description="landmarks whose 3D points refine the PnP pose (guided matching)",
     )
-    guided_radius_px: float = Field(8.0, gt=0.0, description="search radius of guided matching")
+    guided_radius_px: float = Field(
+        8.0, gt=0.0, le=200.0, description="search radius of guided matching"
+    )
     guided_max_distance: int = Field(50, gt=0, le=256, description="Hamming limit, guided matching")
-    refine_iterations: int = Field(1, ge=0, description="rounds of guided matching + refinement")
+    refine_iterations: int = Field(
+        1, ge=0, le=20, description="rounds of guided matching + refinement"
+    )
     # rgbd: reprojection and depth residuals refined jointly (rgbd_pose.refine_rgbd), each
     # over its noise; the depth weight, the previous frame's weight and the motion prior are
     # swept by `python -m bench.bench_accuracy --sweep pose` (docs/results.md).
     depth_weight: float = Field(
-        3.0, ge=0.0, description="rgbd: weight of the depth residuals (0: reprojection only)"
+        3.0,
+        ge=0.0,
+        le=100.0,
+        description="rgbd: weight of the depth residuals (0: reprojection only)",
     )
-    pixel_sigma: float = Field(1.0, gt=0.0, description="rgbd: keypoint noise, pixels")
-    huber: float = Field(2.0, gt=0.0, description="rgbd: Huber threshold, standard deviations")
+    pixel_sigma: float = Field(1.0, ge=0.01, le=100.0, description="rgbd: keypoint noise, pixels")
+    huber: float = Field(
+        2.0, ge=0.01, le=100.0, description="rgbd: Huber threshold, standard deviations"
+    )
     rgbd_rounds: int = Field(
-        2, ge=1, description="rgbd: rounds of guided matching + joint refinement"
+        2, ge=1, le=10, description="rgbd: rounds of guided matching + joint refinement"
     )
     motion_sigma_m: float | None = Field(
         None,
-        gt=0.0,
+        ge=1e-4,
+        le=10.0,
         description="rgbd: the constant-velocity prediction from the last two frames as a "
         "prior, this standard deviation of position (None: no motion prior)",
     )
     motion_sigma_deg: float = Field(
-        0.06, gt=0.0, description="rgbd: standard deviation of the prediction's orientation"
+        0.06,
+        ge=1e-3,
+        le=180.0,
+        description="rgbd: standard deviation of the prediction's orientation",
     )
     motion_gate_m: float = Field(
-        0.03, gt=0.0, description="rgbd: a prediction further off than this is not used"
+        0.03, gt=0.0, le=100.0, description="rgbd: a prediction further off than this is not used"
     )
     motion_gate_deg: float = Field(
-        2.0, gt=0.0, description="rgbd: a prediction turned more than this is not used"
+        2.0, gt=0.0, le=180.0, description="rgbd: a prediction turned more than this is not used"
     )
     temporal_max_gap_s: float = Field(
         0.1,
         gt=0.0,
+        le=3600.0,
         description="rgbd: a previous frame further back than this informs neither the "
         "motion prior nor the refinement",
     )
@@ -209,12 +281,13 @@ class PoseSettings(_Settings):
     previous_frame_weight: float = Field(
         0.05,
         ge=0.0,
+        le=100.0,
         description="rgbd: the previous frame's keypoints with depth (placed with its pose) "
         "join the refinement with this weight (0: not used)",
     )
 
 
-class BackendSettings(_Settings):
+class BackendSettings(Settings):
     """Where the search tasks run."""
 
     name: Literal["inline", "process", "ray", "ros", "ros2", "remote"] = Field(
@@ -267,14 +340,19 @@ class BackendSettings(_Settings):
         return self
 
 
-class PlaybackSettings(_Settings):
+class PlaybackSettings(Settings):
     """Real-time playback of a recorded sequence (the paper's ROS playback node)."""
 
     realtime: bool = Field(False, description="frames arrive at their recorded times")
     rate: float = Field(1.0, gt=0.0, le=1000.0, description="playback speed factor")
+    pipeline: bool = Field(
+        True,
+        description="extract the next frame's features while this one is searched and posed "
+        "(two threads; the same poses as one frame at a time)",
+    )
 
 
-class LocalizationConfig(_Settings):
+class LocalizationConfig(Settings):
     """Everything ``localize`` uses besides the database (whose feature settings are fixed)."""
 
     match: MatchSettings = Field(default_factory=MatchSettings)
@@ -286,7 +364,7 @@ class LocalizationConfig(_Settings):
     playback: PlaybackSettings = Field(default_factory=PlaybackSettings)
 
 
-class BuildConfig(_Settings):
+class BuildConfig(Settings):
     """Everything ``build-db`` uses."""
 
     features: FeatureSettings = Field(default_factory=FeatureSettings)

@@ -6,14 +6,12 @@ does, so a bad value in a file or flag fails with a message naming it.
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from cloudvslam.config import Settings
 
 
-class _Settings(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
-
-
-class RelativePoseSettings(_Settings):
+class RelativePoseSettings(Settings):
     """Matching and PnP between a keyframe's 3D points and another image's keypoints."""
 
     ratio: float = Field(0.8, gt=0.0, le=1.0, description="Lowe's ratio test threshold")
@@ -22,35 +20,52 @@ class RelativePoseSettings(_Settings):
     # Measured on 7-Scenes 0:500 (odometry-only keyframe ATE): 3 px 4.6 cm, 4 px 3.8 cm,
     # 5 px 3.2 cm, 6 px 3.1 cm, 8 px 3.4 cm; its depth is not registered to colour, so
     # correct matches reproject a few pixels off.
-    reprojection_px: float = Field(5.0, gt=0.0, description="RANSAC PnP inlier threshold, pixels")
-    iterations: int = Field(300, gt=0, description="RANSAC iterations (at most)")
+    reprojection_px: float = Field(
+        5.0, gt=0.0, le=100.0, description="RANSAC PnP inlier threshold, pixels"
+    )
+    iterations: int = Field(300, gt=0, le=100_000, description="RANSAC iterations (at most)")
     confidence: float = Field(0.999, gt=0.0, lt=1.0, description="RANSAC confidence")
     pnp_solver: str = Field("ap3p", description="minimal solver inside RANSAC PnP")
-    min_matches: int = Field(12, ge=6, description="fewer ratio-test matches: no pose")
+    min_matches: int = Field(12, ge=6, le=10_000, description="fewer ratio-test matches: no pose")
     max_depth_m: float = Field(
-        6.0, gt=0.0, description="farther 3D points are not used for poses (the map keeps them)"
+        6.0,
+        gt=0.0,
+        le=1000.0,
+        description="farther 3D points are not used for poses (the map keeps them)",
     )
 
 
-class TrackingSettings(_Settings):
+class TrackingSettings(Settings):
     """Frame-to-keyframe visual odometry and when a frame becomes a keyframe."""
 
-    min_inliers: int = Field(40, ge=6, description="a frame is tracked with at least this many")
+    min_inliers: int = Field(
+        40, ge=6, le=10_000, description="a frame is tracked with at least this many"
+    )
     min_inlier_cells: int = Field(
         8, ge=0, le=64, description="inliers must cover this many cells of an 8 x 8 grid"
     )
     keyframe_rate_hz: float | None = Field(
-        None, gt=0.0, description="keyframes per second; None: the database's rate (2 Hz)"
+        None,
+        gt=0.0,
+        le=1000.0,
+        description="keyframes per second; None: the database's rate (2 Hz)",
     )
     keyframe_distance_m: float = Field(
-        0.25, gt=0.0, description="a keyframe also when the camera moved this far since the last"
+        0.25,
+        gt=0.0,
+        le=1000.0,
+        description="a keyframe also when the camera moved this far since the last",
     )
     keyframe_angle_deg: float = Field(
-        15.0, gt=0.0, description="a keyframe also when the camera turned this much since the last"
+        15.0,
+        gt=0.0,
+        le=180.0,
+        description="a keyframe also when the camera turned this much since the last",
     )
     weak_inliers: int = Field(
         80,
         ge=0,
+        le=10_000,
         description="a tracked frame with fewer inliers becomes a keyframe, so that the next "
         "frames have a closer reference before tracking breaks",
     )
@@ -58,10 +73,13 @@ class TrackingSettings(_Settings):
     # 7-Scenes 0:500 they raise it against the published poses (3.0 -> 4.6 cm), as loops
     # weighted by the calibrated information do (see docs/mapping.md), so they are off.
     local_window: int = Field(
-        0, ge=0, description="a new keyframe is also matched to this many earlier keyframes"
+        0,
+        ge=0,
+        le=1000,
+        description="a new keyframe is also matched to this many earlier keyframes",
     )
     relocalization_candidates: int = Field(
-        5, ge=1, description="keyframes verified when relocalizing a lost frame"
+        5, ge=1, le=1000, description="keyframes verified when relocalizing a lost frame"
     )
     # 7-Scenes redkitchen repeats the previous frame's colour image 90 times in 1000 frames
     # and its depth image 91 times (dropped frames filled with copies, at slightly different
@@ -75,50 +93,63 @@ class TrackingSettings(_Settings):
     max_lost_frames: int = Field(
         30,
         ge=1,
+        le=1_000_000,
         description="after this many frames neither tracked nor relocalized, a new keyframe "
         "starts at the last pose with a weak edge, for loop closure to correct",
     )
 
 
-class DepthAlignmentSettings(_Settings):
+class DepthAlignmentSettings(Settings):
     """Point-to-plane ICP refining every edge's PnP pose on the two keyframes' depth."""
 
     # Measured on 7-Scenes 0:500 (keyframe ATE after the pose graph, docs/mapping.md):
     # PnP edges 3.46 cm; ICP at every 4th pixel 3.14 cm, at every 2nd 2.79 cm.
     enabled: bool = Field(True, description="refine edges on depth at all")
     step: int = Field(2, ge=1, le=16, description="use every step-th pixel of the depth image")
-    iterations: int = Field(30, gt=0, description="Gauss-Newton iterations (at most)")
-    min_depth_m: float = Field(0.2, ge=0.0, description="nearer depth is not aligned")
-    max_depth_m: float = Field(4.0, gt=0.0, description="farther depth is not aligned")
+    iterations: int = Field(30, gt=0, le=1000, description="Gauss-Newton iterations (at most)")
+    min_depth_m: float = Field(0.2, ge=0.0, le=100.0, description="nearer depth is not aligned")
+    max_depth_m: float = Field(4.0, gt=0.0, le=1000.0, description="farther depth is not aligned")
     max_depth_jump: float = Field(
         0.05,
         gt=0.0,
+        le=10.0,
         description="a pixel whose neighbours' depths differ by more than this share of its "
         "own lies on an edge and gets no normal",
     )
-    max_distance_m: float = Field(0.05, gt=0.0, description="farther point pairs are not pairs")
+    max_distance_m: float = Field(
+        0.05, gt=0.0, le=10.0, description="farther point pairs are not pairs"
+    )
     min_normal_cosine: float = Field(
         0.8, ge=-1.0, le=1.0, description="paired points' normals agree at least this much"
     )
     huber_scale: float = Field(
-        2.0, gt=0.0, description="Huber threshold in robust standard deviations of the residual"
+        2.0,
+        gt=0.0,
+        le=100.0,
+        description="Huber threshold in robust standard deviations of the residual",
     )
-    min_correspondences: int = Field(1000, ge=6, description="fewer pairs: the PnP pose stands")
+    min_correspondences: int = Field(
+        1000, ge=6, le=10_000_000, description="fewer pairs: the PnP pose stands"
+    )
     # On 7-Scenes 0:500 three loops' PnP poses were 10-17 cm off; ICP corrected them.
     max_correction_m: float = Field(
-        0.25, gt=0.0, description="a fit moving the PnP pose farther is refused"
+        0.25, gt=0.0, le=100.0, description="a fit moving the PnP pose farther is refused"
     )
     max_correction_deg: float = Field(
-        10.0, gt=0.0, description="a fit turning the PnP pose more is refused"
+        10.0, gt=0.0, le=180.0, description="a fit turning the PnP pose more is refused"
     )
     # On 7-Scenes 0:500: 100 to 1000 give 2.76-2.79 cm; uncapped (10,000 pixels and more)
     # the robust loss rejects every loop (5.1 cm).
     effective_points: int = Field(
-        300, gt=0, description="cap on the pairs a fit's information counts (they are correlated)"
+        300,
+        gt=0,
+        le=10_000_000,
+        description="cap on the pairs a fit's information counts (they are correlated)",
     )
     min_residual_m: float = Field(
         0.003,
         gt=0.0,
+        le=1.0,
         description="floor of the residuals' standard deviation in the information (depth is "
         "never exact: a synthetic scene's would otherwise make one edge outweigh the graph)",
     )
@@ -132,15 +163,19 @@ class DepthAlignmentSettings(_Settings):
     )
 
 
-class LoopSettings(_Settings):
+class LoopSettings(Settings):
     """Loop candidates from bag-of-words retrieval, verified geometrically."""
 
     enabled: bool = Field(True, description="detect loops at all")
     min_age_s: float = Field(
-        3.0, ge=0.0, description="candidates are keyframes at least this much older"
+        3.0, ge=0.0, le=1e6, description="candidates are keyframes at least this much older"
     )
-    candidates: int = Field(5, ge=1, description="best-scoring candidates verified per keyframe")
-    min_inliers: int = Field(40, ge=6, description="an accepted loop has at least this many")
+    candidates: int = Field(
+        5, ge=1, le=1000, description="best-scoring candidates verified per keyframe"
+    )
+    min_inliers: int = Field(
+        40, ge=6, le=10_000, description="an accepted loop has at least this many"
+    )
     min_inlier_cells: int = Field(
         10, ge=0, le=64, description="its inliers cover this many cells of an 8 x 8 grid"
     )
@@ -149,7 +184,7 @@ class LoopSettings(_Settings):
     )
 
 
-class PoseGraphSettings(_Settings):
+class PoseGraphSettings(Settings):
     """Pose-graph optimization (gtsam's Levenberg-Marquardt) with a robust loss."""
 
     robust_loss: str = Field(
@@ -158,11 +193,15 @@ class PoseGraphSettings(_Settings):
         "non-convexity), cauchy, huber, geman_mcclure (M-estimators) or none",
     )
     robust_scale: float = Field(
-        3.0, gt=0.0, description="whitened error (standard deviations) where the loss bends"
+        3.0,
+        gt=0.0,
+        le=1000.0,
+        description="whitened error (standard deviations) where the loss bends",
     )
     effective_points: int = Field(
         0,
         ge=0,
+        le=10_000_000,
         description="cap on the points a PnP fit's information counts (its errors are "
         "correlated); 0 scales the information from the graph's own residuals instead",
     )
@@ -172,17 +211,25 @@ class PoseGraphSettings(_Settings):
     fixed_sigma_m: float = Field(
         0.01,
         ge=0.0,
+        le=100.0,
         description="position uncertainty of an existing map's (fixed) keyframe, metres, "
         "added to every edge that touches one",
     )
     fixed_sigma_deg: float = Field(
-        0.5, ge=0.0, description="orientation uncertainty of an existing map's keyframe, degrees"
+        0.5,
+        ge=0.0,
+        le=180.0,
+        description="orientation uncertainty of an existing map's keyframe, degrees",
     )
-    max_iterations: int = Field(100, gt=0, description="Levenberg-Marquardt iterations (at most)")
-    relative_tolerance: float = Field(1e-6, gt=0.0, description="stop when the error changes less")
+    max_iterations: int = Field(
+        100, gt=0, le=100_000, description="Levenberg-Marquardt iterations (at most)"
+    )
+    relative_tolerance: float = Field(
+        1e-6, gt=0.0, le=1.0, description="stop when the error changes less"
+    )
 
 
-class MappingSettings(_Settings):
+class MappingSettings(Settings):
     """Everything ``build-db --poses slam`` and ``db add --poses slam`` use besides ORB."""
 
     relative: RelativePoseSettings = Field(default_factory=RelativePoseSettings)
@@ -192,7 +239,7 @@ class MappingSettings(_Settings):
     pose_graph: PoseGraphSettings = Field(default_factory=PoseGraphSettings)
 
 
-class MappingConfig(_Settings):
+class MappingConfig(Settings):
     """The ``[mapping]`` section of a settings file (other sections belong to other commands)."""
 
     mapping: MappingSettings = Field(default_factory=MappingSettings)
