@@ -14,7 +14,7 @@ if [ ! -x "$python" ]; then
   echo "no $python; run scripts/setup.sh first" >&2
   exit 1
 fi
-"$python" -m pip install --quiet -e ".[ros2]"
+"$python" -m pip install --quiet -e ".[ros2]" -c constraints.txt
 
 "$python" - <<'PY'
 import subprocess
