@@ -264,7 +264,9 @@ def test_a_killed_node_actor_is_replaced_and_no_frame_is_lost(
 ):
     backend = ray_backend(ray_cluster, seven_scenes_db, workers=9)
     placed = {worker["worker"]: worker["node"] for worker in backend.describe()["workers"]}
-    victim = next(name for name in backend.transport.worker_names() if "127.0.0.3" in name)
+    victim = next(
+        actor["name"] for actor in backend.describe()["actors"] if actor["node"] == "127.0.0.3"
+    )
 
     def kill_during_the_next_frame(position):
         if position == 40:
