@@ -411,7 +411,6 @@ class LocalizationResult:
     stage: Stage = Stage.NONE
     rounds: int = 0
     landmarks_searched: int = 0
-    descriptor_pairs: int = 0  # matching work, over the frame's tasks (TaskResult.pairs)
     best_landmark_id: int | None = None
     inliers: int = 0
     matches: int = 0
@@ -423,6 +422,7 @@ class LocalizationResult:
     retries: int = 0
     workers: str = ""
     message: str = ""
+    descriptor_pairs: int = 0  # matching work, over the frame's tasks (TaskResult.pairs)
 
     @property
     def localized(self) -> bool:

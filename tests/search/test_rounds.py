@@ -89,7 +89,7 @@ def test_a_silent_worker_s_parts_are_copied_to_idle_workers():
     assert answer.late_copies == 3
     answered_by = {result.part: result.worker for result in answer.results}
     assert {answered_by[part] for part in silent_parts} <= {"w1", "w2"}
-    assert answer.retries == 0  # copies are not re-sends of a lost worker's parts
+    assert answer.retries == 3  # a copy is a re-send too
     assert engine.counts["late_copies"] == 3
 
 

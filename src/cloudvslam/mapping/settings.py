@@ -125,8 +125,9 @@ class DepthAlignmentSettings(Settings):
     huber_scale: float = Field(
         2.0,
         gt=0.0,
-        le=100.0,
-        description="Huber threshold in robust standard deviations of the residual",
+        le=1e12,
+        description="Huber threshold in robust standard deviations of the residual (a huge "
+        "value: plain least squares)",
     )
     min_correspondences: int = Field(
         1000, ge=6, le=10_000_000, description="fewer pairs: the PnP pose stands"

@@ -115,8 +115,9 @@ class SearchRound:
         results: One result per task that came back, in part order.
         partial: True when some task got no answer before the deadline or from any worker.
         missing_parts: Parts without an answer.
-        retries: Tasks re-sent to another worker in this round.
-        late_copies: Late tasks also sent to an idle worker (see ``RoundSettings.late_factor``).
+        retries: Tasks re-sent to another worker in this round (late copies included).
+        late_copies: Of those, late tasks also sent to an idle worker
+            (``RoundSettings.late_factor``).
         elapsed_ms: Wall time of the round at the master.
     """
 
@@ -145,7 +146,7 @@ class RoundSettings:
 
     hedge_after: float = 0.5
     late_factor: float = 4.0
-    late_min_s: float = 0.05
+    late_min_s: float = 0.1
     start_timeout_s: float = 120.0
     poll_s: float = 0.02
 
@@ -285,10 +286,9 @@ class RoundEngine:
         work: dict[WorkerKey, list[SearchTask]] = {}
         with self._lock:
             for position, task in enumerate(tasks):
+                current.retries[task.part] += 1
                 if late:
                     current.late_copied.add(task.part)
-                else:
-                    current.retries[task.part] += 1
                 work.setdefault(idle[position % len(idle)], []).append(task)
         self.transport.send(current.key, current.query, work)
 
