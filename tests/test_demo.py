@@ -20,6 +20,7 @@ def test_the_demo_runs_end_to_end(tmp_path):
 
     metrics = json.loads((tmp_path / "demo" / "run" / "metrics.json").read_text())["evaluation"]
     assert metrics["queries"] == 360
+    assert set(metrics["pose_sources"]) == {"rgbd"}  # the default pose, as localize's
     # On the synthetic room, every frame that is processed should be localized to ~cm.
     assert metrics["translation_m"]["median"] < 0.02
     assert metrics["success_of_localized"]["5cm_5deg"] > 0.95

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from testing.requirements import skip_or_fail
 
-from cloudvslam.kernels import available_kernels, make_kernel
+from cloudvslam.kernels import Knn2Result, available_kernels, make_kernel
 from cloudvslam.kernels.probed import (
     NO_NODE,
     ProbedQuery,
@@ -15,7 +15,6 @@ from cloudvslam.kernels.probed import (
     knn2_probed_by_node,
     nearest_nodes,
     probed_pairs,
-    reference_knn2_probed,
 )
 
 
@@ -36,6 +35,48 @@ def problem(seed: int, queries: int, sizes: list[int], nodes: int, probes: int, 
     if queries:
         query_nodes[0, 1:] = NO_NODE  # a query that probes one node only
     return query, query_nodes, train, offsets, train_nodes
+
+
+def reference_knn2_probed(
+    query: np.ndarray,
+    query_nodes: np.ndarray,
+    train: np.ndarray,
+    offsets: np.ndarray,
+    train_nodes: np.ndarray,
+) -> Knn2Result:
+    """The definition, in numpy: per segment, each query's 2-NN among the segment's rows whose
+    node is one of the query's.
+
+    Args:
+        query: (Q, 32) uint8.
+        query_nodes: (Q, P) int32 nodes of each query (``NO_NODE`` pads).
+        train: (T, 32) uint8.
+        offsets: (S + 1,) int64 segment boundaries in ``train``.
+        train_nodes: (T,) int32 node of each train row.
+    """
+    segments, queries = len(offsets) - 1, len(query)
+    result = Knn2Result.empty(segments, queries)
+    query_words = np.ascontiguousarray(query, dtype=np.uint8).view(np.uint64)
+    train_words = np.ascontiguousarray(train, dtype=np.uint8).view(np.uint64)
+    for segment in range(segments):
+        start, stop = int(offsets[segment]), int(offsets[segment + 1])
+        if start == stop or not queries:
+            continue
+        distances = np.bitwise_count(
+            np.bitwise_xor(query_words[:, None, :], train_words[None, start:stop, :])
+        ).sum(axis=2, dtype=np.int32)
+        allowed = (train_nodes[None, start:stop, None] == query_nodes[:, None, :]).any(axis=2)
+        allowed &= np.any(query_nodes >= 0, axis=1)[:, None]
+        masked = np.where(allowed, distances, 257)
+        best = np.argmin(masked, axis=1)  # the first (lowest row) of the minimal ones
+        rows = np.arange(queries)
+        best_distance = masked[rows, best]
+        found = best_distance < 257
+        result.best_distance[segment] = best_distance
+        result.best_index[segment] = np.where(found, start + best, -1)
+        if stop - start >= 2:
+            result.second_distance[segment] = np.partition(masked, 1, axis=1)[:, 1]
+    return result
 
 
 CASES = {

@@ -250,10 +250,10 @@ def demo(
     pose: Annotated[
         str,
         typer.Option(
-            help="The pose: pnp (colour only; keeps up with real-time playback on 2 cores), "
-            "auto (RGB-D where frames have depth, about 20 ms more a frame), rgbd, landmark."
+            help="The pose: auto (RGB-D where frames have depth, as localize), pnp (colour "
+            "only), rgbd, landmark."
         ),
-    ] = "pnp",
+    ] = "auto",
 ) -> None:
     """Synthesize a scene (or take --dataset), build the database from the first pass at 2 Hz,
     localize the second pass with 9 workers in real-time playback, print the evaluation."""

@@ -11,8 +11,8 @@ brute force.
 
 ``knn2_probed`` is exact for that restriction, with the tie rule of every kernel: the best is
 the lowest train row at the minimal distance, the second distance the second smallest of the
-multiset of distances. ``reference_knn2_probed`` is the plain numpy definition; the native
-kernel computes the same in C.
+multiset of distances. The tests hold a plain numpy definition (``tests/kernels/test_probed.py``)
+and check the C kernel and the node-by-node fallback against it.
 """
 
 from __future__ import annotations
@@ -70,52 +70,6 @@ def nearest_nodes(descriptors: np.ndarray, centroids: np.ndarray, count: int) ->
     order = np.argsort(distances, axis=1, kind="stable")[:, :taken]
     probes[:, :taken] = order
     return probes
-
-
-def reference_knn2_probed(
-    query: np.ndarray,
-    query_nodes: np.ndarray,
-    train: np.ndarray,
-    offsets: np.ndarray,
-    train_nodes: np.ndarray,
-) -> Knn2Result:
-    """The definition, in numpy: per segment, each query's 2-NN among the segment's rows whose
-    node is one of the query's.
-
-    Args:
-        query: (Q, 32) uint8.
-        query_nodes: (Q, P) int32 nodes of each query (``NO_NODE`` pads).
-        train: (T, 32) uint8.
-        offsets: (S + 1,) int64 segment boundaries in ``train``.
-        train_nodes: (T,) int32 node of each train row.
-    """
-    segments, queries = len(offsets) - 1, len(query)
-    result = Knn2Result(
-        best_index=np.full((segments, queries), NO_INDEX, dtype=np.int32),
-        best_distance=np.full((segments, queries), NO_DISTANCE, dtype=np.int32),
-        second_distance=np.full((segments, queries), NO_DISTANCE, dtype=np.int32),
-    )
-    query_words = np.ascontiguousarray(query, dtype=np.uint8).view(np.uint64)
-    train_words = np.ascontiguousarray(train, dtype=np.uint8).view(np.uint64)
-    for segment in range(segments):
-        start, stop = int(offsets[segment]), int(offsets[segment + 1])
-        if start == stop or not queries:
-            continue
-        distances = np.bitwise_count(
-            np.bitwise_xor(query_words[:, None, :], train_words[None, start:stop, :])
-        ).sum(axis=2, dtype=np.int32)
-        allowed = (train_nodes[None, start:stop, None] == query_nodes[:, None, :]).any(axis=2)
-        allowed &= np.any(query_nodes >= 0, axis=1)[:, None]
-        masked = np.where(allowed, distances, NO_DISTANCE)
-        best = np.argmin(masked, axis=1)  # the first (lowest row) of the minimal ones
-        rows = np.arange(queries)
-        best_distance = masked[rows, best]
-        found = best_distance < NO_DISTANCE
-        result.best_distance[segment] = best_distance
-        result.best_index[segment] = np.where(found, start + best, NO_INDEX)
-        if stop - start >= 2:
-            result.second_distance[segment] = np.partition(masked, 1, axis=1)[:, 1]
-    return result
 
 
 LANES = 8  # queries per block of a prepared query (the C kernel's PROBED_LANES)
@@ -189,7 +143,7 @@ def knn2_probed(
     train_nodes: np.ndarray,
 ) -> Knn2Result:
     """Per segment, each query's 2-NN among the segment's rows whose node is one of the
-    query's (``reference_knn2_probed``): in C where the extension is built, else node by node
+    query's: in C where the extension is built, else node by node
     with ``kernel``.
 
     Args:
@@ -243,7 +197,7 @@ def knn2_probed_by_node(
     offsets: np.ndarray,
     train_nodes: np.ndarray,
 ) -> Knn2Result:
-    """``reference_knn2_probed`` over any kernel's ``knn2``: one call per node, on the queries
+    """``knn2_probed`` over any kernel's ``knn2``: one call per node, on the queries
     that probe it and the rows in it, merged over a query's nodes (disjoint row sets)."""
     segments, queries = len(offsets) - 1, len(query)
     result = Knn2Result(

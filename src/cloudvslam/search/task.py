@@ -3,6 +3,7 @@ verify the best-matched ones geometrically, return the top-k candidates."""
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -40,6 +41,30 @@ class TaskSettings:
     candidates: int = SearchSettings.model_fields["candidates"].default
 
 
+class ProbedQueries:
+    """The last query's vocabulary nodes, arranged for matching (``ProbedQuery``), built once
+    for all the tasks of that query; runners on several threads may share one.
+
+    Args:
+        centroids: (N, 32) the map's node centroids (``LandmarkMap.node_centroids``).
+        probes: Nodes each query descriptor is compared in.
+    """
+
+    def __init__(self, centroids: np.ndarray, probes: int) -> None:
+        self._centroids = centroids
+        self._probes = probes
+        self._lock = threading.Lock()
+        self._last: tuple[bytes, ProbedQuery] | None = None
+
+    def of(self, descriptors: np.ndarray) -> ProbedQuery:
+        key = descriptors.tobytes()
+        with self._lock:  # another thread building the same query's: wait for it
+            if self._last is None or self._last[0] != key:
+                nodes = nearest_nodes(descriptors, self._centroids, self._probes)
+                self._last = (key, ProbedQuery.build(descriptors, nodes, len(self._centroids)))
+            return self._last[1]
+
+
 class TaskRunner:
     """Runs search tasks against an in-memory landmark map.
 
@@ -49,6 +74,7 @@ class TaskRunner:
         kernel: Hamming kernel; by default the fastest exact one available.
         worker: Label recorded in every result.
         node: Host or node recorded in every result.
+        probed: The prepared queries to share with other runners (by default its own).
     """
 
     def __init__(
@@ -58,6 +84,7 @@ class TaskRunner:
         kernel: HammingKernel | None = None,
         worker: str = "inline",
         node: str = "",
+        probed: ProbedQueries | None = None,
     ) -> None:
         self.map = landmark_map
         self.settings = settings
@@ -67,7 +94,9 @@ class TaskRunner:
         self.vocabulary_guided = (
             settings.match.strategy == "vocabulary" and landmark_map.has_vocabulary_nodes
         )
-        self._probes: tuple[bytes, ProbedQuery] | None = None  # the last query's
+        self.probed = probed or ProbedQueries(
+            landmark_map.node_centroids, settings.match.vocabulary_probes
+        )
 
     def run(self, query: QueryFeatures, task: SearchTask) -> TaskResult:
         """Search one task. Known errors (an id this worker lacks) become ``TaskResult.error``."""
@@ -133,21 +162,10 @@ class TaskRunner:
         if not self.vocabulary_guided:
             knn = self.kernel.knn2(query.features.descriptors, descriptors, offsets)
             return knn, len(query.features) * len(descriptors)
-        probed, train_nodes = self._probed_query(query), self.map.gather_nodes(rows)
+        probed = self.probed.of(query.features.descriptors)
+        train_nodes = self.map.gather_nodes(rows)
         knn = knn2_probed(self.kernel, probed, descriptors, offsets, train_nodes)
         return knn, probed_pairs(probed.nodes, train_nodes)
-
-    def _probed_query(self, query: QueryFeatures) -> ProbedQuery:
-        """The query's nearest vocabulary nodes, arranged for matching (kept for the tasks of
-        the same query)."""
-        descriptors = query.features.descriptors
-        if self._probes is None or self._probes[0] != descriptors.tobytes():
-            nodes = nearest_nodes(
-                descriptors, self.map.node_centroids, self.settings.match.vocabulary_probes
-            )
-            probed = ProbedQuery.build(descriptors, nodes, len(self.map.node_centroids))
-            self._probes = (descriptors.tobytes(), probed)
-        return self._probes[1]
 
     def _mutual(self, query: QueryFeatures, row: int, matches: Matches) -> Matches:
         start, stop = self.map.offsets[row], self.map.offsets[row + 1]

@@ -32,7 +32,7 @@ import ray
 import cloudvslam as cloudvslam_package
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.evaluation import percentile_summary
-from cloudvslam.search.task import TaskRunner, TaskSettings
+from cloudvslam.search.task import ProbedQueries, TaskRunner, TaskSettings
 from cloudvslam.types import Camera, Features, QueryFeatures, SearchTask, TaskResult
 
 LATENCY_WINDOW = 200  # tasks (and calls) kept for the latency percentiles
@@ -112,6 +112,7 @@ class NodeWorker:
         self._map = landmark_map
         self._settings = settings
         self._runners: dict[int, TaskRunner] = {}
+        self._probed = ProbedQueries(landmark_map.node_centroids, settings.match.vocabulary_probes)
         self._threads = max(1, threads)
         self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="cloudvslam-search")
         self._info = {
@@ -147,7 +148,11 @@ class NodeWorker:
     def _runner(self, slot: int) -> TaskRunner:
         if slot not in self._runners:
             self._runners[slot] = TaskRunner(
-                self._map, self._settings, worker=f"ray-{slot}", node=self._node_ip
+                self._map,
+                self._settings,
+                worker=f"ray-{slot}",
+                node=self._node_ip,
+                probed=self._probed,  # the slots' threads prepare each query once
             )
         return self._runners[slot]
 

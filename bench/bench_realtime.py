@@ -1,0 +1,248 @@
+"""Real time on this CPU: the 7-Scenes split per native kernel path, offline and played at 30
+and 60 Hz, the matching work against brute force, and the building's whole-database search.
+
+Database: 7-Scenes redkitchen frames 0:500 at 2 Hz; queries 500:1000 (all 500 counted: a
+dropped or lost frame is a failure). Each native path runs with ``CLOUDVSLAM_NATIVE_PATH``
+forced, so that a CPU with AVX-512 also measures the AVX2 case; by default the path ``auto``
+picks and, where that is not it, ``avx2``. Per path:
+
+- offline, inline, default pose: per-frame time (features to pose) p50 / p95 and per stage;
+- offline, inline, ``match.strategy = brute_force`` (auto path only): descriptor pairs and
+  accuracy of the paper's brute force against the default vocabulary-guided matching, in the
+  same run of this script;
+- real time at 30 Hz (rate 1.0), inline and process backend (2 workers): dropped share and
+  share of all queries within 10 cm, 10 deg, each the median of ``--runs`` runs;
+- real time at 60 Hz (rate 2.0): frames answered by the process backend over inline, the
+  two alternated, the median of the per-run ratios;
+- the synthetic building (about 20,000 landmarks), every frame searched over the whole map
+  (no prior, no retrieval): per-frame p50, and whether the best landmark of every frame equals
+  brute force's.
+
+Every row names the CPU model and its SIMD flags.
+
+    python -m bench.bench_realtime --out bench/results/realtime.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from bench.common import DEFAULT_WORK, building_inputs, provenance, write_json
+from cloudvslam.config import LocalizationConfig, make_settings
+from cloudvslam.database import build_database
+from cloudvslam.datasets import FrameSelection, open_dataset
+from cloudvslam.kernels import make_kernel, supported_paths
+from cloudvslam.kernels.native import PATH_ENVIRONMENT_VARIABLE
+from cloudvslam.kernels.report import describe_kernels
+from cloudvslam.pipeline import localize_dataset
+from cloudvslam.types import Status
+
+DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
+QUERIES = FrameSelection(500, 1000)
+WARM_UP = FrameSelection(500, 520)
+PROCESS = {"name": "process", "workers": 2}
+
+
+def run(dataset, database, out: Path, settings: dict, selection, use_prior=True) -> dict:
+    """One localize run (after a short warm-up run) and the figures this benchmark reports."""
+    config = make_settings(LocalizationConfig, settings)
+    localize_dataset(dataset, database, out / "warm-up", config, WARM_UP, use_prior=use_prior)
+    result = localize_dataset(
+        dataset, database, out / "run", config, selection, use_prior=use_prior
+    )
+    evaluation = result.evaluation
+    assert evaluation is not None
+    results = result.record.results
+    return {
+        "settings": settings,
+        "total_ms": {key: evaluation.latency_ms[key] for key in ("p50", "p95")},
+        "stage_ms_p50": evaluation.stage_ms,
+        "answered": sum(item.status is not Status.DROPPED for item in results),
+        "dropped_share": evaluation.dropped_share,
+        "within_5cm_5deg": evaluation.success_of_queries["5cm_5deg"],
+        "within_10cm_10deg": evaluation.success_of_queries["10cm_10deg"],
+        "pairs_per_frame": evaluation.descriptor_pairs_mean,
+        "ready_s": result.metrics["run"]["ready_s"],
+        "best_landmarks": [item.best_landmark_id for item in results],
+    }
+
+
+def median_of(runs: list[dict], key: str) -> float:
+    return float(statistics.median(item[key] for item in runs))
+
+
+def path_rows(args, path: str, database: Path, work: Path, console: Console) -> dict:
+    """Every 7-Scenes figure of one native path (the path forced for the whole row)."""
+    os.environ[PATH_ENVIRONMENT_VARIABLE] = path
+    folder = work / path
+    console.print(f"[{path}] offline, inline ...")
+    offline = run(args.dataset, database, folder / "offline", {}, QUERIES)
+    rows: dict = {"path": path, "offline": offline}
+    if path == args.paths[0]:
+        console.print(f"[{path}] offline, inline, brute force ...")
+        rows["offline_brute_force"] = run(
+            args.dataset,
+            database,
+            folder / "brute",
+            {"match": {"strategy": "brute_force"}},
+            QUERIES,
+        )
+    for rate in (1.0, 2.0):
+        for backend in ({"name": "inline"}, PROCESS):
+            name = f"{backend['name']}-{rate:g}"
+            rows[name] = []
+        for attempt in range(args.runs):  # inline and process alternated, run by run
+            for backend in ({"name": "inline"}, PROCESS):
+                name = f"{backend['name']}-{rate:g}"
+                console.print(f"[{path}] real time {rate:g}x, {backend['name']}, run {attempt + 1}")
+                settings = {"backend": backend, "playback": {"realtime": True, "rate": rate}}
+                rows[name].append(run(args.dataset, database, folder / name, settings, QUERIES))
+    ratios = [
+        process["answered"] / inline["answered"]
+        for inline, process in zip(rows["inline-2"], rows["process-2"], strict=True)
+    ]
+    rows["process_over_inline_at_60_hz"] = {"per_run": ratios, "median": statistics.median(ratios)}
+    return rows
+
+
+def building_rows(args, path: str, work: Path, console: Console) -> dict:
+    """The whole-database search of the building, vocabulary-guided and brute force."""
+    os.environ[PATH_ENVIRONMENT_VARIABLE] = path
+    building, queries = building_inputs(args.work, 54, args.building_queries, console)
+    selection = FrameSelection(0, args.building_queries)
+    found = {}
+    for strategy in ("vocabulary", "brute_force"):
+        console.print(f"[{path}] building, whole database, {strategy} ...")
+        settings = {"retrieval": {"mode": "never"}, "match": {"strategy": strategy}}
+        found[strategy] = run(
+            queries, building, work / path / f"building-{strategy}", settings, selection, False
+        )
+    vocabulary, brute = found["vocabulary"], found["brute_force"]
+    return {
+        "path": path,
+        "vocabulary": vocabulary,
+        "brute_force": brute,
+        "same_best_landmark": vocabulary["best_landmarks"] == brute["best_landmarks"],
+    }
+
+
+def print_tables(console: Console, cpu: str, rows: list[dict], buildings: list[dict]) -> None:
+    table = Table(title=f"7-Scenes split, 500 queries, default (RGB-D) pose; {cpu}")
+    for column in (
+        "native path",
+        "offline p50 / p95 ms",
+        "within 5 / 10 cm",
+        "pairs/frame",
+        "30 Hz dropped inline / process",
+        "30 Hz within 10 cm inline / process",
+        "60 Hz answered process / inline",
+    ):
+        table.add_column(column, justify="right")
+    for row in rows:
+        offline = row["offline"]
+        table.add_row(
+            row["path"],
+            f"{offline['total_ms']['p50']:.1f} / {offline['total_ms']['p95']:.1f}",
+            f"{offline['within_5cm_5deg']:.1%} / {offline['within_10cm_10deg']:.1%}",
+            f"{offline['pairs_per_frame']:.3g}",
+            f"{median_of(row['inline-1'], 'dropped_share'):.1%} / "
+            f"{median_of(row['process-1'], 'dropped_share'):.1%}",
+            f"{median_of(row['inline-1'], 'within_10cm_10deg'):.1%} / "
+            f"{median_of(row['process-1'], 'within_10cm_10deg'):.1%}",
+            f"{row['process_over_inline_at_60_hz']['median']:.2f}x",
+        )
+    console.print(table)
+    first = rows[0]
+    if "offline_brute_force" in first:
+        brute, default = first["offline_brute_force"], first["offline"]
+        share = default["pairs_per_frame"] / brute["pairs_per_frame"]
+        console.print(
+            f"matching work, {first['path']} path: vocabulary-guided "
+            f"{default['pairs_per_frame']:.3g} pairs/frame against brute force "
+            f"{brute['pairs_per_frame']:.3g} ({share:.1%}); "
+            f"within 5 cm {default['within_5cm_5deg']:.1%} against {brute['within_5cm_5deg']:.1%}, "
+            f"within 10 cm {default['within_10cm_10deg']:.1%} against "
+            f"{brute['within_10cm_10deg']:.1%}"
+        )
+    stages = Table(title="offline stage p50 (ms); matching and verification summed over tasks")
+    stages.add_column("native path")
+    names = list(first["offline"]["stage_ms_p50"])
+    for name in names:
+        stages.add_column(name, justify="right")
+    for row in rows:
+        values = row["offline"]["stage_ms_p50"]
+        stages.add_row(row["path"], *(f"{values[name]:.1f}" for name in names))
+    console.print(stages)
+    if buildings:
+        building = Table(title="building, ~20,000 landmarks, whole-database search per frame")
+        for column in ("native path", "p50 ms vocabulary / brute", "pairs/frame", "same best"):
+            building.add_column(column, justify="right")
+        for row in buildings:
+            vocabulary, brute = row["vocabulary"], row["brute_force"]
+            building.add_row(
+                row["path"],
+                f"{vocabulary['total_ms']['p50']:.0f} / {brute['total_ms']['p50']:.0f}",
+                f"{vocabulary['pairs_per_frame']:.3g} / {brute['pairs_per_frame']:.3g}",
+                "yes" if row["same_best_landmark"] else "NO",
+            )
+        console.print(building)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", type=Path, default=DEFAULT_DATASET)
+    parser.add_argument("--out", type=Path, default=Path("bench/results/realtime.json"))
+    parser.add_argument("--runs", type=int, default=3, help="real-time runs per configuration")
+    parser.add_argument(
+        "--paths", default="", help="native paths, comma-separated (default: auto's and avx2)"
+    )
+    parser.add_argument("--work", type=Path, default=DEFAULT_WORK, help="the building's map")
+    parser.add_argument("--building-queries", type=int, default=10)
+    parser.add_argument("--no-building", action="store_true", help="skip the building")
+    args = parser.parse_args()
+    console = Console(width=200)
+    paths = supported_paths()
+    auto = make_kernel("native").path if paths else "none"
+    args.paths = (
+        args.paths.split(",")
+        if args.paths
+        else [auto, *(["avx2"] * ("avx2" in paths and auto != "avx2"))]
+    )
+    report = describe_kernels()
+    cpu = f"{report.cpu_model} ({', '.join(report.simd_flags)})"
+    console.print(f"CPU: {cpu}; native paths {', '.join(paths)}; measuring {', '.join(args.paths)}")
+    work = Path(tempfile.mkdtemp(prefix="cloudvslam-realtime-"))
+    database = work / "map.db"
+    build_database(open_dataset(args.dataset), database, selection=FrameSelection(0, 500))
+    rows = [path_rows(args, path, database, work, console) for path in args.paths]
+    buildings = (
+        []
+        if args.no_building
+        else [building_rows(args, path, work, console) for path in args.paths]
+    )
+    print_tables(console, cpu, rows, buildings)
+    write_json(
+        args.out,
+        {
+            "benchmark": "realtime",
+            **provenance("faiss-cpu"),
+            "cpu": {"model": report.cpu_model, "simd_flags": report.simd_flags, "paths": paths},
+            "queries": str(QUERIES),
+            "runs": args.runs,
+            "statistic": "median of runs (real time); one run offline",
+            "paths": rows,
+            "building": buildings,
+        },
+    )
+    console.print(f"JSON written to {args.out}")
+
+
+if __name__ == "__main__":
+    main()
