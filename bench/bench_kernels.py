@@ -42,7 +42,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from bench.common import machine, versions
+from bench.common import commit, machine, versions
 from cloudvslam.kernels import (
     FaissKernel,
     NativeKernel,
@@ -310,6 +310,7 @@ def main() -> None:
         "repeats": args.repeats,
         "statistic": "median",
         "machine": machine_info(),
+        "git": commit(),
         "versions": compiler_and_versions(),
         "hardware": hardware,
         "results": [asdict(measurement) for measurement in measurements],

@@ -6,7 +6,9 @@ dropped or lost frame is a failure). Each native path runs with ``CLOUDVSLAM_NAT
 forced, so that a CPU with AVX-512 also measures the AVX2 case; by default the path ``auto``
 picks and, where that is not it, ``avx2``. Per path:
 
-- offline, inline, default pose: per-frame time (features to pose) p50 / p95 and per stage;
+- offline, inline, default pose, one frame at a time (``playback.pipeline = false``) and
+  pipelined (the default: the next frame's features meanwhile): per-frame time (features to
+  pose) p50 / p95 and per stage, and the wall time per frame (reading included);
 - offline, inline, ``match.strategy = brute_force`` (auto path only): descriptor pairs and
   accuracy of the paper's brute force against the default vocabulary-guided matching, in the
   same run of this script;
@@ -53,6 +55,7 @@ PROCESS = {"name": "process", "workers": 2}
 def run(dataset, database, out: Path, settings: dict, selection, use_prior=True) -> dict:
     """One localize run (after a short warm-up run) and the figures this benchmark reports."""
     config = make_settings(LocalizationConfig, settings)
+    out.mkdir(parents=True)
     localize_dataset(dataset, database, out / "warm-up", config, WARM_UP, use_prior=use_prior)
     result = localize_dataset(
         dataset, database, out / "run", config, selection, use_prior=use_prior
@@ -70,6 +73,7 @@ def run(dataset, database, out: Path, settings: dict, selection, use_prior=True)
         "within_10cm_10deg": evaluation.success_of_queries["10cm_10deg"],
         "pairs_per_frame": evaluation.descriptor_pairs_mean,
         "ready_s": result.metrics["run"]["ready_s"],
+        "wall_ms_per_frame": result.record.wall_s * 1e3 / len(results),
         "best_landmarks": [item.best_landmark_id for item in results],
     }
 
@@ -82,9 +86,13 @@ def path_rows(args, path: str, database: Path, work: Path, console: Console) -> 
     """Every 7-Scenes figure of one native path (the path forced for the whole row)."""
     os.environ[PATH_ENVIRONMENT_VARIABLE] = path
     folder = work / path
+    console.print(f"[{path}] offline, inline, one frame at a time ...")
+    single = run(
+        args.dataset, database, folder / "single", {"playback": {"pipeline": False}}, QUERIES
+    )
     console.print(f"[{path}] offline, inline ...")
     offline = run(args.dataset, database, folder / "offline", {}, QUERIES)
-    rows: dict = {"path": path, "offline": offline}
+    rows: dict = {"path": path, "offline_one_at_a_time": single, "offline": offline}
     if path == args.paths[0]:
         console.print(f"[{path}] offline, inline, brute force ...")
         rows["offline_brute_force"] = run(
@@ -103,7 +111,8 @@ def path_rows(args, path: str, database: Path, work: Path, console: Console) -> 
                 name = f"{backend['name']}-{rate:g}"
                 console.print(f"[{path}] real time {rate:g}x, {backend['name']}, run {attempt + 1}")
                 settings = {"backend": backend, "playback": {"realtime": True, "rate": rate}}
-                rows[name].append(run(args.dataset, database, folder / name, settings, QUERIES))
+                out = folder / f"{name}-{attempt}"
+                rows[name].append(run(args.dataset, database, out, settings, QUERIES))
     ratios = [
         process["answered"] / inline["answered"]
         for inline, process in zip(rows["inline-2"], rows["process-2"], strict=True)
@@ -137,7 +146,8 @@ def print_tables(console: Console, cpu: str, rows: list[dict], buildings: list[d
     table = Table(title=f"7-Scenes split, 500 queries, default (RGB-D) pose; {cpu}")
     for column in (
         "native path",
-        "offline p50 / p95 ms",
+        "frame p50 / p95 ms, one at a time",
+        "pipelined: frame p50 / p95, ms per frame",
         "within 5 / 10 cm",
         "pairs/frame",
         "30 Hz dropped inline / process",
@@ -146,10 +156,12 @@ def print_tables(console: Console, cpu: str, rows: list[dict], buildings: list[d
     ):
         table.add_column(column, justify="right")
     for row in rows:
-        offline = row["offline"]
+        offline, single = row["offline"], row["offline_one_at_a_time"]
         table.add_row(
             row["path"],
-            f"{offline['total_ms']['p50']:.1f} / {offline['total_ms']['p95']:.1f}",
+            f"{single['total_ms']['p50']:.1f} / {single['total_ms']['p95']:.1f}",
+            f"{offline['total_ms']['p50']:.1f} / {offline['total_ms']['p95']:.1f}, "
+            f"{offline['wall_ms_per_frame']:.1f}",
             f"{offline['within_5cm_5deg']:.1%} / {offline['within_10cm_10deg']:.1%}",
             f"{offline['pairs_per_frame']:.3g}",
             f"{median_of(row['inline-1'], 'dropped_share'):.1%} / "
@@ -177,8 +189,9 @@ def print_tables(console: Console, cpu: str, rows: list[dict], buildings: list[d
     for name in names:
         stages.add_column(name, justify="right")
     for row in rows:
-        values = row["offline"]["stage_ms_p50"]
-        stages.add_row(row["path"], *(f"{values[name]:.1f}" for name in names))
+        for key, label in (("offline_one_at_a_time", "one at a time"), ("offline", "pipelined")):
+            values = row[key]["stage_ms_p50"]
+            stages.add_row(f"{row['path']}, {label}", *(f"{values[name]:.1f}" for name in names))
     console.print(stages)
     if buildings:
         building = Table(title="building, ~20,000 landmarks, whole-database search per frame")
