@@ -48,15 +48,18 @@ from cloudvslam.types import Status
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
 QUERIES = FrameSelection(500, 1000)
-WARM_UP = FrameSelection(500, 520)
+WARM_UP_FRAMES = 20  # not measured: imports, worker start-up, caches
 PROCESS = {"name": "process", "workers": 2}
 
 
 def run(dataset, database, out: Path, settings: dict, selection, use_prior=True) -> dict:
-    """One localize run (after a short warm-up run) and the figures this benchmark reports."""
+    """One localize run (after a warm-up run of its first frames) and the figures this
+    benchmark reports."""
     config = make_settings(LocalizationConfig, settings)
     out.mkdir(parents=True)
-    localize_dataset(dataset, database, out / "warm-up", config, WARM_UP, use_prior=use_prior)
+    first = selection.start or 0
+    warm_up = FrameSelection(first, first + WARM_UP_FRAMES)
+    localize_dataset(dataset, database, out / "warm-up", config, warm_up, use_prior=use_prior)
     result = localize_dataset(
         dataset, database, out / "run", config, selection, use_prior=use_prior
     )
