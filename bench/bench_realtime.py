@@ -20,7 +20,9 @@ picks and, where that is not it, ``avx2``. Per path:
   (no prior, no retrieval): per-frame p50, and whether the best landmark of every frame equals
   brute force's.
 
-Every row names the CPU model and its SIMD flags.
+Every run is ``cloudvslam localize`` in a process of its own, with the native path forced
+through the environment, as a user would run it. Every row names the CPU model and its SIMD
+flags.
 
     python -m bench.bench_realtime --out bench/results/realtime.json
 """
@@ -28,8 +30,11 @@ Every row names the CPU model and its SIMD flags.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -37,48 +42,59 @@ from rich.console import Console
 from rich.table import Table
 
 from bench.common import DEFAULT_WORK, building_inputs, provenance, write_json
-from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.kernels import make_kernel, supported_paths
 from cloudvslam.kernels.native import PATH_ENVIRONMENT_VARIABLE
 from cloudvslam.kernels.report import describe_kernels
-from cloudvslam.pipeline import localize_dataset
+from cloudvslam.results import read_frame_log
 from cloudvslam.types import Status
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
 QUERIES = FrameSelection(500, 1000)
-WARM_UP_FRAMES = 20  # not measured: imports, worker start-up, caches
 PROCESS = {"name": "process", "workers": 2}
 
 
 def run(dataset, database, out: Path, settings: dict, selection, use_prior=True) -> dict:
-    """One localize run (after a warm-up run of its first frames) and the figures this
-    benchmark reports."""
-    config = make_settings(LocalizationConfig, settings)
+    """One ``cloudvslam localize`` in a process of its own (as a user runs it: start-up is
+    reported as ``ready_s``, not counted in the frames), and the figures this benchmark
+    reports, read back from its results folder."""
     out.mkdir(parents=True)
-    first = selection.start or 0
-    warm_up = FrameSelection(first, first + WARM_UP_FRAMES)
-    localize_dataset(dataset, database, out / "warm-up", config, warm_up, use_prior=use_prior)
-    result = localize_dataset(
-        dataset, database, out / "run", config, selection, use_prior=use_prior
-    )
-    evaluation = result.evaluation
-    assert evaluation is not None
-    results = result.record.results
+    config = out / "settings.toml"
+    config.write_text(toml_of(settings))
+    command = [
+        *(sys.executable, "-m", "cloudvslam.cli", "localize", str(dataset)),
+        *("--db", str(database), "--out", str(out / "run"), "--frames", str(selection)),
+        *("--config", str(config)),
+        *([] if use_prior else ["--no-prior"]),
+    ]
+    subprocess.run(command, check=True, capture_output=True, text=True)
+    metrics = json.loads((out / "run" / "metrics.json").read_text())
+    evaluation, counts = metrics["evaluation"], metrics["run"]
+    results = read_frame_log(out / "run" / "frames.csv")
     return {
         "settings": settings,
-        "total_ms": {key: evaluation.latency_ms[key] for key in ("p50", "p95")},
-        "stage_ms_p50": evaluation.stage_ms,
+        "command": " ".join(command),
+        "total_ms": {key: evaluation["latency_ms"][key] for key in ("p50", "p95")},
+        "stage_ms_p50": evaluation["stage_ms"],
         "answered": sum(item.status is not Status.DROPPED for item in results),
-        "dropped_share": evaluation.dropped_share,
-        "within_5cm_5deg": evaluation.success_of_queries["5cm_5deg"],
-        "within_10cm_10deg": evaluation.success_of_queries["10cm_10deg"],
-        "pairs_per_frame": evaluation.descriptor_pairs_mean,
-        "ready_s": result.metrics["run"]["ready_s"],
-        "wall_ms_per_frame": result.record.wall_s * 1e3 / len(results),
+        "dropped_share": evaluation["dropped_share"],
+        "within_5cm_5deg": evaluation["success_of_queries"]["5cm_5deg"],
+        "within_10cm_10deg": evaluation["success_of_queries"]["10cm_10deg"],
+        "pairs_per_frame": evaluation["descriptor_pairs_mean"],
+        "ready_s": counts["ready_s"],
+        "wall_ms_per_frame": counts["wall_s"] * 1e3 / len(results),
         "best_landmarks": [item.best_landmark_id for item in results],
     }
+
+
+def toml_of(settings: dict) -> str:
+    """Sections of settings as TOML (the values here are numbers, booleans and strings)."""
+    lines = []
+    for section, values in settings.items():
+        lines.append(f"[{section}]")
+        lines += [f"{key} = {json.dumps(value)}" for key, value in values.items()]
+    return "\n".join(lines) + "\n"
 
 
 def median_of(runs: list[dict], key: str) -> float:
