@@ -28,17 +28,14 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 from rich.table import Table
+from testing.pose_inputs import capture_pose_inputs
 from tests import reference_pose as reference
 
 from bench.common import provenance, write_json
 from cloudvslam import matching, pose, registration
-from cloudvslam.assembly import load_map, task_settings_of
-from cloudvslam.backends.inline import inline_backend
-from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.datasets.seven_scenes import DEPTH_UNITS_PER_METRE, INVALID_DEPTH, read_depth
-from cloudvslam.localization import Localizer
 from cloudvslam.types import PoseSource
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
@@ -67,29 +64,6 @@ def simd() -> dict:
         "pose_kernels": kernels is not None,
         "search_paths": list(kernels.search_paths()) if kernels is not None else [],
     }
-
-
-def capture(dataset_path: Path, database: Path, selection: FrameSelection) -> tuple:
-    """The map, pose settings and per-frame pose inputs ``(query, ranked, use_motion)`` of a
-    localization run over the selected frames."""
-    loaded = load_map(database)
-    config = make_settings(LocalizationConfig, {})
-    backend = inline_backend(loaded.landmark_map, task_settings_of(config))
-    localizer = Localizer.from_config(
-        loaded.landmark_map, backend, loaded.extractor, config, loaded.retriever
-    )
-    captured = []
-    original = localizer.pose.estimate
-
-    def spy(query, ranked, use_motion=True):
-        captured.append((query, list(ranked), use_motion))
-        return original(query, ranked, use_motion)
-
-    localizer.pose.estimate = spy
-    dataset = open_dataset(dataset_path)
-    for index in selection.indices(len(dataset)):
-        localizer.localize(dataset.load_frame(index, with_depth=True))
-    return loaded.landmark_map, localizer.pose.settings, localizer.pose.reprojection_px, captured
 
 
 class StageClock:
@@ -259,7 +233,9 @@ def main() -> None:
         console.print(f"database: {built.landmarks} landmarks in {built.seconds:.1f} s")
     selection = FrameSelection.parse(args.queries)
     console.print(f"capturing the pose inputs of queries {args.queries} ...")
-    landmark_map, settings, reprojection_px, captured = capture(args.dataset, database, selection)
+    landmark_map, settings, reprojection_px, captured = capture_pose_inputs(
+        args.dataset, database, selection.indices(len(open_dataset(args.dataset)))
+    )
     inputs = (landmark_map, settings, reprojection_px)
     console.print(f"timing {len(captured)} poses, old and new ...")
     pose_ms, difference = time_poses(inputs, captured)

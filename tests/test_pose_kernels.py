@@ -12,6 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from testing.pose_inputs import capture_pose_inputs
 from testing.requirements import skip_or_fail
 
 import reference_pose as reference
@@ -359,31 +360,9 @@ def test_registration_is_bit_for_bit_the_old(implementation, rig):
 def seven_scenes_queries(seven_scenes, seven_scenes_db):
     """Twenty consecutive 7-Scenes queries with depth and the candidates their search
     ranked (the inputs of the pose stage), from frame 500 on."""
-    from cloudvslam.assembly import load_map, task_settings_of
-    from cloudvslam.backends.inline import inline_backend
-    from cloudvslam.config import LocalizationConfig, make_settings
-    from cloudvslam.datasets import open_dataset
-    from cloudvslam.localization import Localizer
-
-    loaded = load_map(seven_scenes_db)
-    config = make_settings(LocalizationConfig, {})
-    backend = inline_backend(loaded.landmark_map, task_settings_of(config))
-    localizer = Localizer.from_config(
-        loaded.landmark_map, backend, loaded.extractor, config, loaded.retriever
-    )
-    captured = []
-    original = localizer.pose.estimate
-
-    def spy(query, ranked, use_motion=True):
-        captured.append((query, list(ranked), use_motion))
-        return original(query, ranked, use_motion)
-
-    localizer.pose.estimate = spy
-    dataset = open_dataset(seven_scenes)
-    for index in range(500, 520):
-        localizer.localize(dataset.load_frame(index, with_depth=True))
-    assert len(captured) >= 15
-    return loaded.landmark_map, localizer.pose.settings, localizer.pose.reprojection_px, captured
+    captured_inputs = capture_pose_inputs(seven_scenes, seven_scenes_db, range(500, 520))
+    assert len(captured_inputs[3]) >= 15
+    return captured_inputs
 
 
 def test_seven_scenes_poses_and_matches_are_the_old(implementation, seven_scenes_queries):

@@ -2,7 +2,8 @@
 
 The reference computes distances from unpacked bits with a matrix product and applies the
 tie rule with explicit searches, so it shares no code with the kernels. Tests get the helpers
-through fixtures, which works whatever pytest import mode is configured.
+through fixtures; the case names, which parametrize needs at collection, come from the plain
+module ``hamming_cases`` beside them.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from hamming_cases import CASE_SEEDS
 from testing.requirements import skip_or_fail
 
 from cloudvslam.kernels import KERNELS
@@ -64,7 +66,7 @@ def _problem(rng: np.random.Generator, query_count: int, sizes: list[int]):
 
 def make_case(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(query, train, offsets) of a named case; every case is seeded."""
-    rng = np.random.default_rng(_SEEDS[name])
+    rng = np.random.default_rng(CASE_SEEDS[name])
     if name == "no_queries":
         return _problem(rng, 0, [20, 30])
     if name == "no_train_rows":
@@ -97,23 +99,6 @@ def make_case(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if name == "large":
         return _problem(rng, 500, [int(n) for n in rng.integers(600, 800, size=20)])
     raise KeyError(name)
-
-
-_SEEDS = {
-    "no_queries": 1,
-    "no_train_rows": 2,
-    "no_segments": 3,
-    "empty_segments": 4,
-    "single_row_segments": 5,
-    "odd_sizes": 6,
-    "one_query": 7,
-    "duplicates": 8,
-    "many_ties": 9,
-    "extremes": 10,
-    "long_segments": 11,
-    "large": 12,
-}
-CASES = list(_SEEDS)
 
 
 def make_stress_case(

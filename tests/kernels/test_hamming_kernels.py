@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from hamming_cases import CASES
 
 from cloudvslam.errors import ConfigError
 from cloudvslam.kernels import (
@@ -14,21 +15,6 @@ from cloudvslam.kernels import (
     supported_paths,
 )
 from cloudvslam.kernels import native as native_module
-
-CASES = [
-    "no_queries",
-    "no_train_rows",
-    "no_segments",
-    "empty_segments",
-    "single_row_segments",
-    "odd_sizes",
-    "one_query",
-    "duplicates",
-    "many_ties",
-    "extremes",
-    "long_segments",
-    "large",
-]
 
 
 @pytest.mark.parametrize("case", CASES)

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from hamming_cases import CASES
 
 from cloudvslam.errors import ConfigError
 from cloudvslam.kernels import NativeKernel, supported_paths
@@ -17,20 +18,6 @@ def native_built(kernel_available):
 PATHS = ["avx512", "avx2", "neon", "popcnt", "scalar"]
 VECTOR_PATHS = ["avx512", "avx2", "neon"]
 
-PATH_CASES = [
-    "no_queries",
-    "no_train_rows",
-    "no_segments",
-    "empty_segments",
-    "single_row_segments",
-    "odd_sizes",
-    "one_query",
-    "duplicates",
-    "many_ties",
-    "extremes",
-    "long_segments",
-    "large",
-]
 
 # Empty segments, single rows (no second distance) and small sizes, each next to the others:
 # the per-segment set-up and the fold of each segment's keys into its outputs.
@@ -55,7 +42,7 @@ def test_supported_paths_are_known_fastest_first():
     assert NativeKernel(path="auto").path == paths[0]
 
 
-@pytest.mark.parametrize("case", PATH_CASES)
+@pytest.mark.parametrize("case", CASES)
 @pytest.mark.parametrize("path", PATHS)
 def test_each_path_equals_reference(path, case, make_problem, check_result):
     require_path(path)

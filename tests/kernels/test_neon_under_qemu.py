@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hamming_cases import CASES
 from testing.requirements import skip_or_fail
 
 KERNELS = Path(__file__).resolve().parents[2] / "src" / "cloudvslam" / "kernels"
@@ -25,20 +26,6 @@ EMULATORS = ("qemu-aarch64", "qemu-aarch64-static")
 PACKAGES = "gcc-aarch64-linux-gnu libc6-dev-arm64-cross qemu-user"
 MAX_WINDOW_ROWS = 1 << 23
 
-CASES = [
-    "no_queries",
-    "no_train_rows",
-    "no_segments",
-    "empty_segments",
-    "single_row_segments",
-    "odd_sizes",
-    "one_query",
-    "duplicates",
-    "many_ties",
-    "extremes",
-    "long_segments",
-    "large",
-]
 # Partial and full groups of 4 NEON lanes, passes of 8 queries, scalar blocks of 4.
 QUERY_COUNTS = [1, 2, 3, 4, 5, 7, 8, 9, 12, 15, 16, 17, 31, 33, 40]
 EDGE_SIZES = [0, 1, 7, 8, 9, 33, 0, 0, 9, 1, 33, 8, 7, 16, 17, 0]

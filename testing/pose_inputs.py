@@ -1,0 +1,37 @@
+"""The inputs of the pose stage, captured from a real localization run: for the pose
+kernels' equivalence test and bench_pose, which compare implementations on them."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+from cloudvslam.assembly import load_map, task_settings_of
+from cloudvslam.backends.inline import inline_backend
+from cloudvslam.config import LocalizationConfig, make_settings
+from cloudvslam.datasets import open_dataset
+from cloudvslam.localization import Localizer
+
+
+def capture_pose_inputs(dataset_path: Path, database: Path, indices: Iterable[int]) -> tuple:
+    """``(landmark_map, pose settings, reprojection_px, captured)`` of an inline run of the
+    default settings over the frames ``indices`` (with depth), where ``captured`` holds the
+    arguments ``(query, ranked, use_motion)`` of every call of the pose stage."""
+    loaded = load_map(database)
+    config = make_settings(LocalizationConfig, {})
+    backend = inline_backend(loaded.landmark_map, task_settings_of(config))
+    localizer = Localizer.from_config(
+        loaded.landmark_map, backend, loaded.extractor, config, loaded.retriever
+    )
+    captured = []
+    original = localizer.pose.estimate
+
+    def spy(query, ranked, use_motion=True):
+        captured.append((query, list(ranked), use_motion))
+        return original(query, ranked, use_motion)
+
+    localizer.pose.estimate = spy
+    dataset = open_dataset(dataset_path)
+    for index in indices:
+        localizer.localize(dataset.load_frame(index, with_depth=True))
+    return loaded.landmark_map, localizer.pose.settings, localizer.pose.reprojection_px, captured
