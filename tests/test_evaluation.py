@@ -103,6 +103,19 @@ def test_align_scores_every_error_after_one_rigid_transform():
     assert np.allclose(recovered, np.eye(4), atol=1e-9)
 
 
+def test_the_ate_without_alignment_is_unaligned_when_the_errors_are_aligned():
+    rng = np.random.default_rng(3)
+    truth = poses_at(list(rng.uniform(-2, 2, (25, 3))))
+    offset = pose_from_rt(about_axis([0, 0, 1], 30.0), [1.0, -0.5, 0.2])
+    estimate = offset @ truth
+    stamps = np.arange(25) * 100_000_000
+    aligned = evaluate(stamps, estimate, stamps, truth, align=True)
+    gaps = estimate[:, :3, 3] - truth[:, :3, 3]
+    assert aligned.ate_rmse_m == pytest.approx(np.sqrt(np.mean(np.sum(gaps**2, axis=1))))
+    assert aligned.ate_rmse_m > 0.5
+    assert aligned.ate_aligned_rmse_m < 1e-9 and aligned.translation_m.rmse < 1e-9
+
+
 def test_estimates_without_ground_truth_nearby_are_not_associated():
     stamps = np.array([0, 1_000_000_000])
     truth_stamps = np.array([0, 1_050_000_000])  # second is 50 ms away
@@ -392,6 +405,8 @@ def test_the_evaluate_command_aligns_on_request_and_prints_the_rpe(tmp_path):
     stamps = np.arange(30) * 100_000_000
     write_trajectory(tmp_path / "truth.txt", stamps, truth)
     write_trajectory(tmp_path / "estimate.txt", stamps, offset @ truth)
+    gaps = (offset @ truth)[:, :3, 3] - truth[:, :3, 3]
+    unaligned = np.sqrt(np.mean(np.sum(gaps**2, axis=1)))
     runner = CliRunner()
     for flag, within in (("--no-align", "0.0%"), ("--align", "100.0%")):
         out = tmp_path / f"{flag}.json"
@@ -406,10 +421,14 @@ def test_the_evaluate_command_aligns_on_request_and_prints_the_rpe(tmp_path):
                 "--json",
                 str(out),
             ],
+            env={"COLUMNS": "200"},  # every row's label on one line
         )
         assert result.exit_code == 0, result.output
         assert "RPE per frame" in result.output
+        assert ("after the alignment on positions" in result.output) == (flag == "--align")
         metrics = json.loads(out.read_text())
+        # The row "no alignment" is the same number with and without --align.
+        assert metrics["ate_rmse_m"] == pytest.approx(unaligned)
         assert f"{metrics['success_of_queries']['5cm_5deg']:.1%}" == within
         # A rigid change of frame leaves the relative motion, hence the RPE, unchanged.
         assert metrics["rpe_per_frame"]["translation_m"]["max"] < 1e-5

@@ -210,6 +210,7 @@ def evaluate(
         )
         residual = transform_points(truth_from_estimate, estimates[:, :3, 3]) - truths[:, :3, 3]
         aligned_rmse = float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
+    unaligned_translation, _ = pose_errors_of(estimates, truths)
     if align:
         if truth_from_estimate is None:
             raise DatasetError(
@@ -234,7 +235,7 @@ def evaluate(
         localized_share=localized / queries if queries else None,
         translation_m=translation_stats,
         rotation_deg=ErrorStats.of(rotation),
-        ate_rmse_m=translation_stats.rmse,
+        ate_rmse_m=ErrorStats.of(unaligned_translation).rmse,
         ate_aligned_rmse_m=aligned_rmse,
         success_of_queries={
             name: count / queries if queries else None for name, count in successes.items()

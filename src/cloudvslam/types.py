@@ -87,6 +87,17 @@ class Camera:
 
 
 POSES_OF = ("color", "depth")
+RIG_TOLERANCE = 1e-9
+
+
+def _cameras_agree(first: Camera, second: Camera, tolerance: float) -> bool:
+    """The same image size, and every intrinsic and distortion coefficient within
+    ``tolerance`` (relative, and absolute for coefficients near zero)."""
+    names = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+    return (first.width, first.height) == (second.width, second.height) and all(
+        np.isclose(getattr(first, name), getattr(second, name), rtol=tolerance, atol=tolerance)
+        for name in names
+    )
 
 
 def _inverse_rigid(pose: np.ndarray) -> np.ndarray:
@@ -184,6 +195,29 @@ class CameraRig:
         if self.identity_convention:
             return world_from_color
         return world_from_color @ self.color_from_depth
+
+    def agrees_with(self, other: CameraRig, tolerance: float = RIG_TOLERANCE) -> bool:
+        """Whether ``other`` is the same sensor up to ``tolerance`` (relative, on every
+        intrinsic and transform entry): a rig read back from a file against the dataset's
+        may differ in the last bits (``==`` is exact)."""
+        return (
+            self.poses_of == other.poses_of
+            and _cameras_agree(self.color, other.color, tolerance)
+            and (
+                _cameras_agree(self.depth, other.depth, tolerance)
+                if self.depth is not None and other.depth is not None
+                else self.depth is other.depth
+            )
+            and np.allclose(
+                self._color_from_depth_or_identity(),
+                other._color_from_depth_or_identity(),
+                rtol=tolerance,
+                atol=tolerance,
+            )
+        )
+
+    def _color_from_depth_or_identity(self) -> np.ndarray:
+        return np.eye(4) if self.color_from_depth is None else self.color_from_depth
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, CameraRig):

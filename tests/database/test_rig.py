@@ -123,6 +123,25 @@ def test_added_landmarks_take_the_maps_convention(tmp_path):
         )
 
 
+def test_the_same_sensor_read_back_agrees_and_another_is_warned_of(tmp_path, caplog):
+    write(tmp_path / "map.db", [landmark(0, 5)])
+    # The map's own rig as arithmetic on read-back values may give it: a few last bits off.
+    nudged = COLOR_FROM_DEPTH.copy()
+    nudged[0, 3] += 1.5e-17
+    same = CameraRig(COLOR, DEPTH, nudged, "depth")
+    assert same != RIG and same.agrees_with(RIG)
+    other = CameraRig(
+        COLOR, DEPTH, COLOR_FROM_DEPTH @ pose_from_rt(np.eye(3), [1e-3, 0, 0]), "depth"
+    )
+    assert not other.agrees_with(RIG)
+    assert not CameraRig.registered(COLOR).agrees_with(RIG)
+    for rig, warned in ((same, False), (other, True)):
+        caplog.clear()
+        with caplog.at_level("WARNING"), DatabaseAppender(tmp_path / "map.db", rig):
+            pass
+        assert ("sensor differs" in caplog.text) == warned
+
+
 def test_a_version_2_database_is_refused_with_rebuild_it(tmp_path):
     write(tmp_path / "map.db", [landmark(0, 7)])
     connection = sqlite3.connect(tmp_path / "map.db")

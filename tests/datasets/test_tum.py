@@ -96,6 +96,16 @@ def test_malformed_lines_name_file_and_line(tmp_path):
         open_dataset(folder)
 
 
+def test_a_timestamp_repeated_in_the_image_list_names_both_lines(tmp_path):
+    folder = write_small_tum(tmp_path / "fr1")
+    rgb = (folder / "rgb.txt").read_text().splitlines()
+    assert rgb[4].startswith("100.033333 ")
+    rgb[5] = "100.0333330 rgb/100.066667.png"  # the same instant, written otherwise
+    (folder / "rgb.txt").write_text("\n".join(rgb) + "\n")
+    with pytest.raises(DatasetError, match=r"rgb.txt:6: timestamp 100.0333330 repeats line 5$"):
+        open_dataset(folder)
+
+
 def test_an_unreadable_image_is_a_frame_error_naming_the_file(tmp_path):
     folder = write_small_tum(tmp_path / "freiburg1")
     broken = sorted((folder / "rgb").iterdir())[1]

@@ -63,13 +63,56 @@ class NoneTruth(NoTruth):
 
 def test_auto_chooses_ground_truth_where_there_is_some(small_room):
     dataset = open_dataset(small_room)
-    assert resolve_pose_source(dataset, None, "auto") == "gt"
-    assert resolve_pose_source(NoneTruth(dataset), None, "auto") == "slam"
-    assert resolve_pose_source(NoTruth(dataset), None, "slam") == "slam"  # never probes
+    assert resolve_pose_source(dataset, None, "auto").source == "gt"
+    assert resolve_pose_source(NoneTruth(dataset), None, "auto").source == "slam"
+    assert resolve_pose_source(NoTruth(dataset), None, "slam").source == "slam"  # never probes
     with pytest.raises(ConfigError, match="ROS bag"):
         resolve_pose_source(dataset, None, "tf")
     with pytest.raises(ConfigError, match="unknown"):
         resolve_pose_source(dataset, None, "lidar")
+
+
+class LateTruth(NoTruth):
+    """Ground truth from frame ``first`` on, as when motion capture starts late."""
+
+    def __init__(self, inner, first: int) -> None:
+        super().__init__(inner)
+        self.first = first
+
+    def ground_truth(self, index: int):
+        return self.inner.ground_truth(index) if index >= self.first else None
+
+
+def test_auto_takes_ground_truth_that_starts_late_and_says_how_much_there_is(small_room):
+    dataset = open_dataset(small_room)
+    frames = len(dataset)
+    choice = resolve_pose_source(LateTruth(dataset, 5), None, "auto")
+    assert choice.source == "gt"
+    assert (
+        choice.reason
+        == f"chosen by auto: {frames - 5} of {frames} selected frames have ground truth"
+    )
+    # Most of this selection lacks it: mapped from the images.
+    selection = FrameSelection(0, 9)
+    assert resolve_pose_source(LateTruth(dataset, 5), selection, "auto").source == "slam"
+    assert resolve_pose_source(LateTruth(dataset, 4), selection, "auto").source == "gt"
+
+
+def test_auto_samples_a_long_selection_evenly(small_room, monkeypatch):
+    from cloudvslam.database import build
+
+    dataset = LateTruth(open_dataset(small_room), 0)
+    monkeypatch.setattr(build, "AUTO_PROBES", 4)
+    asked = []
+    original = dataset.ground_truth
+    monkeypatch.setattr(
+        dataset, "ground_truth", lambda index: asked.append(index) or original(index)
+    )
+    choice = resolve_pose_source(dataset, FrameSelection(0, 10), "auto")
+    assert asked == [0, 3, 6, 9]
+    assert choice.reason == (
+        "chosen by auto: 4 of 4 selected frames (sampled evenly from 10) have ground truth"
+    )
 
 
 class RepeatedImages(NoTruth):

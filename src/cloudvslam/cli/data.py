@@ -97,7 +97,8 @@ def build_db(
     poses: Annotated[
         str,
         typer.Option(
-            help="Keyframe poses: auto (gt where the dataset has ground truth, else slam), gt, "
+            help="Keyframe poses: auto (gt where most selected frames have ground truth, else "
+            "slam), gt, "
             "slam (mapped from the images and depth) or tf (a bag's /tf chain)."
         ),
     ] = "auto",
@@ -132,7 +133,8 @@ def build_db(
             source, out, build_config, selection, force, update, poses=poses, mapping=mapping
         )
     console.print(
-        f"poses: {summary.pose_source}" + (" (chosen by auto)" if poses == "auto" else "")
+        f"poses: {summary.pose_source}"
+        + (f" ({summary.pose_source_reason})" if summary.pose_source_reason else "")
     )
     console.print(
         f"wrote {summary.landmarks} landmarks from {summary.keyframes} keyframes "
@@ -181,7 +183,8 @@ def db_add(
             source, database, selection, rate, update, poses=poses, mapping=mapping
         )
     console.print(
-        f"poses: {summary.pose_source}" + (" (chosen by auto)" if poses == "auto" else "")
+        f"poses: {summary.pose_source}"
+        + (f" ({summary.pose_source_reason})" if summary.pose_source_reason else "")
     )
     console.print(
         f"added {summary.landmarks} landmarks from {summary.keyframes} keyframes to "

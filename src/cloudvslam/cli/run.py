@@ -162,15 +162,22 @@ def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
 
     add("query frames", str(evaluation.queries))
     add("localized", f"{evaluation.localized} ({value_text(evaluation.localized_share, '{:.1%}')})")
-    add("translation error median / mean / RMSE (m)", _triple(evaluation.translation_m, "{:.3f}"))
-    add("rotation error median / mean / RMSE (deg)", _triple(evaluation.rotation_deg, "{:.2f}"))
+    after = f", after the alignment on {evaluation.alignment_fit}" if evaluation.aligned else ""
+    add(
+        f"translation error median / mean / RMSE (m{after})",
+        _triple(evaluation.translation_m, "{:.3f}"),
+    )
+    add(
+        f"rotation error median / mean / RMSE (deg{after})",
+        _triple(evaluation.rotation_deg, "{:.2f}"),
+    )
     add("ATE RMSE, no alignment (m)", value_text(evaluation.ate_rmse_m, "{:.3f}"))
     add(
         f"ATE RMSE, SE(3)-aligned on {evaluation.alignment_fit} (m)",
         value_text(evaluation.ate_aligned_rmse_m, "{:.3f}"),
     )
     for name, share in evaluation.success_of_queries.items():
-        add(f"within {name.replace('_', ', ')} (of queries)", value_text(share, "{:.1%}"))
+        add(f"within {name.replace('_', ', ')} (of queries{after})", value_text(share, "{:.1%}"))
     add(
         "localized frames with error > 0.5 m / > 1 m",
         f"{evaluation.frames_over_50cm} / {evaluation.frames_over_1m}",

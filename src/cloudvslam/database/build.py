@@ -89,13 +89,30 @@ class BuildSummary:
     vocabulary_words: int = 0
     pose_source: str = "gt"
     mapping: MapResult | None = None
+    pose_source_reason: str = ""
 
 
-def resolve_pose_source(dataset: Dataset, selection: FrameSelection | None, requested: str) -> str:
-    """The pose source to use: ``requested``, with ``auto`` decided by one ground-truth probe.
+AUTO_PROBES = 500
 
-    ``auto`` asks the dataset for the first selected frame's ground truth and chooses ``gt``
-    if it has one, ``slam`` otherwise; ``slam`` never asks.
+
+@dataclass(frozen=True)
+class PoseSourceChoice:
+    """The pose source a build uses, and, when ``auto`` chose it, why (for the console)."""
+
+    source: str
+    reason: str = ""
+
+
+def resolve_pose_source(
+    dataset: Dataset, selection: FrameSelection | None, requested: str
+) -> PoseSourceChoice:
+    """The pose source to use: ``requested``, with ``auto`` decided by the ground truth of
+    the selection.
+
+    ``auto`` asks the dataset for the ground truth of every selected frame (of ``AUTO_PROBES``
+    evenly spaced ones in a longer selection) and chooses ``gt`` if most have one, ``slam``
+    otherwise (a recording whose motion capture starts a few frames late is still ``gt``);
+    ``slam`` never asks.
 
     Raises:
         ConfigError: If the source is unknown, or ``tf`` is asked of a dataset that is not a bag.
@@ -111,16 +128,32 @@ def resolve_pose_source(dataset: Dataset, selection: FrameSelection | None, requ
                 f"{dataset.format_name} dataset"
             )
     if requested != "auto":
-        return requested
+        return PoseSourceChoice(requested)
     indices = (selection or FrameSelection()).indices(len(dataset))
     if not len(indices):
-        return "gt"  # nothing to probe; the build refuses an empty selection
-    return "gt" if dataset.ground_truth(indices[0]) is not None else "slam"
+        return PoseSourceChoice("gt")  # nothing to probe; the build refuses an empty selection
+    with_truth, probed = ground_truth_coverage(dataset, indices)
+    source = "gt" if 2 * with_truth > probed else "slam"
+    sampled = "" if probed == len(indices) else f" (sampled evenly from {len(indices)})"
+    return PoseSourceChoice(
+        source,
+        f"chosen by auto: {with_truth} of {probed} selected frames{sampled} have ground truth",
+    )
+
+
+def ground_truth_coverage(dataset: Dataset, indices: range) -> tuple[int, int]:
+    """(frames with ground truth, frames asked): all of ``indices``, or ``AUTO_PROBES``
+    evenly spaced ones of a longer selection."""
+    probed = list(indices)
+    if len(probed) > AUTO_PROBES:
+        positions = np.linspace(0, len(probed) - 1, AUTO_PROBES).round().astype(int)
+        probed = [probed[position] for position in positions]
+    return sum(dataset.ground_truth(index) is not None for index in probed), len(probed)
 
 
 def _posed_dataset(
     dataset: Dataset, selection: FrameSelection | None, poses: str
-) -> tuple[str, Dataset]:
+) -> tuple[PoseSourceChoice, Dataset]:
     """The pose source a build uses and the dataset to read (a bag reopened for ``tf``).
 
     Raises:
@@ -131,13 +164,13 @@ def _posed_dataset(
         raise ConfigError(
             f"{dataset.path}: the selection {selection} holds no frame of its {len(dataset)}"
         )
-    source = resolve_pose_source(dataset, selection, poses)
-    if source != "tf":
-        return source, dataset
+    choice = resolve_pose_source(dataset, selection, poses)
+    if choice.source != "tf":
+        return choice, dataset
     from cloudvslam.datasets.bag import BagDataset
 
     assert isinstance(dataset, BagDataset)  # resolve_pose_source checked it
-    return source, dataset.with_pose_source("tf")
+    return choice, dataset.with_pose_source("tf")
 
 
 def build_database(
@@ -175,7 +208,8 @@ def build_database(
     """
     config = config or BuildConfig()
     started = time.perf_counter()
-    source, dataset = _posed_dataset(dataset, selection, poses)
+    choice, dataset = _posed_dataset(dataset, selection, poses)
+    source = choice.source
     metadata = {
         "source": json.dumps(
             {
@@ -201,7 +235,12 @@ def build_database(
             progress=progress,
         )
         summary = BuildSummary(
-            Path(out), 0, result.summary.frames, result.summary.keyframes, pose_source=source
+            Path(out),
+            0,
+            result.summary.frames,
+            result.summary.keyframes,
+            pose_source=source,
+            pose_source_reason=choice.reason,
         )
         summary.mapping = result
         summary.skipped = list(result.summary.unreadable)
@@ -220,7 +259,14 @@ def build_database(
         return summary
     keyframes, considered = _keyframes(dataset, selection, config.keyframes)
     extractor = FeatureExtractor.from_settings(config.features)
-    summary = BuildSummary(Path(out), 0, considered, len(keyframes), pose_source=source)
+    summary = BuildSummary(
+        Path(out),
+        0,
+        considered,
+        len(keyframes),
+        pose_source=source,
+        pose_source_reason=choice.reason,
+    )
     with DatabaseWriter(
         out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
     ) as writer:
@@ -264,7 +310,8 @@ def add_to_database(
     if rate_hz:
         keyframe_settings = keyframe_settings.model_copy(update={"rate_hz": rate_hz})
     config = BuildConfig(features=appender.feature_settings, keyframes=keyframe_settings)
-    source, dataset = _posed_dataset(dataset, selection, poses)
+    choice, dataset = _posed_dataset(dataset, selection, poses)
+    source = choice.source
     if source == "slam":
         from cloudvslam.mapping import landmarks_of, load_prior_map, map_sequence
 
@@ -279,7 +326,12 @@ def add_to_database(
             progress=progress,
         )
         summary = BuildSummary(
-            Path(path), 0, result.summary.frames, result.summary.keyframes, pose_source=source
+            Path(path),
+            0,
+            result.summary.frames,
+            result.summary.keyframes,
+            pose_source=source,
+            pose_source_reason=choice.reason,
         )
         summary.mapping = result
         summary.skipped = list(result.summary.unreadable)
@@ -294,7 +346,14 @@ def add_to_database(
         return summary
     keyframes, considered = _keyframes(dataset, selection, keyframe_settings)
     extractor = FeatureExtractor.from_settings(appender.feature_settings)
-    summary = BuildSummary(Path(path), 0, considered, len(keyframes), pose_source=source)
+    summary = BuildSummary(
+        Path(path),
+        0,
+        considered,
+        len(keyframes),
+        pose_source=source,
+        pose_source_reason=choice.reason,
+    )
     with appender:
         first_id = appender.next_id
         _add_keyframes(

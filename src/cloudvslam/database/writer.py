@@ -216,7 +216,7 @@ class DatabaseAppender:
             self.vocabulary = database.vocabulary()
             ids = database.landmark_ids()
             self.rig = database.rig or rig
-            if database.rig is not None and rig is not None and rig != database.rig:
+            if database.rig is not None and rig is not None and not rig.agrees_with(database.rig):
                 logger.warning(
                     "%s: the new landmarks' sensor differs from the map's; their poses are "
                     "stored in the map's convention (%s camera)",

@@ -70,13 +70,22 @@ def read_file_list(path: Path) -> list[StampedFile]:
     """Read ``rgb.txt`` or ``depth.txt``.
 
     Raises:
-        DatasetError: If the file is missing, or a line is not ``timestamp filename``.
+        DatasetError: If the file is missing, a line is not ``timestamp filename``, or a
+            timestamp repeats an earlier line's (two images of one instant: the second would
+            be scored against the first's ground truth).
     """
     entries = []
+    line_of_stamp: dict[int, int] = {}
     for number, fields in _data_lines(path):
         if len(fields) != 2:
             raise DatasetError(f"{path}:{number}: expected 'timestamp filename', got {fields}")
-        entries.append(StampedFile(_timestamp(path, number, fields[0]), fields[1]))
+        stamp = _timestamp(path, number, fields[0])
+        if stamp in line_of_stamp:
+            raise DatasetError(
+                f"{path}:{number}: timestamp {fields[0]} repeats line {line_of_stamp[stamp]}"
+            )
+        line_of_stamp[stamp] = number
+        entries.append(StampedFile(stamp, fields[1]))
     return entries
 
 
