@@ -13,7 +13,8 @@ import time
 
 import numpy as np
 import pytest
-from ros_helpers import Collector, wait_for_subscribers
+from ros_helpers import ROS_CLI, Collector, wait_for_subscribers
+from testing.bad_arguments import BAD_ARGUMENTS, ROS2_ONLY, check_bad_argument
 
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import build_database
@@ -277,3 +278,8 @@ def test_a_worker_that_hangs_then_dies_costs_no_frame(
     assert after and not any("ros-0@" in status["workers"] for status in after)
     assert all("ros-1@" in status["workers"] for status in after)
     assert all(worker.poll() is None for worker in workers[1:])
+
+
+@pytest.mark.parametrize("case", sorted(set(BAD_ARGUMENTS) - ROS2_ONLY))
+def test_a_bad_argument_is_one_error_line_and_exit_1(roscore, case, small_room_db, tmp_path):
+    check_bad_argument(ROS_CLI, roscore.env, case, small_room_db, tmp_path)

@@ -1,6 +1,6 @@
-"""Every `cloudvslam ros2` command answers --help; a ROS 2 node keeps to loopback by default
-(every socket on 127.0.0.1), takes its settings from a parameters file, and logs where each
-came from."""
+"""Every `cloudvslam ros2` command answers --help, and stops on a bad argument with one error
+line and exit code 1; a ROS 2 node keeps to loopback by default (every socket on 127.0.0.1),
+takes its settings from a parameters file, and logs where each came from."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import ipaddress
 import subprocess
 
 import pytest
+from testing.bad_arguments import BAD_ARGUMENTS, check_bad_argument
 
 
 @pytest.mark.parametrize("command", ["play", "localize", "worker", "monitor"])
@@ -19,6 +20,11 @@ def test_every_ros2_command_answers_help(ros2, command):
     if command == "localize":
         for option in ("--address", "--image-qos", "--backend", "--map-mode", "--config"):
             assert option in result.stdout
+
+
+@pytest.mark.parametrize("case", list(BAD_ARGUMENTS))
+def test_a_bad_argument_is_one_error_line_and_exit_1(ros2, case, small_room_db, tmp_path):
+    check_bad_argument(ros2.cli, ros2.env, case, small_room_db, tmp_path)
 
 
 def _bound_addresses(pid: int) -> list[str]:

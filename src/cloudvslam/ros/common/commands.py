@@ -9,11 +9,14 @@ no square brackets (rich reads them as markup). The annotations are evaluated wh
 commands are defined (no ``from __future__ import annotations``): they use the front-end.
 """
 
+import difflib
+import functools
 import json
 import logging
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -84,11 +87,51 @@ def run_app(app: typer.Typer) -> None:
         sys.exit(130)
 
 
+def shuts_down(front: Any) -> Callable[[Callable[..., None]], Callable[..., None]]:
+    """A command that refuses a misspelled option before it starts a node, and shuts its node
+    down on every way out: an error or Ctrl-C as well as the end. Exiting with rclpy's threads
+    still running aborts the process ("terminate called without an active exception", exit
+    134) instead of the error's exit 1."""
+
+    def decorate(command: Callable[..., None]) -> Callable[..., None]:
+        @functools.wraps(command)
+        def run(*arguments: Any, **options: Any) -> None:
+            context = options.get("context")  # click's Context, typer.Context's base
+            if context is not None:
+                refuse_misspelled_options(context)
+            try:
+                command(*arguments, **options)
+            finally:
+                front.shutdown("exit")
+
+        return run
+
+    return decorate
+
+
+def refuse_misspelled_options(context: typer.Context) -> None:
+    """The extra arguments go to ROS (remappings, ``--ros-args ...``); one that looks like
+    an option of the command (``--image-qso``) is a typo, named with the option meant.
+
+    Raises:
+        ConfigError: For an extra ``--option`` close to one of the command's.
+    """
+    known = [name for parameter in context.command.params for name in parameter.opts]
+    for argument in context.args:
+        if argument == "--ros-args":
+            return
+        if argument.startswith("--"):
+            close = difflib.get_close_matches(argument.split("=", 1)[0], known, n=1)
+            if close:
+                raise ConfigError(f"no such option: {argument} (did you mean {close[0]}?)")
+
+
 def register_commands(app: typer.Typer, front: Any) -> None:
     """Add ``play``, ``localize``, ``worker`` and ``monitor`` over ``front`` to ``app``."""
     ros = front.name  # "ros" or "ros2"
 
     @app.command(context_settings=EXTRA_ARGUMENTS)
+    @shuts_down(front)
     def play(
         context: typer.Context,
         dataset: Annotated[
@@ -200,6 +243,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
     image_qos_help = "ROS 2: sensor (best effort, newest only) or reliable image subscription."
 
     @app.command(context_settings=EXTRA_ARGUMENTS)
+    @shuts_down(front)
     @localization_options
     def localize(
         context: typer.Context,
@@ -295,6 +339,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         front.shutdown("done")
 
     @app.command(context_settings=EXTRA_ARGUMENTS)
+    @shuts_down(front)
     def worker(
         context: typer.Context,
         worker_id: Annotated[
@@ -333,6 +378,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             front.shutdown("done")
 
     @app.command(context_settings=EXTRA_ARGUMENTS)
+    @shuts_down(front)
     def monitor(
         context: typer.Context,
         image_topic: Annotated[str, typer.Option(help="Images the node localizes.")] = COLOR_TOPIC,
@@ -362,6 +408,7 @@ def register_record(app: typer.Typer, front: Any) -> None:
     """``record`` (ROS 2 only: ROS 1 has ``rosbag record``)."""
 
     @app.command(context_settings=EXTRA_ARGUMENTS)
+    @shuts_down(front)
     def record(
         context: typer.Context,
         out: Annotated[Path, typer.Option("--out", "-o", help="The bag folder to write (new).")],

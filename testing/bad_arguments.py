@@ -1,0 +1,59 @@
+"""Each ROS command with a bad argument, and what its one error line must say: run by the
+ROS 1 and the ROS 2 suites alike (``record`` is ROS 2's only). A busy machine beside the
+command, as on a robot's computer: there a ROS 2 node that exited with rclpy's threads still
+running aborted ("terminate called without an active exception", exit 134) in 9 of 12 runs,
+against 0 of 20 on an idle machine."""
+
+from __future__ import annotations
+
+import contextlib
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+BAD_ARGUMENTS = {
+    "localize-no-database": (["localize", "--db", "nonexist.db"], "no such database file"),
+    "localize-bad-qos": (
+        ["localize", "--db", "{db}", "--image-qos", "relaible"],
+        "--image-qos must be sensor or reliable, got 'relaible'",
+    ),
+    "localize-misspelled-option": (
+        ["localize", "--db", "{db}", "--image-qso", "reliable"],
+        "no such option: --image-qso (did you mean --image-qos?)",
+    ),
+    "play-no-dataset": (["play", "/nonexistent"], "/nonexistent: no such file or folder"),
+    "worker-no-database": (["worker", "--id", "0", "--db", "nonexist.db"], "no such database"),
+    "record-existing-folder": (["record", "-o", "{folder}"], "record into a new folder"),
+}
+ROS2_ONLY = {"record-existing-folder", "localize-bad-qos"}  # ROS 1 has no QoS, no record
+
+
+@contextlib.contextmanager
+def busy_cores(count: int = 2) -> Iterator[None]:
+    """``count`` processes spinning beside the block."""
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(count)]
+    try:
+        yield
+    finally:
+        for spinner in spinners:
+            spinner.kill()
+            spinner.wait()
+
+
+def check_bad_argument(
+    cli: list[str], env: dict[str, str], case: str, database: Path, folder: Path
+) -> None:
+    """Run ``cli`` with the bad argument of ``case`` on a busy machine: exit code 1, and one
+    error line, the last, saying what is wrong."""
+    arguments, expected = BAD_ARGUMENTS[case]
+    arguments = [argument.format(db=database, folder=folder) for argument in arguments]
+    with busy_cores():
+        result = subprocess.run(
+            [*cli, *arguments], capture_output=True, text=True, env=env, timeout=120
+        )
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert result.returncode == 1, result.stderr
+    assert errors == [result.stderr.strip().splitlines()[-1]], result.stderr
+    assert expected in errors[0], result.stderr
+    assert "terminate called" not in result.stderr
