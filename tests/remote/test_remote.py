@@ -19,10 +19,16 @@ from cloudvslam.pipeline import localize_dataset
 from cloudvslam.playback import Waker, run_sequence
 from cloudvslam.remote.client import RemoteMaster
 from cloudvslam.remote.protocol import (
+    BYE,
     ERROR,
     FRAME,
     HELLO,
+    RESULT,
+    WELCOME,
+    decode_result,
+    encode_frame,
     encode_json,
+    frame_message,
     receive_message,
     send_message,
 )
@@ -153,6 +159,34 @@ def test_a_malformed_robot_is_told_and_the_master_serves_the_next(master):
         assert robot.welcome["landmarks"] == 24
     finally:
         robot.close()
+
+
+def test_a_frame_that_breaks_the_master_is_an_error_answer_and_the_session_goes_on(
+    master, small_room
+):
+    """Keypoints holding NaN failed deep in the search (not a CloudVslamError) and ended the
+    session's worker thread: the robot waited for ever. Now that frame is answered with an
+    error and the next is localized."""
+    frame = open_dataset(small_room).load_frame(30, with_depth=False)
+    good = frame_message(frame, None, True, "raw", master.loaded.extractor)
+    broken = frame_message(frame, None, True, "raw", master.loaded.extractor)
+    broken.features.keypoints_uv[:5] = np.nan
+    broken.frame_index = 29
+    with socket.create_connection(master.address, timeout=30) as robot:
+        send_message(robot, HELLO, encode_json({"robot": "nan-keypoints"}))
+        assert receive_message(robot)[0] == WELCOME
+        for message in (broken, good):
+            send_message(robot, FRAME, encode_frame(message))
+        answers = []
+        for _ in range(2):
+            kind, body = receive_message(robot)
+            assert kind == RESULT
+            answers.append(decode_result(body)[0])
+        send_message(robot, BYE, b"")
+    first, second = sorted(answers, key=lambda result: result.frame_index)
+    assert first.frame_index == 29 and first.status is Status.ERROR
+    assert first.message.startswith("the master failed on this frame: ValueError"), first.message
+    assert second.frame_index == 30 and second.status is Status.OK
 
 
 def test_no_master_is_a_clear_error():

@@ -125,6 +125,11 @@ class LocalizationServer:
             logger.warning("robot %s: %s", peer, error)
             with contextlib.suppress(OSError):
                 sender.send(ERROR, encode_json({"message": str(error)}))
+        except Exception as error:  # never a silent end: the robot is told
+            logger.exception("robot %s", peer)
+            with contextlib.suppress(OSError):
+                message = f"the master failed: {type(error).__name__}: {error}"
+                sender.send(ERROR, encode_json({"message": message}))
         finally:
             with self._lock:
                 self._connections.discard(connection)
@@ -235,6 +240,14 @@ class _Stream:
             except CloudVslamError as error:  # the backend lost every worker, for example
                 result = LocalizationResult(
                     frame.frame_index, frame.timestamp_ns, Status.ERROR, message=str(error)
+                )
+            except Exception as error:  # a frame the master could not take: answer, go on
+                logger.exception("robot %s, frame %d", self.session.robot, frame.frame_index)
+                result = LocalizationResult(
+                    frame.frame_index,
+                    frame.timestamp_ns,
+                    Status.ERROR,
+                    message=f"the master failed on this frame: {type(error).__name__}: {error}",
                 )
             try:
                 self.sender.send(RESULT, encode_result(result, frame.sent_ns, self.session.number))
