@@ -330,6 +330,13 @@ class BackendSettings(Settings):
         description="remote: frames sent before their results are back, so that the link's "
         "latency overlaps the master's work",
     )
+    answer_timeout_s: float = Field(
+        30.0,
+        gt=0.0,
+        le=86_400.0,
+        description="remote: a master that sends nothing for this long while frames are in "
+        "flight is lost: those frames and every later one are errors (never a hung robot)",
+    )
 
     @model_validator(mode="after")
     def _cloud_extraction_needs_a_cloud(self) -> BackendSettings:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -187,6 +188,54 @@ def test_a_frame_that_breaks_the_master_is_an_error_answer_and_the_session_goes_
     assert first.frame_index == 29 and first.status is Status.ERROR
     assert first.message.startswith("the master failed on this frame: ValueError"), first.message
     assert second.frame_index == 30 and second.status is Status.OK
+
+
+def test_a_master_that_stops_answering_fails_the_frames_instead_of_hanging(small_room):
+    """A master that welcomes the robot, then never answers: every frame in flight, and every
+    later one, is an error after ``answer_timeout_s`` (a robot never waits for ever)."""
+    from cloudvslam.config import FeatureSettings
+    from cloudvslam.remote.protocol import VERSION
+
+    listener = socket.create_server(("127.0.0.1", 0))
+    accepted = []
+
+    def silent_master():
+        connection, _ = listener.accept()
+        accepted.append(connection)
+        receive_message(connection)  # the hello
+        welcome = {
+            "protocol": VERSION,
+            "session": 1,
+            "features": FeatureSettings().model_dump(),
+            "backend": "inline",
+            "workers": 1,
+            "landmarks": 1,
+            "pose_mode": "auto",
+        }
+        send_message(connection, WELCOME, encode_json(welcome))
+
+    thread = threading.Thread(target=silent_master, daemon=True)
+    thread.start()
+    host, port = listener.getsockname()
+    robot = RemoteMaster(f"{host}:{port}", "waiting", "robot", answer_timeout_s=0.5)
+    try:
+        frames = [open_dataset(small_room).load_frame(index) for index in (10, 11)]
+        robot.submit(frames[0], None, True)
+        give_up, results = time.monotonic() + 10, []
+        while not results and time.monotonic() < give_up:
+            time.sleep(0.05)
+            results += robot.collect()
+        assert [result.frame_index for result in results] == [10]
+        assert results[0].status is Status.ERROR
+        assert "sent nothing for 0.5 s with 1 frame(s) in flight" in results[0].message
+        robot.submit(frames[1], None, True)  # the master is lost: answered at once
+        later = robot.collect()
+        assert [(result.frame_index, result.status) for result in later] == [(11, Status.ERROR)]
+    finally:
+        robot.close()
+        for connection in accepted:
+            connection.close()
+        listener.close()
 
 
 def test_no_master_is_a_clear_error():

@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import select
 import socket
 import threading
 import time
 
-from cloudvslam.config import FeatureSettings
+from cloudvslam.config import BackendSettings, FeatureSettings
 from cloudvslam.errors import BackendError, FrameError
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.image_codec import check_codec
@@ -45,6 +46,7 @@ logger = logging.getLogger(__name__)
 DEFAULT_PORT = 7447
 CONNECT_TIMEOUT_S = 10.0
 DEFAULT_WINDOW = 2
+POLL_S = 0.25  # how often the reader checks for a silent master
 
 
 class RemoteMaster:
@@ -57,6 +59,8 @@ class RemoteMaster:
         image_codec: How images are sent (``jpeg``, ``png``, ``raw``).
         window: Frames in flight at once.
         waker: Notified when a result arrives (the run loop sleeps on it).
+        answer_timeout_s: A master silent this long while frames are in flight is lost: its
+            frames in flight and every later one are answered with an error.
 
     Raises:
         BackendError: If the master cannot be reached or refuses the robot.
@@ -70,6 +74,7 @@ class RemoteMaster:
         image_codec: str = "jpeg",
         window: int = DEFAULT_WINDOW,
         waker: Waker | None = None,
+        answer_timeout_s: float = BackendSettings().answer_timeout_s,
     ) -> None:
         host, port = parse_address(address, DEFAULT_PORT)
         self.extract_on = extract_on
@@ -87,7 +92,8 @@ class RemoteMaster:
         self.bytes_up = 0
         self.bytes_down = 0
         self.welcome = self._hello(robot)
-        self._socket.settimeout(None)
+        self.answer_timeout_s = answer_timeout_s
+        self._socket.settimeout(answer_timeout_s)  # a message that stops halfway
         self.feature_settings = FeatureSettings.model_validate(self.welcome["features"])
         self._extractor = (
             FeatureExtractor.from_settings(self.feature_settings) if extract_on == "robot" else None
@@ -95,6 +101,8 @@ class RemoteMaster:
         self._lock = threading.Lock()
         self._done: list[LocalizationResult] = []
         self._sent: dict[int, Frame] = {}
+        self._sent_at: dict[int, float] = {}
+        self._heard_at = time.monotonic()
         self._prepare_ms: dict[int, float] = {}
         self._failure: str | None = None
         self._reader = threading.Thread(target=self._read, name="cloudvslam-results", daemon=True)
@@ -127,6 +135,7 @@ class RemoteMaster:
         body = encode_frame(message)
         with self._lock:
             self._sent[frame.index] = frame
+            self._sent_at[frame.index] = time.monotonic()
             self._prepare_ms[frame.index] = (time.perf_counter() - started) * 1e3
             failure = self._failure
         if failure is not None:
@@ -144,7 +153,8 @@ class RemoteMaster:
 
     def _read(self) -> None:
         try:
-            while (message := receive_message(self._socket)) is not None:
+            while self._master_speaks() and (message := receive_message(self._socket)):
+                self._heard_at = time.monotonic()
                 kind, body = message
                 self.bytes_down += len(body) + 10
                 if kind == ERROR:
@@ -155,13 +165,34 @@ class RemoteMaster:
                 result, _sent_ns = decode_result(body)
                 with self._lock:
                     self._sent.pop(result.frame_index, None)
+                    self._sent_at.pop(result.frame_index, None)
                     prepare_ms = self._prepare_ms.pop(result.frame_index, None)
                 if prepare_ms is not None:  # ORB or encoding on the robot
                     result.timings_ms["robot"] = prepare_ms
                 self._finish(result)
-            self._fail("the master closed the connection")
+            if self._failure is None:
+                self._fail("the master closed the connection")
         except (OSError, ProtocolError) as error:
             self._fail(f"lost the master ({error})")
+        except ValueError:  # select on the socket close() closed after its wait for this thread
+            self._fail("the connection to the master was closed")
+
+    def _master_speaks(self) -> bool:
+        """Wait until the master has sent something; False (and every frame failed) when it
+        stays silent for ``answer_timeout_s`` while frames are in flight."""
+        while not select.select([self._socket], [], [], POLL_S)[0]:
+            with self._lock:
+                oldest = min(self._sent_at.values(), default=None)
+            if oldest is None:
+                continue
+            silent_s = time.monotonic() - max(self._heard_at, oldest)
+            if silent_s > self.answer_timeout_s:
+                self._fail(
+                    f"the master sent nothing for {self.answer_timeout_s:g} s with "
+                    f"{len(self._sent_at)} frame(s) in flight (backend.answer_timeout_s)"
+                )
+                return False
+        return True
 
     def _finish(self, result: LocalizationResult) -> None:
         with self._lock:
@@ -175,6 +206,7 @@ class RemoteMaster:
                 logger.error("%s", reason)
             self._failure = self._failure or reason
             orphans, self._sent = list(self._sent.values()), {}
+            self._sent_at = {}
         for frame in orphans:
             self._finish(self._lost(frame, reason))
 

@@ -48,6 +48,7 @@ def _remote_master(
         image_codec=backend.image_codec,
         window=backend.in_flight,
         waker=waker,
+        answer_timeout_s=backend.answer_timeout_s,
     )
     return master, master.feature_settings.model_dump()
 
