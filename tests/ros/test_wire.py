@@ -214,3 +214,26 @@ def test_the_monitor_reads_before_and_after_the_first_answer():
     line = monitor.live_line()
     assert "1 answered (1 ok" in line and "latency p50" in line
     assert monitor.summary().node_latency_ms["p50"] == 12.5
+
+
+def test_the_monitor_gives_stamp_to_answer_only_for_stamps_of_this_clock():
+    """Recorded stamps (7-Scenes: seconds from 0) against this machine's clock gave "image
+    stamp -> answer here p50 1798101189342.7 ms"; now that row says why it is empty. Stamps
+    of now (``play --stamp now``) give the latency."""
+    import json
+    import time
+
+    from cloudvslam.ros.common.monitor import Monitor
+
+    recorded, live = Monitor(), Monitor()
+    for index in range(3):
+        recorded.on_status(json.dumps({"status": "ok", "stamp_ns": index * 33_000_000}))
+        stamp = time.time_ns() - 40_000_000  # an image stamped 40 ms ago
+        live.on_status(json.dumps({"status": "ok", "stamp_ns": stamp}))
+    old = recorded.summary()
+    assert old.stamps_on_this_clock is False and not old.stamp_to_answer_ms.get("count")
+    assert "image stamps are not this machine's clock" in old.text()
+    new = live.summary()
+    assert new.stamps_on_this_clock is True and new.stamp_to_answer_ms["count"] == 3
+    assert 40.0 <= new.stamp_to_answer_ms["p50"] < 1_000.0
+    assert "not this machine's clock" not in new.text()

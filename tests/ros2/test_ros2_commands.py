@@ -82,3 +82,32 @@ def test_record_writes_a_bag_that_is_a_dataset(nodes, tmp_path, seven_scenes):
     # Ground truth came too (its topic may be subscribed a moment after the images').
     assert dataset.ground_truth(9) is not None
     dataset.close()
+
+
+def test_record_started_in_the_background_stops_on_sigint(ros2, tmp_path):
+    """A background job (`cloudvslam ros2 record -o bag ... &` in a script) inherits SIGINT
+    ignored; the recorder takes it all the same, and writes its bag."""
+    import signal
+    import time
+
+    log = tmp_path / "record.log"
+    with open(log, "w") as output:
+        recorder = subprocess.Popen(
+            [*ros2.cli, "record", "--out", str(tmp_path / "bag")],
+            env=ros2.env,
+            stdout=output,
+            stderr=subprocess.STDOUT,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+        )
+    try:
+        give_up = time.monotonic() + 120
+        while "recording into" not in log.read_text():
+            assert recorder.poll() is None and time.monotonic() < give_up, log.read_text()
+            time.sleep(0.1)
+        recorder.send_signal(signal.SIGINT)
+        assert recorder.wait(timeout=30) == 0, log.read_text()
+        assert f"wrote {tmp_path / 'bag'}" in log.read_text()
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+            recorder.wait()

@@ -14,6 +14,7 @@ import functools
 import json
 import logging
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -99,6 +100,9 @@ def shuts_down(front: Any) -> Callable[[Callable[..., None]], Callable[..., None
             context = options.get("context")  # click's Context, typer.Context's base
             if context is not None:
                 refuse_misspelled_options(context)
+            if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+                # A background job (`cloudvslam ros2 record ... &`) inherits SIGINT ignored.
+                signal.signal(signal.SIGINT, signal.default_int_handler)
             try:
                 command(*arguments, **options)
             finally:
@@ -426,6 +430,7 @@ def register_record(app: typer.Typer, front: Any) -> None:
 
         front.start_settings("cloudvslam_recorder", context.args, anonymous=True)
         recorder = Recorder(front.node, out, list(topics or DEFAULT_TOPICS), storage)
+        say(f"recording into {out} until " + (f"{duration:g} s" if duration else "Ctrl-C"))
         started = time.monotonic()
         try:
             while front.running() and (duration is None or time.monotonic() - started < duration):
@@ -442,8 +447,6 @@ def register_record(app: typer.Typer, front: Any) -> None:
 
 def stop_on_sigterm(front: Any) -> None:
     """SIGTERM (roslaunch, ros2 launch, kill) stops a node's loop as a shutdown does."""
-    import signal
-
     signal.signal(signal.SIGTERM, lambda *_: front.shutdown("SIGTERM"))
 
 

@@ -16,9 +16,14 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from cloudvslam.evaluation import percentile_summary
 
 _ANSWERED = ("ok", "lost", "no_features")
+# Image stamp -> answer is a latency only when the stamps are this machine's clock (``play
+# --stamp now``, a live camera): a median outside this window (ms) says they are not.
+STAMP_CLOCK_WINDOW_MS = (-1_000.0, 3_600_000.0)
 
 
 @dataclass
@@ -32,8 +37,9 @@ class MonitorSummary:
             ``dropped`` statuses if larger).
         end_to_end_ms: Image arrival here -> status arrival, for answered frames.
         stamp_to_answer_ms: Image stamp -> status arrival: the end-to-end latency when the
-            camera stamps with the current time (``play --stamp now``); meaningless for
-            recorded stamps.
+            camera stamps with the current time (``play --stamp now``); empty when the stamps
+            are not this machine's clock (recorded stamps), which ``stamps_on_this_clock``
+            says (None: no answered frame).
         node_latency_ms: The node's own ``latency_ms`` (arrival there -> pose published).
         partial, retries: Frames with a partial search; task re-sends.
     """
@@ -46,6 +52,7 @@ class MonitorSummary:
     node_latency_ms: dict[str, float | None] = field(default_factory=dict)
     partial: int = 0
     retries: int = 0
+    stamps_on_this_clock: bool | None = None
 
     def to_dict(self) -> dict:
         return vars(self).copy()
@@ -65,6 +72,8 @@ class MonitorSummary:
             ("in the node", self.node_latency_ms),
         ):
             lines.append(f"  {title:28s} {_percentile_text(values)}")
+        if self.stamps_on_this_clock is False:
+            lines[2] += " (the image stamps are not this machine's clock; play --stamp now)"
         return "\n".join(lines)
 
 
@@ -126,15 +135,21 @@ class Monitor:
                 if status.get("latency_ms") is not None:
                     node_latency.append(status["latency_ms"])
         reported = max((status.get("dropped_total", 0) for status, _ in statuses), default=0)
+        on_this_clock = (
+            STAMP_CLOCK_WINDOW_MS[0] <= float(np.median(since_stamp)) <= STAMP_CLOCK_WINDOW_MS[1]
+            if since_stamp
+            else None
+        )
         return MonitorSummary(
             images=len(arrivals),
             statuses=dict(counts),
             dropped=max(reported, counts.get("dropped", 0)),
             end_to_end_ms=percentile_summary(end_to_end),
-            stamp_to_answer_ms=percentile_summary(since_stamp),
+            stamp_to_answer_ms=percentile_summary(since_stamp if on_this_clock else []),
             node_latency_ms=percentile_summary(node_latency),
             partial=sum(bool(status.get("partial")) for status, _ in statuses),
             retries=sum(int(status.get("retries") or 0) for status, _ in statuses),
+            stamps_on_this_clock=on_this_clock,
         )
 
     def live_line(self) -> str:
