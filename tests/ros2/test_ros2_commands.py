@@ -111,3 +111,22 @@ def test_record_started_in_the_background_stops_on_sigint(ros2, tmp_path):
         if recorder.poll() is None:
             recorder.kill()
             recorder.wait()
+
+
+def test_play_says_what_it_waits_for(ros2, small_room):
+    """`play --wait-subscribers N` waited up to a minute in silence when N was not reached
+    (the monitor the docs call optional counts as one)."""
+    result = subprocess.run(
+        [
+            *(*ros2.cli, "play", str(small_room), "--frames", "0:2"),
+            *("--wait-subscribers", "2", "--wait-timeout", "1"),
+        ],
+        capture_output=True,
+        text=True,
+        env=ros2.env,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    waiting = "waiting for 2 subscriber(s) of /camera/rgb/image_color"
+    assert waiting in result.stderr and "at most 1 s" in result.stderr
+    assert "only 0 of 2 subscribers after 1 s" in result.stderr

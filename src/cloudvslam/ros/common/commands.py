@@ -230,6 +230,12 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         )
         settings.log(f"{ros} play")
         player, links = front.start_player(source, options)
+        if options.wait_subscribers:
+            say(
+                f"waiting for {options.wait_subscribers} subscriber(s) of {options.color_topic} "
+                f"(the localizer; the monitor too, if one runs), at most "
+                f"{options.wait_timeout_s:g} s"
+            )
         try:
             player.wait_for_subscribers()
             stats = player.play()
