@@ -151,6 +151,13 @@ def ground_truth_coverage(dataset: Dataset, indices: range) -> tuple[int, int]:
     return sum(dataset.ground_truth(index) is not None for index in probed), len(probed)
 
 
+def _new_summary(path: Path, frames: int, keyframes: int, choice: PoseSourceChoice) -> BuildSummary:
+    """The summary of a build or an addition before its first landmark is written."""
+    return BuildSummary(
+        path, 0, frames, keyframes, pose_source=choice.source, pose_source_reason=choice.reason
+    )
+
+
 def _posed_dataset(
     dataset: Dataset, selection: FrameSelection | None, poses: str
 ) -> tuple[PoseSourceChoice, Dataset]:
@@ -234,14 +241,7 @@ def build_database(
             config.vocabulary,
             progress=progress,
         )
-        summary = BuildSummary(
-            Path(out),
-            0,
-            result.summary.frames,
-            result.summary.keyframes,
-            pose_source=source,
-            pose_source_reason=choice.reason,
-        )
+        summary = _new_summary(Path(out), result.summary.frames, result.summary.keyframes, choice)
         summary.mapping = result
         summary.skipped = list(result.summary.unreadable)
         landmarks = landmarks_of(result, 0)
@@ -259,14 +259,7 @@ def build_database(
         return summary
     keyframes, considered = _keyframes(dataset, selection, config.keyframes)
     extractor = FeatureExtractor.from_settings(config.features)
-    summary = BuildSummary(
-        Path(out),
-        0,
-        considered,
-        len(keyframes),
-        pose_source=source,
-        pose_source_reason=choice.reason,
-    )
+    summary = _new_summary(Path(out), considered, len(keyframes), choice)
     with DatabaseWriter(
         out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
     ) as writer:
@@ -325,14 +318,7 @@ def add_to_database(
             prior=load_prior_map(path),
             progress=progress,
         )
-        summary = BuildSummary(
-            Path(path),
-            0,
-            result.summary.frames,
-            result.summary.keyframes,
-            pose_source=source,
-            pose_source_reason=choice.reason,
-        )
+        summary = _new_summary(Path(path), result.summary.frames, result.summary.keyframes, choice)
         summary.mapping = result
         summary.skipped = list(result.summary.unreadable)
         with appender:
@@ -346,14 +332,7 @@ def add_to_database(
         return summary
     keyframes, considered = _keyframes(dataset, selection, keyframe_settings)
     extractor = FeatureExtractor.from_settings(appender.feature_settings)
-    summary = BuildSummary(
-        Path(path),
-        0,
-        considered,
-        len(keyframes),
-        pose_source=source,
-        pose_source_reason=choice.reason,
-    )
+    summary = _new_summary(Path(path), considered, len(keyframes), choice)
     with appender:
         first_id = appender.next_id
         _add_keyframes(
