@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 from rich.table import Table
-from testing.pose_inputs import capture_pose_inputs
+from testing.pose_inputs import capture_pose_inputs, rotation_difference_rad
 from tests import reference_pose as reference
 
 from bench.common import provenance, write_json
@@ -100,20 +100,6 @@ def estimators(landmark_map, settings, reprojection_px) -> dict:
         "old": reference.PoseEstimator(landmark_map, PoseSource.RGBD, settings, reprojection_px),
         "new": pose.PoseEstimator(landmark_map, PoseSource.RGBD, settings, reprojection_px),
     }
-
-
-def rotation_difference_rad(a: np.ndarray, b: np.ndarray) -> float:
-    """The angle between the rotations of two poses, accurate for tiny angles (the skew part
-    of a^T b; an arccos of the trace, or cv2.Rodrigues, rounds those to 0)."""
-    relative = a[:3, :3].T @ b[:3, :3]
-    skew = 0.5 * np.array(
-        [
-            relative[2, 1] - relative[1, 2],
-            relative[0, 2] - relative[2, 0],
-            relative[1, 0] - relative[0, 1],
-        ]
-    )
-    return float(np.arcsin(min(1.0, float(np.linalg.norm(skew)))))
 
 
 def time_poses(inputs: tuple, captured: list) -> tuple[dict, dict]:
@@ -236,6 +222,11 @@ def main() -> None:
     landmark_map, settings, reprojection_px, captured = capture_pose_inputs(
         args.dataset, database, selection.indices(len(open_dataset(args.dataset)))
     )
+    if len(captured) <= WARM_UP_FRAMES:
+        parser.error(
+            f"--queries {args.queries} gives {len(captured)} poses; more than the "
+            f"{WARM_UP_FRAMES} warm-up frames are needed"
+        )
     inputs = (landmark_map, settings, reprojection_px)
     console.print(f"timing {len(captured)} poses, old and new ...")
     pose_ms, difference = time_poses(inputs, captured)

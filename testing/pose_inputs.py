@@ -1,10 +1,13 @@
-"""The inputs of the pose stage, captured from a real localization run: for the pose
-kernels' equivalence test and bench_pose, which compare implementations on them."""
+"""The inputs of the pose stage, captured from a real localization run, and how far two
+rotations are: for the pose kernels' equivalence test and bench_pose, which compare
+implementations on them."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
+
+import numpy as np
 
 from cloudvslam.assembly import load_map, task_settings_of
 from cloudvslam.backends.inline import inline_backend
@@ -35,3 +38,17 @@ def capture_pose_inputs(dataset_path: Path, database: Path, indices: Iterable[in
     for index in indices:
         localizer.localize(dataset.load_frame(index, with_depth=True))
     return loaded.landmark_map, localizer.pose.settings, localizer.pose.reprojection_px, captured
+
+
+def rotation_difference_rad(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle between the rotations of two poses, accurate for tiny angles (the skew part
+    of a^T b; an arccos of the trace, or cv2.Rodrigues, rounds those to 0)."""
+    relative = a[:3, :3].T @ b[:3, :3]
+    skew = 0.5 * np.array(
+        [
+            relative[2, 1] - relative[1, 2],
+            relative[0, 2] - relative[2, 0],
+            relative[1, 0] - relative[0, 1],
+        ]
+    )
+    return float(np.arcsin(min(1.0, float(np.linalg.norm(skew)))))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from testing.pose_inputs import capture_pose_inputs
+from testing.pose_inputs import capture_pose_inputs, rotation_difference_rad
 from testing.requirements import skip_or_fail
 
 import reference_pose as reference
@@ -45,20 +45,6 @@ def implementation(request, monkeypatch) -> str:
     monkeypatch.setattr(GuidedMatcher, "SEARCH_PATH", name)
     monkeypatch.setattr(rgbd_pose._RgbdSystem, "PATH", name)
     return name
-
-
-def rotation_difference_rad(a: np.ndarray, b: np.ndarray) -> float:
-    """The angle between the rotations of two poses, accurate for tiny angles (the skew part
-    of a^T b; an arccos of the trace, or cv2.Rodrigues, rounds those to 0)."""
-    relative = a[:3, :3].T @ b[:3, :3]
-    skew = 0.5 * np.array(
-        [
-            relative[2, 1] - relative[1, 2],
-            relative[0, 2] - relative[2, 0],
-            relative[1, 0] - relative[0, 1],
-        ]
-    )
-    return float(np.arcsin(min(1.0, float(np.linalg.norm(skew)))))
 
 
 def assert_same_pose(actual: np.ndarray, expected: np.ndarray, tolerance: float = 1e-9) -> None:
