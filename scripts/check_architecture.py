@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Check the package's import graph: no cycles, and the core imports no front-end or transport.
+"""Check the package's import graph: no cycles (between modules, and between the top-level
+packages and modules), and the core imports no front-end or transport.
 
 Every ``import`` of a ``cloudvslam`` module counts, those inside functions too (a lazy import
 is still a dependency), except those under ``if TYPE_CHECKING:``. A package's ``__init__`` is
@@ -52,6 +53,12 @@ OUTER = (
     "cloudvslam.playback",
 )
 SIZE_LIMIT = 400
+# Package-level cycles still to be removed; any other one fails. database.build (building a
+# map, SLAM included) sits in the package of the store the search reads:
+# database.build -> mapping -> search (mapping.plot: the ground plane) -> database.landmark_map.
+KNOWN_PACKAGE_CYCLES = [
+    ["cloudvslam.database", "cloudvslam.mapping", "cloudvslam.plots", "cloudvslam.search"],
+]
 
 
 def modules() -> dict[str, Path]:
@@ -142,6 +149,21 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
+def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    """The import graph between top-level parts (``cloudvslam.backends``, ``cloudvslam.ros``,
+    ``cloudvslam.assembly``...): the package layout must be acyclic too, not only its
+    modules."""
+
+    def top(name: str) -> str:
+        return ".".join(name.split(".")[:2])
+
+    packages: dict[str, set[str]] = {}
+    for name, targets in graph.items():
+        edges = packages.setdefault(top(name), set())
+        edges.update(top(target) for target in targets if top(target) != top(name))
+    return packages
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", action="store_true", help="also list modules over 400 lines")
@@ -157,6 +179,12 @@ def main() -> int:
                 problems.append(problem)
     for component in cycles(graph):
         problems.append("import cycle: " + " -> ".join(component))
+    for component in cycles(package_graph(graph)):
+        text = " <-> ".join(component)
+        if component in KNOWN_PACKAGE_CYCLES:
+            print(f"known package import cycle, to be removed (issue 21 §6): {text}")
+        else:
+            problems.append("package import cycle: " + text)
     edges = sum(len(targets) for targets in graph.values())
     print(f"{len(known)} modules, {edges} import edges")
     if args.sizes:
@@ -169,7 +197,7 @@ def main() -> int:
     if problems:
         print(f"{len(problems)} architecture problems")
         return 1
-    print("no cycles; the core imports no transport or front-end")
+    print("no cycles but the known ones above; the core imports no transport or front-end")
     return 0
 
 

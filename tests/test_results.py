@@ -95,7 +95,7 @@ def test_localizing_a_seven_scenes_sequence_writes_its_convention(rig_sequence, 
     again = evaluate_path(tmp_path / "run", rig_sequence)
     assert again.translation_m.median == pytest.approx(run.evaluation.translation_m.median)
     # The database exports the same convention.
-    from cloudvslam.mapping.export import export_poses
+    from cloudvslam.database.export import export_poses
 
     export_poses(database, tmp_path / "keyframes.txt")
     key_stamps, key_poses = read_trajectory(tmp_path / "keyframes.txt")

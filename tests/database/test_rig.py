@@ -10,10 +10,10 @@ import pytest
 
 from cloudvslam.config import FeatureSettings, KeyframeSettings
 from cloudvslam.database import DatabaseAppender, DatabaseWriter, LandmarkDatabase, LandmarkMap
+from cloudvslam.database.export import export_poses
 from cloudvslam.datasets.tum import read_trajectory
 from cloudvslam.errors import DatabaseError
 from cloudvslam.geometry import invert_pose, pose_from_rt, pose_from_tum, rotation_from_quat_xyzw
-from cloudvslam.mapping.export import export_poses
 from cloudvslam.types import Camera, CameraRig, Features, Landmark
 
 COLOR = Camera(64, 48, 50.0, 51.0, 31.5, 23.5, k1=-0.12, k2=0.05, p1=0.001, p2=-0.002, k3=0.01)

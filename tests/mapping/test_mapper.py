@@ -10,11 +10,11 @@ from mapping_helpers import NoTruth, aligned_ate, positions_of
 
 from cloudvslam.database import LandmarkDatabase, add_to_database, build_database
 from cloudvslam.database.build import resolve_pose_source
+from cloudvslam.database.export import export_poses
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.datasets.tum import read_trajectory
 from cloudvslam.errors import ConfigError
 from cloudvslam.geometry import transform_points
-from cloudvslam.mapping.export import export_poses
 
 
 def test_mapping_matches_ground_truth_it_never_read(room_first_lap, small_room, small_room_lap):

@@ -1,7 +1,9 @@
 """The explicit registry of backends (where the search rounds run): name -> factory.
 
 Each factory imports its transport when called, so that importing the registry imports
-neither Ray nor ROS; transports import ``backends.base``, never this module.
+neither Ray nor ROS; transports import ``backends.base``, never this module. The ROS
+transports are registered from above (``register_backend``): this package imports no
+front-end.
 """
 
 from __future__ import annotations
@@ -43,33 +45,20 @@ def _ray(
     return SearchBackend(transport, networked=True)
 
 
-def _ros(
-    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
-) -> SearchBackend:
-    from cloudvslam.ros.backend import RosTransport
-
-    transport = RosTransport.from_settings(settings, task_settings, landmarks)
-    return SearchBackend(transport, networked=True)
-
-
-def _ros2(
-    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
-) -> SearchBackend:
-    from cloudvslam.ros2.backend import Ros2Transport
-
-    transport = Ros2Transport.from_settings(settings, task_settings, landmarks)
-    return SearchBackend(transport, networked=True)
-
-
 # Explicit registry: backend name -> factory. Factories import their transport when called,
-# so that the core never imports Ray or ROS.
+# so that importing the registry imports neither Ray nor ROS. The ROS transports (``ros``,
+# ``ros2``) live in the front-end packages, which import this one: they are added by the
+# command line (``cloudvslam.cli``), above both, with ``register_backend``.
 BACKENDS: dict[str, BackendFactory] = {
     "inline": _inline,
     "process": _process,
     "ray": _ray,
-    "ros": _ros,
-    "ros2": _ros2,
 }
+
+
+def register_backend(name: str, factory: BackendFactory) -> None:
+    """Make ``factory`` the backend called ``name`` (a front-end's transport)."""
+    BACKENDS[name] = factory
 
 
 def make_backend(

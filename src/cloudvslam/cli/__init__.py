@@ -11,11 +11,13 @@ from __future__ import annotations
 import logging
 import signal
 import sys
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
+from cloudvslam.backends.base import SearchBackend
 from cloudvslam.backends.ray.cli import app as cluster_app
+from cloudvslam.backends.registry import register_backend
 from cloudvslam.cli import cloud, data, doctor, run
 from cloudvslam.cli.apps import app, db_app
 from cloudvslam.cli.common import error_console, say
@@ -41,6 +43,24 @@ app.command()(doctor.doctor)
 app.add_typer(ros_app, name="ros")
 app.add_typer(ros2_app, name="ros2")
 app.add_typer(cluster_app, name="cluster")
+
+
+def _ros_backend(*arguments: Any) -> SearchBackend:
+    from cloudvslam.ros.backend import search_backend
+
+    return search_backend(*arguments)
+
+
+def _ros2_backend(*arguments: Any) -> SearchBackend:
+    from cloudvslam.ros2.backend import search_backend
+
+    return search_backend(*arguments)
+
+
+# --backend ros / ros2 for every command (the transports live in the front-end packages,
+# which import backends: the registry learns of them here, above both).
+register_backend("ros", _ros_backend)
+register_backend("ros2", _ros2_backend)
 
 
 @app.callback()

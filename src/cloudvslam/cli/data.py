@@ -282,7 +282,7 @@ def db_export_poses(
     out: Annotated[Path, typer.Argument(help="Trajectory file to write (TUM format).")],
 ) -> None:
     """Write the keyframe poses of a database as a TUM trajectory."""
-    from cloudvslam.mapping.export import export_poses
+    from cloudvslam.database.export import export_poses
 
     count = export_poses(database, out)
     console.print(f"wrote {count} keyframe poses to {out}")

@@ -24,6 +24,7 @@ from cloudvslam.types import Frame, Landmark, PhaseProgress
 
 if TYPE_CHECKING:
     from cloudvslam.mapping import MappingSettings, MapResult
+    from cloudvslam.mapping.mapper import PriorMap
 
 logger = logging.getLogger(__name__)
 
@@ -149,6 +150,18 @@ def ground_truth_coverage(dataset: Dataset, indices: range) -> tuple[int, int]:
         positions = np.linspace(0, len(probed) - 1, AUTO_PROBES).round().astype(int)
         probed = [probed[position] for position in positions]
     return sum(dataset.ground_truth(index) is not None for index in probed), len(probed)
+
+
+def _prior_map(path: Path) -> PriorMap:
+    """The keyframes of the database at ``path``, for mapping a new session against them.
+
+    Raises:
+        DatabaseError: If the file is not a database of this version.
+    """
+    from cloudvslam.mapping import prior_map_of
+
+    with LandmarkDatabase(path) as database:
+        return prior_map_of(database.iter_landmarks(), database.vocabulary())
 
 
 def _new_summary(path: Path, frames: int, keyframes: int, choice: PoseSourceChoice) -> BuildSummary:
@@ -306,7 +319,7 @@ def add_to_database(
     choice, dataset = _posed_dataset(dataset, selection, poses)
     source = choice.source
     if source == "slam":
-        from cloudvslam.mapping import landmarks_of, load_prior_map, map_sequence
+        from cloudvslam.mapping import landmarks_of, map_sequence
 
         result = map_sequence(
             dataset,
@@ -315,7 +328,7 @@ def add_to_database(
             config.features,
             config.keyframes,
             config.vocabulary,
-            prior=load_prior_map(path),
+            prior=_prior_map(path),
             progress=progress,
         )
         summary = _new_summary(Path(path), result.summary.frames, result.summary.keyframes, choice)

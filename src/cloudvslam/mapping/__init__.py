@@ -6,8 +6,8 @@ from cloudvslam.mapping.mapper import (
     MapResult,
     PriorMap,
     landmarks_of,
-    load_prior_map,
     map_sequence,
+    prior_map_of,
 )
 from cloudvslam.mapping.settings import MappingSettings
 
@@ -18,6 +18,6 @@ __all__ = [
     "MappingSummary",
     "PriorMap",
     "landmarks_of",
-    "load_prior_map",
     "map_sequence",
+    "prior_map_of",
 ]

@@ -10,14 +10,12 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from cloudvslam.config import FeatureSettings, KeyframeSettings, VocabularySettings
-from cloudvslam.database.store import LandmarkDatabase
 from cloudvslam.datasets import Dataset, FrameSelection
 from cloudvslam.errors import DatasetError, FrameError
 from cloudvslam.features import FeatureExtractor
@@ -53,32 +51,25 @@ class PriorMap:
     vocabulary: Vocabulary | None
 
 
-def load_prior_map(path: Path) -> PriorMap:
-    """The keyframes of a database, with their points back in each keyframe's camera.
-
-    Raises:
-        DatabaseError: If the file is not a database of this version.
-    """
+def prior_map_of(landmarks: Iterable[Landmark], vocabulary: Vocabulary | None) -> PriorMap:
+    """The keyframes of a map (its landmarks, as a database gives them), with their points
+    back in each keyframe's camera."""
     keyframes: list[Keyframe] = []
     ids: list[int] = []
-    with LandmarkDatabase(path) as database:
-        vocabulary = database.vocabulary()
-        for landmark in database.iter_landmarks():
-            if landmark.points_world is None:
-                points_cam = np.full((len(landmark.features), 3), np.nan, np.float32)
-            else:
-                points_cam = transform_points(
-                    invert_pose(landmark.world_from_cam), landmark.points_world.astype(np.float64)
-                ).astype(np.float32)
-            observation = Observation(
-                -1, landmark.timestamp_ns, landmark.camera, landmark.features, points_cam
-            )
-            keyframes.append(
-                Keyframe(
-                    len(keyframes), observation, landmark.world_from_cam, session=0, fixed=True
-                )
-            )
-            ids.append(landmark.id)
+    for landmark in landmarks:
+        if landmark.points_world is None:
+            points_cam = np.full((len(landmark.features), 3), np.nan, np.float32)
+        else:
+            points_cam = transform_points(
+                invert_pose(landmark.world_from_cam), landmark.points_world.astype(np.float64)
+            ).astype(np.float32)
+        observation = Observation(
+            -1, landmark.timestamp_ns, landmark.camera, landmark.features, points_cam
+        )
+        keyframes.append(
+            Keyframe(len(keyframes), observation, landmark.world_from_cam, session=0, fixed=True)
+        )
+        ids.append(landmark.id)
     return PriorMap(keyframes, np.array(ids, dtype=np.int64), vocabulary)
 
 

@@ -56,8 +56,8 @@ def _remote_master(
 def _ray_master(
     config: LocalizationConfig, database: Path | None, waker: Waker
 ) -> tuple[CloudMaster, dict]:
-    from cloudvslam.backends.ray.master import MapPackage, RayCloudMaster
     from cloudvslam.database.store import LandmarkDatabase
+    from cloudvslam.remote.ray_master import MapPackage, RayCloudMaster
     from cloudvslam.retrieval.retriever import Retriever
 
     if database is None:

@@ -9,7 +9,9 @@ using it at once; one that hangs is dropped when its heartbeats stop.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
+from cloudvslam.backends.base import SearchBackend
 from cloudvslam.config import BackendSettings
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.ros import SEARCH_NAMESPACE
@@ -130,3 +132,12 @@ class RosTransport(SearchMaster):
             landmark_map.ids, landmark_map.world_from_cam, landmark_map.descriptors
         )
         return cls(task_settings, fingerprint, expected_workers=settings.workers)
+
+
+def search_backend(
+    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
+) -> SearchBackend:
+    """``--backend ros`` for ``backends.registry`` (registered by ``cloudvslam.cli``)."""
+    return SearchBackend(
+        RosTransport.from_settings(settings, task_settings, landmarks), networked=True
+    )

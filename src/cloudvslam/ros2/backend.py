@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import array
 import time
+from pathlib import Path
 
+from cloudvslam.backends.base import SearchBackend
 from cloudvslam.config import BackendSettings
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.ros import SEARCH_NAMESPACE
@@ -144,3 +146,12 @@ class Ros2Transport(SearchMaster):
             landmark_map.ids, landmark_map.world_from_cam, landmark_map.descriptors
         )
         return cls(task_settings, fingerprint, expected_workers=settings.workers)
+
+
+def search_backend(
+    settings: BackendSettings, database: Path, task_settings: TaskSettings, landmarks: LandmarkMap
+) -> SearchBackend:
+    """``--backend ros2`` for ``backends.registry`` (registered by ``cloudvslam.cli``)."""
+    return SearchBackend(
+        Ros2Transport.from_settings(settings, task_settings, landmarks), networked=True
+    )

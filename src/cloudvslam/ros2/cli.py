@@ -17,12 +17,12 @@ from typing import TYPE_CHECKING
 from cloudvslam.errors import CloudVslamError
 from cloudvslam.ros.common.commands import (
     register_commands,
-    register_record,
     ros_app,
     run_app,
     say,
     stop_on_sigterm,
 )
+from cloudvslam.ros2.record_command import register_record
 
 if TYPE_CHECKING:
     from cloudvslam.ros2.rclpy_imports import Node
