@@ -1,5 +1,6 @@
 """Accuracy sweeps on the 7-Scenes split (issue 9): camera model, verification threshold, pose
-method, temporal terms, relocalization.
+method, temporal terms, relocalization, and the matcher (vocabulary-guided against the
+paper's brute force, for the RGB-D and the colour-only pose).
 
 Database: frames 0:500 at 2 Hz (34 keyframes); queries: frames 500:1000, every frame, inline
 backend, no real-time playback (accuracy, not latency, is measured here; the processing
@@ -135,6 +136,16 @@ def variants() -> list[Variant]:
                         **no_temporal,
                     }
                 },
+            )
+        )
+    brute = {"match": {"strategy": "brute_force"}}
+    for pose in ("rgbd", "pnp"):
+        out.append(
+            Variant(f"{pose}, vocabulary-guided (default)", "matching", {"pose": {"mode": pose}})
+        )
+        out.append(
+            Variant(
+                f"{pose}, brute force (the paper)", "matching", {"pose": {"mode": pose}, **brute}
             )
         )
     out.append(
@@ -274,7 +285,7 @@ def main() -> None:
     parser.add_argument(
         "--sweep",
         action="append",
-        help="run only these sweeps (default, camera, verification, pose, temporal)",
+        help="run only these sweeps (default, camera, verification, pose, temporal, matching)",
     )
     parser.add_argument("--reverse", action="store_true", help="map 500:1000, queries 0:500")
     args = parser.parse_args()
