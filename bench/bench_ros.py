@@ -2,15 +2,24 @@
 `ros localize`, watched by `ros monitor`; publish stamp -> answer latency and drops, with the
 inline backend, the process backend, and `--backend ros` with 3 worker nodes; then the same
 over ROS 2 (`ros2 play | localize | monitor`, rclpy from the wheels): inline with the
-sensor-data image QoS (the default) and with a reliable image subscription, and
-`--backend ros2` with 3 worker nodes.
+sensor-data image QoS (the default) and with a reliable image subscription, `--backend ros2`
+with 3 worker nodes, and inline over JPEG (`--compressed`) at 15 Hz. The localizer subscribes
+to depth too (its default, the RGB-D pose).
+
+Every frame the player sent is accounted for: answered (a status other than dropped), dropped
+by the node while busy, lost before it (gaps in the player's count). "Processing in the node"
+(features, search, pose) is compared with `cloudvslam localize` on the same frames, run in
+this benchmark, one frame at a time (its total_ms).
 
 Database: frames 0:500 at 2 Hz; queries: frames 500:1000 at their recorded 30 Hz, stamped with
 the time of publishing (`--stamp now`), so that stamp -> answer is the latency a robot sees.
 Needs ROS 1 (scripts/setup_ros.sh) and ROS 2 (scripts/setup_ros2.sh); starts its own roscore
 on a free port and stops it; ROS 2 runs on a random ROS_DOMAIN_ID, discovery on this machine.
+With --runs N every configuration runs N times; the table shows each one's median run (by
+frames answered).
 
-    python -m bench.bench_ros --out bench/results/ros.json [--only ros|ros2]
+    python -m bench.bench_ros --out bench/results/ros.json [--only ros|ros2] [--runs 3]
+        [--config "ROS 2 inline, sensor QoS" ...]
 """
 
 from __future__ import annotations
@@ -20,6 +29,7 @@ import json
 import os
 import random
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -33,15 +43,19 @@ from testing.processes import free_port, start_logged, stop_group
 from bench.common import provenance, write_json
 from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
+from cloudvslam.kernels.report import describe_kernels
+from cloudvslam.results import read_frame_log
 from cloudvslam.ros2 import DISCOVERY_VARIABLES
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
+CLOUDVSLAM = [sys.executable, "-m", "cloudvslam.cli"]
 CLIS = {
     "ros": [sys.executable, "-m", "cloudvslam.ros.cli"],
     "ros2": [sys.executable, "-m", "cloudvslam.ros2.cli"],
 }
-# name -> (front-end, localize arguments, worker nodes)
-CONFIGURATIONS = {
+# name -> (front-end, localize arguments, worker nodes[, play arguments, frame step])
+COMPRESSED_15_HZ = (["--compressed", "jpeg", "--no-raw"], 2)
+CONFIGURATIONS: dict[str, tuple] = {
     "ROS 1 inline": ("ros", ["--backend", "inline"], 0),
     "ROS 1 process, 3 workers": ("ros", ["--backend", "process", "--workers", "3"], 0),
     "ROS 1 ros, 3 worker nodes": ("ros", ["--backend", "ros", "--workers", "3"], 3),
@@ -51,6 +65,12 @@ CONFIGURATIONS = {
         "ros2",
         ["--backend", "ros2", "--workers", "3", "--image-qos", "reliable"],
         3,
+    ),
+    "ROS 2 inline, sensor QoS, JPEG at 15 Hz": (
+        "ros2",
+        ["--backend", "inline", "--image-qos", "sensor", "--compressed"],
+        0,
+        *COMPRESSED_15_HZ,
     ),
 }
 
@@ -68,7 +88,8 @@ def run_configuration(
     env: dict,
     work: Path,
 ) -> dict:
-    front, backend, worker_nodes = configuration
+    front, backend, worker_nodes, *play = configuration
+    play_arguments, step = play if play else ([], 1)
     ros = CLIS[front]
     processes = []
     slug = "".join(character if character.isalnum() else "_" for character in name)
@@ -98,7 +119,8 @@ def run_configuration(
                 "play",
                 str(dataset),
                 "--frames",
-                frames,
+                f"{frames}:{step}" if step > 1 else frames,
+                *play_arguments,
                 "--rate",
                 "1.0",
                 "--stamp",
@@ -116,7 +138,9 @@ def run_configuration(
         if player.returncode != 0:
             raise RuntimeError(f"ros play failed: {player.stderr[-2000:]}")
         monitor.wait(timeout=120)
-        return json.loads(summary_file.read_text())
+        summary = json.loads(summary_file.read_text())
+        summary["played"] = int(player.stderr.split("published ")[1].split()[0])
+        return summary
     finally:
         for process in reversed(processes):
             stop(process)
@@ -131,17 +155,102 @@ def wait_for_ready(log: Path, process: subprocess.Popen, timeout_s: float = 240)
         time.sleep(0.2)
 
 
+def offline_processing_ms(dataset: Path, database: Path, frames: str, work: Path) -> float:
+    """The median total_ms per frame of `cloudvslam localize` on the same frames (every frame,
+    one at a time), in its own process as a user runs it."""
+    out = work / "offline"
+    command = [*CLOUDVSLAM, "localize", str(dataset), "--db", str(database), "--frames", frames]
+    subprocess.run(
+        [*command, "-o", str(out)],
+        check=True,
+        capture_output=True,
+        timeout=1800,
+    )
+    return statistics.median(
+        row.timings_ms["total"]
+        for row in read_frame_log(out / "frames.csv")
+        if "total" in row.timings_ms
+    )
+
+
+def median_run(runs: list[dict]) -> dict:
+    """The run of median frames answered (the lower middle one of an even count)."""
+    ordered = sorted(runs, key=answered)
+    chosen = dict(ordered[(len(ordered) - 1) // 2])
+    chosen["answered_runs"] = [answered(run) for run in runs]
+    return chosen
+
+
+def answered(summary: dict) -> int:
+    return sum(count for status, count in summary["statuses"].items() if status != "dropped")
+
+
+def results_table(title: str, results: dict, offline_ms: float) -> Table:
+    table = Table(title=title)
+    for column in (
+        "front-end, backend",
+        "played",
+        "answered (runs)",
+        "dropped while busy / lost before the node / unaccounted",
+        "stamp -> answer p50 / p95 (ms)",
+        "in the node p50 / p95 (ms)",
+        "processing p50 (ms), x localize",
+        "partial",
+        "retries",
+    ):
+        table.add_column(column, justify="right")
+    for name, summary in results.items():
+        played, done = summary["played"], answered(summary)
+        unaccounted = played - done - summary["dropped"] - summary["lost"]
+        summary["unaccounted"] = unaccounted
+        latency, node = summary["stamp_to_answer_ms"], summary["node_latency_ms"]
+        processing = summary["node_processing_ms"]["p50"]
+        summary["processing_ratio"] = processing / offline_ms
+        table.add_row(
+            name,
+            str(played),
+            f"{done} ({done / played:.1%}; {', '.join(map(str, summary['answered_runs']))})",
+            f"{summary['dropped']} / {summary['lost']} / {unaccounted}",
+            f"{latency['p50']:.1f} / {latency['p95']:.1f}",
+            f"{node['p50']:.1f} / {node['p95']:.1f}",
+            f"{processing:.1f}, {processing / offline_ms:.2f}x",
+            str(summary["partial"]),
+            str(summary["retries"]),
+        )
+    return table
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path, default=DEFAULT_DATASET)
     parser.add_argument("--frames", default="500:1000")
     parser.add_argument("--out", type=Path, default=Path("bench/results/ros.json"))
     parser.add_argument("--only", choices=("ros", "ros2"), help="Run one ROS version only.")
+    parser.add_argument("--runs", type=int, default=1, help="Runs of each configuration.")
+    parser.add_argument(
+        "--config",
+        action="append",
+        choices=sorted(CONFIGURATIONS),
+        help="Run this configuration (repeat); default all.",
+    )
     args = parser.parse_args()
-    console = Console(width=160)
+    if args.runs < 1:
+        parser.error("--runs must be at least 1")
+    console = Console(width=200)
+    report = describe_kernels()
+    cpu = f"{report.cpu_model} ({', '.join(report.simd_flags)}), {os.cpu_count()} cores"
+    console.print(f"CPU: {cpu}; kernel {report.auto_kernel} {report.native_path or ''}")
     work = Path(tempfile.mkdtemp(prefix="cloudvslam-ros-"))
     database = work / "map.db"
     build_database(open_dataset(args.dataset), database, selection=FrameSelection(0, 500))
+    chosen = {
+        name: configuration
+        for name, configuration in CONFIGURATIONS.items()
+        if (not args.only or configuration[0] == args.only)
+        and (not args.config or name in args.config)
+    }
+    console.print("cloudvslam localize on the same frames, for the processing time ...")
+    offline_ms = offline_processing_ms(args.dataset, database, args.frames, work)
     port = free_port()
     env = {
         **os.environ,
@@ -158,53 +267,32 @@ def main() -> None:
     results = {}
     try:
         time.sleep(3)
-        for name, configuration in CONFIGURATIONS.items():
-            if args.only and configuration[0] != args.only:
-                continue
-            console.print(f"running {name} ...")
-            results[name] = run_configuration(
-                name, configuration, database, args.dataset, args.frames, env, work
-            )
+        for name, configuration in chosen.items():
+            runs = []
+            for run in range(args.runs):
+                console.print(f"running {name} ({run + 1} of {args.runs}) ...")
+                runs.append(
+                    run_configuration(
+                        name, configuration, database, args.dataset, args.frames, env, work
+                    )
+                )
+            results[name] = median_run(runs)
     finally:
         stop(roscore)
-    frames = len(FrameSelection.parse(args.frames).indices(len(open_dataset(args.dataset))))
-    table = Table(
-        title=f"play {args.frames} at rate 1.0 -> localize ({frames} frames, one machine)"
+    title = (
+        f"play {args.frames} at rate 1.0 -> localize, one machine, {cpu}; median of "
+        f"{args.runs} run(s); cloudvslam localize {offline_ms:.1f} ms per frame"
     )
-    for column in (
-        "front-end, backend",
-        "answered",
-        "not answered (dropped)",
-        "stamp -> answer p50 / p95 / max (ms)",
-        "in the node p50 / p95 (ms)",
-        "partial",
-        "retries",
-    ):
-        table.add_column(column, justify="right")
-    for name, summary in results.items():
-        latency, node = summary["stamp_to_answer_ms"], summary["node_latency_ms"]
-        answered = sum(
-            count for status, count in summary["statuses"].items() if status != "dropped"
-        )
-        # Not answered: dropped by the node, or lost before it (best-effort DDS transport).
-        missing = frames - answered
-        summary["not_answered"] = missing
-        table.add_row(
-            name,
-            str(answered),
-            f"{missing} ({missing / frames:.1%}); node counted {summary['dropped']}",
-            f"{latency['p50']:.1f} / {latency['p95']:.1f} / {latency['max']:.1f}",
-            f"{node['p50']:.1f} / {node['p95']:.1f}",
-            str(summary["partial"]),
-            str(summary["retries"]),
-        )
-    console.print(table)
+    console.print(results_table(title, results, offline_ms))
     write_json(
         args.out,
         {
             "benchmark": "ros",
-            **provenance("ros-rclpy", "ros-rmw-fastrtps-cpp", "rospy"),
+            **provenance("ros-rclpy", "ros-rmw-fastrtps-cpp", "ros-fastdds", "rospy"),
+            "cpu": {"model": report.cpu_model, "simd_flags": report.simd_flags},
             "frames": args.frames,
+            "runs": args.runs,
+            "offline_processing_ms": offline_ms,
             "results": results,
         },
     )

@@ -155,7 +155,8 @@ def test_the_localizer_says_when_it_is_ready_and_prints_statistics(docs_run):
     ready = re.search(r"^ready: .*$", docs_run["ready_log"], re.MULTILINE).group(0)
     assert "backend inline" in ready and "live" in ready and COLOR_TOPIC in ready
     assert f"{NODE}/pose" in ready and f"{NODE}/status" in ready
-    assert re.search(r"^stats: \d+ images received", docs_run["localizer_log"], re.MULTILINE)
+    stats_line = r"^stats: \d+ images sent: \d+ received"
+    assert re.search(stats_line, docs_run["localizer_log"], re.MULTILINE)
     # Waiting for the ready line (and --wait-subscribers): no frame of the player was missed.
     played = [s for s in docs_run["statuses"] if s["index"] in FRAMES.indices(3000)]
     assert len(played) == docs_run["expected"]
@@ -241,7 +242,7 @@ def test_evaluate_says_when_no_stamp_matches(nodes, seven_scenes, kitchen_map, t
         "1",
     )
     assert player.wait(timeout=120) == 0, nodes.log(player)
-    wait_for_line(nodes, localizer, r"^stats: 5 images received", 30)
+    wait_for_line(nodes, localizer, r"^stats: \d+ images sent: 5 received", 30)
     nodes.stop(localizer, signal.SIGTERM)
     assert localizer.returncode == 0, nodes.log(localizer)
     config = json.loads((out / "config.json").read_text())
@@ -269,7 +270,7 @@ def test_the_ray_backend_takes_every_backend_option_and_sigterm_writes_results(
         "play", "play", str(seven_scenes), "--frames", "500:512:4", "--wait-subscribers", "1"
     )
     assert player.wait(timeout=120) == 0, nodes.log(player)
-    wait_for_line(nodes, localizer, r"^stats: 3 images received", 60)
+    wait_for_line(nodes, localizer, r"^stats: \d+ images sent: 3 received", 60)
     # SIGTERM to the node alone, as `kill` and roslaunch send it. (To its whole process group,
     # Ray's raylet dies with it, and Ray's driver may then exit the process before the results
     # are written: seen in CI at 226233b; see docs/ros.md.)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import re
 import signal
 import time
 
@@ -37,14 +38,23 @@ def kitchen_map(seven_scenes, tmp_path_factory):
     return path
 
 
+def localized_offline(dataset, database, out, pose_mode):
+    config = make_settings(LocalizationConfig, {"pose": {"mode": pose_mode}})
+    run = localize_dataset(dataset, database, out, config, QUERIES)
+    return {result.timestamp_ns: result for result in run.record.results}
+
+
 @pytest.fixture(scope="module")
 def reference(seven_scenes, kitchen_map, tmp_path_factory):
-    """What `cloudvslam localize --pose pnp` computes for the query frames (inline backend):
-    the localizer node subscribes to colour images only, so its pose is the RGB one."""
-    out = tmp_path_factory.mktemp("reference")
-    config = make_settings(LocalizationConfig, {"pose": {"mode": "pnp"}})
-    run = localize_dataset(seven_scenes, kitchen_map, out, config, QUERIES)
-    return {result.timestamp_ns: result for result in run.record.results}
+    """What `cloudvslam localize` computes for the query frames (inline backend, its default
+    pose: RGB-D, the frames having depth)."""
+    return localized_offline(seven_scenes, kitchen_map, tmp_path_factory.mktemp("ref"), "auto")
+
+
+@pytest.fixture(scope="module")
+def reference_rgb(seven_scenes, kitchen_map, tmp_path_factory):
+    """... with `--pose pnp`: the pose of a frame without depth."""
+    return localized_offline(seven_scenes, kitchen_map, tmp_path_factory.mktemp("rgb"), "pnp")
 
 
 def localize_over_ros(
@@ -94,6 +104,9 @@ def assert_matches_reference(statuses, poses, echo_text, reference):
     assert len(statuses) == len(reference)
     assert [status["status"] for status in statuses].count("dropped") == 0
     assert statuses[-1]["dropped_total"] == 0 and statuses[-1]["malformed_total"] == 0
+    assert statuses[-1]["lost_total"] == 0
+    assert {status["depth"] for status in statuses} == {"paired"}
+    assert {status["pose"] for status in statuses if status["status"] == "ok"} == {"rgbd"}
     for status in statuses:
         want = reference[status["stamp_ns"]]
         assert (status["status"], status["stage"], status["best_landmark"], status["inliers"]) == (
@@ -158,7 +171,7 @@ def test_play_into_localize_gives_the_poses_of_cloudvslam_localize(
 
 
 def test_malformed_images_are_reported_and_skipped(
-    nodes, test_node, seven_scenes, kitchen_map, reference
+    nodes, test_node, seven_scenes, kitchen_map, reference_rgb
 ):
     from cloudvslam.ros.messages import image_message
     from cloudvslam.ros.ros1 import Image, String
@@ -189,12 +202,16 @@ def test_malformed_images_are_reported_and_skipped(
     assert [status["status"] for status in reported] == ["error", "error", "ok"]
     assert "data bytes" in reported[0]["message"] and "yuv422" in reported[1]["message"]
     assert reported[2]["malformed_total"] == 2
-    want = reference[frame.timestamp_ns]  # the first query frame, searched without a prior
+    # The first query frame, searched without a prior; published without depth, it gets the
+    # RGB pose, and its status says why.
+    want = reference_rgb[frame.timestamp_ns]
     assert want.status is Status.OK
     assert (reported[2]["best_landmark"], reported[2]["inliers"]) == (
         want.best_landmark_id,
         want.inliers,
     )
+    assert (reported[2]["depth"], reported[2]["pose"]) == ("missing", "pnp")
+    assert "no depth on /camera/depth/image within 15 ms" in reported[2]["message"]
     assert "skipping a malformed image" in nodes.log(localizer)
     publisher.unregister()
     statuses.close()
@@ -283,3 +300,39 @@ def test_a_worker_that_hangs_then_dies_costs_no_frame(
 @pytest.mark.parametrize("case", sorted(set(BAD_ARGUMENTS) - ROS2_ONLY))
 def test_a_bad_argument_is_one_error_line_and_exit_1(roscore, case, small_room_db, tmp_path):
     check_bad_argument(ROS_CLI, roscore.env, case, small_room_db, tmp_path)
+
+
+def test_every_frame_played_at_camera_rate_is_accounted_for(
+    nodes, test_node, seven_scenes, kitchen_map
+):
+    """150 frames at their recorded 30 Hz: whatever the node could not keep up with is dropped
+    while busy or lost in rospy's queue of 1 (a gap in the player's count), never
+    unaccounted."""
+    from cloudvslam.ros.ros1 import String
+
+    statuses = Collector(test_node, f"{NODE}/status", String)
+    localizer = nodes.start("localize", "localize", "--db", str(kitchen_map))
+    wait_for_subscribers(COLOR_TOPIC, 1, timeout_s=120, process=localizer)
+    player = nodes.start(
+        "play", "play", str(seven_scenes), "--frames", "500:650", "--wait-subscribers", "1"
+    )
+    assert player.wait(timeout=120) == 0, nodes.log(player)
+    assert "published 150 frames" in nodes.log(player)
+    time.sleep(2.0)  # the last frame's status
+    nodes.stop(localizer)
+    statuses.close()
+    log = nodes.log(localizer)
+    counts = re.search(
+        r"^(\d+) images sent: (\d+) received, (\d+) lost before this node; of those received "
+        r"(\d+) localized \([^)]*\), (\d+) dropped while busy, (\d+) malformed$",
+        log,
+        re.M,
+    )
+    assert counts, log
+    sent, received, lost, localized, dropped, malformed = map(int, counts.groups())
+    assert (sent, received + lost, malformed) == (150, 150, 0)
+    assert localized + dropped == received
+    reported = [json.loads(message.data) for message in statuses.messages]
+    assert sum(status["status"] != "dropped" for status in reported) == localized
+    assert sum(status["status"] == "dropped" for status in reported) == dropped
+    assert reported[-1]["lost_total"] == lost

@@ -2,10 +2,16 @@
 node code: plain rclpy and the message packages).
 
     ros2_probe.py listen OUT.jsonl [--node /cloudvslam_localizer]
-        subscribes to NODE/pose (reliable) and NODE/status; writes one JSON line per message.
+        subscribes to NODE/pose (reliable), NODE/status and NODE/path (reliable, transient
+        local); writes one JSON line per message (a path: its length and last stamp).
     ros2_probe.py malformed FRAME.npy STAMP_NS
         publishes on /camera/rgb/image_color: a truncated image, an unknown encoding, a 1x1
         image, a half-size image, then FRAME (rgb8, 640x480, stamped STAMP_NS), 0.7 s apart.
+    ros2_probe.py initialpose FRAME_ID X,Y,Z
+        publishes one geometry_msgs/PoseWithCovarianceStamped on /initialpose (reliable, as
+        RViz's "2D Pose Estimate"), once the localizer subscribes.
+    ros2_probe.py relocalize -
+        calls NODE/relocalize (std_srvs/Trigger); prints the response.
 """
 
 from __future__ import annotations
@@ -17,10 +23,12 @@ import time
 
 import numpy as np
 import rclpy
-from geometry_msgs.msg import PoseStamped
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from nav_msgs.msg import Path
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
+from std_srvs.srv import Trigger
 
 
 def listen(node, out: str, prefix: str) -> None:
@@ -41,10 +49,22 @@ def listen(node, out: str, prefix: str) -> None:
     def on_status(message: String) -> None:
         handle.write(json.dumps({"kind": "status", "status": json.loads(message.data)}) + "\n")
 
+    def on_path(message: Path) -> None:
+        last = message.poses[-1].header.stamp if message.poses else None
+        stamp = None if last is None else last.sec * 1_000_000_000 + last.nanosec
+        record = {"kind": "path", "poses": len(message.poses), "last_stamp_ns": stamp}
+        handle.write(json.dumps(record) + "\n")
+
     reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    latched = QoSProfile(
+        depth=1,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
     subscriptions = [
         node.create_subscription(PoseStamped, f"{prefix}/pose", on_pose, reliable),
         node.create_subscription(String, f"{prefix}/status", on_status, reliable),
+        node.create_subscription(Path, f"{prefix}/path", on_path, latched),
     ]
     print("listening", flush=True)
     announced = []
@@ -92,9 +112,38 @@ def malformed(node, frame_path: str, good_stamp_ns: int) -> None:
     print("published", flush=True)
 
 
+def initial_pose(node, frame_id: str, position: str) -> None:
+    publisher = node.create_publisher(PoseWithCovarianceStamped, "/initialpose", 10)
+    give_up = time.monotonic() + 30
+    while publisher.get_subscription_count() < 1 and time.monotonic() < give_up:
+        time.sleep(0.05)
+    # The writer sees the reader before the reader has matched the writer; a volatile sample
+    # published in between is not delivered (a person clicks in RViz long after).
+    time.sleep(1.0)
+    message = PoseWithCovarianceStamped()
+    message.header.frame_id = frame_id
+    message.pose.pose.position.x, message.pose.pose.position.y, message.pose.pose.position.z = (
+        float(value) for value in position.split(",")
+    )
+    message.pose.pose.orientation.w = 1.0
+    publisher.publish(message)
+    time.sleep(1.0)  # delivered before the node goes
+    print("published", flush=True)
+
+
+def relocalize(node, prefix: str) -> None:
+    client = node.create_client(Trigger, f"{prefix}/relocalize")
+    if not client.wait_for_service(timeout_sec=30):
+        raise SystemExit(f"no service {prefix}/relocalize")
+    future = client.call_async(Trigger.Request())
+    rclpy.spin_until_future_complete(node, future, timeout_sec=30)
+    response = future.result()
+    print(f"response success={response.success} message={response.message}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("mode", choices=("listen", "malformed"))
+    parser.add_argument("mode", choices=("listen", "malformed", "initialpose", "relocalize"))
     parser.add_argument("path")
     parser.add_argument("stamp", nargs="?", default="5")
     parser.add_argument("--node", default="/cloudvslam_localizer")
@@ -104,8 +153,12 @@ def main() -> None:
     try:
         if args.mode == "listen":
             listen(node, args.path, args.node)
-        else:
+        elif args.mode == "malformed":
             malformed(node, args.path, int(args.stamp))
+        elif args.mode == "initialpose":
+            initial_pose(node, args.path, args.stamp)
+        else:
+            relocalize(node, args.node)
     except KeyboardInterrupt:
         pass
 

@@ -1,10 +1,14 @@
 """The ROS 2 nodes in separate processes (rclpy from the wheels): `ros2 play` of 7-Scenes query
-frames into `ros2 localize` (inline, and --backend ros2 with 3 worker nodes, one killed
-midway); the poses an independent rclpy subscriber receives equal `cloudvslam localize`'s.
+frames, colour and depth, into `ros2 localize` (inline, and --backend ros2 with 3 worker nodes,
+one killed midway); the poses an independent rclpy subscriber receives equal `cloudvslam
+localize`'s with its default (RGB-D) pose; a frame without depth gets the RGB pose; every
+frame played at camera rate is accounted for.
 """
 
 from __future__ import annotations
 
+import json
+import re
 import signal
 import time
 
@@ -23,14 +27,25 @@ EXPECTED = len(QUERIES.indices(3000))
 BACKEND = ("--backend", "ros2", "--workers", "3")
 
 
+def localized_offline(dataset, database, out, pose_mode):
+    config = make_settings(LocalizationConfig, {"pose": {"mode": pose_mode}})
+    run = localize_dataset(dataset, database, out, config, QUERIES)
+    return {result.timestamp_ns: result for result in run.record.results}
+
+
 @pytest.fixture(scope="module")
 def reference(seven_scenes, seven_scenes_db, tmp_path_factory):
-    """What `cloudvslam localize --pose pnp` computes for the query frames (inline backend):
-    the localizer node subscribes to colour images only, so its pose is the RGB one."""
+    """What `cloudvslam localize` computes for the query frames (inline backend, its default
+    pose: RGB-D, the frames having depth)."""
     out = tmp_path_factory.mktemp("reference")
-    config = make_settings(LocalizationConfig, {"pose": {"mode": "pnp"}})
-    run = localize_dataset(seven_scenes, seven_scenes_db, out, config, QUERIES)
-    return {result.timestamp_ns: result for result in run.record.results}
+    return localized_offline(seven_scenes, seven_scenes_db, out, "auto")
+
+
+@pytest.fixture(scope="module")
+def reference_rgb(seven_scenes, seven_scenes_db, tmp_path_factory):
+    """... with `--pose pnp`: the pose of a frame without depth."""
+    out = tmp_path_factory.mktemp("reference_rgb")
+    return localized_offline(seven_scenes, seven_scenes_db, out, "pnp")
 
 
 def statuses_of(records):
@@ -65,11 +80,15 @@ def localize_over_ros2(nodes, tmp_path, seven_scenes, arguments, rate, on_status
 
 
 def assert_matches_reference(records, reference):
-    """Same frames, same outcome, same pose (to 1e-6) as `cloudvslam localize`."""
+    """Same frames, same outcome, same pose (to 1e-6) as `cloudvslam localize`, every frame
+    with its depth."""
     statuses = statuses_of(records)
     assert len(statuses) == len(reference)
     assert not any(status["status"] == "dropped" for status in statuses)
     assert statuses[-1]["dropped_total"] == 0 and statuses[-1]["malformed_total"] == 0
+    assert statuses[-1]["lost_total"] == 0
+    assert {status["depth"] for status in statuses} == {"paired"}
+    assert {status["pose"] for status in statuses if status["status"] == "ok"} == {"rgbd"}
     for status in statuses:
         want = reference[status["stamp_ns"]]
         assert status["index"] == want.frame_index
@@ -170,7 +189,7 @@ def test_a_worker_killed_midway_costs_no_frame(
 
 
 def test_malformed_images_are_reported_and_skipped(
-    nodes, tmp_path, seven_scenes, seven_scenes_db, reference
+    nodes, tmp_path, seven_scenes, seven_scenes_db, reference_rgb
 ):
     records_path = tmp_path / "probe.jsonl"
     probe = nodes.start("probe", "listen", str(records_path), probe=True)
@@ -197,10 +216,116 @@ def test_malformed_images_are_reported_and_skipped(
     assert "data bytes" in statuses[0]["message"] and "yuv422" in statuses[1]["message"]
     assert "1x1" in statuses[2]["message"] and "320x240" in statuses[3]["message"]
     assert statuses[4]["malformed_total"] == 4
-    want = reference[frame.timestamp_ns]  # the first query frame, searched without a prior
+    # The first query frame, searched without a prior; published without depth, it gets the
+    # RGB pose, and its status says why.
+    want = reference_rgb[frame.timestamp_ns]
     assert want.status is Status.OK
     assert (statuses[4]["best_landmark"], statuses[4]["inliers"]) == (
         want.best_landmark_id,
         want.inliers,
     )
+    assert (statuses[4]["depth"], statuses[4]["pose"]) == ("missing", "pnp")
+    assert "no depth on /camera/depth/image within 15 ms" in statuses[4]["message"]
     assert "skipping a malformed image" in nodes.log(localizer)
+
+
+def test_every_frame_played_at_camera_rate_is_accounted_for(
+    nodes, tmp_path, seven_scenes, seven_scenes_db
+):
+    """150 frames at their recorded 30 Hz: whatever the node could not keep up with is dropped
+    while busy or lost in DDS's queue (a gap in the player's count), never unaccounted; the
+    monitor (raw image subscription, stamps read from the serialized header) sees the same."""
+    records_path = tmp_path / "probe.jsonl"
+    probe = nodes.start("probe", "listen", str(records_path), probe=True)
+    nodes.wait_for_line(probe, "listening")
+    localizer = nodes.start(
+        "localize",
+        *("localize", "--db", str(seven_scenes_db), "--image-qos", "reliable"),
+        *("--path-length", "20", "--path-period", "1.5"),
+    )
+    nodes.wait_for_line(localizer, "ready: ", timeout_s=180)
+    nodes.wait_for_line(probe, "matched")
+    summary_path = tmp_path / "monitor.json"
+    monitor = nodes.start("monitor", "monitor", "--idle-exit", "3", "--json", str(summary_path))
+    player = nodes.start(
+        "play", "play", str(seven_scenes), "--frames", "500:650", "--wait-subscribers", "2"
+    )
+    assert player.wait(timeout=120) == 0, nodes.log(player)
+    assert "published 150 frames" in nodes.log(player)
+    assert monitor.wait(timeout=60) == 0, nodes.log(monitor)
+    nodes.stop(localizer)
+    log = nodes.log(localizer)
+    counts = re.search(
+        r"^(\d+) images sent: (\d+) received, (\d+) lost before this node; of those received "
+        r"(\d+) localized \([^)]*\), (\d+) dropped while busy, (\d+) malformed$",
+        log,
+        re.M,
+    )
+    assert counts, log
+    sent, received, lost, localized, dropped, malformed = map(int, counts.groups())
+    assert (sent, received + lost, malformed) == (150, 150, 0)
+    assert localized + dropped == received
+    statuses = statuses_of(read_records(records_path))
+    assert sum(status["status"] != "dropped" for status in statuses) == localized
+    assert sum(status["status"] == "dropped" for status in statuses) == dropped
+    assert statuses[-1]["lost_total"] == lost
+    # The path: the newest 20 poses, published at most every 1.5 s, not once per frame.
+    paths = [record for record in read_records(records_path) if record["kind"] == "path"]
+    assert 1 <= len(paths) <= 5  # 5 s of frames: the first pose, then every 1.5 s
+    assert sum(status["status"] == "ok" for status in statuses) >= 40
+    assert max(path["poses"] for path in paths) == 20
+    summary = json.loads(summary_path.read_text())
+    assert (summary["dropped"], summary["lost"]) == (dropped, lost)
+    assert summary["images"] >= 0.9 * 150
+    # Every answered frame whose image the monitor saw is matched by its stamp.
+    assert summary["end_to_end_ms"]["count"] >= 0.9 * localized, summary
+
+
+def test_relocalize_and_initialpose_steer_the_next_frames_search(
+    nodes, tmp_path, seven_scenes, seven_scenes_db
+):
+    """~/relocalize: the next frame searches the whole database; /initialpose far from the
+    map: the next frame's first neighbourhood holds nothing, so its search widens; an initial
+    pose in another frame than the map's is ignored with a warning."""
+    records_path = tmp_path / "probe.jsonl"
+    probe = nodes.start("probe", "listen", str(records_path), probe=True)
+    nodes.wait_for_line(probe, "listening")
+    localizer = nodes.start(
+        "localize", "localize", "--db", str(seven_scenes_db), "--image-qos", "reliable"
+    )
+    nodes.wait_for_line(localizer, "ready: ", timeout_s=180)
+    nodes.wait_for_line(probe, "matched")
+    player = nodes.start(
+        "play",
+        *("play", str(seven_scenes), "--frames", "500:600:2", "--rate", "0.25"),
+        *("--wait-subscribers", "1"),
+    )
+
+    def statuses_after(count: int, more: int) -> list[dict]:
+        give_up = time.monotonic() + 60
+        while len(statuses := statuses_of(read_records(records_path))) < count + more:
+            assert time.monotonic() < give_up and localizer.poll() is None, nodes.log(localizer)
+            time.sleep(0.05)
+        return statuses[count:]
+
+    statuses_after(0, 6)
+    before = len(statuses_of(read_records(records_path)))
+    answer = nodes.start("relocalize", "relocalize", "-", probe=True)
+    assert answer.wait(timeout=60) == 0, nodes.log(answer)
+    assert "success=True message=the next frame searches the whole database" in nodes.log(answer)
+    # The frames localized while the probe started keep their prior; the next one has none.
+    stages = [status["stage"] for status in statuses_after(before, 8)]
+    assert stages.count("full") == 1, stages
+    ignored = nodes.start("odom-pose", "initialpose", "odom", "1,2,0", probe=True)
+    assert ignored.wait(timeout=60) == 0, nodes.log(ignored)
+    before = len(statuses_of(read_records(records_path)))
+    far = nodes.start("far-pose", "initialpose", "map", "500,500,0", probe=True)
+    assert far.wait(timeout=60) == 0, nodes.log(far)
+    widened = [status["stage"] for status in statuses_after(before, 8)]
+    assert [stage for stage in widened if stage != "neighbourhood"] in (["expanded"], ["full"])
+    assert player.wait(timeout=120) == 0, nodes.log(player)
+    nodes.stop(localizer)
+    log = nodes.log(localizer)
+    assert "ignoring an initial pose in frame 'odom': the map frame is 'map'" in log
+    everything = statuses_of(read_records(records_path))
+    assert sum(status["stage"] == "neighbourhood" for status in everything) >= 0.7 * len(everything)

@@ -5,7 +5,9 @@ The image subscription has queue size 1 and a large ``buff_size``, so rospy neve
 stale frame. Published (``~`` is the node's private namespace): ``~pose``
 geometry_msgs/PoseStamped (frame ``map_frame``, the image's stamp) per localized frame;
 ``~path`` nav_msgs/Path of them; ``~status`` std_msgs/String, one JSON object per frame
-(``STATUS_FIELDS``); ``/tf`` ``map_frame -> camera_frame`` if asked.
+(``STATUS_FIELDS``); ``/tf`` ``map_frame -> camera_frame`` if asked. With the RGB-D pose it
+also subscribes to the depth topic (queue size 2); ``/initialpose`` (PoseWithCovarianceStamped
+in the map frame) sets the next frame's search prior.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from cloudvslam.ros.common.localizer import (
     LocalizerNodeOptions,
     PublishingLocalizerLinks,
 )
+from cloudvslam.ros.common.messages import position_of
 from cloudvslam.ros.messages import nanoseconds, pose_stamped, transform_message
 from cloudvslam.ros.ros1 import (
     CameraInfo,
@@ -26,6 +29,7 @@ from cloudvslam.ros.ros1 import (
     Image,
     PathMessage,
     PoseStamped,
+    PoseWithCovarianceStamped,
     String,
     TFMessage,
     rospy,
@@ -94,6 +98,27 @@ class Ros1LocalizerLinks(PublishingLocalizerLinks):
                 tcp_nodelay=True,
             ),
         ]
+        self.subscribers.append(
+            rospy.Subscriber(
+                "/initialpose",
+                PoseWithCovarianceStamped,
+                lambda message: node.on_initial_pose(
+                    position_of(message.pose.pose), message.header.frame_id
+                ),
+                queue_size=1,
+            )
+        )
+        if options.depth:
+            self.subscribers.append(
+                rospy.Subscriber(
+                    options.depth_topic,
+                    Image,
+                    lambda message: node.on_depth(message, nanoseconds(message.header.stamp)),
+                    queue_size=2,
+                    buff_size=IMAGE_BUFFER_BYTES,
+                    tcp_nodelay=True,
+                )
+            )
 
     def running(self) -> bool:
         return not rospy.is_shutdown()

@@ -73,7 +73,7 @@ try:
     import rosgraph.masterapi
     import rosgraph.network
     import rospy
-    from geometry_msgs.msg import PoseStamped, TransformStamped
+    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
     from nav_msgs.msg import Path as PathMessage
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image
     from std_msgs.msg import String, UInt8MultiArray
@@ -89,6 +89,7 @@ __all__ = [
     "Image",
     "PathMessage",
     "PoseStamped",
+    "PoseWithCovarianceStamped",
     "String",
     "TFMessage",
     "TransformStamped",

@@ -2,11 +2,15 @@
 ROS 1) over rclpy.
 
 Subscribes to the images with the sensor-data QoS (best effort, newest only; ``--image-qos
-reliable`` for a reliable subscription) and to the camera info (best effort). Publishes
+reliable`` for a reliable subscription), with the RGB-D pose to the depth images (the same
+QoS), and to the camera info (best effort). Publishes
 ``~/pose`` (PoseStamped, reliable), ``~/path`` (nav_msgs/Path, reliable, transient local),
 ``~/status`` (std_msgs/String JSON, reliable) and, with ``--tf`` and a ROS 2 ``tf2_msgs``,
-``/tf``. Images the transport reports lost (DDS's message-lost event, where the middleware has
-it) count as dropped.
+``/tf``. Subscribes to ``/initialpose`` (PoseWithCovarianceStamped in the map frame: the next
+frame searches around its position) and offers ``~/relocalize`` (std_srvs/Trigger: the next
+frame searches the whole database). Images lost before the node are counted as
+``ros.common.localizer`` says (DDS's message-lost event, where the middleware has it, for
+images from another publisher than cloudvslam's player).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from cloudvslam.ros.common.localizer import (
     LocalizerNodeOptions,
     PublishingLocalizerLinks,
 )
+from cloudvslam.ros.common.messages import position_of
 from cloudvslam.ros2.messages import pose_stamped, transform_message
 from cloudvslam.ros2.node import (
     LATCHED_QOS,
@@ -35,8 +40,10 @@ from cloudvslam.ros2.rclpy_imports import (
     Node,
     PathMessage,
     PoseStamped,
+    PoseWithCovarianceStamped,
     String,
     TFMessage,
+    Trigger,
 )
 
 logger = logging.getLogger(__name__)
@@ -68,6 +75,7 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
             node.create_publisher(TFMessage, "/tf", RELIABLE_QOS) if options.publish_tf else None
         )
         self.subscriptions: list = []
+        self.services: list = []
 
     @property
     def topics(self) -> dict[str, str]:
@@ -112,6 +120,37 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
             ),
             images,
         ]
+        self.subscriptions.append(
+            self.node.create_subscription(
+                PoseWithCovarianceStamped,
+                "/initialpose",
+                lambda message: localizer.on_initial_pose(
+                    position_of(message.pose.pose), message.header.frame_id
+                ),
+                RELIABLE_QOS,
+            )
+        )
+        self._offer_relocalize(localizer)
+        if options.depth:
+            self.subscriptions.append(
+                self.node.create_subscription(
+                    Image,
+                    options.depth_topic,
+                    lambda message: localizer.on_depth(message, nanoseconds(message.header.stamp)),
+                    image_qos,
+                )
+            )
+
+    def _offer_relocalize(self, localizer: LocalizerNode) -> None:
+        if Trigger is None:
+            logger.warning("no std_srvs: ~/relocalize is not offered (scripts/setup_ros2.sh)")
+            return
+
+        def relocalize(request, response):
+            response.success, response.message = True, localizer.request_relocalization()
+            return response
+
+        self.services.append(self.node.create_service(Trigger, "~/relocalize", relocalize))
 
     def running(self) -> bool:
         import rclpy
@@ -121,4 +160,6 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
     def close(self) -> None:
         for subscription in self.subscriptions:
             self.node.destroy_subscription(subscription)
-        self.subscriptions = []
+        for service in self.services:
+            self.node.destroy_service(service)
+        self.subscriptions, self.services = [], []

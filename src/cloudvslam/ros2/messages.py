@@ -9,6 +9,7 @@ image data goes in as one.
 from __future__ import annotations
 
 import array
+import struct
 from types import SimpleNamespace
 
 import numpy as np
@@ -87,3 +88,21 @@ def compressed_message(
     message.format = filled.format
     message.data = array.array("B", filled.data)
     return message
+
+
+# CDR encapsulation identifiers (the 2 bytes that start a serialized message; OMG DDS-XTypes
+# 1.3, 7.6.3.1.2): plain CDR and plain CDR2, big and little endian. For these the message's
+# first field, a Header's ``stamp`` (int32 sec, uint32 nanosec), follows the 4-byte
+# encapsulation header.
+_PLAIN_CDR = {b"\x00\x00": ">", b"\x00\x01": "<", b"\x00\x06": ">", b"\x00\x07": "<"}
+
+
+def header_stamp_ns(serialized: bytes) -> int | None:
+    """The ``header.stamp`` of a serialized message whose first field is a std_msgs/Header
+    (Image, CompressedImage, CameraInfo, ...), read without deserializing the message; None
+    for an encapsulation this does not read, or fewer than 12 bytes."""
+    order = _PLAIN_CDR.get(bytes(serialized[:2]))
+    if order is None or len(serialized) < 12:
+        return None
+    seconds, nanoseconds = struct.unpack_from(f"{order}iI", serialized, 4)
+    return seconds * 1_000_000_000 + nanoseconds

@@ -10,9 +10,13 @@ LOCALHOST`` with another RMW): it discovers, and is discovered by, this machine'
 Several machines: ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` and one ``ROS_DOMAIN_ID`` on each
 (docs/ros2.md).
 
-Callbacks run on one multi-threaded executor in a background thread (each node's callbacks one
-at a time), so that the command's own loop (the localizer, a worker's tasks) runs in the main
-thread as with ROS 1.
+Callbacks run on one executor in a background thread, so that the command's own loop (the
+localizer, a worker's tasks) runs in the main thread as with ROS 1. The executor is rclpy's
+events executor where rclpy has it (Kilted): it waits and dispatches in C++, where the Python
+multi-threaded executor rebuilds its wait set in Python on every turn and, holding the GIL,
+took half of a busy localizer's samples (bench_ros). ``CLOUDVSLAM_ROS2_EXECUTOR=multithreaded``
+picks the Python one. The events executor (rclpy 9.1) fails on a subscription callback that
+takes a ``MessageInfo``: cloudvslam's callbacks take the message only.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from cloudvslam.errors import ConfigError
 from cloudvslam.ros2 import DISCOVERY_VARIABLES
 from cloudvslam.ros2.rclpy_imports import (
     DurabilityPolicy,
+    EventsExecutor,
     HistoryPolicy,
     MultiThreadedExecutor,
     Node,
@@ -83,13 +88,20 @@ def image_subscription_qos(kind: str) -> QoSProfile:
 # Fast DDS (rmw_fastrtps_cpp, ROS 2's default RMW): shared memory and UDP on 127.0.0.1 only.
 # ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST limits discovery but still binds UDP sockets to
 # 0.0.0.0 and the machine's address; with this profile every socket is on loopback, and nodes
-# that use the LOCALHOST range still discover this one (they send to 127.0.0.1). Format:
-# Fast DDS's XML profiles (https://fast-dds.docs.eprosima.com, "XML profiles").
+# that use the LOCALHOST range still discover this one (they send to 127.0.0.1).
+# The shared-memory segment is 16 MiB, not the default 512 kB: a 640x480 RGB image (900 kB)
+# or depth image (1.2 MB) does not fit in 512 kB, so Fast DDS sent every image over UDP in
+# 64 kB fragments, and a best-effort subscriber lost 60 % of them at 30 Hz (bench_ros). A
+# segment is sparse in /dev/shm: only what a publisher writes takes memory. Format: Fast DDS's
+# XML profiles (https://fast-dds.docs.eprosima.com, "XML profiles", "Shared memory").
 LOOPBACK_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
 <dds xmlns="http://www.eprosima.com">
   <profiles>
     <transport_descriptors>
-      <transport_descriptor><transport_id>shm</transport_id><type>SHM</type></transport_descriptor>
+      <transport_descriptor>
+        <transport_id>shm</transport_id><type>SHM</type>
+        <segment_size>16777216</segment_size>
+      </transport_descriptor>
       <transport_descriptor>
         <transport_id>loopback</transport_id><type>UDPv4</type>
         <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>
@@ -149,6 +161,28 @@ def loopback_profile() -> Path:
     return path
 
 
+EXECUTOR_VARIABLE = "CLOUDVSLAM_ROS2_EXECUTOR"
+EXECUTORS = ("auto", "events", "multithreaded")
+
+
+def executor_kind(environ: MutableMapping[str, str] | None = None) -> str:
+    """The executor ``CLOUDVSLAM_ROS2_EXECUTOR`` asks for: ``events`` or ``multithreaded``
+    (auto, the default: events where rclpy has it).
+
+    Raises:
+        ConfigError: For another value, or ``events`` where rclpy has no events executor.
+    """
+    environ = os.environ if environ is None else environ
+    choice = environ.get(EXECUTOR_VARIABLE, "") or "auto"
+    if choice not in EXECUTORS:
+        raise ConfigError(f"{EXECUTOR_VARIABLE}={choice!r}: must be one of {', '.join(EXECUTORS)}")
+    if choice == "events" and EventsExecutor is None:
+        raise ConfigError(f"{EXECUTOR_VARIABLE}=events: this rclpy has no events executor")
+    if choice == "auto":
+        return "multithreaded" if EventsExecutor is None else "events"
+    return choice
+
+
 def ros_time(timestamp_ns: int) -> Time:
     timestamp_ns = max(0, int(timestamp_ns))
     return Time(sec=timestamp_ns // 1_000_000_000, nanosec=timestamp_ns % 1_000_000_000)
@@ -163,6 +197,7 @@ class Runtime:
 
     def __init__(self, arguments: list[str]) -> None:
         self.discovery = localhost_by_default()
+        self.executor_kind = executor_kind()
         try:
             rclpy.init(
                 args=["cloudvslam", *arguments],
@@ -170,12 +205,19 @@ class Runtime:
             )
         except Exception as error:  # rclpy's RCLError for malformed --ros-args
             raise ConfigError(f"ROS 2 arguments {' '.join(arguments)!r}: {error}") from None
-        self.executor = MultiThreadedExecutor(num_threads=4)
+        self.executor = (
+            EventsExecutor()
+            if self.executor_kind == "events" and EventsExecutor is not None
+            else MultiThreadedExecutor(4)
+        )
         self._stopped = threading.Event()
+        # Started with the first node: before it there is nothing to spin.
         self._thread = threading.Thread(target=self._spin, name="cloudvslam-rclpy", daemon=True)
-        self._thread.start()
         logger.info(
-            "rclpy on ROS_DOMAIN_ID=%s, %s", os.environ.get("ROS_DOMAIN_ID", "0"), self.discovery
+            "rclpy on ROS_DOMAIN_ID=%s, %s, %s executor",
+            os.environ.get("ROS_DOMAIN_ID", "0"),
+            self.discovery,
+            self.executor_kind,
         )
 
     def _spin(self) -> None:
@@ -195,6 +237,8 @@ class Runtime:
             automatically_declare_parameters_from_overrides=main,
         )
         self.executor.add_node(created)
+        if not self._thread.is_alive() and not self._stopped.is_set():
+            self._thread.start()
         return created
 
     def running(self) -> bool:
@@ -205,7 +249,8 @@ class Runtime:
             return
         logger.info("ROS 2 shutdown: %s", reason)
         self._stopped.set()
-        self._thread.join(timeout=5)
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
         for node in list(self.executor.get_nodes()):
             self.executor.remove_node(node)
             node.destroy_node()

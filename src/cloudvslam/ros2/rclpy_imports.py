@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Callable
 
 from cloudvslam.errors import ConfigError
 
@@ -34,9 +35,9 @@ _leave_ros1_out()
 try:
     import rclpy
     from builtin_interfaces.msg import Time
-    from geometry_msgs.msg import PoseStamped, TransformStamped
+    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
     from nav_msgs.msg import Path as PathMessage
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import Executor, MultiThreadedExecutor
     from rclpy.node import Node
     from rclpy.qos import (
         DurabilityPolicy,
@@ -60,22 +61,36 @@ try:
 except ImportError:
     TFMessage = None
 
+try:  # std_srvs (a wheel, in the ros2 extra): the localizer's ~/relocalize service
+    from std_srvs.srv import Trigger
+except ImportError:
+    Trigger = None
+
+EventsExecutor: Callable[[], Executor] | None
+try:  # rclpy's C++ events executor (Kilted); Jazzy's rclpy has none
+    from rclpy.experimental import EventsExecutor
+except ImportError:
+    EventsExecutor = None
+
 __all__ = [
     "CameraInfo",
     "CompressedImage",
     "DurabilityPolicy",
+    "EventsExecutor",
     "HistoryPolicy",
     "Image",
     "MultiThreadedExecutor",
     "Node",
     "PathMessage",
     "PoseStamped",
+    "PoseWithCovarianceStamped",
     "QoSProfile",
     "ReliabilityPolicy",
     "String",
     "TFMessage",
     "Time",
     "TransformStamped",
+    "Trigger",
     "UInt8MultiArray",
     "qos_profile_sensor_data",
     "rclpy",

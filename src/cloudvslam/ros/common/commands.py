@@ -273,6 +273,25 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             str | None, typer.Option(help=f"Default {CAMERA_INFO_TOPIC}.")
         ] = None,
         intrinsics: IntrinsicsOption = None,
+        depth: Annotated[
+            bool | None,
+            typer.Option(
+                "--depth/--no-depth",
+                help="Subscribe to depth for the RGB-D pose (on; --pose pnp needs none).",
+            ),
+        ] = None,
+        depth_topic: Annotated[
+            str | None,
+            typer.Option(help=f"Depth registered to colour, 32FC1 m or 16UC1 mm ({DEPTH_TOPIC})."),
+        ] = None,
+        depth_slop_ms: Annotated[
+            float | None,
+            typer.Option(help="Largest colour-depth stamp difference of a pair, ms (15)."),
+        ] = None,
+        depth_wait_ms: Annotated[
+            float | None,
+            typer.Option(help="Wait this long after a colour image for its depth, ms (20)."),
+        ] = None,
         no_prior: Annotated[
             bool | None,
             typer.Option("--no-prior", help="Search every frame as if just switched on."),
@@ -283,6 +302,12 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         ] = None,
         map_frame: Annotated[str | None, typer.Option(help="Default map.")] = None,
         camera_frame: Annotated[str | None, typer.Option(help="Default camera.")] = None,
+        path_length: Annotated[
+            int | None, typer.Option(help="Poses kept in the published path (1000).")
+        ] = None,
+        path_period: Annotated[
+            float | None, typer.Option(help="Publish the path at most this often, s (1).")
+        ] = None,
         namespace: NamespaceOption = None,
         heartbeat_timeout: Annotated[
             float | None,
@@ -321,6 +346,12 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             publish_tf=value("tf", tf, defaults.publish_tf, bool),
             map_frame=value("map_frame", map_frame, defaults.map_frame),
             camera_frame=value("camera_frame", camera_frame, defaults.camera_frame),
+            depth=value("depth", depth, defaults.depth, bool),
+            depth_topic=value("depth_topic", depth_topic, defaults.depth_topic),
+            depth_slop_ms=value("depth_slop_ms", depth_slop_ms, defaults.depth_slop_ms, float),
+            depth_wait_ms=value("depth_wait_ms", depth_wait_ms, defaults.depth_wait_ms, float),
+            path_length=value("path_length", path_length, defaults.path_length, int),
+            path_period_s=value("path_period", path_period, defaults.path_period_s, float),
         )
         if ros == "ros2":
             options.image_qos = value("image_qos", image_qos, defaults.image_qos)
@@ -342,10 +373,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             front, node_settings, localization_settings, backend_name, settings, say
         )
         node = run.node
-        say(
-            f"{node.processed} frames localized of {node.frames_received} received, "
-            f"{node.dropped_total} dropped, {node.malformed_total} malformed"
-        )
+        say(node.counts_line())
         front.shutdown("done")
 
     @app.command(context_settings=EXTRA_ARGUMENTS)

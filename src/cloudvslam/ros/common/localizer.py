@@ -3,10 +3,15 @@
 The node layer's image callback hands each message here (``on_image``), which only converts it
 and puts the frame into the one-frame slot of ``playback.LatestFrameSlot``; the loop
 (``spin``) always takes the newest frame, and a frame replaced in the slot before the loop took
-it is dropped (counted, and reported on the status topic). Gaps in a ROS 1 publisher's header
-``seq`` (frames lost before this node) count as drops too. Every per-frame problem (an image
+it is dropped (counted, and reported on the status topic). With the RGB-D pose the loop pairs
+the frame with its depth image (``depth_pairing``) first. Every per-frame problem (an image
 that does not convert, a size that is not the camera's, an image too small for ORB, any error
 while localizing) becomes that frame's status ``error``; the node keeps running.
+
+Every image a publisher sent is counted once: localized, dropped while busy, malformed, or
+lost before this node. Lost images are the gaps in the player's ``sent`` count (its frame id
+tag, ROS 1 and ROS 2), else in a ROS 1 publisher's header ``seq``, else what DDS's
+message-lost event reports (ROS 2). ``statistics`` adds them up.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -28,7 +34,8 @@ from cloudvslam.errors import FrameError
 from cloudvslam.images import bgr_or_grey_from_message, image_from_compressed
 from cloudvslam.localization import Localizer
 from cloudvslam.playback import Delivery, LatestFrameSlot, Waker
-from cloudvslam.ros.common.messages import camera_from_info, split_frame_id
+from cloudvslam.ros.common.depth_pairing import DepthOutcome, DepthPairer, DepthPairing
+from cloudvslam.ros.common.messages import FrameTag, camera_from_info, split_frame_id
 from cloudvslam.ros.common.options import STATUS_FIELDS, ImageHeader, LocalizerNodeOptions
 from cloudvslam.types import Camera, Frame, LocalizationResult, Status
 
@@ -72,16 +79,21 @@ class PublishingLocalizerLinks:
     pose_message: Callable[[np.ndarray, int, str], Any]
     transform_message: Callable[[np.ndarray, int, str, str], object]
     string_message: Callable[..., object]
+    path_published_at = -math.inf  # time.monotonic() of the last path published
 
     def publish_localized(self, world_from_cam: np.ndarray, stamp_ns: int) -> None:
-        """Publish the pose, the path so far and (if asked) TF of a localized frame."""
+        """Publish the pose, (if asked) TF, and the newest ``path_length`` poses at most every
+        ``path_period_s``, of a localized frame."""
         options = self.options
         pose = self.pose_message(world_from_cam, stamp_ns, options.map_frame)
         self.pose_publisher.publish(pose)
         self.path.header.stamp = pose.header.stamp
         self.path.poses.append(pose)
-        del self.path.poses[: -options.max_path]
-        self.path_publisher.publish(self.path)
+        del self.path.poses[: -options.path_length]
+        now = time.monotonic()
+        if now - self.path_published_at >= options.path_period_s:
+            self.path_publisher.publish(self.path)
+            self.path_published_at = now
         if self.tf_publisher is not None:
             self.tf_publisher.publish(
                 self.transform_message(
@@ -125,13 +137,24 @@ class LocalizerNode:
         self.image_topic = options.subscribed_topic
         self.frames_received = 0
         self.processed = 0
-        self.dropped_total = 0
+        self.dropped_total = 0  # while busy
+        self.lost_total = 0  # before this node
+        self.lost_reported = 0  # by DDS's message-lost event
         self.malformed_total = 0
         self.tagged_frames = 0  # images whose frame_id carried the player's frame info
         self.statuses: dict[str, int] = {}
         self.on_result: Callable[[LocalizationResult], None] | None = None
         self.results: list[LocalizationResult] = []
         self._dropped_since = 0
+        self._lost_since = 0
+        self._counted_by_sequence = False  # gaps in sent or seq, not DDS's events
+        self.depth = (
+            DepthPairer(
+                options.depth_topic, options.depth_slop_ms / 1e3, options.depth_wait_ms / 1e3
+            )
+            if options.depth
+            else None
+        )
         self._lock = threading.Lock()
         self._waker = Waker()
         self._slot = LatestFrameSlot(self._waker)
@@ -139,8 +162,11 @@ class LocalizerNode:
         self._stamps: deque[int] = deque(maxlen=_PERIOD_WINDOW)
         self._latencies: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self._last_seq: dict[str, int] = {}
+        self._last_sent: int | None = None
         self._info_camera: Camera | None = None
         self._info_problem = ""
+        self._new_prior: np.ndarray | None = None  # from /initialpose, for the next frame
+        self._relocalize = False  # the next frame searches the whole database
 
     # Callbacks of the node layer (its threads): convert and hand over, nothing slow.
 
@@ -172,7 +198,7 @@ class LocalizerNode:
             position = self.frames_received
             self.frames_received += 1
             self.tagged_frames += tag.dataset_index is not None
-            self._count_seq_gap(header)
+            self._count_gap(header, tag)
         index = tag.dataset_index if tag.dataset_index is not None else position
         seq_text = "" if header.seq is None else f" seq {header.seq}"
         source = f"{self.image_topic}{seq_text} stamp {header.stamp_ns}"
@@ -213,19 +239,76 @@ class LocalizerNode:
                 )
                 self._finish(result, gone, None)
 
-    def on_lost(self, count: int) -> None:
-        """Images the transport lost before this node (ROS 2's message-lost event)."""
-        with self._lock:
-            self.dropped_total += count
-            self._dropped_since += count
+    def on_depth(self, message: object, stamp_ns: int) -> None:
+        """A depth image (kept for pairing; converted only when a frame uses it)."""
+        if self.depth is not None:
+            self.depth.add(message, stamp_ns)
 
-    def _count_seq_gap(self, header: ImageHeader) -> None:
+    def on_initial_pose(self, position_xyz: np.ndarray, frame_id: str) -> None:
+        """``/initialpose``: the next frame searches around this position (of the map frame);
+        a pose in another frame, or not finite, is ignored with a warning."""
+        if frame_id and frame_id != self.options.map_frame:
+            logger.warning(
+                "ignoring an initial pose in frame %r: the map frame is %r",
+                frame_id,
+                self.options.map_frame,
+            )
+            return
+        position = np.asarray(position_xyz, dtype=np.float64)
+        if position.shape != (3,) or not np.isfinite(position).all():
+            logger.warning("ignoring an initial pose at %s: not a finite position", position)
+            return
+        with self._lock:
+            self._new_prior, self._relocalize = position, False
+        logger.info("initial pose: the next frame searches around %s", np.round(position, 3))
+
+    def request_relocalization(self) -> str:
+        """``~/relocalize``: the next frame searches the whole database; says so."""
+        with self._lock:
+            self._relocalize, self._new_prior = True, None
+        return "the next frame searches the whole database"
+
+    def _search_prior(self) -> bool:
+        """Apply a pending initial pose or relocalization; whether this frame uses the prior."""
+        with self._lock:
+            prior, relocalize = self._new_prior, self._relocalize
+            self._new_prior, self._relocalize = None, False
+        if prior is not None:
+            self.localizer.prior_xyz = prior
+        return self.options.use_prior and not relocalize
+
+    def on_lost(self, count: int) -> None:
+        """Images the transport lost before this node (ROS 2's message-lost event): counted
+        as lost unless the images carry a sequence, whose gaps count them exactly."""
+        with self._lock:
+            self.lost_reported += count
+            if not self._counted_by_sequence:
+                self._add_lost(count)
+
+    def _add_lost(self, count: int) -> None:
+        self.lost_total += count
+        self._lost_since += count
+
+    def _count_gap(self, header: ImageHeader, tag: FrameTag) -> None:
+        """Images lost before this one: a gap in the player's ``sent``, else in ``seq``."""
+        if tag.sent is not None:
+            if not self._counted_by_sequence:
+                # DDS's events so far counted what the sequence counts from now on.
+                self._add_lost(-self.lost_reported)
+                self._counted_by_sequence = True
+            if self._last_sent is None:
+                self._add_lost(tag.sent)  # the first images the player sent
+            elif tag.sent > self._last_sent + 1:
+                self._add_lost(tag.sent - self._last_sent - 1)
+            # A smaller count is a new player run: count from it.
+            self._last_sent = tag.sent
+            return
         if header.seq is None:
             return
+        self._counted_by_sequence = True
         last = self._last_seq.get(header.publisher)
         if last is not None and header.seq > last + 1:
-            self.dropped_total += header.seq - last - 1
-            self._dropped_since += header.seq - last - 1
+            self._add_lost(header.seq - last - 1)
         self._last_seq[header.publisher] = header.seq
 
     def _camera_for(self, image: np.ndarray, source: str) -> Camera:
@@ -273,10 +356,11 @@ class LocalizerNode:
     def process(self, delivery: Delivery) -> LocalizationResult:
         with self._lock:
             taken = self._pending.pop(delivery.position)
-        frame = taken.frame
+        frame, pairing = self._with_depth(taken.frame, delivery.arrival)
         self._stamps.append(frame.timestamp_ns)
+        use_prior = self._search_prior()
         try:
-            result = self.localizer.localize(frame, self._deadline_s(), self.options.use_prior)
+            result = self.localizer.localize(frame, self._deadline_s(), use_prior)
         except FrameError as error:  # too small for ORB, and the like: this frame only
             result = LocalizationResult(frame.index, frame.timestamp_ns, Status.ERROR)
             result.message = str(error)[:500]
@@ -285,10 +369,21 @@ class LocalizerNode:
             result = LocalizationResult(frame.index, frame.timestamp_ns, Status.ERROR)
             result.message = f"{type(error).__name__}: {error}"[:500]
         self.processed += 1
+        if pairing.note and not result.message:
+            result.message = pairing.note
         if result.status is Status.OK and result.world_from_cam is not None:
             self.links.publish_localized(result.world_from_cam, frame.timestamp_ns)
-        self._finish(result, taken, delivery.arrival)
+        self._finish(result, taken, delivery.arrival, pairing.outcome)
         return result
+
+    def _with_depth(self, frame: Frame, arrival: float) -> tuple[Frame, DepthPairing]:
+        """The frame with its depth image, when depth is subscribed and one pairs."""
+        if self.depth is None:
+            return frame, DepthPairing(DepthOutcome.OFF)
+        pairing = self.depth.pair(frame.timestamp_ns, arrival, frame.color_bgr.shape[:2])
+        if pairing.depth_m is None:
+            return frame, pairing
+        return dataclasses.replace(frame, depth_m=pairing.depth_m), pairing
 
     def _deadline_s(self) -> float | None:
         if self.options.deadline_ms is not None:
@@ -300,16 +395,23 @@ class LocalizerNode:
         # A live image stream is realtime by nature.
         return deadline_for(self.backend.networked, True, period)
 
-    def _finish(self, result: LocalizationResult, taken: _Arrival, arrival: float | None) -> None:
+    def _finish(
+        self,
+        result: LocalizationResult,
+        taken: _Arrival,
+        arrival: float | None,
+        depth: DepthOutcome = DepthOutcome.OFF,
+    ) -> None:
         """Publish the status of a frame and keep its result for the results folder."""
         latency_ms = None if arrival is None else (time.perf_counter() - arrival) * 1e3
         if latency_ms is not None:
             result.timings_ms["end_to_end"] = latency_ms
         with self._lock:
             dropped = 0 if result.status is Status.DROPPED else self._dropped_since
+            lost = 0 if result.status is Status.DROPPED else self._lost_since
             if result.status is not Status.DROPPED:
-                self._dropped_since = 0
-            totals = (self.dropped_total, self.malformed_total)
+                self._dropped_since = self._lost_since = 0
+            totals = (self.dropped_total, self.lost_total, self.malformed_total)
             self.statuses[result.status.value] = self.statuses.get(result.status.value, 0) + 1
             if latency_ms is not None:
                 self._latencies.append(latency_ms)
@@ -332,7 +434,11 @@ class LocalizerNode:
             "age_ms": (time.time_ns() - result.timestamp_ns) / 1e6,
             "dropped": dropped,
             "dropped_total": totals[0],
-            "malformed_total": totals[1],
+            "lost": lost,
+            "lost_total": totals[1],
+            "malformed_total": totals[2],
+            "depth": depth.value,
+            "pose": result.pose_source.value,
             "workers": result.workers,
             "message": result.message,
         }
@@ -354,39 +460,55 @@ class LocalizerNode:
         with self._lock:
             latencies = np.array(self._latencies) if self._latencies else None
             counts = dict(self.statuses)
-            received, dropped, malformed = (
+            received, dropped, lost, malformed = (
                 self.frames_received,
                 self.dropped_total,
+                self.lost_total,
                 self.malformed_total,
             )
+            waiting = len(self._pending)
         return {
             "received": received,
             "processed": self.processed,
             "statuses": counts,
             "dropped": dropped,
+            "lost": lost,
             "malformed": malformed,
+            "waiting": waiting,  # received, not yet localized nor dropped
+            "sent": received + lost,  # as far as this node can tell
+            "depth_received": None if self.depth is None else self.depth.received,
             "latency_p50_ms": None if latencies is None else float(np.median(latencies)),
             "latency_p95_ms": None if latencies is None else float(np.percentile(latencies, 95)),
         }
 
-    def statistics_line(self) -> str:
+    def counts_line(self) -> str:
+        """Where every image went: sent = received + lost; received = localized + dropped
+        + malformed (+ the one waiting, while the node runs)."""
         stats = self.statistics()
+        localized = dict(stats["statuses"])  # a malformed image's status is an error too
+        localized.pop(Status.DROPPED.value, None)
+        localized[Status.ERROR.value] = localized.get(Status.ERROR.value, 0) - stats["malformed"]
         statuses = ", ".join(
-            f"{name} {count}"
-            for name, count in sorted(stats["statuses"].items())
-            if name != Status.DROPPED.value
+            f"{name} {count}" for name, count in sorted(localized.items()) if count > 0
         )
+        waiting = f", {stats['waiting']} waiting" if stats["waiting"] else ""
+        return (
+            f"{stats['sent']} images sent: {stats['received']} received, {stats['lost']} lost "
+            f"before this node; of those received {stats['processed']} localized "
+            f"({statuses or 'none'}), {stats['dropped']} dropped while busy, "
+            f"{stats['malformed']} malformed{waiting}"
+        )
+
+    def statistics_line(self) -> str:
+        """``counts_line`` and the node's latency."""
+        stats = self.statistics()
         latency = (
             "no frame yet"
             if stats["latency_p50_ms"] is None
             else f"latency p50 {stats['latency_p50_ms']:.1f} ms, p95 "
             f"{stats['latency_p95_ms']:.1f} ms (last {_LATENCY_WINDOW})"
         )
-        return (
-            f"{stats['received']} images received, {stats['processed']} localized "
-            f"({statuses or 'none'}), {stats['dropped']} dropped, {stats['malformed']} "
-            f"malformed; {latency}"
-        )
+        return f"{self.counts_line()}; {latency}"
 
 
 def _stub(index: int, header: ImageHeader) -> Frame:

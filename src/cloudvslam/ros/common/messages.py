@@ -7,10 +7,12 @@ layers handle those and call these functions with plain values.
 
 The player's frame ids: ``cloudvslam ros play`` / ``ros2 play`` put the dataset's frame index
 and recorded stamp into the colour image's ``header.frame_id`` after a ``#``
-(``openni_rgb_optical_frame#frame=512,stamp=1305031102175304000``), so that a localizer's
-results folder can name the dataset's frames and stamps even when the messages are stamped
-with the publish time (``--stamp now``). ``split_frame_id`` reads it back; other publishers'
-frame ids pass through unchanged.
+(``openni_rgb_optical_frame#frame=512,stamp=1305031102175304000,sent=12``), so that a
+localizer's results folder can name the dataset's frames and stamps even when the messages are
+stamped with the publish time (``--stamp now``); ``sent`` counts the colour images the player
+published before this one, so that a localizer counts the images lost before it (a gap) in
+ROS 1 and ROS 2 alike. ``split_frame_id`` reads it back; other publishers' frame ids pass
+through unchanged.
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ from cloudvslam.geometry import pose_from_rt, quat_xyzw_from_rotation, rotation_
 from cloudvslam.types import Camera
 
 _FRAME_INFO = re.compile(
-    r"^(?P<frame>[^#]*)#frame=(?P<index>-?\d{1,18}),stamp=(?P<stamp>-?\d{1,20})$"
+    r"^(?P<frame>[^#]*)#frame=(?P<index>-?\d{1,18}),stamp=(?P<stamp>-?\d{1,20})"
+    r"(?:,sent=(?P<sent>\d{1,18}))?$"
 )
 
 
@@ -71,11 +74,12 @@ class FrameTag:
     frame: str
     dataset_index: int | None = None
     dataset_stamp_ns: int | None = None
+    sent: int | None = None  # colour images the player published before this one
 
 
-def tagged_frame_id(frame: str, dataset_index: int, dataset_stamp_ns: int) -> str:
+def tagged_frame_id(frame: str, dataset_index: int, dataset_stamp_ns: int, sent: int) -> str:
     """The frame id the player gives a colour image (see the module's docstring)."""
-    return f"{frame}#frame={int(dataset_index)},stamp={int(dataset_stamp_ns)}"
+    return f"{frame}#frame={int(dataset_index)},stamp={int(dataset_stamp_ns)},sent={int(sent)}"
 
 
 def split_frame_id(frame_id: str) -> FrameTag:
@@ -83,7 +87,8 @@ def split_frame_id(frame_id: str) -> FrameTag:
     match = _FRAME_INFO.match(frame_id or "")
     if match is None:
         return FrameTag(frame_id or "")
-    return FrameTag(match["frame"], int(match["index"]), int(match["stamp"]))
+    sent = None if match["sent"] is None else int(match["sent"])
+    return FrameTag(match["frame"], int(match["index"]), int(match["stamp"]), sent)
 
 
 def fill_pose(pose: PoseFields, world_from_cam: np.ndarray) -> object:
@@ -96,14 +101,20 @@ def fill_pose(pose: PoseFields, world_from_cam: np.ndarray) -> object:
     return pose
 
 
+def position_of(pose: PoseFields) -> np.ndarray:
+    """The (3,) position of a ``geometry_msgs/Pose``."""
+    position = pose.position
+    return np.array([position.x, position.y, position.z], dtype=np.float64)
+
+
 def pose_of(pose: PoseFields) -> np.ndarray:
     """The (4, 4) pose of a ``geometry_msgs/Pose``."""
-    position, orientation = pose.position, pose.orientation
+    orientation = pose.orientation
     return pose_from_rt(
         rotation_from_quat_xyzw(
             np.array([orientation.x, orientation.y, orientation.z, orientation.w])
         ),
-        np.array([position.x, position.y, position.z]),
+        position_of(pose),
     )
 
 

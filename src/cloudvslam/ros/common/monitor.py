@@ -33,23 +33,28 @@ class MonitorSummary:
     Attributes:
         images: Images seen on the image topic.
         statuses: Count of each status.
-        dropped: Frames the node reported dropped (its ``dropped_total``, or the count of
-            ``dropped`` statuses if larger).
+        dropped: Frames the node reported dropped while busy (its ``dropped_total``, or the
+            count of ``dropped`` statuses if larger).
+        lost: Frames the node reported lost before it (its ``lost_total``).
         end_to_end_ms: Image arrival here -> status arrival, for answered frames.
         stamp_to_answer_ms: Image stamp -> status arrival: the end-to-end latency when the
             camera stamps with the current time (``play --stamp now``); empty when the stamps
             are not this machine's clock (recorded stamps), which ``stamps_on_this_clock``
             says (None: no answered frame).
         node_latency_ms: The node's own ``latency_ms`` (arrival there -> pose published).
+        node_processing_ms: The node's ``processing_ms`` (features, search and pose of a
+            frame, without its wait in the node's slot).
         partial, retries: Frames with a partial search; task re-sends.
     """
 
     images: int = 0
     statuses: dict[str, int] = field(default_factory=dict)
     dropped: int = 0
+    lost: int = 0
     end_to_end_ms: dict[str, float | None] = field(default_factory=dict)
     stamp_to_answer_ms: dict[str, float | None] = field(default_factory=dict)
     node_latency_ms: dict[str, float | None] = field(default_factory=dict)
+    node_processing_ms: dict[str, float | None] = field(default_factory=dict)
     partial: int = 0
     retries: int = 0
     stamps_on_this_clock: bool | None = None
@@ -63,13 +68,15 @@ class MonitorSummary:
         statuses = ", ".join(f"{name} {count}" for name, count in sorted(self.statuses.items()))
         lines = [
             f"images seen {self.images}; statuses {sum(self.statuses.values())} "
-            f"({statuses or 'none'}); answered {answered}, dropped {self.dropped}, "
+            f"({statuses or 'none'}); answered {answered}, dropped while busy "
+            f"{self.dropped}, lost before the node {self.lost}, "
             f"partial {self.partial}, retries {self.retries}",
         ]
         for title, values in (
             ("image here -> answer here", self.end_to_end_ms),
             ("image stamp -> answer here", self.stamp_to_answer_ms),
             ("in the node", self.node_latency_ms),
+            ("processing in the node", self.node_processing_ms),
         ):
             lines.append(f"  {title:28s} {_percentile_text(values)}")
         if self.stamps_on_this_clock is False:
@@ -126,7 +133,7 @@ class Monitor:
             statuses = list(self._statuses)
             arrivals = dict(self._image_arrival)
         counts = Counter(status["status"] for status, _ in statuses)
-        end_to_end, node_latency, since_stamp = [], [], []
+        end_to_end, node_latency, since_stamp, processing = [], [], [], []
         for status, arrival in statuses:
             if status["status"] in _ANSWERED:
                 if status["stamp_ns"] in arrivals:
@@ -134,7 +141,10 @@ class Monitor:
                 since_stamp.append(status["_since_stamp_ms"])
                 if status.get("latency_ms") is not None:
                     node_latency.append(status["latency_ms"])
+                if status.get("processing_ms") is not None:
+                    processing.append(status["processing_ms"])
         reported = max((status.get("dropped_total", 0) for status, _ in statuses), default=0)
+        lost = max((status.get("lost_total") or 0 for status, _ in statuses), default=0)
         on_this_clock = (
             STAMP_CLOCK_WINDOW_MS[0] <= float(np.median(since_stamp)) <= STAMP_CLOCK_WINDOW_MS[1]
             if since_stamp
@@ -144,9 +154,11 @@ class Monitor:
             images=len(arrivals),
             statuses=dict(counts),
             dropped=max(reported, counts.get("dropped", 0)),
+            lost=lost,
             end_to_end_ms=percentile_summary(end_to_end),
             stamp_to_answer_ms=percentile_summary(since_stamp if on_this_clock else []),
             node_latency_ms=percentile_summary(node_latency),
+            node_processing_ms=percentile_summary(processing),
             partial=sum(bool(status.get("partial")) for status, _ in statuses),
             retries=sum(int(status.get("retries") or 0) for status, _ in statuses),
             stamps_on_this_clock=on_this_clock,

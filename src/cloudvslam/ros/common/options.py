@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
-from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC
+from cloudvslam.errors import ConfigError
+from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC
 from cloudvslam.types import Camera
 
 STATUS_FIELDS = (
@@ -24,9 +26,13 @@ STATUS_FIELDS = (
     "latency_ms",  # image arrival at this node -> pose published
     "processing_ms",  # feature extraction + search + pose
     "age_ms",  # now - image stamp at publishing (end-to-end when the camera stamps live)
-    "dropped",  # frames dropped since the previous status
-    "dropped_total",
+    "dropped",  # frames dropped while busy since the previous status
+    "dropped_total",  # ... since the start
+    "lost",  # frames lost before this node (transport) since the previous status
+    "lost_total",
     "malformed_total",
+    "depth",  # paired (the frame had its depth), missing, malformed, or off
+    "pose",  # rgbd, pnp or none: the pose the frame got
     "workers",
     "message",
 )
@@ -46,9 +52,18 @@ class LocalizerNodeOptions:
             observed frame period (``deadline_for``).
         use_prior: False searches every frame as if the robot had just been switched on.
         publish_tf: Also publish TF ``map_frame -> camera_frame``.
-        max_path: Poses kept in the published path.
+        path_length: Poses kept in the published path (the newest).
+        path_period_s: The path is published at most this often (a pose is published for
+            every localized frame; the whole path is not).
         image_qos: ROS 2 only: ``sensor`` (best effort, the sensor-data profile) or
             ``reliable`` subscription of the images.
+        depth: Subscribe to ``depth_topic`` when the pose uses depth (the RGB-D pose of
+            ``--pose auto``): each colour image is paired with the depth image of the nearest
+            stamp within ``depth_slop_ms``, waiting at most ``depth_wait_ms`` after the colour
+            image for it; a frame without one gets the RGB pose, and its status says why.
+        depth_topic: Depth registered to the colour image (32FC1 metres or 16UC1 millimetres:
+            RealSense's ``aligned_depth_to_color``, openni's ``depth_registered``), of the
+            colour image's size; the colour camera info is its camera.
     """
 
     image_topic: str = COLOR_TOPIC
@@ -60,8 +75,24 @@ class LocalizerNodeOptions:
     publish_tf: bool = False
     map_frame: str = "map"
     camera_frame: str = "camera"
-    max_path: int = 100_000
+    path_length: int = 1000
+    path_period_s: float = 1.0
     image_qos: str = "sensor"
+    depth: bool = True
+    depth_topic: str = DEPTH_TOPIC
+    depth_slop_ms: float = 15.0
+    depth_wait_ms: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.path_length <= 1_000_000:
+            raise ConfigError(f"--path-length must be within 1..1000000, got {self.path_length}")
+        if not (math.isfinite(self.path_period_s) and 0.0 <= self.path_period_s <= 3600.0):
+            raise ConfigError(f"--path-period must be within 0..3600 s, got {self.path_period_s!r}")
+        for name, limit in (("depth_slop_ms", 1000.0), ("depth_wait_ms", 1000.0)):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= limit):
+                flag = "--" + name.replace("_", "-")
+                raise ConfigError(f"{flag} must be within 0..{limit:g} ms, got {value!r}")
 
     @property
     def subscribed_topic(self) -> str:

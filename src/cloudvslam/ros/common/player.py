@@ -257,7 +257,9 @@ class Player:
                 stamp_ns = time.time_ns() if options.stamp == "now" else recorded_ns
                 frame_id = options.camera_frame
                 if options.frame_info:
-                    frame_id = tagged_frame_id(options.camera_frame, index, recorded_ns)
+                    frame_id = tagged_frame_id(
+                        options.camera_frame, index, recorded_ns, stats.published
+                    )
                 self.links.publish_frame(frame, stamp_ns, frame_id)
                 stats.published += 1
                 if progress:

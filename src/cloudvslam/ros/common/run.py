@@ -146,14 +146,18 @@ def run_localizer(
         # after, so that SIGTERM stops the loop and the results are written, for every backend.
         _stop_on_signals(stop, front)
         localizer = make_localizer(loaded, settings, backend)
+        # Depth only for a pose that uses it (``--pose pnp`` subscribes to colour only).
+        options.depth = options.depth and localizer.needs_depth
         node, links = front.start_localizer(
             lambda node_links: LocalizerNode(localizer, backend, options, node_links), options
         )
         topics = front.published_topics(links)
+        depth = f" and {options.depth_topic}" if options.depth else ", colour only"
         workers = backend.workers
         say(
             f"ready: backend {backend_name} ({workers} worker{'s' if workers != 1 else ''} "
-            f"live); subscribed to {node.image_topic} (camera info {options.camera_info_topic}); "
+            f"live); subscribed to {node.image_topic}{depth} (camera info "
+            f"{options.camera_info_topic}); "
             f"publishing {', '.join(topics.values())}"
         )
         say(effective.summary())
