@@ -45,6 +45,7 @@ from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.kernels.report import describe_kernels
 from cloudvslam.results import read_frame_log
+from cloudvslam.ros import COLOR_TOPIC
 from cloudvslam.ros2 import DISCOVERY_VARIABLES
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
@@ -108,8 +109,11 @@ def run_configuration(
         processes.append(localizer)
         wait_for_ready(work / f"{slug}_localize.log", localizer)
         summary_file = work / f"{slug}.json"
+        # The monitor watches the topic the localizer takes (the player waits for both).
+        topic = f"{COLOR_TOPIC}/compressed" if "--compressed" in play_arguments else COLOR_TOPIC
+        watch = ["--image-topic", topic, "--idle-exit", "3", "--json", str(summary_file)]
         monitor = start_logged(
-            [*ros, "monitor", "--idle-exit", "3", "--json", str(summary_file)],
+            [*ros, "monitor", *watch],
             env,
             work / f"{slug}_monitor.log",
         )

@@ -25,8 +25,22 @@ BAD_ARGUMENTS = {
     "play-no-dataset": (["play", "/nonexistent"], "/nonexistent: no such file or folder"),
     "worker-no-database": (["worker", "--id", "0", "--db", "nonexist.db"], "no such database"),
     "record-existing-folder": (["record", "-o", "{folder}"], "record into a new folder"),
+    "localize-unknown-parameter": (
+        ["localize", "--db", "{db}", "--ros-args", "-p", "image_topik:=/camera/x"],
+        "unknown parameter /cloudvslam_localizer:image_topik (did you mean image_topic?)",
+    ),
+    "play-parameter-of-a-wrong-type": (
+        ["play", "{folder}", "--ros-args", "-p", "rate:=fast"],
+        "parameter /cloudvslam_player:rate must be a number, got 'fast'",
+    ),
 }
-ROS2_ONLY = {"record-existing-folder", "localize-bad-qos"}  # ROS 1 has no QoS, no record
+# ROS 1 has no QoS, no record; its parameters are not given with --ros-args.
+ROS2_ONLY = {
+    "record-existing-folder",
+    "localize-bad-qos",
+    "localize-unknown-parameter",
+    "play-parameter-of-a-wrong-type",
+}
 
 
 @contextlib.contextmanager

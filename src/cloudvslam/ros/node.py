@@ -112,6 +112,14 @@ class NodeParameters:
     def where(self, name: str) -> str:
         return rospy.resolve_name(f"~{name}")
 
+    def names(self) -> list[str]:
+        prefix = rospy.resolve_name("~").rstrip("/") + "/"
+        return [
+            name[len(prefix) :]
+            for name in rospy.get_param_names()
+            if name.startswith(prefix) and "/" not in name[len(prefix) :]
+        ]
+
 
 def shutdown(reason: str) -> None:
     rospy.signal_shutdown(reason)

@@ -47,6 +47,7 @@ from cloudvslam.ros2.rclpy_imports import (
 logger = logging.getLogger(__name__)
 
 PARAMETER_SOURCE = "ROS parameter"
+ROS2_NODE_PARAMETERS = ("use_sim_time", "start_type_description_service")
 
 # Images: the sensor-data profile (best effort, keep last 5) on the subscriber side, so that a
 # late image is never re-sent; publishers are reliable, which serves reliable and best-effort
@@ -306,3 +307,8 @@ class NodeParameters:
 
     def where(self, name: str) -> str:
         return f"{self.node.get_fully_qualified_name()}:{name}"
+
+    def names(self) -> list[str]:
+        # The parameters every rclpy node declares are not ours.
+        listed = self.node.list_parameters([], 0).names
+        return [name for name in listed if name not in ROS2_NODE_PARAMETERS]

@@ -228,6 +228,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             Path(value("dataset", str(dataset), str(dataset))),
             parse_intrinsics(value("intrinsics", intrinsics, None)),
         )
+        settings.refuse_unknown()
         settings.log(f"{ros} play")
         player, links = front.start_player(source, options)
         if options.wait_subscribers:
@@ -368,6 +369,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             stats_period_s=value("stats_period", stats_period, 10.0, float),
         )
         localization_settings, backend_name = settings.localization(localization)
+        settings.refuse_unknown()
         settings.log(f"{ros} localize")
         run = run_localizer(
             front, node_settings, localization_settings, backend_name, settings, say
@@ -403,6 +405,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             raise ConfigError("--id and --db (or the id and db parameters) are required")
         space = settings.value("namespace", namespace, NAMESPACE)
         period = settings.value("heartbeat_period", heartbeat_period, 0.1, float)
+        settings.refuse_unknown()
         settings.log(f"{ros} worker")
         landmark_map = LandmarkMap.load(Path(database))
         search_worker, links = front.start_worker(int(identity), landmark_map, space, period)

@@ -4,11 +4,14 @@
 Parameters left on a ROS 1 parameter server by an earlier roslaunch (or a ROS 2 parameters
 file) silently change a later run; so every node logs at start, for each setting, its value and
 its source, and warns about the values that came from parameters. A flag wins over a
-parameter, a parameter over the file, the file over the default.
+parameter, a parameter over the file, the file over the default. A parameter of a type the
+setting does not take (a string for a number, a number for a switch), or of a name no setting
+has (``refuse_unknown``), is an error naming it.
 """
 
 from __future__ import annotations
 
+import difflib
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,6 +20,7 @@ from typing import Any, Protocol
 
 from cloudvslam import config as settings_module
 from cloudvslam.config import LocalizationConfig
+from cloudvslam.errors import ConfigError
 from cloudvslam.flags import LOCALIZATION_OPTIONS, LocalizationFlags
 
 logger = logging.getLogger(__name__)
@@ -36,6 +40,19 @@ class Parameters(Protocol):
     def where(self, name: str) -> str:
         """The parameter's full name, for the log."""
         ...
+
+    def names(self) -> list[str]:
+        """The names of the parameters this node was given."""
+        ...
+
+
+# What a parameter of each converted type may be (bool is an int in Python: never a number),
+# and how the error says it.
+_ACCEPTED: dict[Callable[[Any], Any], tuple[tuple[type, ...], str]] = {
+    bool: ((bool,), "true or false"),
+    int: ((int,), "an integer"),
+    float: ((int, float), "a number"),
+}
 
 
 @dataclass(frozen=True)
@@ -72,9 +89,39 @@ class EffectiveSettings:
             if not found:
                 value = default
         if convert is not None and value is not None:
-            value = convert(value)
+            value = self._converted(name, value, source, convert)
         self.entries.append(Effective(name, value, source))
         return value
+
+    def _converted(self, name: str, value: Any, source: str, convert: Callable[[Any], Any]) -> Any:
+        accepted, kind = _ACCEPTED.get(convert, ((object,), ""))
+        wrong = (isinstance(value, bool) and bool not in accepted) or not isinstance(
+            value, accepted
+        )
+        if source == self.parameters.label and wrong:
+            raise ConfigError(
+                f"parameter {self.parameters.where(name)} must be {kind}, got {value!r}"
+            )
+        try:
+            return convert(value)
+        except (TypeError, ValueError) as error:
+            raise ConfigError(f"{name} = {value!r} ({source}): {error}") from None
+
+    def refuse_unknown(self) -> None:
+        """Raise for a parameter of the node that no setting of the command read.
+
+        Raises:
+            ConfigError: Naming the parameter, and the nearest known name.
+        """
+        known = {entry.name for entry in self.entries}
+        for name in self.parameters.names():
+            if name not in known:
+                close = difflib.get_close_matches(name, sorted(known), n=1)
+                hint = f" (did you mean {close[0]}?)" if close else ""
+                raise ConfigError(
+                    f"unknown parameter {self.parameters.where(name)}{hint}; the settings "
+                    f"are {', '.join(sorted(known))}"
+                )
 
     def localization(self, flags: LocalizationFlags) -> tuple[LocalizationConfig, str]:
         """The localization settings of the group's options (``flags.LOCALIZATION_OPTIONS``).
