@@ -13,8 +13,8 @@ Several machines: ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` and one ``ROS_DOMAIN_
 Callbacks run on one executor in a background thread, so that the command's own loop (the
 localizer, a worker's tasks) runs in the main thread as with ROS 1. The executor is rclpy's
 events executor where rclpy has it (Kilted): it waits and dispatches in C++, where the Python
-multi-threaded executor rebuilds its wait set in Python on every turn and, holding the GIL,
-took half of a busy localizer's samples (bench_ros). ``CLOUDVSLAM_ROS2_EXECUTOR=multithreaded``
+multi-threaded executor rebuilds its wait set in Python on every turn, holding the GIL (py-spy
+on a localizer at 30 Hz: about half of its samples). ``CLOUDVSLAM_ROS2_EXECUTOR=multithreaded``
 picks the Python one. The events executor (rclpy 9.1) fails on a subscription callback that
 takes a ``MessageInfo``: cloudvslam's callbacks take the message only.
 """
