@@ -8,7 +8,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import re
 import signal
 import time
 
@@ -16,6 +15,7 @@ import numpy as np
 import pytest
 from ros_helpers import ROS_CLI, Collector, wait_for_subscribers
 from testing.bad_arguments import BAD_ARGUMENTS, ROS2_ONLY, check_bad_argument
+from testing.frame_counts import assert_every_frame_accounted
 
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import build_database
@@ -321,18 +321,6 @@ def test_every_frame_played_at_camera_rate_is_accounted_for(
     time.sleep(2.0)  # the last frame's status
     nodes.stop(localizer)
     statuses.close()
-    log = nodes.log(localizer)
-    counts = re.search(
-        r"^(\d+) images sent: (\d+) received, (\d+) lost before this node; of those received "
-        r"(\d+) localized \([^)]*\), (\d+) dropped while busy, (\d+) malformed$",
-        log,
-        re.M,
-    )
-    assert counts, log
-    sent, received, lost, localized, dropped, malformed = map(int, counts.groups())
-    assert (sent, received + lost, malformed) == (150, 150, 0)
-    assert localized + dropped == received
     reported = [json.loads(message.data) for message in statuses.messages]
-    assert sum(status["status"] != "dropped" for status in reported) == localized
-    assert sum(status["status"] == "dropped" for status in reported) == dropped
-    assert reported[-1]["lost_total"] == lost
+    counts = assert_every_frame_accounted(nodes.log(localizer), reported, played=150)
+    assert counts.malformed == 0

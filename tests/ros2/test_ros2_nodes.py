@@ -8,13 +8,13 @@ frame played at camera rate is accounted for.
 from __future__ import annotations
 
 import json
-import re
 import signal
 import time
 
 import numpy as np
 import pytest
 from ros2_helpers import read_records
+from testing.frame_counts import assert_every_frame_accounted
 
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.datasets import FrameSelection, open_dataset
@@ -52,14 +52,21 @@ def statuses_of(records):
     return [record["status"] for record in records if record["kind"] == "status"]
 
 
-def localize_over_ros2(nodes, tmp_path, seven_scenes, arguments, rate, on_status=None):
-    """Start the localizer and a probe, play the frames; return what the probe received."""
+def start_listened_localizer(nodes, tmp_path, *arguments: str):
+    """A probe listening to the localizer's topics, then the localizer (reliable images) with
+    ``arguments``, both ready: the probe's records file and the localizer."""
     records_path = tmp_path / "probe.jsonl"
     probe = nodes.start("probe", "listen", str(records_path), probe=True)
     nodes.wait_for_line(probe, "listening")
     localizer = nodes.start("localize", "localize", "--image-qos", "reliable", *arguments)
     nodes.wait_for_line(localizer, "ready: ", timeout_s=180)
     nodes.wait_for_line(probe, "matched")
+    return records_path, localizer
+
+
+def localize_over_ros2(nodes, tmp_path, seven_scenes, arguments, rate, on_status=None):
+    """Start the localizer and a probe, play the frames; return what the probe received."""
+    records_path, localizer = start_listened_localizer(nodes, tmp_path, *arguments)
     player = nodes.start(
         "play",
         *("play", str(seven_scenes), "--frames", str(QUERIES), "--rate", str(rate)),
@@ -191,14 +198,8 @@ def test_a_worker_killed_midway_costs_no_frame(
 def test_malformed_images_are_reported_and_skipped(
     nodes, tmp_path, seven_scenes, seven_scenes_db, reference_rgb
 ):
-    records_path = tmp_path / "probe.jsonl"
-    probe = nodes.start("probe", "listen", str(records_path), probe=True)
-    nodes.wait_for_line(probe, "listening")
-    localizer = nodes.start(
-        "localize", "localize", "--db", str(seven_scenes_db), "--image-qos", "reliable"
-    )
-    nodes.wait_for_line(localizer, "ready: ", timeout_s=180)
-    nodes.wait_for_line(probe, "matched")
+    database = ("--db", str(seven_scenes_db))
+    records_path, localizer = start_listened_localizer(nodes, tmp_path, *database)
     frame = open_dataset(seven_scenes).load_frame(500, with_depth=False)
     np.save(tmp_path / "frame.npy", np.ascontiguousarray(frame.color_bgr[:, :, ::-1]))
     publisher = nodes.start(
@@ -235,16 +236,11 @@ def test_every_frame_played_at_camera_rate_is_accounted_for(
     """150 frames at their recorded 30 Hz: whatever the node could not keep up with is dropped
     while busy or lost in DDS's queue (a gap in the player's count), never unaccounted; the
     monitor (raw image subscription, stamps read from the serialized header) sees the same."""
-    records_path = tmp_path / "probe.jsonl"
-    probe = nodes.start("probe", "listen", str(records_path), probe=True)
-    nodes.wait_for_line(probe, "listening")
-    localizer = nodes.start(
-        "localize",
-        *("localize", "--db", str(seven_scenes_db), "--image-qos", "reliable"),
-        *("--path-length", "20", "--path-period", "1.5"),
+    records_path, localizer = start_listened_localizer(
+        nodes,
+        tmp_path,
+        *("--db", str(seven_scenes_db), "--path-length", "20", "--path-period", "1.5"),
     )
-    nodes.wait_for_line(localizer, "ready: ", timeout_s=180)
-    nodes.wait_for_line(probe, "matched")
     summary_path = tmp_path / "monitor.json"
     monitor = nodes.start("monitor", "monitor", "--idle-exit", "3", "--json", str(summary_path))
     player = nodes.start(
@@ -254,21 +250,10 @@ def test_every_frame_played_at_camera_rate_is_accounted_for(
     assert "published 150 frames" in nodes.log(player)
     assert monitor.wait(timeout=60) == 0, nodes.log(monitor)
     nodes.stop(localizer)
-    log = nodes.log(localizer)
-    counts = re.search(
-        r"^(\d+) images sent: (\d+) received, (\d+) lost before this node; of those received "
-        r"(\d+) localized \([^)]*\), (\d+) dropped while busy, (\d+) malformed$",
-        log,
-        re.M,
-    )
-    assert counts, log
-    sent, received, lost, localized, dropped, malformed = map(int, counts.groups())
-    assert (sent, received + lost, malformed) == (150, 150, 0)
-    assert localized + dropped == received
     statuses = statuses_of(read_records(records_path))
-    assert sum(status["status"] != "dropped" for status in statuses) == localized
-    assert sum(status["status"] == "dropped" for status in statuses) == dropped
-    assert statuses[-1]["lost_total"] == lost
+    counts = assert_every_frame_accounted(nodes.log(localizer), statuses, played=150)
+    assert counts.malformed == 0
+    localized, dropped, lost = counts.localized, counts.dropped, counts.lost
     # The path: the newest 20 poses, published at most every 1.5 s, not once per frame.
     paths = [record for record in read_records(records_path) if record["kind"] == "path"]
     assert 1 <= len(paths) <= 5  # 5 s of frames: the first pose, then every 1.5 s
@@ -287,14 +272,8 @@ def test_relocalize_and_initialpose_steer_the_next_frames_search(
     """~/relocalize: the next frame searches the whole database; /initialpose far from the
     map: the next frame's first neighbourhood holds nothing, so its search widens; an initial
     pose in another frame than the map's is ignored with a warning."""
-    records_path = tmp_path / "probe.jsonl"
-    probe = nodes.start("probe", "listen", str(records_path), probe=True)
-    nodes.wait_for_line(probe, "listening")
-    localizer = nodes.start(
-        "localize", "localize", "--db", str(seven_scenes_db), "--image-qos", "reliable"
-    )
-    nodes.wait_for_line(localizer, "ready: ", timeout_s=180)
-    nodes.wait_for_line(probe, "matched")
+    database = ("--db", str(seven_scenes_db))
+    records_path, localizer = start_listened_localizer(nodes, tmp_path, *database)
     player = nodes.start(
         "play",
         *("play", str(seven_scenes), "--frames", "500:600:2", "--rate", "0.25"),

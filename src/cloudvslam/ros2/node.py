@@ -22,6 +22,7 @@ takes a ``MessageInfo``: cloudvslam's callbacks take the message only.
 from __future__ import annotations
 
 import contextlib
+import importlib.metadata
 import logging
 import os
 import threading
@@ -124,7 +125,7 @@ def localhost_by_default(environ: MutableMapping[str, str] | None = None) -> str
     """Keep this process on loopback unless a discovery variable says otherwise; return what
     applies (for the log).
 
-    With Fast DDS: ``FASTDDS_DEFAULT_PROFILES_FILE`` pointing at ``LOOPBACK_PROFILE`` (written
+    With Fast DDS: ``profiles_variable()`` pointing at ``LOOPBACK_PROFILE`` (written
     once into the user's cache folder); with another RMW:
     ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``.
     """
@@ -134,7 +135,7 @@ def localhost_by_default(environ: MutableMapping[str, str] | None = None) -> str
         return ", ".join(f"{name}={value}" for name, value in given.items())
     if environ.get("RMW_IMPLEMENTATION", "") in FAST_DDS_RMWS:
         try:
-            environ["FASTDDS_DEFAULT_PROFILES_FILE"] = str(loopback_profile())
+            environ[profiles_variable()] = str(loopback_profile())
             return "Fast DDS on loopback only (cloudvslam's default profile)"
         except (OSError, RuntimeError) as error:  # RuntimeError: no home folder
             logger.warning(
@@ -144,6 +145,18 @@ def localhost_by_default(environ: MutableMapping[str, str] | None = None) -> str
             )
     environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     return "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (cloudvslam's default)"
+
+
+def profiles_variable() -> str:
+    """The variable Fast DDS reads its XML profiles file from: ``FASTDDS_DEFAULT_PROFILES_FILE``
+    since Fast DDS 3 (Kilted's wheels), which warns that the other is deprecated;
+    ``FASTRTPS_DEFAULT_PROFILES_FILE`` for Fast DDS 2 (Jazzy's wheels, ``ros-fastrtps``), which
+    reads no other."""
+    try:
+        importlib.metadata.version("ros-fastrtps")
+    except importlib.metadata.PackageNotFoundError:
+        return "FASTDDS_DEFAULT_PROFILES_FILE"
+    return "FASTRTPS_DEFAULT_PROFILES_FILE"
 
 
 def loopback_profile() -> Path:
