@@ -11,7 +11,12 @@ from types import SimpleNamespace
 import numpy as np
 
 from cloudvslam.images import fill_image_message
-from cloudvslam.ros.common.localizer import ImageHeader, LocalizerNode, LocalizerNodeOptions
+from cloudvslam.ros.common.localizer import (
+    HealthLevel,
+    ImageHeader,
+    LocalizerNode,
+    LocalizerNodeOptions,
+)
 from cloudvslam.ros.common.messages import tagged_frame_id
 from cloudvslam.types import Camera, LocalizationResult, Status
 
@@ -52,8 +57,9 @@ class RecordingLinks:
 
 def make_node() -> tuple[LocalizerNode, CountingLocalizer, RecordingLinks]:
     localizer, links = CountingLocalizer(), RecordingLinks()
-    options = LocalizerNodeOptions(depth=False, deadline_ms=100.0)
-    node = LocalizerNode(localizer, SimpleNamespace(networked=False), options, links)
+    options = LocalizerNodeOptions(depth=False, deadline_ms=100.0, map_name="kitchen.db")
+    backend = SimpleNamespace(networked=False, workers=9)
+    node = LocalizerNode(localizer, backend, options, links)
     return node, localizer, links
 
 
@@ -141,3 +147,28 @@ def test_an_initial_pose_and_a_relocalization_reach_the_next_search():
         ((1.0, 2.0, 0.5), False),
         ((1.0, 2.0, 0.5), True),
     ]
+
+
+def test_diagnostics_report_the_counts_since_the_last_report():
+    node, _, _ = make_node()
+    for sent in (0, 1, 2, 4):  # 3 never came
+        send(node, sent)
+        localize_waiting(node)
+    health, stats = node.diagnostics()
+    assert (health.level, health.message) == (HealthLevel.OK, "localizing")
+    assert health.values["map"] == "kitchen.db" and health.values["live workers"] == "9"
+    assert (health.values["images received"], health.values["lost before the node"]) == ("4", "1")
+    assert (health.values["localized"], health.values["dropped while busy"]) == ("4", "0")
+    health, stats = node.diagnostics(stats)  # nothing since
+    assert health.level is HealthLevel.WARN and health.message.startswith("no image for")
+    send(node, 5)
+    send(node, 6)  # 5 dropped
+    send(node, 9)  # 6 dropped, 7 and 8 lost: 4 of 5 frames since the last report missed
+    localize_waiting(node)
+    health, _ = node.diagnostics(stats)
+    assert (health.level, health.message) == (
+        HealthLevel.WARN,
+        "more than half the frames not localized",
+    )
+    node.backend.workers = 0
+    assert node.diagnostics(stats)[0].level is HealthLevel.ERROR

@@ -2,8 +2,9 @@
 node code: plain rclpy and the message packages).
 
     ros2_probe.py listen OUT.jsonl [--node /cloudvslam_localizer]
-        subscribes to NODE/pose (reliable), NODE/status and NODE/path (reliable, transient
-        local); writes one JSON line per message (a path: its length and last stamp).
+        subscribes to NODE/pose (reliable), NODE/status, NODE/path (reliable, transient
+        local) and /diagnostics; writes one JSON line per message (a path: its length and
+        last stamp; diagnostics: each status's level, message and values).
     ros2_probe.py malformed FRAME.npy STAMP_NS
         publishes on /camera/rgb/image_color: a truncated image, an unknown encoding, a 1x1
         image, a half-size image, then FRAME (rgb8, 640x480, stamped STAMP_NS), 0.7 s apart.
@@ -23,6 +24,7 @@ import time
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import Path
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -55,6 +57,17 @@ def listen(node, out: str, prefix: str) -> None:
         record = {"kind": "path", "poses": len(message.poses), "last_stamp_ns": stamp}
         handle.write(json.dumps(record) + "\n")
 
+    def on_diagnostics(message: DiagnosticArray) -> None:
+        for status in message.status:
+            record = {
+                "kind": "diagnostics",
+                "name": status.name,
+                "level": int.from_bytes(status.level, "little"),
+                "message": status.message,
+                "values": {pair.key: pair.value for pair in status.values},
+            }
+            handle.write(json.dumps(record) + "\n")
+
     reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     latched = QoSProfile(
         depth=1,
@@ -66,6 +79,7 @@ def listen(node, out: str, prefix: str) -> None:
         node.create_subscription(String, f"{prefix}/status", on_status, reliable),
         node.create_subscription(Path, f"{prefix}/path", on_path, latched),
     ]
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, reliable)
     print("listening", flush=True)
     announced = []
 

@@ -259,6 +259,14 @@ def test_every_frame_played_at_camera_rate_is_accounted_for(
     assert 1 <= len(paths) <= 5  # 5 s of frames: the first pose, then every 1.5 s
     assert sum(status["status"] == "ok" for status in statuses) >= 40
     assert max(path["poses"] for path in paths) == 20
+    # /diagnostics, once a second: the counts so far, the map, the live workers.
+    reports = [record for record in read_records(records_path) if record["kind"] == "diagnostics"]
+    assert len(reports) >= 4 and {report["level"] for report in reports} <= {0, 1}
+    assert reports[-1]["name"] == "cloudvslam_localizer: localization"
+    last = reports[-1]["values"]
+    assert (last["map"], last["live workers"]) == (seven_scenes_db.name, "1")
+    assert int(last["images received"]) == counts.received
+    assert int(last["dropped while busy"]) == dropped and int(last["lost before the node"]) == lost
     summary = json.loads(summary_path.read_text())
     assert (summary["dropped"], summary["lost"]) == (dropped, lost)
     assert summary["images"] >= 0.9 * 150

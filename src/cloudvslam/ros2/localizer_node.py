@@ -8,7 +8,9 @@ QoS), and to the camera info (best effort). Publishes
 ``~/status`` (std_msgs/String JSON, reliable) and, with ``--tf`` and a ROS 2 ``tf2_msgs``,
 ``/tf``. Subscribes to ``/initialpose`` (PoseWithCovarianceStamped in the map frame: the next
 frame searches around its position) and offers ``~/relocalize`` (std_srvs/Trigger: the next
-frame searches the whole database). Images lost before the node are counted as
+frame searches the whole database). Publishes ``/diagnostics`` (diagnostic_msgs, once a
+second: image rate, drops, latency, live workers, the map's name). Images lost before the node
+are counted as
 ``ros.common.localizer`` says (DDS's message-lost event, where the middleware has it, for
 images from another publisher than cloudvslam's player).
 """
@@ -36,7 +38,10 @@ from cloudvslam.ros2.node import (
 from cloudvslam.ros2.rclpy_imports import (
     CameraInfo,
     CompressedImage,
+    DiagnosticArray,
+    DiagnosticStatus,
     Image,
+    KeyValue,
     Node,
     PathMessage,
     PoseStamped,
@@ -47,6 +52,8 @@ from cloudvslam.ros2.rclpy_imports import (
 )
 
 logger = logging.getLogger(__name__)
+
+DIAGNOSTICS_PERIOD_S = 1.0
 
 TF_MISSING = (
     "--tf needs a ROS 2 tf2_msgs, which has no wheel: install ROS 2's tf2_msgs (docs/ros2.md)"
@@ -76,6 +83,7 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
         )
         self.subscriptions: list = []
         self.services: list = []
+        self.timers: list = []
 
     @property
     def topics(self) -> dict[str, str]:
@@ -131,6 +139,7 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
             )
         )
         self._offer_relocalize(localizer)
+        self._report_diagnostics(localizer)
         if options.depth:
             self.subscriptions.append(
                 self.node.create_subscription(
@@ -140,6 +149,29 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
                     image_qos,
                 )
             )
+
+    def _report_diagnostics(self, localizer: LocalizerNode) -> None:
+        """``/diagnostics`` every ``DIAGNOSTICS_PERIOD_S``: one status, the node's health."""
+        if DiagnosticArray is None or DiagnosticStatus is None or KeyValue is None:
+            logger.warning("no diagnostic_msgs: /diagnostics is not published")
+            return
+        publisher = self.node.create_publisher(DiagnosticArray, "/diagnostics", RELIABLE_QOS)
+        name = f"{self.node.get_fully_qualified_name().lstrip('/')}: localization"
+        previous: list[dict] = []
+
+        def report() -> None:
+            health, stats = localizer.diagnostics(previous[-1] if previous else None)
+            previous[:] = [stats]
+            message = DiagnosticArray()
+            message.header.stamp = self.node.get_clock().now().to_msg()
+            status = DiagnosticStatus(
+                level=bytes([int(health.level)]), name=name, message=health.message
+            )
+            status.values = [KeyValue(key=key, value=value) for key, value in health.values.items()]
+            message.status = [status]
+            publisher.publish(message)
+
+        self.timers.append(self.node.create_timer(DIAGNOSTICS_PERIOD_S, report))
 
     def _offer_relocalize(self, localizer: LocalizerNode) -> None:
         if Trigger is None:
@@ -162,4 +194,6 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
             self.node.destroy_subscription(subscription)
         for service in self.services:
             self.node.destroy_service(service)
-        self.subscriptions, self.services = [], []
+        for timer in self.timers:
+            self.node.destroy_timer(timer)
+        self.subscriptions, self.services, self.timers = [], [], []

@@ -66,6 +66,11 @@ try:  # std_srvs (a wheel, in the ros2 extra): the localizer's ~/relocalize serv
 except ImportError:
     Trigger = None
 
+try:  # diagnostic_msgs (a wheel, in the ros2 extra): the localizer's /diagnostics
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+except ImportError:
+    DiagnosticArray = DiagnosticStatus = KeyValue = None
+
 EventsExecutor: Callable[[], Executor] | None
 try:  # rclpy's C++ events executor (Kilted); Jazzy's rclpy has none
     from rclpy.experimental import EventsExecutor
@@ -75,10 +80,13 @@ except ImportError:
 __all__ = [
     "CameraInfo",
     "CompressedImage",
+    "DiagnosticArray",
+    "DiagnosticStatus",
     "DurabilityPolicy",
     "EventsExecutor",
     "HistoryPolicy",
     "Image",
+    "KeyValue",
     "MultiThreadedExecutor",
     "Node",
     "PathMessage",

@@ -25,6 +25,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import Any, Protocol
 
 import numpy as np
@@ -105,6 +106,21 @@ class PublishingLocalizerLinks:
         self.status_publisher.publish(self.string_message(data=text))
 
 
+class HealthLevel(IntEnum):
+    """``diagnostic_msgs/DiagnosticStatus`` levels."""
+
+    OK = 0
+    WARN = 1
+    ERROR = 2
+
+
+@dataclass(frozen=True)
+class NodeHealth:
+    level: HealthLevel
+    message: str
+    values: dict[str, str]
+
+
 @dataclass
 class _Arrival:
     frame: Frame
@@ -155,6 +171,7 @@ class LocalizerNode:
             if options.depth
             else None
         )
+        self._started = time.monotonic()
         self._lock = threading.Lock()
         self._waker = Waker()
         self._slot = LatestFrameSlot(self._waker)
@@ -480,6 +497,37 @@ class LocalizerNode:
             "latency_p50_ms": None if latencies is None else float(np.median(latencies)),
             "latency_p95_ms": None if latencies is None else float(np.percentile(latencies, 95)),
         }
+
+    def diagnostics(self, since: dict | None = None) -> tuple[NodeHealth, dict]:
+        """The node's health for ``/diagnostics`` against ``since`` (the statistics of the
+        previous report): its level, a message and the values; and these statistics, for the
+        next report."""
+        stats = self.statistics()
+        stats["at"] = time.monotonic()
+        previous = since or {"received": 0, "dropped": 0, "lost": 0, "at": self._started}
+        seconds = max(stats["at"] - previous["at"], 1e-9)
+        received = stats["received"] - previous["received"]
+        missed = stats["dropped"] - previous["dropped"] + stats["lost"] - previous["lost"]
+        level, message = HealthLevel.OK, "localizing"
+        if self.backend.workers == 0:
+            level, message = HealthLevel.ERROR, "no live search worker"
+        elif received == 0:
+            level, message = HealthLevel.WARN, f"no image for {seconds:.0f} s"
+        elif missed > 0.5 * (received + stats["lost"] - previous["lost"]):
+            level, message = HealthLevel.WARN, "more than half the frames not localized"
+        latency = "" if stats["latency_p50_ms"] is None else f"{stats['latency_p50_ms']:.1f}"
+        values = {
+            "map": self.options.map_name,
+            "image rate (Hz)": f"{received / seconds:.1f}",
+            "images received": str(stats["received"]),
+            "localized": str(stats["processed"]),
+            "dropped while busy": str(stats["dropped"]),
+            "lost before the node": str(stats["lost"]),
+            "malformed": str(stats["malformed"]),
+            "latency p50 (ms)": latency,
+            "live workers": str(self.backend.workers),
+        }
+        return NodeHealth(level, message, values), stats
 
     def counts_line(self) -> str:
         """Where every image went: sent = received + lost; received = localized + dropped

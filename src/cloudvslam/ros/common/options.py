@@ -82,6 +82,7 @@ class LocalizerNodeOptions:
     depth_topic: str = DEPTH_TOPIC
     depth_slop_ms: float = 15.0
     depth_wait_ms: float = 20.0
+    map_name: str = ""  # the database's file name, for diagnostics
 
     def __post_init__(self) -> None:
         if not 1 <= self.path_length <= 1_000_000:

@@ -115,6 +115,7 @@ def run_localizer(
     if node_settings.intrinsics is not None and camera is not None:
         camera = node_settings.intrinsics.camera(camera.width, camera.height)
     options.camera = camera
+    options.map_name = node_settings.database.name
     options.deadline_ms = settings.backend.deadline_ms
     task_settings = task_settings_of(settings)
     if backend_name == front.name:
