@@ -284,31 +284,33 @@ def test_relocalize_and_initialpose_steer_the_next_frames_search(
     records_path, localizer = start_listened_localizer(nodes, tmp_path, *database)
     player = nodes.start(
         "play",
-        *("play", str(seven_scenes), "--frames", "500:600:2", "--rate", "0.25"),
+        *("play", str(seven_scenes), "--frames", "500:700:2", "--rate", "0.25"),
         *("--wait-subscribers", "1"),
     )
 
-    def statuses_after(count: int, more: int) -> list[dict]:
+    def stages_since(count: int, more: int = 3) -> list[str]:
+        """The stages of the statuses from ``count`` on, once ``more`` came after now."""
+        goal = len(statuses_of(read_records(records_path))) + more
         give_up = time.monotonic() + 60
-        while len(statuses := statuses_of(read_records(records_path))) < count + more:
+        while len(statuses := statuses_of(read_records(records_path))) < goal:
             assert time.monotonic() < give_up and localizer.poll() is None, nodes.log(localizer)
             time.sleep(0.05)
-        return statuses[count:]
+        return [status["stage"] for status in statuses[count:]]
 
-    statuses_after(0, 6)
+    stages_since(0, 6)
     before = len(statuses_of(read_records(records_path)))
     answer = nodes.start("relocalize", "relocalize", "-", probe=True)
     assert answer.wait(timeout=60) == 0, nodes.log(answer)
     assert "success=True message=the next frame searches the whole database" in nodes.log(answer)
-    # The frames localized while the probe started keep their prior; the next one has none.
-    stages = [status["stage"] for status in statuses_after(before, 8)]
+    # The frames localized while the probe ran keep their prior; the next one has none.
+    stages = stages_since(before)
     assert stages.count("full") == 1, stages
     ignored = nodes.start("odom-pose", "initialpose", "odom", "1,2,0", probe=True)
     assert ignored.wait(timeout=60) == 0, nodes.log(ignored)
     before = len(statuses_of(read_records(records_path)))
     far = nodes.start("far-pose", "initialpose", "map", "500,500,0", probe=True)
     assert far.wait(timeout=60) == 0, nodes.log(far)
-    widened = [status["stage"] for status in statuses_after(before, 8)]
+    widened = stages_since(before)
     assert [stage for stage in widened if stage != "neighbourhood"] in (["expanded"], ["full"])
     assert player.wait(timeout=120) == 0, nodes.log(player)
     nodes.stop(localizer)

@@ -10,9 +10,8 @@ QoS), and to the camera info (best effort). Publishes
 frame searches around its position) and offers ``~/relocalize`` (std_srvs/Trigger: the next
 frame searches the whole database). Publishes ``/diagnostics`` (diagnostic_msgs, once a
 second: image rate, drops, latency, live workers, the map's name). Images lost before the node
-are counted as
-``ros.common.localizer`` says (DDS's message-lost event, where the middleware has it, for
-images from another publisher than cloudvslam's player).
+are counted as ``ros.common.localizer`` says (DDS's message-lost event, where the middleware
+has it, for images from another publisher than cloudvslam's player).
 """
 
 from __future__ import annotations

@@ -34,11 +34,13 @@ from cloudvslam.flags import (
 )
 from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, GROUND_TRUTH_TOPIC
 from cloudvslam.ros import SEARCH_NAMESPACE as NAMESPACE
+from cloudvslam.ros.common.options import LocalizerNodeOptions
 
 logger = logging.getLogger(__name__)
 
 EXTRA_ARGUMENTS = {"allow_extra_args": True, "ignore_unknown_options": True}
 STATUS_TOPIC = "/cloudvslam_localizer/status"
+NODE = LocalizerNodeOptions  # the localizer node's defaults, for the help texts
 
 NamespaceOption = Annotated[
     str | None,
@@ -283,15 +285,23 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         ] = None,
         depth_topic: Annotated[
             str | None,
-            typer.Option(help=f"Depth registered to colour, 32FC1 m or 16UC1 mm ({DEPTH_TOPIC})."),
+            typer.Option(
+                help=f"Depth registered to colour, 32FC1 m or 16UC1 mm ({NODE.depth_topic}).",
+            ),
         ] = None,
         depth_slop_ms: Annotated[
             float | None,
-            typer.Option(help="Largest colour-depth stamp difference of a pair, ms (15)."),
+            typer.Option(
+                help="Largest colour-depth stamp difference of a pair, ms "
+                f"({NODE.depth_slop_ms:g})."
+            ),
         ] = None,
         depth_wait_ms: Annotated[
             float | None,
-            typer.Option(help="Wait this long after a colour image for its depth, ms (20)."),
+            typer.Option(
+                help="Wait this long after a colour image for its depth, ms "
+                f"({NODE.depth_wait_ms:g})."
+            ),
         ] = None,
         no_prior: Annotated[
             bool | None,
@@ -304,10 +314,14 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         map_frame: Annotated[str | None, typer.Option(help="Default map.")] = None,
         camera_frame: Annotated[str | None, typer.Option(help="Default camera.")] = None,
         path_length: Annotated[
-            int | None, typer.Option(help="Poses kept in the published path (1000).")
+            int | None,
+            typer.Option(
+                help=f"Poses kept in the published path ({NODE.path_length}).",
+            ),
         ] = None,
         path_period: Annotated[
-            float | None, typer.Option(help="Publish the path at most this often, s (1).")
+            float | None,
+            typer.Option(help=f"Publish the path at most this often, s ({NODE.path_period_s:g})."),
         ] = None,
         namespace: NamespaceOption = None,
         heartbeat_timeout: Annotated[
@@ -327,7 +341,6 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         ] = None,
     ) -> None:
         """Localize the images of a topic; publish the pose, path, status (and TF)."""
-        from cloudvslam.ros.common.localizer import LocalizerNodeOptions
         from cloudvslam.ros.common.master import HEARTBEAT_TIMEOUT_S, STARTUP_TIMEOUT_S
         from cloudvslam.ros.common.run import NodeSettings, run_localizer
 
