@@ -36,8 +36,8 @@ from rich.console import Console
 from rich.table import Table
 
 from bench.common import provenance, write_json
+from cloudvslam.building import build_database
 from cloudvslam.config import LocalizationConfig, make_settings
-from cloudvslam.database import build_database
 from cloudvslam.datasets import RIG_FILE, FrameSelection, open_dataset, write_rig_file
 from cloudvslam.datasets.seven_scenes import COLOR_FROM_DEPTH, DEFAULT_RIG, DEPTH_CAMERA
 from cloudvslam.pipeline import localize_dataset

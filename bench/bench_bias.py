@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import provenance, verified_pair, write_json
+from cloudvslam.building import build_database
 from cloudvslam.config import LocalizationConfig, make_settings
-from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.datasets.base import read_depth
 from cloudvslam.features import FeatureExtractor, points_from_depth

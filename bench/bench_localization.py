@@ -26,8 +26,9 @@ from rich.console import Console
 from rich.table import Table
 
 from bench.common import DEFAULT_WORK, building_inputs, provenance, write_json
+from cloudvslam.building import build_database
 from cloudvslam.config import LocalizationConfig, make_settings
-from cloudvslam.database import LandmarkMap, build_database
+from cloudvslam.database import LandmarkMap
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.kernels import make_kernel
 from cloudvslam.pipeline import localize_dataset

@@ -20,8 +20,8 @@ from rich.console import Console
 from rich.table import Table
 
 from bench.common import provenance, write_json
+from cloudvslam.building import build_database
 from cloudvslam.config import BuildConfig, LocalizationConfig, make_settings
-from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.pipeline import localize_dataset
 

@@ -31,8 +31,8 @@ from rich.console import Console
 from rich.table import Table
 
 from bench.common import provenance, versions, write_json
+from cloudvslam.building import add_to_database, build_database
 from cloudvslam.config import LocalizationConfig
-from cloudvslam.database import add_to_database, build_database
 from cloudvslam.datasets import FrameSelection, Intrinsics, open_dataset
 from cloudvslam.evaluation import evaluate
 from cloudvslam.geometry import (

@@ -33,7 +33,7 @@ from tests import reference_pose as reference
 
 from bench.common import provenance, write_json
 from cloudvslam import matching, pose, registration
-from cloudvslam.database import build_database
+from cloudvslam.building import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.datasets.seven_scenes import DEPTH_UNITS_PER_METRE, INVALID_DEPTH, read_depth
 from cloudvslam.types import PoseSource

@@ -42,7 +42,7 @@ from rich.console import Console
 from rich.table import Table
 
 from bench.common import DEFAULT_WORK, building_inputs, provenance, write_json
-from cloudvslam.database import build_database
+from cloudvslam.building import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.kernels import make_kernel, supported_paths
 from cloudvslam.kernels.native import PATH_ENVIRONMENT_VARIABLE

@@ -33,6 +33,7 @@ from rich.table import Table
 from bench.common import provenance, write_json
 from cloudvslam.assembly import task_settings_of
 from cloudvslam.backends.inline import inline_backend
+from cloudvslam.building import landmark_from_frame
 from cloudvslam.config import (
     FeatureSettings,
     KeyframeSettings,
@@ -40,7 +41,7 @@ from cloudvslam.config import (
     VocabularySettings,
     make_settings,
 )
-from cloudvslam.database import DatabaseWriter, LandmarkDatabase, LandmarkMap, landmark_from_frame
+from cloudvslam.database import DatabaseWriter, LandmarkDatabase, LandmarkMap
 from cloudvslam.datasets import FrameSelection
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.kernels import make_kernel
@@ -265,7 +266,7 @@ def part_one(args, console: Console) -> dict:
 def part_two(console: Console) -> dict:
     if not SEVEN_SCENES.is_dir():
         return {"skipped": f"{SEVEN_SCENES} not found"}
-    from cloudvslam.database import build_database
+    from cloudvslam.building import build_database
     from cloudvslam.datasets import open_dataset
 
     work = Path(tempfile.mkdtemp(prefix="cloudvslam-7s-"))

@@ -41,7 +41,7 @@ from rich.table import Table
 from testing.processes import free_port, start_logged, stop_group
 
 from bench.common import provenance, write_json
-from cloudvslam.database import build_database
+from cloudvslam.building import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.kernels.report import describe_kernels
 from cloudvslam.results import read_frame_log

@@ -53,12 +53,9 @@ OUTER = (
     "cloudvslam.playback",
 )
 SIZE_LIMIT = 400
-# Package-level cycles still to be removed; any other one fails. database.build (building a
-# map, SLAM included) sits in the package of the store the search reads:
-# database.build -> mapping -> search (mapping.plot: the ground plane) -> database.landmark_map.
-KNOWN_PACKAGE_CYCLES = [
-    ["cloudvslam.database", "cloudvslam.mapping", "cloudvslam.plots", "cloudvslam.search"],
-]
+# Package-level cycles still to be removed; any other one fails (none is known: building a map
+# moved from database to building, above database and mapping).
+KNOWN_PACKAGE_CYCLES: list[list[str]] = []
 
 
 def modules() -> dict[str, Path]:

@@ -37,7 +37,7 @@ def small_room(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def small_room_db(small_room, tmp_path_factory) -> Path:
     """Database of the first lap of ``small_room`` at 2 Hz (with a vocabulary)."""
-    from cloudvslam.database import build_database
+    from cloudvslam.building import build_database
     from cloudvslam.datasets import FrameSelection, open_dataset
 
     path = tmp_path_factory.mktemp("small_room_db") / "map.db"
@@ -74,7 +74,7 @@ SMALL_ROOM_LAP = int(SMALL_ROOM.fps * SMALL_ROOM.lap_seconds)
 @pytest.fixture(scope="session")
 def seven_scenes_db(seven_scenes, tmp_path_factory) -> Path:
     """The core issue's database: 7-Scenes frames 0:500 at 2 Hz (every 15th frame)."""
-    from cloudvslam.database import build_database
+    from cloudvslam.building import build_database
     from cloudvslam.datasets import FrameSelection, open_dataset
 
     path = tmp_path_factory.mktemp("seven_scenes_db") / "map.db"

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cloudvslam.building import build_database
 from cloudvslam.config import BuildConfig, LocalizationConfig, make_settings
-from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.datasets.tum import read_trajectory
 from cloudvslam.geometry import invert_pose, pose_errors, pose_from_rt, rotation_from_quat_xyzw

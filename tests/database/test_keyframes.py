@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
+from cloudvslam.building import build_database
+from cloudvslam.building.build import select_keyframes, select_keyframes_by_motion
 from cloudvslam.config import BuildConfig, KeyframeSettings, make_settings
-from cloudvslam.database import LandmarkDatabase, build_database
-from cloudvslam.database.build import select_keyframes, select_keyframes_by_motion
+from cloudvslam.database import LandmarkDatabase
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.errors import ConfigError
 from cloudvslam.geometry import pose_from_rt

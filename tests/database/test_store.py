@@ -143,7 +143,7 @@ def test_a_truncated_file_is_an_error_not_a_crash(tmp_path):
 
 
 def test_build_database_interrupted_mid_sequence_leaves_no_file(small_room, tmp_path):
-    from cloudvslam.database import build_database
+    from cloudvslam.building import build_database
     from cloudvslam.datasets import FrameSelection, open_dataset
 
     dataset = open_dataset(small_room)

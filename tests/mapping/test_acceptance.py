@@ -7,7 +7,7 @@ import pytest
 from mapping_helpers import NoTruth, aligned_ate, ate_after, poses_of
 from testing.loops import add_false_loop, loop_drift
 
-from cloudvslam.database import add_to_database, build_database
+from cloudvslam.building import add_to_database, build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.geometry import align_poses
 from cloudvslam.mapping import map_sequence

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from mapping_helpers import NoTruth, aligned_ate, positions_of
 
-from cloudvslam.database import LandmarkDatabase, add_to_database, build_database
-from cloudvslam.database.build import resolve_pose_source
+from cloudvslam.building import add_to_database, build_database
+from cloudvslam.building.build import resolve_pose_source
+from cloudvslam.database import LandmarkDatabase
 from cloudvslam.database.export import export_poses
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.datasets.tum import read_trajectory
@@ -99,7 +100,7 @@ def test_auto_takes_ground_truth_that_starts_late_and_says_how_much_there_is(sma
 
 
 def test_auto_samples_a_long_selection_evenly(small_room, monkeypatch):
-    from cloudvslam.database import build
+    from cloudvslam.building import build
 
     dataset = LateTruth(open_dataset(small_room), 0)
     monkeypatch.setattr(build, "AUTO_PROBES", 4)
@@ -244,7 +245,7 @@ def test_cli_builds_with_slam_and_exports(small_room, tmp_path):
 
 
 def test_an_empty_selection_is_an_error_and_writes_nothing(small_room, tmp_path):
-    from cloudvslam.database import build_database
+    from cloudvslam.building import build_database
     from cloudvslam.datasets import FrameSelection, open_dataset
     from cloudvslam.errors import ConfigError
 

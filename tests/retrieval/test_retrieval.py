@@ -5,7 +5,8 @@ import sqlite3
 import numpy as np
 import pytest
 
-from cloudvslam.database import LandmarkDatabase, LandmarkMap, add_to_database, build_database
+from cloudvslam.building import add_to_database, build_database
+from cloudvslam.database import LandmarkDatabase, LandmarkMap
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.retrieval.index import WordHistogram

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from cloudvslam.backends.inline import inline_backend
-from cloudvslam.database import LandmarkMap, build_database
+from cloudvslam.building import build_database
+from cloudvslam.database import LandmarkMap
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.errors import BackendError
 from cloudvslam.features import FeatureExtractor

@@ -17,8 +17,8 @@ from ros_helpers import ROS_CLI, Collector, wait_for_subscribers
 from testing.bad_arguments import BAD_ARGUMENTS, ROS2_ONLY, check_bad_argument
 from testing.frame_counts import assert_every_frame_accounted
 
+from cloudvslam.building import build_database
 from cloudvslam.config import LocalizationConfig, make_settings
-from cloudvslam.database import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.geometry import quat_xyzw_from_rotation
 from cloudvslam.pipeline import localize_dataset

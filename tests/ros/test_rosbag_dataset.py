@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cloudvslam.database import LandmarkDatabase, build_database
+from cloudvslam.building import build_database
+from cloudvslam.database import LandmarkDatabase
 from cloudvslam.datasets import FrameSelection, Intrinsics, detect_format, open_dataset
 from cloudvslam.datasets.rosbag import RosbagDataset, make_typestore
 from cloudvslam.datasets.tum import write_tum_sequence

@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cloudvslam.building import build_database
 from cloudvslam.config import LocalizationConfig
-from cloudvslam.database import LandmarkDatabase, build_database
+from cloudvslam.database import LandmarkDatabase
 from cloudvslam.datasets import FrameSelection, detect_format, open_dataset
 from cloudvslam.datasets.rosbag2 import Rosbag2Dataset
 from cloudvslam.datasets.tum import write_tum_sequence

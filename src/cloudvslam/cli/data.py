@@ -105,7 +105,7 @@ def build_db(
 ) -> None:
     """Phase 1: build the landmark database from keyframes of the first pass."""
     from cloudvslam import config as settings_module
-    from cloudvslam.database import build_database
+    from cloudvslam.building import build_database
     from cloudvslam.datasets import open_dataset
     from cloudvslam.mapping.report import settings_from_file, write_mapping_report
 
@@ -171,7 +171,7 @@ def db_add(
     config: ConfigOption = None,
 ) -> None:
     """Add keyframes of another pass; the retrieval index is updated, not rebuilt."""
-    from cloudvslam.database import add_to_database
+    from cloudvslam.building import add_to_database
     from cloudvslam.datasets import open_dataset
     from cloudvslam.mapping.report import settings_from_file, write_mapping_report
 
@@ -236,7 +236,7 @@ def db_info(
     """Counts, spatial extent and settings of a database."""
     from dataclasses import asdict
 
-    from cloudvslam.database import describe_database
+    from cloudvslam.building import describe_database
 
     info = describe_database(database)
     if as_json:

@@ -264,7 +264,7 @@ def demo(
 ) -> None:
     """Synthesize a scene (or take --dataset), build the database from the first pass at 2 Hz,
     localize the second pass with 9 workers in real-time playback, print the evaluation."""
-    from cloudvslam.database import build_database
+    from cloudvslam.building import build_database
     from cloudvslam.datasets import FrameSelection, open_dataset
     from cloudvslam.outputs import fresh_folder
     from cloudvslam.pipeline import localize_dataset

@@ -38,7 +38,7 @@ from cloudvslam.types import Frame
 
 logger = logging.getLogger(__name__)
 
-# A keyframe is due this close to its period, as in database.build.select_keyframes, so that
+# A keyframe is due this close to its period, as in building.build.select_keyframes, so that
 # 30 Hz data gives every 15th frame at 2 Hz despite timestamps rounded to the nanosecond.
 PERIOD_TOLERANCE_NS = 1_000_000
 # The weak edge across a tracking gap: the camera is assumed to be near its last pose.
