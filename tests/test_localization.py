@@ -8,6 +8,7 @@ from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.database import LandmarkMap
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.localization import Localizer
+from cloudvslam.pose import EstimatedPose
 from cloudvslam.types import (
     Camera,
     Features,
@@ -125,7 +126,7 @@ def test_a_pose_that_is_not_finite_and_rigid_is_never_ok():
     for broken in (np.full((4, 4), np.nan), np.diag([2.0, 1.0, 1.0, 1.0])):
 
         def estimate(query, ranked, use_motion=True, pose=broken):
-            return pose, PoseSource.PNP
+            return EstimatedPose(pose, PoseSource.PNP)
 
         localizer.pose.estimate = estimate  # an estimator that degenerated
         localizer.prior_xyz = np.array([1.4, 1.1, 1.2])

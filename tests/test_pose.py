@@ -97,16 +97,18 @@ def test_the_previous_frame_informs_the_next_only_when_asked_and_recent(
     def fresh() -> PoseEstimator:
         return PoseEstimator(landmark_map, PoseSource.RGBD, settings, 8.0)
 
-    alone, _ = fresh().estimate(second, second_ranked)
+    alone = fresh().estimate(second, second_ranked).world_from_cam
     chained = fresh()
     chained.estimate(first, first_ranked)
-    linked, _ = chained.estimate(second, second_ranked)
+    linked = chained.estimate(second, second_ranked).world_from_cam
     assert not np.allclose(linked, alone, atol=1e-9)  # the previous frame took part
     assert pose_errors(linked, alone)[0] < 0.01  # with a small weight
     # Relocalization (use_motion=False) ignores it, as does a frame too far back in time.
     unlinked = fresh()
     unlinked.estimate(first, first_ranked)
-    np.testing.assert_allclose(unlinked.estimate(second, second_ranked, False)[0], alone)
+    np.testing.assert_allclose(
+        unlinked.estimate(second, second_ranked, False).world_from_cam, alone
+    )
     stale = fresh()
     stale.estimate(first, first_ranked)
     later = QueryFeatures(
@@ -116,12 +118,12 @@ def test_the_previous_frame_informs_the_next_only_when_asked_and_recent(
         second.features,
         second.keypoint_depth_m,
     )
-    np.testing.assert_allclose(stale.estimate(later, second_ranked)[0], alone)
+    np.testing.assert_allclose(stale.estimate(later, second_ranked).world_from_cam, alone)
     off = PoseEstimator(
         landmark_map, PoseSource.RGBD, settings.model_copy(update={"previous_frame_weight": 0}), 8.0
     )
     off.estimate(first, first_ranked)
-    np.testing.assert_allclose(off.estimate(second, second_ranked)[0], alone)
+    np.testing.assert_allclose(off.estimate(second, second_ranked).world_from_cam, alone)
 
 
 def test_the_motion_prior_pulls_towards_the_constant_velocity_prediction(
@@ -132,14 +134,14 @@ def test_the_motion_prior_pulls_towards_the_constant_velocity_prediction(
         update={"previous_frame_weight": 0.0, "motion_sigma_m": 1e-5, "motion_sigma_deg": 1e-3}
     )
     estimator = PoseEstimator(localizer.map, PoseSource.RGBD, settings, 8.0)
-    poses = [estimator.estimate(query, ranked)[0] for query, ranked in captured[:3]]
+    poses = [estimator.estimate(query, ranked).world_from_cam for query, ranked in captured[:3]]
     free = PoseEstimator(
         localizer.map,
         PoseSource.RGBD,
         settings.model_copy(update={"motion_sigma_m": None}),
         8.0,
     )
-    measured = [free.estimate(query, ranked)[0] for query, ranked in captured[:3]]
+    measured = [free.estimate(query, ranked).world_from_cam for query, ranked in captured[:3]]
     # The third frame: predicted from the first two, a very tight prior wins.
     from cloudvslam.pose import _Tracked
 

@@ -371,7 +371,8 @@ def test_seven_scenes_poses_and_matches_are_the_old(implementation, seven_scenes
         patch.setattr(GuidedMatcher, "match", recording(GuidedMatcher, "new"))
         patch.setattr(reference.GuidedMatcher, "match", recording(reference.GuidedMatcher, "old"))
         for query, ranked, use_motion in captured:
-            got, got_source = new.estimate(query, ranked, use_motion)
+            estimated = new.estimate(query, ranked, use_motion)
+            got, got_source = estimated.world_from_cam, estimated.source
             expected, expected_source = old.estimate(query, ranked, use_motion)
             assert got_source is expected_source is PoseSource.RGBD
             assert_same_pose(got, expected, 1e-9)

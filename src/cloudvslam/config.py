@@ -285,6 +285,23 @@ class PoseSettings(Settings):
         description="rgbd: the previous frame's keypoints with depth (placed with its pose) "
         "join the refinement with this weight (0: not used)",
     )
+    # The pose's covariance (pose.EstimatedPose) holds what one frame's solve knows: the
+    # query's noise. The map's own error (its keyframes' poses, the ground truth's) is
+    # invisible to it: a floor of these standard deviations is added, per pose source. Chosen
+    # by `python -m bench.bench_covariance` on 7-Scenes map 0:250 / queries 250:500 (never on
+    # the reported 500:1000); maps from other poses may need their own.
+    rgbd_floor_m: float = Field(
+        0.0187, ge=0.0, le=10.0, description="rgbd: position floor of the covariance, m"
+    )
+    rgbd_floor_deg: float = Field(
+        0.405, ge=0.0, le=180.0, description="rgbd: orientation floor of the covariance, deg"
+    )
+    pnp_floor_m: float = Field(
+        0.0474, ge=0.0, le=10.0, description="pnp: position floor of the covariance, m"
+    )
+    pnp_floor_deg: float = Field(
+        0.959, ge=0.0, le=180.0, description="pnp: orientation floor of the covariance, deg"
+    )
 
 
 class BackendSettings(Settings):

@@ -204,14 +204,14 @@ class Localizer:
             )
             return result
         pose_started = time.perf_counter()
-        world_from_cam, pose_source = self.pose.estimate(
-            query, outcome.ranked, use_motion=use_prior
-        )
+        estimated = self.pose.estimate(query, outcome.ranked, use_motion=use_prior)
+        world_from_cam, pose_source = estimated.world_from_cam, estimated.source
         result.timings_ms["pose"] = (time.perf_counter() - pose_started) * 1e3
         if not is_rigid(world_from_cam):  # a degenerate fit: never reported as a pose
             result.message = f"the {pose_source.value} pose is not a finite rigid transform"
             return result
         result.world_from_cam, result.pose_source = world_from_cam, pose_source
+        result.world_covariance = estimated.world_covariance
         result.status = Status.OK
         self.prior_xyz = result.world_from_cam[:3, 3].copy()
         return result

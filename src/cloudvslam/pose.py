@@ -20,13 +20,24 @@ on its own, ``use_motion=False``, and when the previous frame is older than
   to the next that of the images, not of two independent map fits;
 - a constant-velocity prediction from the last two poses as a Gaussian prior
   (``motion_sigma_m``, off by default), left out when the measurement disagrees with it.
+
+Each 6-DoF pose comes with its covariance (``EstimatedPose.world_covariance``), from the
+normal equations of its last solve (``rgbd_pose.pose_covariance``), in ROS's
+PoseWithCovariance convention: ``(x, y, z, rx, ry, rz)``, the camera centre in the world
+frame (metres) and a rotation vector applied on the left in the world frame (radians),
+``R_true = Exp(d_theta) R``. It holds what the solve knew: the map's points as exact, the
+previous frame's points (small weight) and the motion prior (when it was applied) as
+information of this frame, so a consumer that fuses consecutive poses counts those twice.
+A landmark pose (the best keyframe's own pose) has no information: its covariance is None.
+The map's own error, which no frame's solve sees, is added as a floor (``covariance_floor``,
+``PoseSettings.rgbd_floor_m`` ..., chosen by ``bench.bench_covariance``).
 """
 
 from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.linalg import fractional_matrix_power
@@ -40,8 +51,13 @@ from cloudvslam.geometry import (
     rotation_angle_deg,
     transform_points,
 )
-from cloudvslam.matching import GuidedMatcher, refine_pose, stack_landmark_points
-from cloudvslam.rgbd_pose import PosePrior, back_project, refine_rgbd
+from cloudvslam.matching import (
+    GuidedMatcher,
+    refine_pose,
+    reprojection_inliers,
+    stack_landmark_points,
+)
+from cloudvslam.rgbd_pose import PosePrior, back_project, pose_covariance, refine_rgbd
 from cloudvslam.types import Candidate, Landmark, PoseSource, QueryFeatures
 
 # A round of guided matching that finds fewer correspondences than this share of the
@@ -51,6 +67,47 @@ _RGBD_ITERATIONS = 10
 # Gauss-Newton with Huber weights converges linearly here (each step about a third of the
 # last); stopping below 1e-5 rad and 1e-5 m leaves well under 0.1 mm and 0.01 degrees.
 _RGBD_TOLERANCE = 1e-5
+# The PnP pose is plain least squares (Levenberg-Marquardt on the inliers): no Huber
+# weights in its covariance.
+_NO_HUBER = 1e9
+
+
+@dataclass(frozen=True)
+class EstimatedPose:
+    """A frame's pose and what it is known to.
+
+    Attributes:
+        world_from_cam: (4, 4) float64 colour camera pose.
+        source: How it was made.
+        world_covariance: (6, 6) float64 symmetric positive definite covariance in ROS's
+            PoseWithCovariance convention (see the module docstring), or None (a landmark
+            pose, or singular information).
+    """
+
+    world_from_cam: np.ndarray
+    source: PoseSource
+    world_covariance: np.ndarray | None = None
+
+
+def covariance_floor(settings: PoseSettings, source: PoseSource) -> np.ndarray:
+    """(6, 6) the map's error a ``source`` pose's own information cannot see
+    (``PoseSettings.rgbd_floor_m`` ...), added to its covariance."""
+    metres, degrees = (
+        (settings.rgbd_floor_m, settings.rgbd_floor_deg)
+        if source is PoseSource.RGBD
+        else (settings.pnp_floor_m, settings.pnp_floor_deg)
+    )
+    return np.diag([metres**2] * 3 + [np.radians(degrees) ** 2] * 3)
+
+
+@dataclass(frozen=True)
+class _LastSolve:
+    """The correspondences (and prior) of a pose's last refinement, for its covariance."""
+
+    points_world: np.ndarray
+    rows: np.ndarray
+    weights: np.ndarray
+    prior: PosePrior | None = None
 
 
 @dataclass(frozen=True)
@@ -137,21 +194,25 @@ class PoseEstimator:
 
     def estimate(
         self, query: QueryFeatures, ranked: Sequence[Candidate], use_motion: bool = True
-    ) -> tuple[np.ndarray, PoseSource]:
-        """The pose of the query from its accepted candidates (best first).
+    ) -> EstimatedPose:
+        """The pose of the query, with its covariance, from its accepted candidates (best
+        first).
 
         Args:
             use_motion: Let the motion of the last localized frames inform the pose (the
                 RGB-D pose's motion prior); False treats the frame on its own.
         """
-        world_from_cam, source = self._estimate(query, ranked, use_motion)
-        if source is PoseSource.RGBD:
-            self._remember(query, world_from_cam)
-        return world_from_cam, source
+        estimated = self._estimate(query, ranked, use_motion)
+        if estimated.source is PoseSource.RGBD:
+            self._remember(query, estimated.world_from_cam)
+        if estimated.world_covariance is None:
+            return estimated
+        floor = covariance_floor(self.settings, estimated.source)
+        return replace(estimated, world_covariance=estimated.world_covariance + floor)
 
     def _estimate(
         self, query: QueryFeatures, ranked: Sequence[Candidate], use_motion: bool
-    ) -> tuple[np.ndarray, PoseSource]:
+    ) -> EstimatedPose:
         best = ranked[0]
         landmark = self.map.landmark(best.landmark_id)
         if (
@@ -159,7 +220,7 @@ class PoseEstimator:
             or best.cam_from_world is None
             or landmark.points_world is None
         ):
-            return landmark.world_from_cam.copy(), PoseSource.LANDMARK
+            return EstimatedPose(landmark.world_from_cam.copy(), PoseSource.LANDMARK)
         helpers = [
             helper
             for helper in (
@@ -170,11 +231,12 @@ class PoseEstimator:
         ]
         # One guided matcher over the helpers' points serves every refinement of the frame.
         matcher = GuidedMatcher(query.features, query.camera, *self._stacked_points(helpers))
+        seed_points = landmark.points_world[best.landmark_indices].astype(np.float64)
         estimate = refine_pose(
             query.features,
             query.camera,
             best.cam_from_world,
-            landmark.points_world[best.landmark_indices].astype(np.float64),
+            seed_points,
             query.features.keypoints_uv[best.query_indices].astype(np.float64),
             helpers,
             self.reprojection_px,
@@ -184,10 +246,13 @@ class PoseEstimator:
             matcher,
         )
         if self.mode is not PoseSource.RGBD or query.keypoint_depth_m is None:
-            return estimate.world_from_cam, PoseSource.PNP
+            covariance = self._pnp_covariance(
+                query, estimate.world_from_cam, best, seed_points, matcher
+            )
+            return EstimatedPose(estimate.world_from_cam, PoseSource.PNP, covariance)
         prediction = self._prediction(query.timestamp_ns) if use_motion else None
         previous = self._previous_frame(query.timestamp_ns) if use_motion else None
-        cam_from_world = self._refine_with_depth(
+        cam_from_world, last_solve = self._refine_with_depth(
             query,
             invert_pose(estimate.world_from_cam),
             best,
@@ -196,7 +261,65 @@ class PoseEstimator:
             prediction,
             previous,
         )
-        return invert_pose(cam_from_world), PoseSource.RGBD
+        covariance = self._rgbd_covariance(query, cam_from_world, last_solve)
+        return EstimatedPose(invert_pose(cam_from_world), PoseSource.RGBD, covariance)
+
+    def _pnp_covariance(
+        self,
+        query: QueryFeatures,
+        world_from_cam: np.ndarray,
+        best: Candidate,
+        seed_points: np.ndarray,
+        matcher: GuidedMatcher,
+    ) -> np.ndarray | None:
+        """The PnP pose's covariance, on the correspondences its last solve used as far as
+        they can be found again: guided matches at the final pose that reproject within the
+        inlier threshold, else (fewer of those) the RANSAC inliers of the best candidate."""
+        cam_from_world = invert_pose(world_from_cam)
+        camera, keypoints_uv = query.camera, query.features.keypoints_uv
+        point_rows, rows = matcher.match(
+            cam_from_world, self.settings.guided_radius_px, self.settings.guided_max_distance
+        )
+        points = matcher.points[point_rows]
+        inliers = reprojection_inliers(
+            points,
+            keypoints_uv[rows].astype(np.float64),
+            cam_from_world,
+            camera,
+            self.reprojection_px,
+        )
+        points, rows = points[inliers], rows[inliers]
+        if len(rows) < len(best.query_indices):
+            points, rows = seed_points, best.query_indices
+        return pose_covariance(
+            cam_from_world,
+            points,
+            keypoints_uv[rows].astype(np.float64),
+            np.full(len(rows), np.nan),
+            camera,
+            pixel_sigma=self.settings.pixel_sigma,
+            depth_weight=0.0,
+            huber=_NO_HUBER,
+        )
+
+    def _rgbd_covariance(
+        self, query: QueryFeatures, cam_from_world: np.ndarray, last_solve: _LastSolve
+    ) -> np.ndarray | None:
+        """The RGB-D pose's covariance from the system of its last refinement."""
+        assert query.keypoint_depth_m is not None
+        settings = self.settings
+        return pose_covariance(
+            cam_from_world,
+            last_solve.points_world,
+            query.features.keypoints_uv[last_solve.rows].astype(np.float64),
+            query.keypoint_depth_m[last_solve.rows],
+            query.camera,
+            pixel_sigma=settings.pixel_sigma,
+            depth_weight=settings.depth_weight,
+            huber=settings.huber,
+            prior=last_solve.prior,
+            weights=last_solve.weights,
+        )
 
     def _stacked_points(self, helpers: Sequence[Landmark]) -> tuple[np.ndarray, np.ndarray]:
         """``stack_landmark_points`` of the helpers (points and descriptor words), kept for
@@ -230,13 +353,13 @@ class PoseEstimator:
         matcher: GuidedMatcher,
         prediction: np.ndarray | None = None,
         previous: _PreviousFrame | None = None,
-    ) -> np.ndarray:
+    ) -> tuple[np.ndarray, _LastSolve]:
         """Rounds of guided matching against the helpers' points, each followed by the joint
         reprojection and depth refinement; then, with a motion ``prediction``
         (``world_from_cam``) that the result agrees with, a last refinement with it as a
         prior. With the ``previous`` frame, its points are matched too (on their own, so that
         they do not take query keypoints from the map) and join each refinement with the
-        weight ``previous_frame_weight``."""
+        weight ``previous_frame_weight``. Returns the pose and its last solve's inputs."""
         assert query.keypoint_depth_m is not None and landmark.points_world is not None
         settings = self.settings
         radius, max_distance = settings.guided_radius_px, settings.guided_max_distance
@@ -266,20 +389,30 @@ class PoseEstimator:
                     [row_weights, np.full(len(previous_rows), settings.previous_frame_weight)]
                 )
             cam_from_world = self._refine(query, cam_from_world, matched, rows, row_weights)
-            last_round = (matched, rows, row_weights)
-        if prediction is None or settings.motion_sigma_m is None or last_round is None:
-            return cam_from_world
+            last_round = _LastSolve(matched, rows, row_weights)
+        assert last_round is not None  # rgbd_rounds >= 1, and round 0 always refines
+        if prediction is None or settings.motion_sigma_m is None:
+            return cam_from_world, last_round
         # The prior is quadratic: a prediction the measurement disagrees with (a bad previous
         # pose, a sudden jolt) is left out rather than pulled towards.
         world_from_cam = invert_pose(cam_from_world)
         moved = float(np.linalg.norm(world_from_cam[:3, 3] - prediction[:3, 3]))
         turned = rotation_angle_deg((invert_pose(prediction) @ world_from_cam)[:3, :3])
         if moved > settings.motion_gate_m or turned > settings.motion_gate_deg:
-            return cam_from_world
+            return cam_from_world, last_round
         prior = PosePrior(
             invert_pose(prediction), settings.motion_sigma_m, np.radians(settings.motion_sigma_deg)
         )
-        return self._refine(query, cam_from_world, *last_round, prior=prior)
+        last_solve = _LastSolve(last_round.points_world, last_round.rows, last_round.weights, prior)
+        refined = self._refine(
+            query,
+            cam_from_world,
+            last_round.points_world,
+            last_round.rows,
+            last_round.weights,
+            prior,
+        )
+        return refined, last_solve
 
     def _refine(
         self,

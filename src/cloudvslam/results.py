@@ -2,7 +2,11 @@
 
 Files:
     trajectory.txt  TUM trajectory of the localized frames (``timestamp tx ty tz qx qy qz qw``).
-    frames.csv      One row per query frame (dropped and lost frames included).
+    frames.csv      One row per query frame (dropped and lost frames included); the last 27
+                    columns hold the pose's covariance (empty without one): six standard
+                    deviations ``sigma_x_m`` ... ``sigma_rz_rad`` and the 21 entries of its
+                    upper triangle, ``cov_x_x``, ``cov_x_y``, ... ``cov_rz_rz`` (ROS's
+                    PoseWithCovariance order and convention, metres and radians).
     metrics.json    The evaluation (when ground truth exists) and run statistics.
     config.json     The effective settings, database and dataset of the run.
     trajectory.png  Top-down plot of ground truth and estimate.
@@ -50,6 +54,15 @@ _MAX_VALUE = 1e12  # pose values and timings beyond this are corruption
 
 TIMING_COLUMNS = (*TIMING_STAGES, "end_to_end")
 POSE_COLUMNS = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
+# ROS's PoseWithCovariance order: position, then the rotation about the fixed X, Y, Z axes.
+COVARIANCE_AXES = ("x", "y", "z", "rx", "ry", "rz")
+SIGMA_COLUMNS = tuple(
+    f"sigma_{axis}_{'m' if index < 3 else 'rad'}" for index, axis in enumerate(COVARIANCE_AXES)
+)
+_UPPER_TRIANGLE = tuple((row, column) for row in range(6) for column in range(row, 6))
+COVARIANCE_COLUMNS = tuple(
+    f"cov_{COVARIANCE_AXES[row]}_{COVARIANCE_AXES[column]}" for row, column in _UPPER_TRIANGLE
+)
 FRAME_LOG_COLUMNS = (
     "frame_index",
     "timestamp",
@@ -70,8 +83,11 @@ FRAME_LOG_COLUMNS = (
     *POSE_COLUMNS,
     "workers",
     "message",
+    *SIGMA_COLUMNS,
+    *COVARIANCE_COLUMNS,
 )
-OPTIONAL_COLUMNS = ("pairs",)  # absent from logs written before it existed
+# Absent from logs written before they existed.
+OPTIONAL_COLUMNS = ("pairs", *SIGMA_COLUMNS, *COVARIANCE_COLUMNS)
 
 
 def write_frame_log(
@@ -112,8 +128,42 @@ def write_frame_log(
                     *(value if value == "" else f"{value:.9f}" for value in pose),
                     result.workers,
                     result.message,
+                    *_covariance_cells(result, rig),
                 ]
             )
+
+
+def _covariance_cells(result: LocalizationResult, rig: CameraRig | None) -> list[str]:
+    """The 27 covariance cells of a row: standard deviations, then the upper triangle."""
+    if result.world_covariance is None or result.world_from_cam is None:
+        return [""] * (len(SIGMA_COLUMNS) + len(COVARIANCE_COLUMNS))
+    covariance = _covariance_in_dataset_convention(
+        result.world_from_cam, result.world_covariance, rig
+    )
+    sigmas = np.sqrt(np.maximum(np.diag(covariance), 0.0))
+    upper = [covariance[row, column] for row, column in _UPPER_TRIANGLE]
+    return [f"{value:.9e}" for value in (*sigmas, *upper)]
+
+
+def _covariance_in_dataset_convention(
+    world_from_color: np.ndarray, covariance: np.ndarray, rig: CameraRig | None
+) -> np.ndarray:
+    """The colour camera's pose covariance (ROS convention) as that of the dataset's camera.
+
+    The dataset's camera is fixed to the colour camera (``world_from_color @
+    color_from_depth``): a rotation ``d_theta`` of the colour camera about its world-frame
+    axes turns the lever arm ``p = R color_from_depth.t`` with it, so the dataset camera's
+    centre moves by ``d_c + d_theta x p``; its rotation error is the same.
+    """
+    if rig is None or rig.identity_convention or rig.color_from_depth is None:
+        return covariance
+    lever = world_from_color[:3, :3] @ rig.color_from_depth[:3, 3]
+    jacobian = np.eye(6)
+    jacobian[:3, 3:] = -np.array(
+        [[0.0, -lever[2], lever[1]], [lever[2], 0.0, -lever[0]], [-lever[1], lever[0], 0.0]]
+    )
+    moved = jacobian @ covariance @ jacobian.T
+    return 0.5 * (moved + moved.T)
 
 
 def read_frame_log(path: Path) -> list[LocalizationResult]:
@@ -157,6 +207,7 @@ def _parse_row(raw: dict[str, str | None]) -> LocalizationResult:
         values = np.array([_finite(row[name], name) for name in POSE_COLUMNS])
         pose = pose_from_tum(values)
     return LocalizationResult(
+        world_covariance=_parse_covariance(row),
         frame_index=_integer(row["frame_index"], "frame_index"),
         timestamp_ns=parse_timestamp_ns(row["timestamp"]),
         status=Status(row["status"]),
@@ -182,6 +233,18 @@ def _parse_row(raw: dict[str, str | None]) -> LocalizationResult:
         workers=row["workers"],
         message=row["message"],
     )
+
+
+def _parse_covariance(row: dict[str, str]) -> np.ndarray | None:
+    """The (6, 6) covariance of a row (its upper triangle mirrored), None where the row has
+    none (or the log predates the columns)."""
+    cells = [row.get(name, "") for name in COVARIANCE_COLUMNS]
+    if not any(cells):
+        return None
+    covariance = np.empty((6, 6))
+    for (line, column), name, text in zip(_UPPER_TRIANGLE, COVARIANCE_COLUMNS, cells, strict=True):
+        covariance[line, column] = covariance[column, line] = _finite(text, name)
+    return covariance
 
 
 def _integer(text: str, name: str) -> int:

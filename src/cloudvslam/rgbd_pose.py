@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from cloudvslam.geometry import align_rigid, invert_pose, pose_from_rt
 from cloudvslam.types import Camera
@@ -432,39 +433,70 @@ class _RgbdSystem:
         return None if front < 6 else (normal, gradient)
 
     def _numpy(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        camera, pixel_sigma, huber = self.camera, self.pixel_sigma, self.huber
-        points_cam = self.points @ pose[:3, :3].T + pose[:3, 3]
-        front = points_cam[:, 2] > 1e-3
-        count = int(np.count_nonzero(front))
-        if count < 6:
+        terms = _weighted_rows(
+            self.points,
+            self.keypoints_uv,
+            self.measured,
+            self.depth_scale,
+            self.weights,
+            self.camera,
+            self.pixel_sigma,
+            self.huber,
+            pose,
+        )
+        if terms is None:
             return None
-        x, y, z = points_cam[front].T
-        inverse = 1.0 / z
-        a, b = camera.fx * inverse, camera.fy * inverse
-        c, e = -a * x * inverse, -b * y * inverse
-        keypoints_uv = self.keypoints_uv[front]
-        residual = np.empty((count, 3))  # unscaled: the weights hold both factors of 1 / sigma
-        residual[:, 0] = camera.fx * x * inverse + camera.cx - keypoints_uv[:, 0]
-        residual[:, 1] = camera.fy * y * inverse + camera.cy - keypoints_uv[:, 1]
-        residual[:, 2] = z - self.measured[front]
-        scale_z = self.depth_scale[front]
-        # d point / d (omega, t), then the rows of (u, v) by the chain rule; z is its own.
-        jacobian = np.zeros((count, 3, 6))
-        jacobian[:, :, 3:] = np.eye(3)
-        jacobian[:, 0, 1], jacobian[:, 0, 2] = z, -y
-        jacobian[:, 1, 0], jacobian[:, 1, 2] = -z, x
-        jacobian[:, 2, 0], jacobian[:, 2, 1] = y, -x
-        jacobian[:, 0] = a[:, None] * jacobian[:, 0] + c[:, None] * jacobian[:, 2]
-        jacobian[:, 1] = b[:, None] * jacobian[:, 1] + e[:, None] * jacobian[:, 2]
-        pixel_error = np.hypot(residual[:, 0] / pixel_sigma, residual[:, 1] / pixel_sigma)
-        depth_error = np.abs(residual[:, 2] * scale_z)
-        weight = np.empty((count, 3))
-        weight[:, 0] = _huber_weights(pixel_error, huber) * self.weights[front] / pixel_sigma**2
-        weight[:, 1] = weight[:, 0]
-        weight[:, 2] = _huber_weights(depth_error, huber) * self.weights[front] * scale_z**2
-        rows = jacobian.reshape(-1, 6)
+        rows, weight, residual = terms
         weighted = rows * weight.reshape(-1, 1)
         return weighted.T @ rows, weighted.T @ residual.reshape(-1)
+
+
+def _weighted_rows(
+    points_world: np.ndarray,
+    keypoints_uv: np.ndarray,
+    measured_or_zero: np.ndarray,
+    depth_scale: np.ndarray,
+    weights: np.ndarray,
+    camera: Camera,
+    pixel_sigma: float,
+    huber: float,
+    pose: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The residual rows of ``_RgbdSystem`` at ``pose`` over finite points: Jacobians
+    (3M, 6) of ``(u, v, z)`` with respect to the left perturbation ``(omega, t)``, their
+    weights (M, 3) (Huber weight times row weight over the noise's variance; 0 for a row
+    without depth) and the unscaled residuals (M, 3), M being the points in front of the
+    camera; None when fewer than 6 are."""
+    points_cam = points_world @ pose[:3, :3].T + pose[:3, 3]
+    front = points_cam[:, 2] > 1e-3
+    count = int(np.count_nonzero(front))
+    if count < 6:
+        return None
+    x, y, z = points_cam[front].T
+    inverse = 1.0 / z
+    a, b = camera.fx * inverse, camera.fy * inverse
+    c, e = -a * x * inverse, -b * y * inverse
+    keypoints_uv = keypoints_uv[front]
+    residual = np.empty((count, 3))  # unscaled: the weights hold both factors of 1 / sigma
+    residual[:, 0] = camera.fx * x * inverse + camera.cx - keypoints_uv[:, 0]
+    residual[:, 1] = camera.fy * y * inverse + camera.cy - keypoints_uv[:, 1]
+    residual[:, 2] = z - measured_or_zero[front]
+    scale_z = depth_scale[front]
+    # d point / d (omega, t), then the rows of (u, v) by the chain rule; z is its own.
+    jacobian = np.zeros((count, 3, 6))
+    jacobian[:, :, 3:] = np.eye(3)
+    jacobian[:, 0, 1], jacobian[:, 0, 2] = z, -y
+    jacobian[:, 1, 0], jacobian[:, 1, 2] = -z, x
+    jacobian[:, 2, 0], jacobian[:, 2, 1] = y, -x
+    jacobian[:, 0] = a[:, None] * jacobian[:, 0] + c[:, None] * jacobian[:, 2]
+    jacobian[:, 1] = b[:, None] * jacobian[:, 1] + e[:, None] * jacobian[:, 2]
+    pixel_error = np.hypot(residual[:, 0] / pixel_sigma, residual[:, 1] / pixel_sigma)
+    depth_error = np.abs(residual[:, 2] * scale_z)
+    weight = np.empty((count, 3))
+    weight[:, 0] = _huber_weights(pixel_error, huber) * weights[front] / pixel_sigma**2
+    weight[:, 1] = weight[:, 0]
+    weight[:, 2] = _huber_weights(depth_error, huber) * weights[front] * scale_z**2
+    return jacobian.reshape(-1, 6), weight, residual
 
 
 def _huber_weights(magnitude: np.ndarray, huber: float) -> np.ndarray:
@@ -495,3 +527,167 @@ def _prior_terms(pose: np.ndarray, prior: PosePrior) -> tuple[np.ndarray, np.nda
 def world_from_cam_of(cam_from_world: np.ndarray) -> np.ndarray:
     """``world_from_cam`` of a ``cam_from_world`` pose (for callers that report the former)."""
     return invert_pose(cam_from_world)
+
+
+# The order of a ``world_covariance``: ROS's PoseWithCovariance (x, y, z, then the rotation
+# about the fixed X, Y and Z axes).
+COVARIANCE_AXES = ("x", "y", "z", "rx", "ry", "rz")
+
+
+def pose_covariance(
+    cam_from_world: np.ndarray,
+    points_world: np.ndarray,
+    keypoints_uv: np.ndarray,
+    keypoint_depth_m: np.ndarray,
+    camera: Camera,
+    pixel_sigma: float = 1.0,
+    depth_weight: float = 1.0,
+    huber: float = 2.0,
+    prior: PosePrior | None = None,
+    weights: np.ndarray | None = None,
+) -> np.ndarray | None:
+    """The covariance of a pose ``refine_rgbd`` converged to, from its own normal equations.
+
+    The arguments are those of the last ``refine_rgbd`` call (depth all NaN or
+    ``depth_weight`` 0, a large ``huber``: a plain PnP pose). The estimate solves
+    ``sum_i g_i = 0`` with ``g_i = J_i^T W_i r_i`` the gradient of correspondence i's
+    whitened, Huber-weighted residuals (``u, v`` and depth). Its covariance is the sandwich
+
+        Sigma = A^-1 (sum_i g_i g_i^T + H_prior) A^-1,   A = sum_i J_i^T C_i J_i + H_prior,
+
+    (Huber and White's robust covariance of an M-estimator) where ``C_i`` is the second
+    derivative of the Huber cost in the residuals (the inverse noise variance inside the
+    threshold; beyond it none along the residual, ``huber / |r|`` across it), and
+    ``N / (N - 6)`` corrects for the six fitted parameters. The weights are not calibrated:
+    ``pixel_sigma`` is a nominal 1 px, ``depth_weight`` (3 by default) is a tuning of the
+    depth rows against the reprojection rows rather than a noise ratio, and an ORB keypoint's
+    noise grows with its octave. So the spread is measured by the residuals themselves, point
+    by point, instead of a single a-posteriori variance factor (with calibrated weights and
+    no outliers, ``sum g g^T`` is ``A`` on average and Sigma is the inverse Gauss-Newton
+    matrix ``H^-1``). The prior (a motion model's prediction) is part of the estimate's
+    information; its sigmas are stated, so it enters with its own ``H_prior``.
+
+    Returns:
+        (6, 6) float64 in the ROS convention of ``world_covariance_from_solver`` (world
+        frame, ``world_from_cam``), or None when fewer than 7 points lie in front of the
+        camera or the information is singular.
+    """
+    points_world = np.asarray(points_world, dtype=np.float64)
+    measured = np.asarray(keypoint_depth_m, dtype=np.float64)
+    usable = _finite_rows(points_world)
+    has_depth = usable & np.isfinite(measured) & (depth_weight > 0)
+    measured_or_zero = np.nan_to_num(measured)
+    depth_scale = np.where(has_depth, depth_weight / depth_sigma_m(measured_or_zero), 0.0)
+    row_weights = np.ones(len(points_world)) if weights is None else np.asarray(weights, float)
+    pose = np.asarray(cam_from_world, dtype=np.float64)
+    terms = _weighted_rows(
+        points_world[usable],
+        np.asarray(keypoints_uv, dtype=np.float64)[usable],
+        measured_or_zero[usable],
+        depth_scale[usable],
+        row_weights[usable],
+        camera,
+        pixel_sigma,
+        huber,
+        pose,
+    )
+    if terms is None or len(terms[2]) < 7:
+        return None
+    rows, weight, residual = terms
+    front = (points_world[usable] @ pose[:3, :3].T + pose[:3, 3])[:, 2] > 1e-3
+    bread = _huber_hessian(rows, weight, residual, depth_scale[usable][front], pixel_sigma, huber)
+    prior_information = np.zeros((6, 6)) if prior is None else _prior_terms(pose, prior)[0]
+    solver = _sandwich_covariance(rows, weight, residual, bread, prior_information)
+    return None if solver is None else world_covariance_from_solver(pose, solver)
+
+
+def _huber_hessian(
+    rows: np.ndarray,
+    weight: np.ndarray,
+    residual: np.ndarray,
+    depth_scale: np.ndarray,
+    pixel_sigma: float,
+    huber: float,
+) -> np.ndarray:
+    """(6, 6) Gauss-Newton Hessian of the Huber cost, ``sum_i J_i^T C_i J_i``, from
+    ``_weighted_rows``' terms: inside the threshold ``C`` is the inverse variance (the
+    weight); beyond it the weight already holds ``huber / |r|`` and the cost is flat along
+    the residual, so that direction's term is taken out again."""
+    jacobian = rows.reshape(-1, 3, 6)
+    hessian = (rows * weight.reshape(-1, 1)).T @ rows
+    length = np.hypot(residual[:, 0], residual[:, 1])
+    beyond = length / pixel_sigma > huber
+    if np.any(beyond):
+        along = residual[beyond, :2] / length[beyond, None]  # unit (u, v) direction
+        radial = along[:, 0, None] * jacobian[beyond, 0] + along[:, 1, None] * jacobian[beyond, 1]
+        hessian -= (radial * weight[beyond, 0, None]).T @ radial
+    beyond_depth = np.abs(residual[:, 2] * depth_scale) > huber
+    if np.any(beyond_depth):
+        depth_rows = jacobian[beyond_depth, 2]
+        hessian -= (depth_rows * weight[beyond_depth, 2, None]).T @ depth_rows
+    return hessian
+
+
+def _sandwich_covariance(
+    rows: np.ndarray,
+    weight: np.ndarray,
+    residual: np.ndarray,
+    bread: np.ndarray,
+    prior_information: np.ndarray,
+) -> np.ndarray | None:
+    """(6, 6) covariance of the left perturbation ``(omega, t)`` of ``cam_from_world`` (see
+    ``pose_covariance``); None if the information is singular."""
+    jacobian = rows.reshape(-1, 3, 6)
+    count = len(jacobian)
+    bread = bread + prior_information
+    gradients = (jacobian * (weight * residual)[:, :, None]).sum(axis=1)  # (M, 6)
+    meat = gradients.T @ gradients * (count / (count - 6)) + prior_information
+    if not np.all(np.isfinite(bread)) or np.linalg.cond(bread) > 1e12:
+        return None
+    inverse = np.linalg.inv(bread)
+    covariance = inverse @ meat @ inverse
+    covariance = 0.5 * (covariance + covariance.T)
+    if not np.all(np.isfinite(covariance)) or np.linalg.eigvalsh(covariance).min() <= 0:
+        return None
+    return covariance
+
+
+def world_covariance_from_solver(
+    cam_from_world: np.ndarray, solver_covariance: np.ndarray
+) -> np.ndarray:
+    """A covariance of the solver's parametrisation in ROS's PoseWithCovariance convention.
+
+    The solver perturbs ``cam_from_world`` on the left: ``Exp([omega, t]) cam_from_world``.
+    ROS's convention perturbs ``world_from_cam`` (rotation R, camera centre c, world frame):
+    ``R_true = Exp(d_theta) R``, ``c_true = c + d_c``, order ``(d_c, d_theta)``. Inverting
+    the perturbed pose gives, to first order, ``d_theta = -R omega`` and ``d_c = -R t``.
+
+    Args:
+        cam_from_world: (4, 4) the pose.
+        solver_covariance: (6, 6) covariance of ``(omega, t)``.
+
+    Returns:
+        (6, 6) covariance of ``(d_c, d_theta)``, metres and radians, symmetric.
+    """
+    rotation = cam_from_world[:3, :3].T  # world_from_cam's
+    jacobian = np.zeros((6, 6))
+    jacobian[:3, 3:] = -rotation
+    jacobian[3:, :3] = -rotation
+    covariance = jacobian @ solver_covariance @ jacobian.T
+    return 0.5 * (covariance + covariance.T)
+
+
+def world_pose_error(
+    estimate_world_from_cam: np.ndarray, true_world_from_cam: np.ndarray
+) -> np.ndarray:
+    """The error of an estimate in the convention of ``world_covariance_from_solver``.
+
+    Returns:
+        (6,) ``(d_c, d_theta)`` with ``c_true = c + d_c`` (metres, world frame) and
+        ``R_true = Exp(d_theta) R`` (radians): the vector whose covariance a pose's
+        ``world_covariance`` predicts.
+    """
+    rotation = true_world_from_cam[:3, :3] @ estimate_world_from_cam[:3, :3].T
+    # scipy's logarithm, not cv2.Rodrigues: that returns 0 below 1e-5 rad.
+    turn = Rotation.from_matrix(rotation).as_rotvec()
+    return np.concatenate([true_world_from_cam[:3, 3] - estimate_world_from_cam[:3, 3], turn])

@@ -457,6 +457,10 @@ class LocalizationResult:
     workers: str = ""
     message: str = ""
     descriptor_pairs: int = 0  # matching work, over the frame's tasks (TaskResult.pairs)
+    # (6, 6) float64 covariance of world_from_cam in ROS's PoseWithCovariance convention:
+    # (x, y, z, rx, ry, rz), metres and radians, world frame, R_true = Exp(d_theta) R
+    # (pose.EstimatedPose); None without a 6-DoF pose.
+    world_covariance: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def localized(self) -> bool:
