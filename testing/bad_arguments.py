@@ -22,6 +22,14 @@ BAD_ARGUMENTS = {
         ["localize", "--db", "{db}", "--image-qso", "reliable"],
         "no such option: --image-qso (did you mean --image-qos?)",
     ),
+    "localize-bad-tf-mode": (
+        ["localize", "--db", "{db}", "--tf", "map-odom"],
+        "--tf must be one of auto, odom, base, camera, off; got 'map-odom'",
+    ),
+    "localize-negative-transform-tolerance": (
+        ["localize", "--db", "{db}", "--transform-tolerance", "-1"],
+        "--transform-tolerance must be within 0..60 s, got -1.0",
+    ),
     "play-no-dataset": (["play", "/nonexistent"], "/nonexistent: no such file or folder"),
     "worker-no-database": (["worker", "--id", "0", "--db", "nonexist.db"], "no such database"),
     "record-existing-folder": (["record", "-o", "{folder}"], "record into a new folder"),

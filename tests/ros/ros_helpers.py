@@ -15,7 +15,7 @@ class Collector:
     """Messages of one topic with their arrival times (``time.time()``)."""
 
     def __init__(self, rospy, topic: str, message_type: type, on_message=None) -> None:
-        self.on_message = on_message  # called with the message count, in rospy's thread
+        self.on_message = on_message  # called with the count and the message, in rospy's thread
         self.messages: list = []
         self.arrivals: list[float] = []
         self._condition = threading.Condition()
@@ -29,7 +29,7 @@ class Collector:
             self.arrivals.append(time.time())
             self._condition.notify_all()
         if self.on_message is not None:
-            self.on_message(len(self.messages))
+            self.on_message(len(self.messages), message)
 
     def wait_for(self, predicate, timeout_s: float) -> bool:
         give_up = time.monotonic() + timeout_s

@@ -17,6 +17,7 @@ from cloudvslam.ros.common.localizer import (
     LocalizerNode,
     LocalizerNodeOptions,
 )
+from cloudvslam.ros.common.map_transform import TfOutcome
 from cloudvslam.ros.common.messages import tagged_frame_id
 from cloudvslam.types import Camera, LocalizationResult, Status
 
@@ -45,8 +46,11 @@ class RecordingLinks:
     def __init__(self) -> None:
         self.statuses: list[dict] = []
 
-    def publish_localized(self, world_from_cam, stamp_ns) -> None:
+    def publish_localized(self, world_from_cam, covariance, stamp_ns, camera_frame) -> TfOutcome:
         raise AssertionError("no frame is localized here")
+
+    def publish_unlocalized(self, stamp_ns) -> TfOutcome:
+        return TfOutcome.NONE
 
     def publish_status(self, text: str) -> None:
         self.statuses.append(json.loads(text))

@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 from ros_helpers import ROS_CLI, Collector, wait_for_subscribers
+from testing import robot_tf
 from testing.bad_arguments import BAD_ARGUMENTS, ROS2_ONLY, check_bad_argument
 from testing.frame_counts import assert_every_frame_accounted
 
@@ -29,6 +30,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:notifyAll:DeprecationWarning")
 QUERIES = FrameSelection(500, 700, 4)  # 50 frames, 133 ms apart at rate 1
 COLOR_TOPIC = "/camera/rgb/image_color"
 NODE = "/cloudvslam_localizer"
+PLAYER_CAMERA_FRAME = "openni_rgb_optical_frame"  # the player's default --camera-frame
 
 
 @pytest.fixture(scope="module")
@@ -60,11 +62,15 @@ def reference_rgb(seven_scenes, kitchen_map, tmp_path_factory):
 def localize_over_ros(
     nodes, test_node, seven_scenes, localize_arguments, rate, on_image=None, frames=QUERIES
 ):
-    """Start the localizer node, `rostopic echo` its poses, play the frames; return what came."""
-    from cloudvslam.ros.ros1 import Image, PoseStamped, String
+    """Start the localizer node, `rostopic echo` its poses, play the frames; return what came
+    (statuses, the pose and image collectors, the echo, the poses with covariance)."""
+    from cloudvslam.ros.ros1 import Image, PoseStamped, PoseWithCovarianceStamped, String
 
     statuses = Collector(test_node, f"{NODE}/status", String)
     poses = Collector(test_node, f"{NODE}/pose", PoseStamped)
+    with_covariance = Collector(
+        test_node, f"{NODE}/pose_with_covariance", PoseWithCovarianceStamped
+    )
     images = Collector(test_node, COLOR_TOPIC, Image, on_message=on_image)
     localizer = nodes.start("localize", "localize", *localize_arguments)
     wait_for_subscribers(COLOR_TOPIC, 2, timeout_s=120, process=localizer)
@@ -89,13 +95,14 @@ def localize_over_ros(
     assert localizer.poll() is None, nodes.log(localizer)
     nodes.stop(echo, signal.SIGINT)
     nodes.stop(localizer)
-    for collector in (statuses, poses, images):
+    for collector in (statuses, poses, images, with_covariance):
         collector.close()
     return (
         [json.loads(message.data) for message in statuses.messages],
         poses,
         images,
         nodes.log(echo),
+        with_covariance.messages,
     )
 
 
@@ -158,10 +165,21 @@ def latencies_ms(poses, images) -> np.ndarray:
 def test_play_into_localize_gives_the_poses_of_cloudvslam_localize(
     nodes, test_node, seven_scenes, kitchen_map, reference
 ):
-    statuses, poses, images, echo_text = localize_over_ros(
+    statuses, poses, images, echo_text, with_covariance = localize_over_ros(
         nodes, test_node, seven_scenes, ["--db", str(kitchen_map)], rate=0.5
     )
     assert_matches_reference(statuses, poses, echo_text, reference)
+    # ~pose_with_covariance (latched, as amcl_pose): every localized frame's, as offline.
+    localized = {stamp: result for stamp, result in reference.items() if result.localized}
+    assert sorted(message.header.stamp.to_nsec() for message in with_covariance) == sorted(
+        localized
+    )
+    for message in with_covariance:
+        want = localized[message.header.stamp.to_nsec()]
+        assert message.header.frame_id == "map"
+        np.testing.assert_allclose(
+            np.reshape(message.pose.covariance, (6, 6)), want.world_covariance, rtol=1e-9
+        )
     latency = latencies_ms(poses, images)
     print(
         f"inline: publish -> pose received p50 {np.median(latency):.1f} ms, "
@@ -229,7 +247,7 @@ def test_ros_backend_with_three_worker_nodes_gives_the_same_results(
     nodes, test_node, seven_scenes, kitchen_map, reference
 ):
     workers = start_workers(nodes, kitchen_map)
-    statuses, poses, images, echo_text = localize_over_ros(
+    statuses, poses, images, echo_text, _ = localize_over_ros(
         nodes,
         test_node,
         seven_scenes,
@@ -255,7 +273,7 @@ def test_a_worker_that_hangs_then_dies_costs_no_frame(
     workers = start_workers(nodes, kitchen_map)
     events = {}
 
-    def fail_midway(images_seen: int) -> None:
+    def fail_midway(images_seen: int, image) -> None:
         # Frames come every 0.53 s and a silent worker is dead after 0.8 s: the round after
         # worker 0 hangs still gives it a part (the first part goes to the lowest id), which
         # is re-sent when its heartbeats stop. The stall is shorter than two frame periods,
@@ -268,7 +286,7 @@ def test_a_worker_that_hangs_then_dies_costs_no_frame(
             workers[0].send_signal(signal.SIGKILL)
             events["killed"] = images_seen
 
-    statuses, poses, _, echo_text = localize_over_ros(
+    statuses, poses, _, echo_text, _ = localize_over_ros(
         nodes,
         test_node,
         seven_scenes,
@@ -324,3 +342,64 @@ def test_every_frame_played_at_camera_rate_is_accounted_for(
     reported = [json.loads(message.data) for message in statuses.messages]
     counts = assert_every_frame_accounted(nodes.log(localizer), reported, played=150)
     assert counts.malformed == 0
+
+
+def test_map_to_odom_on_tf_composes_to_the_published_pose(
+    nodes, test_node, seven_scenes, kitchen_map
+):
+    """REP 105: with the robot's odometry on TF (published here at every image's stamp, made
+    from the ground truth with a known drift) and the camera's mounting on /tf_static, the
+    localizer publishes map -> odom, post-dated by the transform tolerance; a listener
+    composing map -> odom -> base_link -> camera gets the published pose, and map -> odom is the
+    drift the test put in."""
+    from cloudvslam.ros.common.messages import fill_transform, pose_of, transform_of
+    from cloudvslam.ros.ros1 import TFMessage, TransformStamped
+
+    frames = FrameSelection(500, 600, 4)
+    dataset = open_dataset(seven_scenes)
+    truth = {
+        dataset.timestamp_ns(index): dataset.rig.color_pose(dataset.ground_truth(index))
+        for index in frames.indices(len(dataset))
+    }
+    odometry = {stamp: robot_tf.odometry_at(pose) for stamp, pose in truth.items()}
+    tf = test_node.Publisher("/tf", TFMessage, queue_size=100)
+    mount = test_node.Publisher("/tf_static", TFMessage, queue_size=1, latch=True)
+
+    def transform(parent: str, child: str, stamp_ns: int, parent_from_child) -> TFMessage:
+        message = TransformStamped()
+        message.header.frame_id, message.child_frame_id = parent, child
+        message.header.stamp = test_node.Time(0, stamp_ns)
+        fill_transform(message.transform, parent_from_child)
+        return TFMessage(transforms=[message])
+
+    mount.publish(transform(robot_tf.BASE_FRAME, PLAYER_CAMERA_FRAME, 0, robot_tf.BASE_FROM_CAMERA))
+    heard = Collector(test_node, "/tf", TFMessage)
+
+    def odometry_of(count: int, image) -> None:
+        stamp = image.header.stamp.to_nsec()
+        tf.publish(transform(robot_tf.ODOM_FRAME, robot_tf.BASE_FRAME, stamp, odometry[stamp]))
+
+    statuses, poses, _, _, _ = localize_over_ros(
+        nodes,
+        test_node,
+        seven_scenes,
+        ["--db", str(kitchen_map), "--tf", "odom", "--transform-tolerance", "0.25"],
+        rate=0.5,
+        on_image=odometry_of,
+        frames=frames,
+    )
+    heard.close()
+    corrections = {
+        entry.header.stamp.to_nsec(): transform_of(entry.transform)
+        for message in heard.messages
+        for entry in message.transforms
+        if (entry.header.frame_id, entry.child_frame_id) == ("map", "odom")
+    }
+    published = {
+        message.header.stamp.to_nsec(): pose_of(message.pose) for message in poses.messages
+    }
+    assert {status["tf"] for status in statuses if status["status"] == "ok"} == {"published"}
+    errors = robot_tf.assert_map_to_odom_composes(corrections, published, odometry, 250_000_000)
+    assert len(published) >= 0.8 * len(truth)
+    print(f"map -> odom against the true drift: median {np.median(errors) * 100:.1f} cm")
+    assert np.median(errors) < 0.10

@@ -14,11 +14,12 @@ import time
 import numpy as np
 import pytest
 from ros2_helpers import read_records
+from testing import robot_tf
 from testing.frame_counts import assert_every_frame_accounted
 
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.datasets import FrameSelection, open_dataset
-from cloudvslam.geometry import quat_xyzw_from_rotation
+from cloudvslam.geometry import pose_from_rt, quat_xyzw_from_rotation, rotation_from_quat_xyzw
 from cloudvslam.pipeline import localize_dataset
 from cloudvslam.types import Status
 
@@ -105,6 +106,21 @@ def assert_matches_reference(records, reference):
     assert len(localized) > 0.8 * len(reference)
     poses = {record["stamp_ns"]: record for record in records if record["kind"] == "pose"}
     assert sorted(poses) == sorted(localized)
+    # The pose with its covariance (reliable, transient local, depth 1: the newest is kept,
+    # so a slow reader may miss one), as `cloudvslam localize` computed it.
+    with_covariance = {
+        record["stamp_ns"]: record for record in records if record["kind"] == "pose_covariance"
+    }
+    assert len(with_covariance) >= 0.9 * len(localized) and set(with_covariance) <= set(localized)
+    for stamp, record in with_covariance.items():
+        assert record["frame_id"] == "map"
+        np.testing.assert_allclose(record["position"], localized[stamp].world_from_cam[:3, 3])
+        np.testing.assert_allclose(
+            np.reshape(record["covariance"], (6, 6)),
+            localized[stamp].world_covariance,
+            rtol=1e-9,
+            atol=1e-15,
+        )
     for stamp, record in poses.items():
         want = localized[stamp].world_from_cam
         assert record["frame_id"] == "map"
@@ -318,3 +334,155 @@ def test_relocalize_and_initialpose_steer_the_next_frames_search(
     assert "ignoring an initial pose in frame 'odom': the map frame is 'map'" in log
     everything = statuses_of(read_records(records_path))
     assert sum(status["stage"] == "neighbourhood" for status in everything) >= 0.7 * len(everything)
+
+
+def test_every_setting_is_a_declared_read_only_parameter_with_a_description(
+    nodes, tmp_path, seven_scenes_db
+):
+    """`ros2 param describe` of the localizer: each setting is declared with its type, its
+    description (the option's help) and its effective value, whether it came from a flag, the
+    parameters file or the default; a setting is read once, so each is read-only."""
+    params = tmp_path / "params.yaml"
+    params.write_text(
+        "cloudvslam_localizer:\n  ros__parameters:\n    deadline_ms: 250.0\n    tf: base\n"
+    )
+    localizer = nodes.start(
+        "localize",
+        *("localize", "--db", str(seven_scenes_db), "--path-length", "77"),
+        *("--ros-args", "--params-file", str(params)),
+    )
+    nodes.wait_for_line(localizer, "ready: ", timeout_s=180)
+    described = nodes.start("parameters", "parameters", "-", probe=True)
+    assert described.wait(timeout=60) == 0, nodes.log(described)
+    nodes.stop(localizer)
+    records = {
+        record["name"]: record
+        for record in map(json.loads, nodes.log(described).splitlines())
+        if record["name"] not in ("use_sim_time", "start_type_description_service")
+    }
+    double, integer, string = 3, 2, 4  # rcl_interfaces/ParameterType
+    assert (records["deadline_ms"]["type"], records["deadline_ms"]["value"]) == (double, 250.0)
+    assert (records["path_length"]["type"], records["path_length"]["value"]) == (integer, 77)
+    assert (records["tf"]["type"], records["tf"]["value"]) == (string, "base")
+    assert records["map_frame"]["value"] == "map"
+    assert records["db"]["value"] == str(seven_scenes_db)
+    assert "post-dated" in records["transform_tolerance"]["description"]
+    for name in ("image_topic", "depth_slop_ms", "backend", "pose", "workers"):
+        assert name in records, sorted(records)
+    undescribed = [name for name, record in records.items() if not record["description"]]
+    assert undescribed == []
+    assert all(record["read_only"] for record in records.values())
+
+
+def test_map_to_odom_on_tf_composes_to_the_published_pose(
+    nodes, tmp_path, seven_scenes, seven_scenes_db
+):
+    """REP 105 over rclpy (tf2_msgs built from its definition by the setup): a probe plays the
+    robot, its odometry at every image's stamp (the ground truth with a known drift) and the
+    camera's mounting on /tf_static; the localizer publishes map -> odom, post-dated by the
+    tolerance. Composed in the test, map -> odom -> base_link -> camera equals the published
+    pose, and map -> odom the drift put in."""
+    frames = FrameSelection(500, 600, 4)
+    dataset = open_dataset(seven_scenes)
+    odometry = {
+        dataset.timestamp_ns(index): robot_tf.odometry_at(
+            dataset.rig.color_pose(dataset.ground_truth(index))
+        )
+        for index in frames.indices(len(dataset))
+    }
+    robot_path, heard_path = tmp_path / "robot.json", tmp_path / "tf.jsonl"
+    robot_path.write_text(
+        json.dumps(
+            {
+                "camera": "openni_rgb_optical_frame",  # the player's default --camera-frame
+                "mount": robot_tf.BASE_FROM_CAMERA.tolist(),
+                "odometry": {str(stamp): pose.tolist() for stamp, pose in odometry.items()},
+            }
+        )
+    )
+    robot = nodes.start("robot", "robot", str(robot_path), str(heard_path), probe=True)
+    nodes.wait_for_line(robot, "listening")
+    records_path, localizer = start_listened_localizer(
+        nodes,
+        tmp_path,
+        *("--db", str(seven_scenes_db), "--tf", "odom", "--transform-tolerance", "0.25"),
+    )
+    player = nodes.start(
+        "play",
+        *("play", str(seven_scenes), "--frames", str(frames), "--rate", "0.5"),
+        *("--wait-subscribers", "2"),
+    )
+    assert player.wait(timeout=120) == 0, nodes.log(player)
+    expected = len(odometry)
+    give_up = time.monotonic() + 60
+    while len(statuses_of(read_records(records_path))) < expected:
+        assert time.monotonic() < give_up, nodes.log(localizer)
+        time.sleep(0.05)
+    time.sleep(0.5)  # the last transform may trail its status
+    nodes.stop(localizer)
+    records = read_records(records_path)
+    statuses = statuses_of(records)
+    assert {status["tf"] for status in statuses if status["status"] == "ok"} == {"published"}
+    corrections = {
+        record["stamp_ns"]: np.array(record["matrix"]) for record in read_records(heard_path)
+    }
+    published = {
+        record["stamp_ns"]: pose_from_rt(
+            rotation_from_quat_xyzw(np.array(record["orientation"])),
+            np.array(record["position"]),
+        )
+        for record in records
+        if record["kind"] == "pose"
+    }
+    assert len(published) >= 0.8 * expected
+    errors = robot_tf.assert_map_to_odom_composes(corrections, published, odometry, 250_000_000)
+    print(f"map -> odom against the true drift: median {np.median(errors) * 100:.1f} cm")
+    assert np.median(errors) < 0.10
+
+
+def test_the_lifecycle_localizer_follows_its_transitions(
+    nodes, tmp_path, seven_scenes, seven_scenes_db
+):
+    """`--lifecycle`, as Nav2's lifecycle manager drives it: unconfigured at start (nothing
+    loaded, nothing published); configure loads the map; activate subscribes and frames are
+    localized; deactivate stops them while the player still plays; cleanup frees the map;
+    shutdown ends the process, with exit code 0."""
+
+    def transition(name: str) -> str:
+        probe = nodes.start(f"lifecycle-{name}", "lifecycle", name, probe=True)
+        assert probe.wait(timeout=120) == 0, nodes.log(probe)
+        log = nodes.log(probe)
+        assert name == "get" or "changed success=True" in log, log
+        return log.strip().splitlines()[-1]
+
+    records_path = tmp_path / "probe.jsonl"
+    listener = nodes.start("probe", "listen", str(records_path), probe=True)
+    nodes.wait_for_line(listener, "listening")
+    localizer = nodes.start("localize", "localize", "--db", str(seven_scenes_db), "--lifecycle")
+    nodes.wait_for_line(localizer, "unconfigured: waiting", timeout_s=60)
+    assert transition("get") == "state unconfigured"
+    assert transition("configure") == "state inactive"
+    assert "configured: map" in nodes.log(localizer)
+    nodes.wait_for_line(listener, "matched")
+    player = nodes.start(
+        "play", *("play", str(seven_scenes), "--frames", "500:1000:2", "--rate", "0.5")
+    )
+    time.sleep(2.0)
+    assert statuses_of(read_records(records_path)) == []  # inactive: not subscribed
+    assert transition("activate") == "state active"
+
+    def statuses_after(seconds: float) -> int:
+        time.sleep(seconds)
+        return len(statuses_of(read_records(records_path)))
+
+    assert statuses_after(3.0) >= 5, nodes.log(localizer)
+    assert transition("deactivate") == "state inactive"
+    settled = statuses_after(0.5)
+    assert statuses_after(2.0) == settled  # the player plays on; nothing is localized
+    assert player.poll() is None, "the player ended before the deactivation was checked"
+    assert transition("cleanup") == "state unconfigured"
+    assert "unconfigured: backend stopped, map freed" in nodes.log(localizer)
+    assert transition("shutdown") == "state finalized"
+    assert localizer.wait(timeout=30) == 0, nodes.log(localizer)
+    localized = [status for status in statuses_of(read_records(records_path))]
+    assert sum(status["status"] == "ok" for status in localized) >= 0.8 * len(localized)

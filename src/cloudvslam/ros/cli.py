@@ -15,6 +15,7 @@ from typing import Annotated
 
 import typer
 
+from cloudvslam.errors import ConfigError
 from cloudvslam.ros.common.commands import (
     register_commands,
     ros_app,
@@ -35,8 +36,14 @@ class Ros1Front:
 
     name = "ros"
 
-    def start_settings(self, node_name: str, arguments: list[str], anonymous: bool = False):
+    def start_settings(
+        self, node_name: str, arguments: list[str], anonymous: bool = False, lifecycle: bool = False
+    ):
         """This process's rospy node; its parameters, for the settings."""
+        if lifecycle:
+            raise ConfigError(
+                "--lifecycle is for `cloudvslam ros2 localize`: ROS 1 has no managed nodes"
+            )
         from cloudvslam.ros.common.settings import EffectiveSettings
         from cloudvslam.ros.node import NodeParameters, init_node, remapping_arguments
 
@@ -53,9 +60,7 @@ class Ros1Front:
         from cloudvslam.ros.localizer_node import Ros1LocalizerLinks
 
         links = Ros1LocalizerLinks(options)
-        node = node_factory(links)
-        links.subscribe(node)
-        return node, links
+        return node_factory(links), links
 
     def search_transport(self, task_settings, fingerprint, workers, namespace, heartbeat, startup):
         from cloudvslam.ros.backend import RosTransport

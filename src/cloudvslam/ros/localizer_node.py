@@ -4,10 +4,12 @@ ROS 2) over rospy.
 The image subscription has queue size 1 and a large ``buff_size``, so rospy never hands over a
 stale frame. Published (``~`` is the node's private namespace): ``~pose``
 geometry_msgs/PoseStamped (frame ``map_frame``, the image's stamp) per localized frame;
-``~path`` nav_msgs/Path of them; ``~status`` std_msgs/String, one JSON object per frame
-(``STATUS_FIELDS``); ``/tf`` ``map_frame -> camera_frame`` if asked. With the RGB-D pose it
-also subscribes to the depth topic (queue size 2); ``/initialpose`` (PoseWithCovarianceStamped
-in the map frame) sets the next frame's search prior.
+``~pose_with_covariance`` (PoseWithCovarianceStamped, latched, like amcl_pose); ``~path``
+nav_msgs/Path of them; ``~status`` std_msgs/String, one JSON object per frame
+(``STATUS_FIELDS``); ``/tf`` as ``ros.common.map_transform`` says (map -> odom, with the
+robot's odometry heard on ``/tf``). With the RGB-D pose it also subscribes to the depth topic
+(queue size 2); ``/initialpose`` (PoseWithCovarianceStamped in the map frame) sets the next
+frame's search prior.
 """
 
 from __future__ import annotations
@@ -21,8 +23,14 @@ from cloudvslam.ros.common.localizer import (
     LocalizerNodeOptions,
     PublishingLocalizerLinks,
 )
+from cloudvslam.ros.common.map_transform import TfMode
 from cloudvslam.ros.common.messages import position_of
-from cloudvslam.ros.messages import nanoseconds, pose_stamped, transform_message
+from cloudvslam.ros.messages import (
+    nanoseconds,
+    pose_stamped,
+    pose_with_covariance,
+    transform_message,
+)
 from cloudvslam.ros.ros1 import (
     CameraInfo,
     CompressedImage,
@@ -42,8 +50,10 @@ __all__ = ["STATUS_FIELDS", "LocalizerNodeOptions", "Ros1LocalizerLinks", "start
 
 class Ros1LocalizerLinks(PublishingLocalizerLinks):
     pose_message = staticmethod(pose_stamped)
+    pose_covariance_message = staticmethod(pose_with_covariance)
     transform_message = staticmethod(transform_message)
     string_message = String
+    stamp_ns_of = staticmethod(nanoseconds)
 
     """Publishers and subscriptions of the ROS 1 localizer node."""
 
@@ -52,10 +62,13 @@ class Ros1LocalizerLinks(PublishingLocalizerLinks):
         self.path = PathMessage()
         self.path.header.frame_id = options.map_frame
         self.pose_publisher = rospy.Publisher("~pose", PoseStamped, queue_size=10)
+        self.pose_covariance_publisher = rospy.Publisher(
+            "~pose_with_covariance", PoseWithCovarianceStamped, queue_size=1, latch=True
+        )
         self.path_publisher = rospy.Publisher("~path", PathMessage, queue_size=2)
         self.status_publisher = rospy.Publisher("~status", String, queue_size=100)
         self.tf_publisher = (
-            rospy.Publisher("/tf", TFMessage, queue_size=10) if options.publish_tf else None
+            None if options.tf is TfMode.OFF else rospy.Publisher("/tf", TFMessage, queue_size=10)
         )
         self.subscribers: list = []
 
@@ -63,6 +76,7 @@ class Ros1LocalizerLinks(PublishingLocalizerLinks):
     def topics(self) -> dict[str, str]:
         return {
             "pose": self.pose_publisher.resolved_name,
+            "pose_with_covariance": self.pose_covariance_publisher.resolved_name,
             "path": self.path_publisher.resolved_name,
             "status": self.status_publisher.resolved_name,
         }
@@ -108,6 +122,17 @@ class Ros1LocalizerLinks(PublishingLocalizerLinks):
                 queue_size=1,
             )
         )
+        if self.start_transforms():
+            # tf2's topics: /tf, and /tf_static latched (a late subscriber hears the mounting).
+            for topic, static in (("/tf", False), ("/tf_static", True)):
+                self.subscribers.append(
+                    rospy.Subscriber(
+                        topic,
+                        TFMessage,
+                        lambda message, static=static: self.hear_transforms(message, static),
+                        queue_size=100,
+                    )
+                )
         if options.depth:
             self.subscribers.append(
                 rospy.Subscriber(

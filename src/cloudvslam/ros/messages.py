@@ -14,6 +14,7 @@ import numpy as np
 from cloudvslam.images import fill_compressed_message, fill_image_message
 from cloudvslam.ros.common.messages import (
     camera_info_matrices,
+    covariance_row_major,
     fill_pose,
     fill_transform,
 )
@@ -23,6 +24,7 @@ from cloudvslam.ros.ros1 import (
     CompressedImage,
     Image,
     PoseStamped,
+    PoseWithCovarianceStamped,
     TFMessage,
     TransformStamped,
     genpy,
@@ -52,6 +54,19 @@ def pose_stamped(world_from_cam: np.ndarray, timestamp_ns: int, frame_id: str) -
 def pose_of(message: PoseStamped) -> np.ndarray:
     """The (4, 4) pose of a PoseStamped."""
     return _pose_of(message.pose)
+
+
+def pose_with_covariance(
+    world_from_cam: np.ndarray, world_covariance: np.ndarray, timestamp_ns: int, frame_id: str
+) -> PoseWithCovarianceStamped:
+    """A pose and its (6, 6) covariance (``pose.EstimatedPose``'s convention, ROS's) as a
+    PoseWithCovarianceStamped in ``frame_id``."""
+    message = PoseWithCovarianceStamped()
+    message.header.stamp = ros_time(timestamp_ns)
+    message.header.frame_id = frame_id
+    fill_pose(message.pose.pose, world_from_cam)
+    message.pose.covariance = covariance_row_major(world_covariance)
+    return message
 
 
 def transform_message(

@@ -120,6 +120,9 @@ class NodeParameters:
             if name.startswith(prefix) and "/" not in name[len(prefix) :]
         ]
 
+    def declare(self, name: str, value: Any, description: str) -> None:
+        """ROS 1 parameters are not declared."""
+
 
 def shutdown(reason: str) -> None:
     rospy.signal_shutdown(reason)

@@ -41,8 +41,11 @@ class Ros2Front:
     def __init__(self) -> None:
         self.node: Node | None = None
 
-    def start_settings(self, node_name: str, arguments: list[str], anonymous: bool = False):
-        """This process's rclpy and its main node; the node's parameters, for the settings."""
+    def start_settings(
+        self, node_name: str, arguments: list[str], anonymous: bool = False, lifecycle: bool = False
+    ):
+        """This process's rclpy and its main node (a managed one with ``lifecycle``); the
+        node's parameters, for the settings."""
         import os
 
         from cloudvslam.ros.common.settings import EffectiveSettings
@@ -51,7 +54,7 @@ class Ros2Front:
         if anonymous:
             node_name = f"{node_name}_{os.getpid()}"
         started = runtime(ros_arguments(arguments))
-        self.node = started.node(node_name, main=True)
+        self.node = started.node(node_name, main=True, lifecycle=lifecycle)
         stop_on_sigterm(self)
         say(
             f"ROS 2 node {self.node.get_fully_qualified_name()}: ROS_DOMAIN_ID="
@@ -68,9 +71,7 @@ class Ros2Front:
         from cloudvslam.ros2.localizer_node import Ros2LocalizerLinks
 
         links = Ros2LocalizerLinks(self.node, options)
-        node = node_factory(links)
-        links.subscribe(node)
-        return node, links
+        return node_factory(links), links
 
     def search_transport(self, task_settings, fingerprint, workers, namespace, heartbeat, startup):
         from cloudvslam.ros2.backend import Ros2Transport
@@ -88,6 +89,15 @@ class Ros2Front:
         if self.node is None:
             raise CloudVslamError("the ROS 2 monitor needs the node of start_settings")
         return start_monitor(self.node, image_topic, status_topic), lambda: None
+
+    def manage(self, steps) -> None:
+        """Drive ``steps`` (``ros.common.run.ManagedSteps``) by the lifecycle node's
+        transitions."""
+        from cloudvslam.ros2.lifecycle import manage
+
+        if self.node is None:
+            raise CloudVslamError("a managed localizer needs the lifecycle node of start_settings")
+        manage(self.node, steps)  # refuses a node that is not a lifecycle one
 
     def published_topics(self, links) -> dict[str, str]:
         return links.topics

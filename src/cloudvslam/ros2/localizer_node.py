@@ -4,10 +4,12 @@ ROS 1) over rclpy.
 Subscribes to the images with the sensor-data QoS (best effort, newest only; ``--image-qos
 reliable`` for a reliable subscription), with the RGB-D pose to the depth images (the same
 QoS), and to the camera info (best effort). Publishes
-``~/pose`` (PoseStamped, reliable), ``~/path`` (nav_msgs/Path, reliable, transient local),
-``~/status`` (std_msgs/String JSON, reliable) and, with ``--tf`` and a ROS 2 ``tf2_msgs``,
-``/tf``. Subscribes to ``/initialpose`` (PoseWithCovarianceStamped in the map frame: the next
-frame searches around its position) and offers ``~/relocalize`` (std_srvs/Trigger: the next
+``~/pose`` (PoseStamped, reliable), ``~/pose_with_covariance`` (PoseWithCovarianceStamped,
+reliable, transient local, depth 1, like Nav2's ``amcl_pose``), ``~/path`` (nav_msgs/Path,
+reliable, transient local), ``~/status`` (std_msgs/String JSON, reliable) and ``/tf`` (map ->
+odom once the robot's odometry is heard on ``/tf``: ``ros.common.map_transform``).
+Subscribes to ``/initialpose`` (PoseWithCovarianceStamped in the map frame: the next frame
+searches around its position) and offers ``~/relocalize`` (std_srvs/Trigger: the next
 frame searches the whole database). Publishes ``/diagnostics`` (diagnostic_msgs, once a
 second: image rate, drops, latency, live workers, the map's name). Images lost before the node
 are counted as ``ros.common.localizer`` says (DDS's message-lost event, where the middleware
@@ -25,12 +27,14 @@ from cloudvslam.ros.common.localizer import (
     LocalizerNodeOptions,
     PublishingLocalizerLinks,
 )
+from cloudvslam.ros.common.map_transform import TfMode
 from cloudvslam.ros.common.messages import position_of
-from cloudvslam.ros2.messages import pose_stamped, transform_message
+from cloudvslam.ros2.messages import pose_stamped, pose_with_covariance, transform_message
 from cloudvslam.ros2.node import (
     LATCHED_QOS,
     RELIABLE_QOS,
     SENSOR_QOS,
+    TF_STATIC_QOS,
     image_subscription_qos,
     nanoseconds,
 )
@@ -55,30 +59,40 @@ logger = logging.getLogger(__name__)
 DIAGNOSTICS_PERIOD_S = 1.0
 
 TF_MISSING = (
-    "--tf needs a ROS 2 tf2_msgs, which has no wheel: install ROS 2's tf2_msgs (docs/ros2.md)"
+    "--tf {mode} needs a ROS 2 tf2_msgs: scripts/setup_ros2.sh builds it from its message "
+    "definition (docs/ros2.md)"
 )
 
 
 class Ros2LocalizerLinks(PublishingLocalizerLinks):
     pose_message = staticmethod(pose_stamped)
+    pose_covariance_message = staticmethod(pose_with_covariance)
     transform_message = staticmethod(transform_message)
     string_message = String
+    stamp_ns_of = staticmethod(nanoseconds)
 
     """Publishers and subscriptions of the ROS 2 localizer node."""
 
     def __init__(self, node: Node, options: LocalizerNodeOptions) -> None:
         self.node = node
         self.options = options
-        if options.publish_tf and TFMessage is None:
-            raise ConfigError(TF_MISSING)
+        if TFMessage is None and options.tf not in (TfMode.OFF, TfMode.AUTO):
+            raise ConfigError(TF_MISSING.format(mode=options.tf.value))
+        if TFMessage is None and options.tf is TfMode.AUTO:
+            logger.info("no tf2_msgs: TF is neither heard nor published")
         self.path = PathMessage()
         self.path.header.frame_id = options.map_frame
         self.pose_publisher = node.create_publisher(PoseStamped, "~/pose", RELIABLE_QOS)
+        self.pose_covariance_publisher = node.create_publisher(
+            PoseWithCovarianceStamped, "~/pose_with_covariance", LATCHED_QOS
+        )
         path_qos = LATCHED_QOS
         self.path_publisher = node.create_publisher(PathMessage, "~/path", path_qos)
         self.status_publisher = node.create_publisher(String, "~/status", RELIABLE_QOS)
         self.tf_publisher = (
-            node.create_publisher(TFMessage, "/tf", RELIABLE_QOS) if options.publish_tf else None
+            node.create_publisher(TFMessage, "/tf", RELIABLE_QOS)
+            if TFMessage is not None and options.tf is not TfMode.OFF
+            else None
         )
         self.subscriptions: list = []
         self.services: list = []
@@ -88,6 +102,7 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
     def topics(self) -> dict[str, str]:
         return {
             "pose": self.pose_publisher.topic_name,
+            "pose_with_covariance": self.pose_covariance_publisher.topic_name,
             "path": self.path_publisher.topic_name,
             "status": self.status_publisher.topic_name,
         }
@@ -138,6 +153,7 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
             )
         )
         self._offer_relocalize(localizer)
+        self._hear_tf()
         self._report_diagnostics(localizer)
         if options.depth:
             self.subscriptions.append(
@@ -146,6 +162,23 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
                     options.depth_topic,
                     lambda message: localizer.on_depth(message, nanoseconds(message.header.stamp)),
                     image_qos,
+                )
+            )
+
+    def _hear_tf(self) -> None:
+        """``/tf`` and ``/tf_static`` into the TF buffer (odometry, the camera's mounting)."""
+        if not self.start_transforms():
+            return
+        for topic, qos, static in (
+            ("/tf", RELIABLE_QOS, False),
+            ("/tf_static", TF_STATIC_QOS, True),
+        ):
+            self.subscriptions.append(
+                self.node.create_subscription(
+                    TFMessage,
+                    topic,
+                    lambda message, static=static: self.hear_transforms(message, static),
+                    qos,
                 )
             )
 

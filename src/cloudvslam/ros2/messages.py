@@ -15,13 +15,19 @@ from types import SimpleNamespace
 import numpy as np
 
 from cloudvslam.images import fill_compressed_message, fill_image_message
-from cloudvslam.ros.common.messages import camera_info_matrices, fill_pose, fill_transform
+from cloudvslam.ros.common.messages import (
+    camera_info_matrices,
+    covariance_row_major,
+    fill_pose,
+    fill_transform,
+)
 from cloudvslam.ros2.node import ros_time
 from cloudvslam.ros2.rclpy_imports import (
     CameraInfo,
     CompressedImage,
     Image,
     PoseStamped,
+    PoseWithCovarianceStamped,
     TFMessage,
     TransformStamped,
 )
@@ -33,6 +39,19 @@ def pose_stamped(world_from_cam: np.ndarray, timestamp_ns: int, frame_id: str) -
     message.header.stamp = ros_time(timestamp_ns)
     message.header.frame_id = frame_id
     fill_pose(message.pose, world_from_cam)
+    return message
+
+
+def pose_with_covariance(
+    world_from_cam: np.ndarray, world_covariance: np.ndarray, timestamp_ns: int, frame_id: str
+) -> PoseWithCovarianceStamped:
+    """A pose and its (6, 6) covariance (``pose.EstimatedPose``'s convention, ROS's) as a
+    PoseWithCovarianceStamped in ``frame_id``."""
+    message = PoseWithCovarianceStamped()
+    message.header.stamp = ros_time(timestamp_ns)
+    message.header.frame_id = frame_id
+    fill_pose(message.pose.pose, world_from_cam)
+    message.pose.covariance = covariance_row_major(world_covariance)
     return message
 
 

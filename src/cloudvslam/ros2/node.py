@@ -27,6 +27,7 @@ import logging
 import os
 import threading
 from collections.abc import MutableMapping
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,7 @@ from cloudvslam.ros2.rclpy_imports import (
     DurabilityPolicy,
     EventsExecutor,
     HistoryPolicy,
+    LifecycleNode,
     MultiThreadedExecutor,
     Node,
     QoSProfile,
@@ -73,6 +75,13 @@ RELIABLE_QOS = QoSProfile(
 LATCHED_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+# tf2's static listener: reliable, transient local (a late subscriber hears the mounting).
+TF_STATIC_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
@@ -242,10 +251,12 @@ class Runtime:
             if not self._stopped.is_set():
                 logger.warning("the ROS 2 executor stopped: %s", error)
 
-    def node(self, name: str, main: bool = False) -> Node:
+    def node(self, name: str, main: bool = False, lifecycle: bool = False) -> Node:
         """A node spun by the executor. The ``main`` node takes the command line's remappings
-        and parameters (``--ros-args``); others (the search master) only their own name."""
-        created = Node(
+        and parameters (``--ros-args``); others (the search master) only their own name. A
+        ``lifecycle`` node is a managed one (``rclpy.lifecycle``: its state services)."""
+        kind: type[Node] = LifecycleNode if lifecycle else Node
+        created = kind(
             name,
             use_global_arguments=main,
             automatically_declare_parameters_from_overrides=main,
@@ -325,3 +336,31 @@ class NodeParameters:
         # The parameters every rclpy node declares are not ours.
         listed = self.node.list_parameters([], 0).names
         return [name for name in listed if name not in ROS2_NODE_PARAMETERS]
+
+    def declare(self, name: str, value: Any, description: str) -> None:
+        """Declare the setting read-only with its effective value, type and description
+        (``ros2 param describe``); a parameter the command line gave (declared from the
+        overrides) is declared again, with its descriptor. The node reads its settings once, at
+        start: ``ros2 param set`` is refused rather than silently ignored."""
+        from rcl_interfaces.msg import ParameterDescriptor
+        from rclpy.parameter import Parameter
+
+        value = declared_value(value)
+        descriptor = ParameterDescriptor(
+            description=description,
+            type=int(Parameter.Type.from_parameter_value(value)) if value is not None else 0,
+            read_only=True,
+            dynamic_typing=value is None,
+        )
+        if self.node.has_parameter(name):
+            self.node.undeclare_parameter(name)
+        self.node.declare_parameter(name, value, descriptor)
+
+
+def declared_value(value: Any) -> Any:
+    """A setting's value as a ROS 2 parameter takes it: enums, paths and the like as strings."""
+    if isinstance(value, Enum):
+        return str(value.value)
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return str(value)

@@ -38,6 +38,8 @@ try:
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
     from nav_msgs.msg import Path as PathMessage
     from rclpy.executors import Executor, MultiThreadedExecutor
+    from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+    from rclpy.lifecycle.managed_entity import ManagedEntity
     from rclpy.node import Node
     from rclpy.qos import (
         DurabilityPolicy,
@@ -87,6 +89,9 @@ __all__ = [
     "HistoryPolicy",
     "Image",
     "KeyValue",
+    "LifecycleNode",
+    "LifecycleState",
+    "ManagedEntity",
     "MultiThreadedExecutor",
     "Node",
     "PathMessage",
@@ -98,6 +103,7 @@ __all__ = [
     "TFMessage",
     "Time",
     "TransformStamped",
+    "TransitionCallbackReturn",
     "Trigger",
     "UInt8MultiArray",
     "qos_profile_sensor_data",

@@ -34,6 +34,7 @@ from cloudvslam.flags import (
 )
 from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, GROUND_TRUTH_TOPIC
 from cloudvslam.ros import SEARCH_NAMESPACE as NAMESPACE
+from cloudvslam.ros.common.map_transform import TfFrames, tf_mode
 from cloudvslam.ros.common.options import LocalizerNodeOptions
 
 logger = logging.getLogger(__name__)
@@ -41,6 +42,28 @@ logger = logging.getLogger(__name__)
 EXTRA_ARGUMENTS = {"allow_extra_args": True, "ignore_unknown_options": True}
 STATUS_TOPIC = "/cloudvslam_localizer/status"
 NODE = LocalizerNodeOptions  # the localizer node's defaults, for the help texts
+FRAMES = TfFrames()
+
+
+def start_settings(
+    front: Any,
+    node_name: str,
+    context: typer.Context,
+    anonymous: bool = False,
+    lifecycle: bool = False,
+):
+    """The front-end's node (a managed one with ``lifecycle``) and its settings, which know
+    the command's option helps (a ROS 2 node declares each setting as a parameter with its
+    description)."""
+    extra = {"lifecycle": True} if lifecycle else {}
+    settings = front.start_settings(node_name, context.args, anonymous=anonymous, **extra)
+    settings.descriptions = {
+        option.name: getattr(option, "help", None) or ""
+        for option in context.command.params
+        if option.name is not None
+    }
+    return settings
+
 
 NamespaceOption = Annotated[
     str | None,
@@ -201,7 +224,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         from cloudvslam.datasets import open_dataset
         from cloudvslam.ros.common.player import PlayOptions
 
-        settings = front.start_settings("cloudvslam_player", context.args)
+        settings = start_settings(front, "cloudvslam_player", context)
         value = settings.value
         defaults = PlayOptions()
         options = PlayOptions(
@@ -308,11 +331,28 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             typer.Option("--no-prior", help="Search every frame as if just switched on."),
         ] = None,
         tf: Annotated[
-            bool | None,
-            typer.Option("--tf/--no-tf", help="Publish TF map_frame -> camera_frame."),
+            str | None,
+            typer.Option(
+                help="TF published: auto (map -> odom once odom -> base is heard), odom, "
+                "base (map -> base), camera (map -> camera) or off (auto).",
+            ),
         ] = None,
-        map_frame: Annotated[str | None, typer.Option(help="Default map.")] = None,
-        camera_frame: Annotated[str | None, typer.Option(help="Default camera.")] = None,
+        map_frame: Annotated[str | None, typer.Option(help=f"Default {FRAMES.map_frame}.")] = None,
+        odom_frame: Annotated[
+            str | None, typer.Option(help=f"Default {FRAMES.odom_frame}.")
+        ] = None,
+        base_frame: Annotated[
+            str | None, typer.Option(help=f"Default {FRAMES.base_frame}.")
+        ] = None,
+        camera_frame: Annotated[
+            str | None, typer.Option(help="Default: the image header's frame_id.")
+        ] = None,
+        transform_tolerance: Annotated[
+            float | None,
+            typer.Option(
+                help=f"map -> odom is post-dated by this, s ({FRAMES.transform_tolerance_s:g})."
+            ),
+        ] = None,
         path_length: Annotated[
             int | None,
             typer.Option(
@@ -339,13 +379,29 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             Path | None,
             typer.Option("--out", "-o", help="Write a results folder at shutdown (SIGTERM too)."),
         ] = None,
+        lifecycle: Annotated[
+            bool,
+            typer.Option(
+                "--lifecycle",
+                help="ROS 2: a managed node (Nav2's lifecycle manager configures, activates).",
+            ),
+        ] = False,
     ) -> None:
         """Localize the images of a topic; publish the pose, path, status (and TF)."""
         from cloudvslam.ros.common.master import HEARTBEAT_TIMEOUT_S, STARTUP_TIMEOUT_S
-        from cloudvslam.ros.common.run import NodeSettings, run_localizer
+        from cloudvslam.ros.common.run import (
+            NodeSettings,
+            run_localizer,
+            run_managed_localizer,
+        )
 
-        settings = front.start_settings("cloudvslam_localizer", context.args)
+        settings = start_settings(front, "cloudvslam_localizer", context, lifecycle=lifecycle)
         value = settings.value
+        if value("lifecycle", lifecycle or None, False, bool) != lifecycle:
+            raise ConfigError(
+                "lifecycle is a flag, not a parameter: the kind of node is chosen before its "
+                "parameters are read (use --lifecycle)"
+            )
         database = value("db", db and str(db), None)
         if not database:
             raise ConfigError("--db (or the db parameter) is required")
@@ -357,9 +413,19 @@ def register_commands(app: typer.Typer, front: Any) -> None:
                 "camera_info_topic", camera_info_topic, defaults.camera_info_topic
             ),
             use_prior=not value("no_prior", no_prior, False, bool),
-            publish_tf=value("tf", tf, defaults.publish_tf, bool),
-            map_frame=value("map_frame", map_frame, defaults.map_frame),
-            camera_frame=value("camera_frame", camera_frame, defaults.camera_frame),
+            tf=tf_mode(value("tf", tf, defaults.tf.value)),
+            tf_frames=TfFrames(
+                map_frame=value("map_frame", map_frame, FRAMES.map_frame),
+                odom_frame=value("odom_frame", odom_frame, FRAMES.odom_frame),
+                base_frame=value("base_frame", base_frame, FRAMES.base_frame),
+                camera_frame=value("camera_frame", camera_frame, FRAMES.camera_frame),
+                transform_tolerance_s=value(
+                    "transform_tolerance",
+                    transform_tolerance,
+                    FRAMES.transform_tolerance_s,
+                    float,
+                ),
+            ),
             depth=value("depth", depth, defaults.depth, bool),
             depth_topic=value("depth_topic", depth_topic, defaults.depth_topic),
             depth_slop_ms=value("depth_slop_ms", depth_slop_ms, defaults.depth_slop_ms, float),
@@ -384,11 +450,10 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         localization_settings, backend_name = settings.localization(localization)
         settings.refuse_unknown()
         settings.log(f"{ros} localize")
-        run = run_localizer(
-            front, node_settings, localization_settings, backend_name, settings, say
-        )
-        node = run.node
-        say(node.counts_line())
+        runner = run_managed_localizer if lifecycle else run_localizer
+        run = runner(front, node_settings, localization_settings, backend_name, settings, say)
+        if run.node is not None:
+            say(run.node.counts_line())
         front.shutdown("done")
 
     @app.command(context_settings=EXTRA_ARGUMENTS)
@@ -411,7 +476,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
 
         _single_threaded()
         name = f"cloudvslam_worker_{worker_id if worker_id is not None else 0}"
-        settings = front.start_settings(name, context.args)
+        settings = start_settings(front, name, context)
         identity = settings.value("id", worker_id, None)
         database = settings.value("db", db and str(db), None)
         if identity is None or not database:
@@ -451,7 +516,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         ] = None,
     ) -> None:
         """Watch a localizer node: a live summary, then latency (image -> answer) and drops."""
-        front.start_settings("cloudvslam_monitor", context.args, anonymous=True)
+        start_settings(front, "cloudvslam_monitor", context, anonymous=True)
         watcher, stop_watching = front.start_monitor(image_topic, status_topic)
         watch(watcher, front.running, frames, idle_exit, every, json_out)
         stop_watching()

@@ -36,8 +36,15 @@ from cloudvslam.images import bgr_or_grey_from_message, image_from_compressed
 from cloudvslam.localization import Localizer
 from cloudvslam.playback import Delivery, LatestFrameSlot, Waker
 from cloudvslam.ros.common.depth_pairing import DepthOutcome, DepthPairer, DepthPairing
-from cloudvslam.ros.common.messages import FrameTag, camera_from_info, split_frame_id
+from cloudvslam.ros.common.map_transform import MapTransform, TfMode, TfOutcome
+from cloudvslam.ros.common.messages import (
+    FrameTag,
+    camera_from_info,
+    split_frame_id,
+    transform_of,
+)
 from cloudvslam.ros.common.options import STATUS_FIELDS, ImageHeader, LocalizerNodeOptions
+from cloudvslam.ros.common.transform_buffer import TransformBuffer
 from cloudvslam.types import Camera, Frame, LocalizationResult, Status
 
 logger = logging.getLogger(__name__)
@@ -58,8 +65,20 @@ _LATENCY_WINDOW = 300
 class LocalizerLinks(Protocol):
     """What the localizer needs from its node layer."""
 
-    def publish_localized(self, world_from_cam: np.ndarray, stamp_ns: int) -> None:
-        """Publish the pose, the path so far and (if asked) TF of a localized frame."""
+    def publish_localized(
+        self,
+        world_from_cam: np.ndarray,
+        world_covariance: np.ndarray | None,
+        stamp_ns: int,
+        camera_frame: str,
+    ) -> TfOutcome:
+        """Publish the pose (with its covariance, if it has one), the path so far and the TF
+        of a localized frame (its image header's frame is ``camera_frame``); say what TF
+        got."""
+        ...
+
+    def publish_unlocalized(self, stamp_ns: int) -> TfOutcome:
+        """The TF of a frame that was not localized (the last correction, post-dated)."""
         ...
 
     def publish_status(self, text: str) -> None: ...
@@ -78,16 +97,69 @@ class PublishingLocalizerLinks:
     tf_publisher: Any  # None without --tf
     status_publisher: Any
     pose_message: Callable[[np.ndarray, int, str], Any]
+    pose_covariance_publisher: Any  # PoseWithCovarianceStamped, like amcl_pose
+    pose_covariance_message: Callable[[np.ndarray, np.ndarray, int, str], Any]
     transform_message: Callable[[np.ndarray, int, str, str], object]
     string_message: Callable[..., object]
     path_published_at = -math.inf  # time.monotonic() of the last path published
+    stamp_ns_of: Callable[[Any], int]  # a header stamp in integer nanoseconds
+    map_transform: MapTransform | None = None  # None: no TF (off, or no TF message type)
+    _tf_problems: set[str]
 
-    def publish_localized(self, world_from_cam: np.ndarray, stamp_ns: int) -> None:
-        """Publish the pose, (if asked) TF, and the newest ``path_length`` poses at most every
-        ``path_period_s``, of a localized frame."""
+    def start_transforms(self) -> bool:
+        """The TF buffer and ``map_transform`` the options ask for, sending on
+        ``tf_publisher`` (made before); False when TF is off (nothing to subscribe)."""
+        if self.options.tf is TfMode.OFF or self.tf_publisher is None:
+            return False
+        buffer = TransformBuffer()
+        self._tf_problems = set()
+
+        def send(parent_from_child: np.ndarray, stamp_ns: int, parent: str, child: str) -> None:
+            self.tf_publisher.publish(
+                self.transform_message(parent_from_child, stamp_ns, parent, child)
+            )
+
+        self.map_transform = MapTransform(self.options.tf, self.options.tf_frames, buffer, send)
+        return True
+
+    def hear_transforms(self, message: Any, static: bool) -> None:
+        """A TFMessage from ``/tf`` or ``/tf_static`` into the buffer; a bad transform is
+        skipped (logged once per kind of problem)."""
+        if self.map_transform is None:
+            return
+        for transform in message.transforms:
+            try:
+                self.map_transform.buffer.add(
+                    transform.header.frame_id,
+                    transform.child_frame_id,
+                    self.stamp_ns_of(transform.header.stamp),
+                    transform_of(transform.transform),
+                    static,
+                )
+            except FrameError as error:
+                if str(error) not in self._tf_problems:
+                    self._tf_problems.add(str(error))
+                    logger.warning("skipping a TF transform: %s", error)
+
+    def publish_localized(
+        self,
+        world_from_cam: np.ndarray,
+        world_covariance: np.ndarray | None,
+        stamp_ns: int,
+        camera_frame: str,
+    ) -> TfOutcome:
+        """Publish the pose, the pose with its covariance (a landmark pose has none: not
+        published there), the TF (``map_transform``), and the newest ``path_length`` poses at
+        most every ``path_period_s``, of a localized frame."""
         options = self.options
         pose = self.pose_message(world_from_cam, stamp_ns, options.map_frame)
         self.pose_publisher.publish(pose)
+        if world_covariance is not None:
+            self.pose_covariance_publisher.publish(
+                self.pose_covariance_message(
+                    world_from_cam, world_covariance, stamp_ns, options.map_frame
+                )
+            )
         self.path.header.stamp = pose.header.stamp
         self.path.poses.append(pose)
         del self.path.poses[: -options.path_length]
@@ -95,12 +167,14 @@ class PublishingLocalizerLinks:
         if now - self.path_published_at >= options.path_period_s:
             self.path_publisher.publish(self.path)
             self.path_published_at = now
-        if self.tf_publisher is not None:
-            self.tf_publisher.publish(
-                self.transform_message(
-                    world_from_cam, stamp_ns, options.map_frame, options.camera_frame
-                )
-            )
+        if self.map_transform is None:
+            return TfOutcome.OFF
+        return self.map_transform.localized(world_from_cam, stamp_ns, camera_frame)
+
+    def publish_unlocalized(self, stamp_ns: int) -> TfOutcome:
+        if self.map_transform is None:
+            return TfOutcome.OFF
+        return self.map_transform.kept(stamp_ns)
 
     def publish_status(self, text: str) -> None:
         self.status_publisher.publish(self.string_message(data=text))
@@ -389,8 +463,13 @@ class LocalizerNode:
         if pairing.note and not result.message:
             result.message = pairing.note
         if result.status is Status.OK and result.world_from_cam is not None:
-            self.links.publish_localized(result.world_from_cam, frame.timestamp_ns)
-        self._finish(result, taken, delivery.arrival, pairing.outcome)
+            camera_frame = split_frame_id(taken.header.frame_id).frame
+            tf = self.links.publish_localized(
+                result.world_from_cam, result.world_covariance, frame.timestamp_ns, camera_frame
+            )
+        else:
+            tf = self.links.publish_unlocalized(frame.timestamp_ns)
+        self._finish(result, taken, delivery.arrival, pairing.outcome, tf)
         return result
 
     def _with_depth(self, frame: Frame, arrival: float) -> tuple[Frame, DepthPairing]:
@@ -418,6 +497,7 @@ class LocalizerNode:
         taken: _Arrival,
         arrival: float | None,
         depth: DepthOutcome = DepthOutcome.OFF,
+        tf: TfOutcome = TfOutcome.NONE,
     ) -> None:
         """Publish the status of a frame and keep its result for the results folder."""
         latency_ms = None if arrival is None else (time.perf_counter() - arrival) * 1e3
@@ -456,6 +536,7 @@ class LocalizerNode:
             "malformed_total": totals[2],
             "depth": depth.value,
             "pose": result.pose_source.value,
+            "tf": tf.value,
             "workers": result.workers,
             "message": result.message,
         }

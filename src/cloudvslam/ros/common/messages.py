@@ -24,6 +24,7 @@ from typing import Protocol
 import numpy as np
 
 from cloudvslam.datasets.camera_info import camera_from_info
+from cloudvslam.errors import FrameError
 from cloudvslam.geometry import pose_from_rt, quat_xyzw_from_rotation, rotation_from_quat_xyzw
 from cloudvslam.types import Camera
 
@@ -101,6 +102,15 @@ def fill_pose(pose: PoseFields, world_from_cam: np.ndarray) -> object:
     return pose
 
 
+def covariance_row_major(world_covariance: np.ndarray) -> list[float]:
+    """A (6, 6) covariance (x, y, z, rotation about the fixed X, Y, Z axes) as
+    ``geometry_msgs/PoseWithCovariance.covariance``: 36 floats, row-major."""
+    covariance = np.asarray(world_covariance, dtype=np.float64)
+    if covariance.shape != (6, 6):
+        raise ValueError(f"a pose covariance is (6, 6), got {covariance.shape}")
+    return [float(value) for value in covariance.reshape(-1)]
+
+
 def position_of(pose: PoseFields) -> np.ndarray:
     """The (3,) position of a ``geometry_msgs/Pose``."""
     position = pose.position
@@ -129,6 +139,20 @@ def fill_transform(transform: TransformFields, parent_from_child: np.ndarray) ->
     return transform
 
 
+def transform_of(transform: TransformFields) -> np.ndarray:
+    """The (4, 4) ``parent_from_child`` of a ``geometry_msgs/Transform``; a quaternion is
+    normalised, a zero one raises FrameError."""
+    rotation, translation = transform.rotation, transform.translation
+    quat = np.array([rotation.x, rotation.y, rotation.z, rotation.w], dtype=np.float64)
+    norm = float(np.linalg.norm(quat))
+    if not (np.isfinite(norm) and norm > 1e-9):
+        raise FrameError(f"not a rotation: quaternion {quat.tolist()}")
+    return pose_from_rt(
+        rotation_from_quat_xyzw(quat / norm),
+        np.array([translation.x, translation.y, translation.z], dtype=np.float64),
+    )
+
+
 def camera_info_matrices(camera: Camera) -> dict[str, list[float]]:
     """K (3x3), R (3x3), P (3x4) row-major and D (plumb_bob, 5) of a pinhole camera."""
     fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
@@ -145,9 +169,11 @@ __all__ = [
     "FrameTag",
     "camera_from_info",
     "camera_info_matrices",
+    "covariance_row_major",
     "fill_pose",
     "fill_transform",
     "pose_of",
     "split_frame_id",
     "tagged_frame_id",
+    "transform_of",
 ]

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from cloudvslam.errors import ConfigError
 from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC
+from cloudvslam.ros.common.map_transform import TfFrames, TfMode
 from cloudvslam.types import Camera
 
 STATUS_FIELDS = (
@@ -33,6 +34,7 @@ STATUS_FIELDS = (
     "malformed_total",
     "depth",  # paired (the frame had its depth), missing, malformed, or off
     "pose",  # rgbd, pnp or none: the pose the frame got
+    "tf",  # published, kept, no_odometry, no_mount, none or off (map_transform.TfOutcome)
     "workers",
     "message",
 )
@@ -51,7 +53,10 @@ class LocalizerNodeOptions:
         deadline_ms: Per-frame search deadline; None derives it from the backend and the
             observed frame period (``deadline_for``).
         use_prior: False searches every frame as if the robot had just been switched on.
-        publish_tf: Also publish TF ``map_frame -> camera_frame``.
+        tf: What to publish on ``/tf`` (``map_transform``): by default ``map -> odom`` once
+            the robot's odometry (``odom -> base_link``) is heard on TF.
+        tf_frames: The frame ids of the map, odometry, robot and camera (the image header's
+            by default), and map -> odom's ``transform_tolerance``.
         path_length: Poses kept in the published path (the newest).
         path_period_s: The path is published at most this often (a pose is published for
             every localized frame; the whole path is not).
@@ -72,9 +77,8 @@ class LocalizerNodeOptions:
     camera: Camera | None = None
     deadline_ms: float | None = None
     use_prior: bool = True
-    publish_tf: bool = False
-    map_frame: str = "map"
-    camera_frame: str = "camera"
+    tf: TfMode = TfMode.AUTO
+    tf_frames: TfFrames = field(default_factory=TfFrames)
     path_length: int = 1000
     path_period_s: float = 1.0
     image_qos: str = "sensor"
@@ -94,6 +98,10 @@ class LocalizerNodeOptions:
             if not (math.isfinite(value) and 0.0 <= value <= limit):
                 flag = "--" + name.replace("_", "-")
                 raise ConfigError(f"{flag} must be within 0..{limit:g} ms, got {value!r}")
+
+    @property
+    def map_frame(self) -> str:
+        return self.tf_frames.map_frame
 
     @property
     def subscribed_topic(self) -> str:

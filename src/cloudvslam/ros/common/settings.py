@@ -45,6 +45,12 @@ class Parameters(Protocol):
         """The names of the parameters this node was given."""
         ...
 
+    def declare(self, name: str, value: Any, description: str) -> None:
+        """Make the setting visible as a parameter with its effective value, type and
+        description (ROS 2: ``ros2 param describe``); a no-op where parameters are not
+        declared (ROS 1)."""
+        ...
+
 
 # What a parameter of each converted type may be (bool is an int in Python: never a number),
 # and how the error says it.
@@ -69,9 +75,14 @@ class EffectiveSettings:
         parameters: The node's parameters.
     """
 
-    def __init__(self, parameters: Parameters) -> None:
+    def __init__(self, parameters: Parameters, descriptions: dict[str, str] | None = None) -> None:
         self.parameters = parameters
+        self.descriptions = dict(descriptions or {})  # the command's option helps, by name
         self.entries: list[Effective] = []
+
+    def _record(self, entry: Effective) -> None:
+        self.entries.append(entry)
+        self.parameters.declare(entry.name, entry.value, self.descriptions.get(entry.name, ""))
 
     def value(
         self,
@@ -90,7 +101,7 @@ class EffectiveSettings:
                 value = default
         if convert is not None and value is not None:
             value = self._converted(name, value, source, convert)
-        self.entries.append(Effective(name, value, source))
+        self._record(Effective(name, value, source))
         return value
 
     def _converted(self, name: str, value: Any, source: str, convert: Callable[[Any], Any]) -> Any:
@@ -164,7 +175,7 @@ class EffectiveSettings:
             value = getattr(getattr(settings, section), key)
             if option.name == "backend":
                 value = backend
-            self.entries.append(Effective(option.name, value, sources[option.name]))
+            self._record(Effective(option.name, value, sources[option.name]))
         return settings, str(backend)
 
     def lines(self) -> list[str]:
