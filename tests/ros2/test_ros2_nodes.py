@@ -7,9 +7,13 @@ frame played at camera rate is accounted for.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import signal
+import sys
 import time
+import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -440,6 +444,16 @@ def test_map_to_odom_on_tf_composes_to_the_published_pose(
     assert np.median(errors) < 0.10
 
 
+def lifecycle_transition(nodes, name: str) -> str:
+    """A lifecycle transition of the localizer, as Nav2's lifecycle manager asks for it (a
+    probe calling ~/change_state); the state after it ("state LABEL")."""
+    probe = nodes.start(f"lifecycle-{name}", "lifecycle", name, probe=True)
+    assert probe.wait(timeout=120) == 0, nodes.log(probe)
+    log = nodes.log(probe)
+    assert name == "get" or "changed success=True" in log, log
+    return log.strip().splitlines()[-1]
+
+
 def test_the_lifecycle_localizer_follows_its_transitions(
     nodes, tmp_path, seven_scenes, seven_scenes_db
 ):
@@ -449,11 +463,7 @@ def test_the_lifecycle_localizer_follows_its_transitions(
     shutdown ends the process, with exit code 0."""
 
     def transition(name: str) -> str:
-        probe = nodes.start(f"lifecycle-{name}", "lifecycle", name, probe=True)
-        assert probe.wait(timeout=120) == 0, nodes.log(probe)
-        log = nodes.log(probe)
-        assert name == "get" or "changed success=True" in log, log
-        return log.strip().splitlines()[-1]
+        return lifecycle_transition(nodes, name)
 
     records_path = tmp_path / "probe.jsonl"
     listener = nodes.start("probe", "listen", str(records_path), probe=True)
@@ -486,3 +496,78 @@ def test_the_lifecycle_localizer_follows_its_transitions(
     assert localizer.wait(timeout=30) == 0, nodes.log(localizer)
     localized = [status for status in statuses_of(read_records(records_path))]
     assert sum(status["status"] == "ok" for status in localized) >= 0.8 * len(localized)
+
+
+def load_launch_file(path: Path):
+    """The launch file's module, with stand-ins for ``launch`` and ``launch_ros`` (ROS 2's
+    launch is not a wheel): each action records its arguments."""
+
+    class Action:
+        def __init__(self, *arguments, **fields):
+            self.arguments, self.fields = arguments, fields
+
+    class LaunchConfiguration:
+        def __init__(self, name: str):
+            self.name = name
+
+        def perform(self, context) -> str:
+            return context[self.name]
+
+    stand_ins = {
+        "launch": {"LaunchDescription": Action},
+        "launch.actions": {
+            name: type(name, (Action,), {})
+            for name in ("DeclareLaunchArgument", "ExecuteProcess", "OpaqueFunction")
+        },
+        "launch.substitutions": {"LaunchConfiguration": LaunchConfiguration},
+        "launch_ros.actions": {"Node": type("Node", (Action,), {})},
+    }
+    with pytest.MonkeyPatch.context() as patch:
+        for name, members in stand_ins.items():
+            patch.setitem(sys.modules, name, types.SimpleNamespace(**members))
+        spec = importlib.util.spec_from_file_location("cloudvslam_launch", path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    return module
+
+
+def test_the_nav2_launch_file_and_parameters_run_the_managed_localizer(
+    nodes, tmp_path, seven_scenes_db
+):
+    """share/launch/cloudvslam_localization.launch.py (Nav2's lifecycle manager with the
+    localizer) and share/nav2/cloudvslam_localizer.yaml: the command the launch file builds
+    starts the managed localizer with the sample parameters, and the manager's transitions
+    (configure, activate) bring it up on the parameters' topics."""
+    root = Path(__file__).resolve().parents[2]
+    launch = load_launch_file(root / "share" / "launch" / "cloudvslam_localization.launch.py")
+    description = launch.generate_launch_description()
+    arguments = {action.arguments[0]: action for action in description.arguments[0][:-1]}
+    params = arguments["params"].fields["default_value"]
+    assert Path(params) == root / "share" / "nav2" / "cloudvslam_localizer.yaml"
+    context = {"map_db": str(seven_scenes_db), "params": params, "occupancy_map": ""}
+    localizer, manager = description.arguments[0][-1].fields["function"](context)
+    command = localizer.fields["cmd"]
+    assert command[:3] == ["cloudvslam", "ros2", "localize"]
+    managed = manager.fields["parameters"][0]
+    assert managed["node_names"] == ["cloudvslam_localizer"] and managed["autostart"]
+    process = nodes.start("localize", *command[2:])
+    nodes.wait_for_line(process, "unconfigured: waiting", timeout_s=60)
+    assert lifecycle_transition(nodes, "configure") == "state inactive"
+    assert lifecycle_transition(nodes, "activate") == "state active"
+    nodes.wait_for_line(process, "ready: ")
+    assert "subscribed to /camera/camera/color/image_raw and " in nodes.log(process)
+    described = nodes.start("parameters", "parameters", "-", probe=True)
+    assert described.wait(timeout=60) == 0, nodes.log(described)
+    values = {
+        record["name"]: record["value"]
+        for record in map(json.loads, nodes.log(described).splitlines())
+    }
+    assert (values["tf"], values["base_frame"], values["db"]) == (
+        "odom",
+        "base_link",
+        str(seven_scenes_db),
+    )
+    assert lifecycle_transition(nodes, "deactivate") == "state inactive"
+    assert lifecycle_transition(nodes, "cleanup") == "state unconfigured"
+    assert lifecycle_transition(nodes, "shutdown") == "state finalized"
+    assert process.wait(timeout=30) == 0, nodes.log(process)
