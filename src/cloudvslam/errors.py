@@ -17,6 +17,10 @@ class ConfigError(CloudVslamError):
     """A setting or a command-line value is invalid."""
 
 
+class LevellingError(ConfigError):
+    """A map's levelling method cannot find up in it (a degenerate trajectory, no floor)."""
+
+
 class FrameError(CloudVslamError):
     """One frame cannot be processed (unreadable image, no features); the run goes on."""
 

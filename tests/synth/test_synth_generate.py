@@ -153,3 +153,24 @@ def test_a_folder_of_other_files_is_refused_and_an_earlier_sequence_replaced(tmp
     assert summary.frames == 24 and len(list((tmp_path / "rgb").iterdir())) == 24
     with pytest.raises(ConfigError, match="workers"):
         synthesize(tmp_path, SMALL, workers=0)
+
+
+def test_the_command_keeps_the_field_of_view_at_another_image_size(tmp_path):
+    """`cloudvslam synth --width 320 --height 240`: the camera is the default one scaled
+    (fx 525 at 640 columns: 262.5; the principal point at the centre), not 640 x 480's
+    intrinsics on a smaller image."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "small"
+    arguments = ["synth", str(out), "--width", "320", "--height", "240", "--laps", "1"]
+    done = subprocess.run(
+        [sys.executable, "-m", "cloudvslam.cli", *arguments, "--fps", "2", "--lap-seconds", "2"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    camera = open_dataset(out).camera
+    assert (camera.width, camera.height) == (320, 240)
+    assert (camera.fx, camera.fy, camera.cx, camera.cy) == (262.5, 262.5, 159.5, 119.5)

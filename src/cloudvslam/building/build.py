@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cloudvslam.config import BuildConfig, KeyframeSettings
-from cloudvslam.database.store import LandmarkDatabase
+from cloudvslam.database.store import LandmarkDatabase, read_metadata_json
 from cloudvslam.database.writer import DatabaseAppender, DatabaseWriter
 from cloudvslam.datasets import Dataset, FrameSelection
 from cloudvslam.datasets.rig import rig_fields
@@ -24,6 +24,7 @@ from cloudvslam.types import Frame, Landmark, PhaseProgress
 
 if TYPE_CHECKING:
     from cloudvslam.mapping import MappingSettings, MapResult
+    from cloudvslam.mapping.level import Levelling
     from cloudvslam.mapping.mapper import PriorMap
 
 logger = logging.getLogger(__name__)
@@ -91,6 +92,7 @@ class BuildSummary:
     pose_source: str = "gt"
     mapping: MapResult | None = None
     pose_source_reason: str = ""
+    levelling: Levelling | None = None  # how a slam map's frame was levelled
 
 
 AUTO_PROBES = 500
@@ -202,6 +204,7 @@ def build_database(
     progress: PhaseProgress | None = None,
     poses: str = "gt",
     mapping: MappingSettings | None = None,
+    level: str = "auto",
 ) -> BuildSummary:
     """Build a landmark database from the selected frames of a dataset.
 
@@ -219,17 +222,24 @@ def build_database(
         progress: Called with (phase, done, total).
         poses: auto, gt, slam or tf.
         mapping: Settings of the ``slam`` (and ``tf``) pose sources.
+        level: How a ``slam`` map is made z-up (``cloudvslam.mapping.level``): ``auto``
+            (trajectory, else floor, else none), ``trajectory``, ``floor`` or ``none``. Maps
+            from ``gt`` or ``tf`` keep the dataset's world. The choice is recorded in the
+            metadata entry ``map_frame``.
 
     Raises:
         DatabaseError: If ``out`` exists and ``overwrite`` is false.
-        ConfigError: If ``poses`` is unknown, ``tf`` is asked of a dataset that is no bag, or
-            the selection holds no frame.
+        ConfigError: If ``poses`` or ``level`` is unknown, ``tf`` is asked of a dataset that is
+            no bag, the selection holds no frame, or a levelling method is asked of a map
+            that keeps the dataset's world.
+        LevellingError: If the requested levelling method finds no up in the map.
         DatasetError: If ``slam`` finds no depth, or ``tf`` no /tf chain.
     """
     config = config or BuildConfig()
     started = time.perf_counter()
     choice, dataset = _posed_dataset(dataset, selection, poses)
     source = choice.source
+    _check_level(level, source)
     metadata = {
         "source": json.dumps(
             {
@@ -240,22 +250,19 @@ def build_database(
             }
         ),
         "created_unix": str(int(time.time())),
+        "map_frame": json.dumps({"frame": "dataset", "method": "none", "poses": source}),
     }
     if source == "slam":
-        from cloudvslam.mapping import landmarks_of, map_sequence
+        from cloudvslam.mapping import landmarks_of
 
         # All mapping happens before the writer opens: an interrupted run writes nothing.
-        result = map_sequence(
-            dataset,
-            selection,
-            mapping,
-            config.features,
-            config.keyframes,
-            config.vocabulary,
-            progress=progress,
+        result, levelling = _mapped_and_levelled(
+            dataset, selection, mapping, config, level, progress
         )
+        metadata["map_frame"] = json.dumps(levelling.metadata())
         summary = _new_summary(Path(out), result.summary.frames, result.summary.keyframes, choice)
         summary.mapping = result
+        summary.levelling = levelling
         summary.skipped = list(result.summary.unreadable)
         landmarks = landmarks_of(result, 0)
         with DatabaseWriter(
@@ -281,6 +288,56 @@ def build_database(
             summary.vocabulary_words = writer.index(config.vocabulary, progress).num_words
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+def _check_level(level: str, source: str) -> None:
+    """Refuse an unknown ``level``, or a levelling method for a map in the dataset's world,
+    before any work.
+
+    Raises:
+        ConfigError: As said.
+    """
+    if level == "auto":
+        return  # the default: slam maps are levelled, the others keep the dataset's world
+    from cloudvslam.mapping.level import LEVEL_METHODS
+
+    if level not in LEVEL_METHODS:
+        raise ConfigError(f"--level {level!r} is unknown; known: {', '.join(LEVEL_METHODS)}")
+    if source != "slam" and level != "none":
+        raise ConfigError(
+            f"--level {level} levels maps from --poses slam; a map from {source} poses keeps "
+            "the dataset's world"
+        )
+
+
+def _mapped_and_levelled(
+    dataset: Dataset,
+    selection: FrameSelection | None,
+    mapping: MappingSettings | None,
+    config: BuildConfig,
+    level: str,
+    progress: PhaseProgress | None,
+) -> tuple[MapResult, Levelling]:
+    """The sequence mapped from its images and depth, moved into the levelled frame.
+
+    Raises:
+        DatasetError: As ``map_sequence``.
+        LevellingError: If the requested levelling method finds no up in the map.
+    """
+    from cloudvslam.mapping import map_sequence
+    from cloudvslam.mapping.level import find_levelling, level_map, map_points_world
+
+    result = map_sequence(
+        dataset,
+        selection,
+        mapping,
+        config.features,
+        config.keyframes,
+        config.vocabulary,
+        progress=progress,
+    )
+    levelling = find_levelling(level, result.world_from_cam, map_points_world(result))
+    return level_map(result, levelling.levelled_from_mapped), levelling
 
 
 def _slam_source(dataset: Dataset, result: MapResult, position: int) -> str:
@@ -471,6 +528,8 @@ class DatabaseInfo:
     vocabulary_shape: str = ""
     indexed_landmarks: int = 0
     rig: dict | None = None  # as in rig.json (datasets.rig); poses_of: the stored convention
+    # How the stored frame relates to the mapped one (``mapping.level``); {} in older maps.
+    map_frame: dict = field(default_factory=dict)
 
 
 def describe_database(path: Path) -> DatabaseInfo:
@@ -510,4 +569,5 @@ def describe_database(path: Path) -> DatabaseInfo:
             else "",
             indexed_landmarks=len(indexed),
             rig=None if database.rig is None else rig_fields(database.rig),
+            map_frame=read_metadata_json(database, "map_frame"),
         )

@@ -49,12 +49,17 @@ def synth(
     from cloudvslam.outputs import output_folder
     from cloudvslam.synth import SynthSettings, synthesize
 
+    fx, fy, cx, cy = SynthSettings.intrinsics_for(width, height)  # the same field of view
     settings = SynthSettings(
         scene=scene,
         seed=seed,
         laps=laps,
         width=width,
         height=height,
+        fx=fx,
+        fy=fy,
+        cx=cx,
+        cy=cy,
         fps=fps,
         lap_seconds=lap_seconds,
         size=size,
@@ -102,6 +107,15 @@ def build_db(
             "slam (mapped from the images and depth) or tf (a bag's /tf chain)."
         ),
     ] = "auto",
+    level: Annotated[
+        str,
+        typer.Option(
+            help="Make a slam map z-up (x/y on the floor, the first camera's heading as x): "
+            "trajectory (plane of the camera path), floor (dominant plane of the map points "
+            "below the cameras), none (the first camera's optical frame), or auto "
+            "(trajectory, else floor, else none). gt and tf maps keep the dataset's world."
+        ),
+    ] = "auto",
 ) -> None:
     """Phase 1: build the landmark database from keyframes of the first pass."""
     from cloudvslam import config as settings_module
@@ -130,12 +144,22 @@ def build_db(
     source = open_dataset(dataset, parse_intrinsics(intrinsics), **reading.open_options())
     with phase_progress() as update:
         summary = build_database(
-            source, out, build_config, selection, force, update, poses=poses, mapping=mapping
+            source,
+            out,
+            build_config,
+            selection,
+            force,
+            update,
+            poses=poses,
+            mapping=mapping,
+            level=level,
         )
     console.print(
         f"poses: {summary.pose_source}"
         + (f" ({summary.pose_source_reason})" if summary.pose_source_reason else "")
     )
+    if summary.levelling is not None:
+        console.print(f"map frame: {describe_map_frame(summary.levelling.metadata())}")
     console.print(
         f"wrote {summary.landmarks} landmarks from {summary.keyframes} keyframes "
         f"({summary.frames_considered} frames considered, vocabulary of "
@@ -145,6 +169,26 @@ def build_db(
         for line in write_mapping_report(summary.mapping, out.with_suffix(".map.png")):
             console.print(line)
     _report_skipped(summary.skipped)
+
+
+def describe_map_frame(map_frame: dict) -> str:
+    """One line on a database's ``map_frame`` metadata entry (``mapping.level``)."""
+    if not map_frame:
+        return "not recorded (an older database)"
+    if map_frame.get("frame") == "dataset":
+        return f"the dataset's world ({map_frame.get('poses', '?')} poses)"
+    notes = "; ".join(map_frame.get("notes", []))
+    if map_frame.get("method") == "none":
+        return f"the first keyframe's optical frame (not levelled{': ' + notes if notes else ''})"
+    up = " ".join(f"{value:.3f}" for value in map_frame.get("up_in_mapped", []))
+    line = (
+        f"levelled by {map_frame['method']} (requested {map_frame.get('requested', '?')}): "
+        f"up in the first keyframe's frame {up}, residual {map_frame.get('residual_m', 0):.3f} m, "
+        f"quality {map_frame.get('quality', 0):.3f}"
+    )
+    if map_frame.get("method") == "trajectory":
+        line += f", tilt bound {map_frame.get('tilt_bound_deg', 0):.1f} deg"
+    return line + (f" ({notes})" if notes else "")
 
 
 def _report_skipped(skipped: list[str]) -> None:
@@ -263,6 +307,7 @@ def db_info(
         ("features", ", ".join(f"{k}={v}" for k, v in info.features.items())),
         ("keyframes", ", ".join(f"{k}={v}" for k, v in info.keyframes.items())),
         ("source", ", ".join(f"{k}={v}" for k, v in info.source.items())),
+        ("map frame", describe_map_frame(info.map_frame)),
         ("file size", f"{info.file_bytes / 1e6:.1f} MB"),
         (
             "retrieval vocabulary",

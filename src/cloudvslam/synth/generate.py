@@ -106,6 +106,13 @@ class SynthSettings:
     def camera(self) -> Camera:
         return Camera(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
 
+    @staticmethod
+    def intrinsics_for(width: int, height: int) -> tuple[float, float, float, float]:
+        """fx, fy, cx, cy of the default camera's field of view (fx 525 at 640 columns, a
+        Kinect's) at another image size, the principal point at the image centre."""
+        focal = 525.0 * width / 640.0
+        return focal, focal, (width - 1) / 2.0, (height - 1) / 2.0
+
 
 @dataclass(frozen=True)
 class SynthSummary:
