@@ -60,7 +60,14 @@ def reference_rgb(seven_scenes, kitchen_map, tmp_path_factory):
 
 
 def localize_over_ros(
-    nodes, test_node, seven_scenes, localize_arguments, rate, on_image=None, frames=QUERIES
+    nodes,
+    test_node,
+    seven_scenes,
+    localize_arguments,
+    rate,
+    on_image=None,
+    frames=QUERIES,
+    play_arguments=(),
 ):
     """Start the localizer node, `rostopic echo` its poses, play the frames; return what came
     (statuses, the pose and image collectors, the echo, the poses with covariance)."""
@@ -87,6 +94,7 @@ def localize_over_ros(
         str(rate),
         "--wait-subscribers",
         "2",
+        *play_arguments,
     )
     assert player.wait(timeout=300) == 0, nodes.log(player)
     arrived = statuses.wait_for(lambda messages: len(messages) >= expected, timeout_s=60)
@@ -403,3 +411,20 @@ def test_map_to_odom_on_tf_composes_to_the_published_pose(
     assert len(published) >= 0.8 * len(truth)
     print(f"map -> odom against the true drift: median {np.median(errors) * 100:.1f} cm")
     assert np.median(errors) < 0.10
+
+
+def test_unregistered_depth_is_registered_in_the_node_as_offline(
+    nodes, test_node, seven_scenes, kitchen_map, reference
+):
+    """The depth camera's own images, its CameraInfo and the extrinsic on /tf_static (as
+    `ros2`'s test, over rospy): the node registers depth as `cloudvslam localize` does, and
+    gives its poses to 1e-6."""
+    statuses, poses, _, echo_text, _ = localize_over_ros(
+        nodes,
+        test_node,
+        seven_scenes,
+        ["--db", str(kitchen_map), "--depth-camera-info-topic", "/camera/depth/camera_info"],
+        rate=0.5,
+        play_arguments=["--depth-unregistered"],
+    )
+    assert_matches_reference(statuses, poses, echo_text, reference)

@@ -69,13 +69,15 @@ def start_listened_localizer(nodes, tmp_path, *arguments: str):
     return records_path, localizer
 
 
-def localize_over_ros2(nodes, tmp_path, seven_scenes, arguments, rate, on_status=None):
+def localize_over_ros2(
+    nodes, tmp_path, seven_scenes, arguments, rate, on_status=None, play_arguments=()
+):
     """Start the localizer and a probe, play the frames; return what the probe received."""
     records_path, localizer = start_listened_localizer(nodes, tmp_path, *arguments)
     player = nodes.start(
         "play",
         *("play", str(seven_scenes), "--frames", str(QUERIES), "--rate", str(rate)),
-        *("--wait-subscribers", "1"),
+        *("--wait-subscribers", "1", *play_arguments),
     )
     give_up = time.monotonic() + 300
     while len(statuses_of(records := read_records(records_path))) < EXPECTED:
@@ -571,3 +573,18 @@ def test_the_nav2_launch_file_and_parameters_run_the_managed_localizer(
     assert lifecycle_transition(nodes, "cleanup") == "state unconfigured"
     assert lifecycle_transition(nodes, "shutdown") == "state finalized"
     assert process.wait(timeout=30) == 0, nodes.log(process)
+
+
+def test_unregistered_depth_is_registered_in_the_node_as_offline(
+    nodes, tmp_path, seven_scenes, seven_scenes_db, reference
+):
+    """The depth camera's own images (7-Scenes' Kinect: a camera 2.6 cm beside the colour
+    one, another focal length), its CameraInfo, and the extrinsic on /tf_static: the node
+    registers depth as `cloudvslam localize` does, and gives its RGB-D poses to 1e-6 (a rig
+    file's extrinsic instead: tests/ros/test_depth_registrar.py)."""
+    arguments = ["--db", str(seven_scenes_db)]
+    arguments += ["--depth-camera-info-topic", "/camera/depth/camera_info"]
+    records, _ = localize_over_ros2(
+        nodes, tmp_path, seven_scenes, arguments, rate=0.5, play_arguments=["--depth-unregistered"]
+    )
+    assert_matches_reference(records, reference)

@@ -139,6 +139,14 @@ class SevenScenesDataset:
         pose = self._poses[index]
         return None if pose is None else pose.copy()
 
+    def raw_depth(self, index: int) -> np.ndarray | None:
+        """Frame ``index``'s depth as the depth camera recorded it (``rig.depth``'s image,
+        metres, NaN invalid), before registration; None without a depth file."""
+        depth_file = self._depth_path(index)
+        if not depth_file.is_file():
+            return None
+        return read_depth(depth_file, DEPTH_UNITS_PER_METRE, INVALID_DEPTH)
+
     def load_frame(self, index: int, *, with_depth: bool = True) -> Frame:
         depth = None
         if with_depth and self._depth_path(index).is_file():

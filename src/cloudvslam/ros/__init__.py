@@ -8,11 +8,25 @@ Debian's folder, and the node modules (``node``, ``player``, ``localizer_node``,
 ros`` command group (``play``, ``localize``, ``worker``, ``monitor``).
 """
 
-# Topic names of the TUM RGB-D bags (https://cvg.cit.tum.de/data/datasets/rgbd-dataset).
-COLOR_TOPIC = "/camera/rgb/image_color"
-DEPTH_TOPIC = "/camera/depth/image"
-CAMERA_INFO_TOPIC = "/camera/rgb/camera_info"
-GROUND_TRUTH_TOPIC = "/ground_truth/pose"
+# Topic names of the TUM RGB-D bags (https://cvg.cit.tum.de/data/datasets/rgbd-dataset), as
+# the bag reader has them.
+from cloudvslam.datasets.bag import (
+    CAMERA_INFO_TOPIC,
+    COLOR_TOPIC,
+    DEPTH_CAMERA_INFO_TOPIC,
+    DEPTH_TOPIC,
+)
+from cloudvslam.datasets.bag import POSE_TOPIC as GROUND_TRUTH_TOPIC
+
+__all__ = [
+    "CAMERA_INFO_TOPIC",
+    "COLOR_TOPIC",
+    "DEPTH_CAMERA_INFO_TOPIC",
+    "DEPTH_TOPIC",
+    "GROUND_TRUTH_TOPIC",
+    "SEARCH_NAMESPACE",
+]
+
 # Where the master and workers of ``--backend ros`` meet: features, assignments, results,
 # workers (heartbeats) and settings below it.
 SEARCH_NAMESPACE = "/cloudvslam/search"

@@ -133,6 +133,21 @@ class Ros1LocalizerLinks(PublishingLocalizerLinks):
                         queue_size=100,
                     )
                 )
+        if options.unregistered_depth and options.depth_camera_info_topic:
+            self.subscribers.append(
+                rospy.Subscriber(
+                    options.depth_camera_info_topic,
+                    CameraInfo,
+                    lambda message: node.on_depth_camera_info(
+                        message.K,
+                        message.width,
+                        message.height,
+                        message.D,
+                        message.distortion_model,
+                    ),
+                    queue_size=1,
+                )
+            )
         if options.depth:
             self.subscribers.append(
                 rospy.Subscriber(

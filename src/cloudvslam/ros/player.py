@@ -53,6 +53,11 @@ class Ros1PlayerLinks(PublishingLinks):
         self.tf = (
             rospy.Publisher("/tf", TFMessage, queue_size=queue) if options.publish_tf else None
         )
+        if self.depth is not None and not options.depth_registered:
+            self.depth_info = rospy.Publisher(
+                options.depth_camera_info_topic, CameraInfo, queue_size=queue, latch=True
+            )
+            self.tf_static = rospy.Publisher("/tf_static", TFMessage, queue_size=1, latch=True)
 
     def subscribers(self, publisher: Any) -> int:
         return int(publisher.get_num_connections())

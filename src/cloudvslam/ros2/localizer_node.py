@@ -59,7 +59,7 @@ logger = logging.getLogger(__name__)
 DIAGNOSTICS_PERIOD_S = 1.0
 
 TF_MISSING = (
-    "--tf {mode} needs a ROS 2 tf2_msgs: scripts/setup_ros2.sh builds it from its message "
+    "{what} needs a ROS 2 tf2_msgs: scripts/setup_ros2.sh builds it from its message "
     "definition (docs/ros2.md)"
 )
 
@@ -70,6 +70,7 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
     transform_message = staticmethod(transform_message)
     string_message = String
     stamp_ns_of = staticmethod(nanoseconds)
+    has_tf_messages = TFMessage is not None
 
     """Publishers and subscriptions of the ROS 2 localizer node."""
 
@@ -77,7 +78,9 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
         self.node = node
         self.options = options
         if TFMessage is None and options.tf not in (TfMode.OFF, TfMode.AUTO):
-            raise ConfigError(TF_MISSING.format(mode=options.tf.value))
+            raise ConfigError(TF_MISSING.format(what=f"--tf {options.tf.value}"))
+        if TFMessage is None and options.unregistered_depth and options.depth_rig is None:
+            raise ConfigError(TF_MISSING.format(what="--depth-camera-info-topic (its extrinsic)"))
         if TFMessage is None and options.tf is TfMode.AUTO:
             logger.info("no tf2_msgs: TF is neither heard nor published")
         self.path = PathMessage()
@@ -155,6 +158,21 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
         self._offer_relocalize(localizer)
         self._hear_tf()
         self._report_diagnostics(localizer)
+        if options.unregistered_depth and options.depth_camera_info_topic:
+            self.subscriptions.append(
+                self.node.create_subscription(
+                    CameraInfo,
+                    options.depth_camera_info_topic,
+                    lambda message: localizer.on_depth_camera_info(
+                        message.k,
+                        message.width,
+                        message.height,
+                        message.d,
+                        message.distortion_model,
+                    ),
+                    SENSOR_QOS,
+                )
+            )
         if options.depth:
             self.subscriptions.append(
                 self.node.create_subscription(

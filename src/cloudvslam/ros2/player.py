@@ -19,7 +19,13 @@ from cloudvslam.ros2.messages import (
     pose_stamped,
     transform_message,
 )
-from cloudvslam.ros2.node import IMAGE_PUBLISHER_QOS, LATCHED_QOS, RELIABLE_QOS, runtime
+from cloudvslam.ros2.node import (
+    IMAGE_PUBLISHER_QOS,
+    LATCHED_QOS,
+    RELIABLE_QOS,
+    TF_STATIC_QOS,
+    runtime,
+)
 from cloudvslam.ros2.rclpy_imports import (
     CameraInfo,
     CompressedImage,
@@ -37,7 +43,7 @@ class Ros2PlayerLinks(PublishingLinks):
 
     def __init__(self, node: Node, options: PlayOptions, has_depth: bool) -> None:
         if options.publish_tf and TFMessage is None:
-            raise ConfigError(TF_MISSING)
+            raise ConfigError(TF_MISSING.format(what="--tf"))
         self.node = node
         self.options = options
         self.color = node.create_publisher(Image, options.color_topic, IMAGE_PUBLISHER_QOS)
@@ -58,6 +64,13 @@ class Ros2PlayerLinks(PublishingLinks):
         self.tf = (
             node.create_publisher(TFMessage, "/tf", RELIABLE_QOS) if options.publish_tf else None
         )
+        if self.depth is not None and not options.depth_registered:
+            if TFMessage is None:
+                raise ConfigError(TF_MISSING.format(what="--depth-unregistered"))
+            self.depth_info = node.create_publisher(
+                CameraInfo, options.depth_camera_info_topic, LATCHED_QOS
+            )
+            self.tf_static = node.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS)
 
     def subscribers(self, publisher: Any) -> int:
         return int(publisher.get_subscription_count())

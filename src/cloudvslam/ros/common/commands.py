@@ -36,6 +36,8 @@ from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, GROUND_T
 from cloudvslam.ros import SEARCH_NAMESPACE as NAMESPACE
 from cloudvslam.ros.common.map_transform import TfFrames, tf_mode
 from cloudvslam.ros.common.options import LocalizerNodeOptions
+from cloudvslam.ros.common.player import PlayOptions
+from cloudvslam.types import CameraRig
 
 logger = logging.getLogger(__name__)
 
@@ -43,6 +45,19 @@ EXTRA_ARGUMENTS = {"allow_extra_args": True, "ignore_unknown_options": True}
 STATUS_TOPIC = "/cloudvslam_localizer/status"
 NODE = LocalizerNodeOptions  # the localizer node's defaults, for the help texts
 FRAMES = TfFrames()
+PLAY = PlayOptions()  # the player's defaults, for the help texts
+
+
+def rig_of(path: str | None) -> CameraRig | None:
+    """``--rig``'s rig file; one without a depth camera of its own is refused."""
+    if not path:
+        return None
+    from cloudvslam.datasets.rig import read_rig_file
+
+    rig = read_rig_file(Path(path))
+    if rig.depth is None:
+        raise ConfigError(f"--rig {path}: the rig has no depth camera (its depth is registered)")
+    return rig
 
 
 def start_settings(
@@ -186,6 +201,21 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         depth: Annotated[
             bool | None, typer.Option("--depth/--no-depth", help="Publish depth (32FC1 metres).")
         ] = None,
+        depth_registered: Annotated[
+            bool | None,
+            typer.Option(
+                "--depth-registered/--depth-unregistered",
+                help="Depth registered to colour, or the depth camera's own images, its camera "
+                "info and extrinsic (/tf_static).",
+            ),
+        ] = None,
+        depth_camera_info_topic: Annotated[
+            str | None,
+            typer.Option(help=f"Unregistered depth's camera ({PLAY.depth_camera_info_topic})."),
+        ] = None,
+        depth_frame: Annotated[
+            str | None, typer.Option(help=f"Unregistered depth's frame ({PLAY.depth_frame}).")
+        ] = None,
         tf: Annotated[
             bool | None, typer.Option("--tf/--no-tf", help="Also publish ground truth on /tf.")
         ] = None,
@@ -222,7 +252,6 @@ def register_commands(app: typer.Typer, front: Any) -> None:
     ) -> None:
         """Publish a dataset at its recorded rate (colour, depth, camera info, ground truth)."""
         from cloudvslam.datasets import open_dataset
-        from cloudvslam.ros.common.player import PlayOptions
 
         settings = start_settings(front, "cloudvslam_player", context)
         value = settings.value
@@ -241,6 +270,15 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             color_encoding=value("encoding", encoding, defaults.color_encoding),
             compressed=value("compressed", compressed, defaults.compressed) or None,
             depth=value("depth", depth, defaults.depth, bool),
+            depth_registered=value(
+                "depth_registered", depth_registered, defaults.depth_registered, bool
+            ),
+            depth_camera_info_topic=value(
+                "depth_camera_info_topic",
+                depth_camera_info_topic,
+                defaults.depth_camera_info_topic,
+            ),
+            depth_frame=value("depth_frame", depth_frame, defaults.depth_frame),
             publish_tf=value("tf", tf, defaults.publish_tf, bool),
             stamp=value("stamp", stamp, defaults.stamp),
             camera_frame=value("camera_frame", camera_frame, defaults.camera_frame),
@@ -324,6 +362,18 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             typer.Option(
                 help="Wait this long after a colour image for its depth, ms "
                 f"({NODE.depth_wait_ms:g})."
+            ),
+        ] = None,
+        depth_camera_info_topic: Annotated[
+            str | None,
+            typer.Option(
+                help="Unregistered depth: its camera's CameraInfo (extrinsic from TF).",
+            ),
+        ] = None,
+        rig: Annotated[
+            Path | None,
+            typer.Option(
+                "--rig", help="Unregistered depth: rig.json with the depth camera and extrinsic."
             ),
         ] = None,
         no_prior: Annotated[
@@ -430,6 +480,12 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             depth_topic=value("depth_topic", depth_topic, defaults.depth_topic),
             depth_slop_ms=value("depth_slop_ms", depth_slop_ms, defaults.depth_slop_ms, float),
             depth_wait_ms=value("depth_wait_ms", depth_wait_ms, defaults.depth_wait_ms, float),
+            depth_camera_info_topic=value(
+                "depth_camera_info_topic",
+                depth_camera_info_topic,
+                defaults.depth_camera_info_topic,
+            ),
+            depth_rig=rig_of(value("rig", rig and str(rig), None)),
             path_length=value("path_length", path_length, defaults.path_length, int),
             path_period_s=value("path_period", path_period, defaults.path_period_s, float),
         )

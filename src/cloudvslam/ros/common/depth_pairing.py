@@ -32,6 +32,7 @@ class DepthOutcome(StrEnum):
     PAIRED = "paired"
     MISSING = "missing"
     MALFORMED = "malformed"
+    NO_EXTRINSIC = "no_extrinsic"  # unregistered depth whose camera or extrinsic is unknown
     OFF = "off"  # no depth subscribed (colour only, or a pose that uses none)
 
 
@@ -40,6 +41,7 @@ class DepthPairing:
     outcome: DepthOutcome
     depth_m: np.ndarray | None = None
     note: str = ""  # why the frame has no depth, for its status
+    frame_id: str = ""  # the depth image's header frame (unregistered depth: its camera's)
 
 
 @dataclass
@@ -74,9 +76,16 @@ class DepthPairer:
             self._depths.append(_Depth(int(stamp_ns), message))
             self._arrived.notify_all()
 
-    def pair(self, stamp_ns: int, arrival: float, shape: tuple[int, int]) -> DepthPairing:
-        """The depth image of a colour frame of ``shape`` (rows, columns) stamped
-        ``stamp_ns`` that arrived at ``arrival`` (``time.perf_counter``)."""
+    def pair(
+        self,
+        stamp_ns: int,
+        arrival: float,
+        shape: tuple[int, int],
+        size_of: str = "the colour image",
+        hint: str = " (depth must be registered to colour)",
+    ) -> DepthPairing:
+        """The depth image, of ``shape`` (rows, columns: ``size_of``'s), of a colour frame
+        stamped ``stamp_ns`` that arrived at ``arrival`` (``time.perf_counter``)."""
         with self._arrived:
             alive = time.perf_counter() - self._last_arrival < ALIVE_S
             give_up = arrival + self.wait_s if alive else arrival
@@ -97,10 +106,12 @@ class DepthPairer:
             rows, columns = depth.shape
             return DepthPairing(
                 DepthOutcome.MALFORMED,
-                note=f"{source}: depth is {columns}x{rows}, the colour image {shape[1]}x"
-                f"{shape[0]} (depth must be registered to colour); the RGB pose",
+                note=f"{source}: depth is {columns}x{rows}, {size_of} {shape[1]}x{shape[0]}"
+                f"{hint}; the RGB pose",
             )
-        return DepthPairing(DepthOutcome.PAIRED, depth)
+        header = getattr(found.message, "header", None)
+        frame_id = str(getattr(header, "frame_id", "") or "")
+        return DepthPairing(DepthOutcome.PAIRED, depth, frame_id=frame_id)
 
     def _nearest(self, stamp_ns: int) -> _Depth | None:
         best = min(self._depths, key=lambda depth: abs(depth.stamp_ns - stamp_ns), default=None)

@@ -36,6 +36,7 @@ from cloudvslam.images import bgr_or_grey_from_message, image_from_compressed
 from cloudvslam.localization import Localizer
 from cloudvslam.playback import Delivery, LatestFrameSlot, Waker
 from cloudvslam.ros.common.depth_pairing import DepthOutcome, DepthPairer, DepthPairing
+from cloudvslam.ros.common.depth_registrar import DepthRegistrar
 from cloudvslam.ros.common.map_transform import MapTransform, TfMode, TfOutcome
 from cloudvslam.ros.common.messages import (
     FrameTag,
@@ -85,6 +86,11 @@ class LocalizerLinks(Protocol):
 
     def running(self) -> bool: ...
 
+    @property
+    def transforms(self) -> TransformBuffer | None:
+        """The TF heard (None without TF)."""
+        ...
+
 
 class PublishingLocalizerLinks:
     """``publish_localized`` and ``publish_status`` over one node layer's publishers, the same
@@ -103,16 +109,24 @@ class PublishingLocalizerLinks:
     string_message: Callable[..., object]
     path_published_at = -math.inf  # time.monotonic() of the last path published
     stamp_ns_of: Callable[[Any], int]  # a header stamp in integer nanoseconds
+    has_tf_messages = True  # ROS 2: whether tf2_msgs is importable
     map_transform: MapTransform | None = None  # None: no TF (off, or no TF message type)
+    transforms: TransformBuffer | None = None  # the TF heard
     _tf_problems: set[str]
 
     def start_transforms(self) -> bool:
-        """The TF buffer and ``map_transform`` the options ask for, sending on
-        ``tf_publisher`` (made before); False when TF is off (nothing to subscribe)."""
-        if self.options.tf is TfMode.OFF or self.tf_publisher is None:
+        """The TF buffer the options need (the localizer's TF, or unregistered depth's
+        extrinsic) and ``map_transform``, sending on ``tf_publisher`` (made before); False
+        when nothing needs TF (nothing to subscribe)."""
+        options = self.options
+        publishes = options.tf is not TfMode.OFF and self.tf_publisher is not None
+        moves_depth = options.unregistered_depth and options.depth_rig is None
+        if not self.has_tf_messages or not (publishes or moves_depth):
             return False
-        buffer = TransformBuffer()
+        buffer = self.transforms = TransformBuffer()
         self._tf_problems = set()
+        if not publishes:
+            return True
 
         def send(parent_from_child: np.ndarray, stamp_ns: int, parent: str, child: str) -> None:
             self.tf_publisher.publish(
@@ -125,11 +139,11 @@ class PublishingLocalizerLinks:
     def hear_transforms(self, message: Any, static: bool) -> None:
         """A TFMessage from ``/tf`` or ``/tf_static`` into the buffer; a bad transform is
         skipped (logged once per kind of problem)."""
-        if self.map_transform is None:
+        if self.transforms is None:
             return
         for transform in message.transforms:
             try:
-                self.map_transform.buffer.add(
+                self.transforms.add(
                     transform.header.frame_id,
                     transform.child_frame_id,
                     self.stamp_ns_of(transform.header.stamp),
@@ -245,6 +259,15 @@ class LocalizerNode:
             if options.depth
             else None
         )
+        self.registrar = (
+            DepthRegistrar(
+                options.depth_camera_info_topic or "--rig",
+                options.depth_rig,
+                lambda: self.links.transforms,
+            )
+            if options.unregistered_depth
+            else None
+        )
         self._started = time.monotonic()
         self._lock = threading.Lock()
         self._waker = Waker()
@@ -255,7 +278,7 @@ class LocalizerNode:
         self._last_seq: dict[str, int] = {}
         self._last_sent: int | None = None
         self._info_camera: Camera | None = None
-        self._info_problem = ""
+        self._info_problems: dict[str, str] = {}  # by topic: the last problem (or camera) said
         self._new_prior: np.ndarray | None = None  # from /initialpose, for the next frame
         self._relocalize = False  # the next frame searches the whole database
 
@@ -265,22 +288,39 @@ class LocalizerNode:
         self, k: object, width: int, height: int, d: object = (), model: str = "plumb_bob"
     ) -> None:
         """A CameraInfo: an all-zero K (uncalibrated) and invalid ones are ignored, logged."""
-        source = f"{self.options.camera_info_topic} CameraInfo"
+        camera = self._camera_of_info(self.options.camera_info_topic, k, width, height, d, model)
+        if camera is not None:
+            self._info_camera = camera
+
+    def on_depth_camera_info(
+        self, k: object, width: int, height: int, d: object = (), model: str = "plumb_bob"
+    ) -> None:
+        """The depth camera's CameraInfo (unregistered depth), checked as ``on_camera_info``."""
+        topic = self.options.depth_camera_info_topic
+        camera = self._camera_of_info(topic, k, width, height, d, model)
+        if camera is not None and self.registrar is not None:
+            self.registrar.on_camera_info(camera)
+
+    def _camera_of_info(
+        self, topic: str, k: object, width: int, height: int, d: object, model: str
+    ) -> Camera | None:
+        source = f"{topic} CameraInfo"
         try:
             camera = camera_from_info(k, width, height, source, d, model)
         except FrameError as error:
-            if str(error) != self._info_problem:
+            if str(error) != self._info_problems.get(topic):
                 logger.error("ignoring an invalid camera: %s", error)
-                self._info_problem = str(error)
-            return
+                self._info_problems[topic] = str(error)
+            return None
         if camera is None:
-            if self._info_problem != "uncalibrated":
+            if self._info_problems.get(topic) != "uncalibrated":
                 logger.warning("%s: K is all zero (uncalibrated); ignored", source)
-                self._info_problem = "uncalibrated"
-            return
-        if camera != self._info_camera:
+                self._info_problems[topic] = "uncalibrated"
+            return None
+        if self._info_problems.get(topic) != str(camera):
             logger.info("camera from %s: %s", source, camera)
-        self._info_camera, self._info_problem = camera, ""
+        self._info_problems[topic] = str(camera)
+        return camera
 
     def on_image(self, message: object, header: ImageHeader, compressed: bool) -> None:
         arrival = time.perf_counter()
@@ -447,7 +487,7 @@ class LocalizerNode:
     def process(self, delivery: Delivery) -> LocalizationResult:
         with self._lock:
             taken = self._pending.pop(delivery.position)
-        frame, pairing = self._with_depth(taken.frame, delivery.arrival)
+        frame, pairing = self._with_depth(taken.frame, delivery.arrival, taken.header)
         self._stamps.append(frame.timestamp_ns)
         use_prior = self._search_prior()
         try:
@@ -472,14 +512,35 @@ class LocalizerNode:
         self._finish(result, taken, delivery.arrival, pairing.outcome, tf)
         return result
 
-    def _with_depth(self, frame: Frame, arrival: float) -> tuple[Frame, DepthPairing]:
-        """The frame with its depth image, when depth is subscribed and one pairs."""
+    def _with_depth(
+        self, frame: Frame, arrival: float, header: ImageHeader
+    ) -> tuple[Frame, DepthPairing]:
+        """The frame with its depth image (registered into the colour image here, when it is
+        the depth camera's own), when depth is subscribed and one pairs."""
         if self.depth is None:
             return frame, DepthPairing(DepthOutcome.OFF)
-        pairing = self.depth.pair(frame.timestamp_ns, arrival, frame.color_bgr.shape[:2])
+        registrar = self.registrar
+        if registrar is None:
+            pairing = self.depth.pair(frame.timestamp_ns, arrival, frame.color_bgr.shape[:2])
+        else:
+            shape = registrar.expected_shape()
+            if shape is None:
+                note = f"no depth camera yet (CameraInfo on {registrar.topic}); the RGB pose"
+                return frame, DepthPairing(DepthOutcome.NO_EXTRINSIC, note=note)
+            pairing = self.depth.pair(frame.timestamp_ns, arrival, shape, "its camera", "")
         if pairing.depth_m is None:
             return frame, pairing
-        return dataclasses.replace(frame, depth_m=pairing.depth_m), pairing
+        depth_m = pairing.depth_m
+        if registrar is not None:
+            color_frame = split_frame_id(header.frame_id).frame
+            try:
+                depth_m = registrar.register(
+                    depth_m, frame.camera, color_frame, pairing.frame_id, frame.timestamp_ns
+                )
+            except FrameError as error:
+                note = f"{error}; the RGB pose"
+                return frame, DepthPairing(DepthOutcome.NO_EXTRINSIC, note=note)
+        return dataclasses.replace(frame, depth_m=depth_m), pairing
 
     def _deadline_s(self) -> float | None:
         if self.options.deadline_ms is not None:

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from cloudvslam.errors import ConfigError
 from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC
 from cloudvslam.ros.common.map_transform import TfFrames, TfMode
-from cloudvslam.types import Camera
+from cloudvslam.types import Camera, CameraRig
 
 STATUS_FIELDS = (
     "stamp_ns",  # header stamp of the image, integer nanoseconds
@@ -68,7 +68,13 @@ class LocalizerNodeOptions:
             image for it; a frame without one gets the RGB pose, and its status says why.
         depth_topic: Depth registered to the colour image (32FC1 metres or 16UC1 millimetres:
             RealSense's ``aligned_depth_to_color``, openni's ``depth_registered``), of the
-            colour image's size; the colour camera info is its camera.
+            colour image's size; the colour camera info is its camera. With
+            ``depth_camera_info_topic`` (or ``depth_rig``), the depth camera's own images,
+            registered here (``depth_registrar``).
+        depth_camera_info_topic: The depth camera's CameraInfo, for unregistered depth (its
+            extrinsic from TF); empty: depth is registered to colour.
+        depth_rig: A rig file's depth camera and extrinsic, for unregistered depth without
+            camera info and TF.
     """
 
     image_topic: str = COLOR_TOPIC
@@ -86,6 +92,8 @@ class LocalizerNodeOptions:
     depth_topic: str = DEPTH_TOPIC
     depth_slop_ms: float = 15.0
     depth_wait_ms: float = 20.0
+    depth_camera_info_topic: str = ""
+    depth_rig: CameraRig | None = None
     map_name: str = ""  # the database's file name, for diagnostics
 
     def __post_init__(self) -> None:
@@ -98,6 +106,11 @@ class LocalizerNodeOptions:
             if not (math.isfinite(value) and 0.0 <= value <= limit):
                 flag = "--" + name.replace("_", "-")
                 raise ConfigError(f"{flag} must be within 0..{limit:g} ms, got {value!r}")
+
+    @property
+    def unregistered_depth(self) -> bool:
+        """Whether depth images come from a depth camera of their own."""
+        return self.depth and (bool(self.depth_camera_info_topic) or self.depth_rig is not None)
 
     @property
     def map_frame(self) -> str:

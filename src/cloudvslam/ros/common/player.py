@@ -21,7 +21,13 @@ import numpy as np
 
 from cloudvslam.datasets import Dataset, FrameSelection
 from cloudvslam.errors import ConfigError, FrameError
-from cloudvslam.ros import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, GROUND_TRUTH_TOPIC
+from cloudvslam.ros import (
+    CAMERA_INFO_TOPIC,
+    COLOR_TOPIC,
+    DEPTH_CAMERA_INFO_TOPIC,
+    DEPTH_TOPIC,
+    GROUND_TRUTH_TOPIC,
+)
 from cloudvslam.ros.common.messages import tagged_frame_id
 from cloudvslam.types import Camera, Frame
 
@@ -44,6 +50,11 @@ class PlayOptions:
         color_encoding: rgb8 (as the TUM bags), bgr8 or mono8.
         compressed: Also publish a CompressedImage, "jpeg" or "png"; None for none.
         depth: Publish depth (32FC1 metres) when the dataset has it.
+        depth_registered: Publish depth registered to colour (in ``camera_frame``); False
+            publishes the depth camera's own image (7-Scenes' Kinect: a camera of its own)
+            in ``depth_frame``, its CameraInfo on ``depth_camera_info_topic`` and the rig's
+            extrinsic ``camera_frame -> depth_frame`` on ``/tf_static``, as a driver without
+            registration does.
         publish_tf: Also publish ground truth as TF ``world_frame -> camera_frame``.
         stamp: "dataset" stamps messages with the dataset's times, "now" with the time of
             publishing (as a live camera does; then latency is now - stamp).
@@ -64,6 +75,9 @@ class PlayOptions:
     color_encoding: str = "rgb8"
     compressed: str | None = None
     depth: bool = True
+    depth_registered: bool = True
+    depth_camera_info_topic: str = DEPTH_CAMERA_INFO_TOPIC
+    depth_frame: str = "openni_depth_optical_frame"
     publish_tf: bool = False
     stamp: str = "dataset"
     camera_frame: str = "openni_rgb_optical_frame"
@@ -99,8 +113,20 @@ class PlayerLinks(Protocol):
 
     def publish_camera_info(self, camera: Camera, stamp_ns: int) -> None: ...
 
-    def publish_frame(self, frame: Frame, stamp_ns: int, color_frame_id: str) -> None:
-        """Camera info, depth, ground truth (and TF), then colour, as the options say."""
+    def publish_frame(
+        self,
+        frame: Frame,
+        stamp_ns: int,
+        color_frame_id: str,
+        depth_camera: tuple[Camera, np.ndarray] | None = None,
+    ) -> None:
+        """Camera info, depth, ground truth (and TF), then colour, as the options say;
+        ``depth_camera`` (its camera, its image) is published instead of ``frame.depth_m``
+        when depth is not registered."""
+        ...
+
+    def publish_mount(self, color_from_depth: np.ndarray) -> None:
+        """The depth camera's extrinsic, ``camera_frame -> depth_frame`` on /tf_static."""
         ...
 
     def image_subscribers(self) -> int:
@@ -134,15 +160,28 @@ class PublishingLinks:
     info: Any
     pose: Any
     tf: Any
+    depth_info: Any = None  # the depth camera's CameraInfo (unregistered depth only)
+    tf_static: Any = None  # ... and its extrinsic
 
     def publish_camera_info(self, camera: Camera, stamp_ns: int) -> None:
         self.info.publish(self.makers.camera_info(camera, stamp_ns, self.options.camera_frame))
 
-    def publish_frame(self, frame: Frame, stamp_ns: int, color_frame_id: str) -> None:
+    def publish_frame(
+        self,
+        frame: Frame,
+        stamp_ns: int,
+        color_frame_id: str,
+        depth_camera: tuple[Camera, np.ndarray] | None = None,
+    ) -> None:
         """Camera info, depth, ground truth (and TF), then colour, as the options say."""
         options, makers = self.options, self.makers
         self.publish_camera_info(frame.camera, stamp_ns)
-        if self.depth is not None and frame.depth_m is not None:
+        if self.depth is not None and depth_camera is not None and self.depth_info is not None:
+            camera, raw = depth_camera
+            self.depth_info.publish(makers.camera_info(camera, stamp_ns, options.depth_frame))
+            depth = np.ascontiguousarray(raw, dtype=np.float32)
+            self.depth.publish(makers.image(depth, "32FC1", stamp_ns, options.depth_frame))
+        elif self.depth is not None and frame.depth_m is not None:
             depth = np.ascontiguousarray(frame.depth_m, dtype=np.float32)
             self.depth.publish(makers.image(depth, "32FC1", stamp_ns, options.camera_frame))
         if frame.world_from_cam is not None:
@@ -165,6 +204,14 @@ class PublishingLinks:
                 makers.image(image, options.color_encoding, stamp_ns, color_frame_id)
             )
 
+    def publish_mount(self, color_from_depth: np.ndarray) -> None:
+        if self.tf_static is None:
+            raise ConfigError("the depth camera's extrinsic needs a /tf_static publisher")
+        options = self.options
+        self.tf_static.publish(
+            self.makers.transform(color_from_depth, 0, options.camera_frame, options.depth_frame)
+        )
+
     def image_subscribers(self) -> int:
         """Subscribers of the colour topic (raw, else compressed)."""
         topic = self.color if self.options.raw else self.compressed
@@ -174,7 +221,10 @@ class PublishingLinks:
 
     def publishers(self) -> list[Any]:
         """Every publisher the links made."""
-        candidates = (self.color, self.compressed, self.depth, self.info, self.pose, self.tf)
+        candidates = (
+            *(self.color, self.compressed, self.depth, self.info, self.pose, self.tf),
+            *(self.depth_info, self.tf_static),
+        )
         return [publisher for publisher in candidates if publisher is not None]
 
     def subscribers(self, publisher: Any) -> int:
@@ -222,6 +272,33 @@ class Player:
             )
         return count
 
+    def _depth_camera(self) -> Camera | None:
+        """The depth camera whose own images are published (``depth_registered`` False), its
+        extrinsic on /tf_static; None for registered depth.
+
+        Raises:
+            ConfigError: For a dataset whose depth is registered already.
+        """
+        options, dataset = self.options, self.dataset
+        if options.depth_registered or not options.depth:
+            return None
+        rig = dataset.rig
+        if rig.depth is None or not hasattr(dataset, "raw_depth"):
+            raise ConfigError(
+                f"--depth-unregistered: {dataset.path} has its depth registered to colour "
+                "already (a depth camera of its own: 7-Scenes, or a rig.json with one)"
+            )
+        self.links.publish_mount(
+            np.eye(4) if rig.color_from_depth is None else rig.color_from_depth
+        )
+        return rig.depth
+
+    def _raw_depth(self, index: int, camera: Camera | None) -> tuple[Camera, np.ndarray] | None:
+        if camera is None:
+            return None
+        raw = self.dataset.raw_depth(index)  # type: ignore[attr-defined]
+        return None if raw is None else (camera, raw)
+
     def play(self, progress: Callable[[int, int], None] | None = None) -> PlayStats:
         """Publish the selected frames at their recorded times (divided by ``rate``)."""
         options, dataset = self.options, self.dataset
@@ -230,12 +307,13 @@ class Player:
         if not indices:
             return stats
         self.links.publish_camera_info(dataset.camera, 0)
+        depth_camera = self._depth_camera()
         stamps = np.array([dataset.timestamp_ns(index) for index in indices], dtype=np.int64)
         period_ns = int(np.median(np.diff(stamps))) if len(stamps) > 1 else 33_333_333
         lap_ns = int(stamps[-1] - stamps[0]) + period_ns
         started = time.perf_counter()
         lap = 0
-        with_depth = options.depth and dataset.has_depth
+        with_depth = options.depth and dataset.has_depth and depth_camera is None
         while self.links.running():
             for position, index in enumerate(indices):
                 if not self.links.running():
@@ -244,6 +322,7 @@ class Player:
                 release = started + offset_ns / 1e9 / options.rate
                 try:
                     frame = dataset.load_frame(index, with_depth=with_depth)
+                    raw_depth = self._raw_depth(index, depth_camera)
                 except FrameError as error:
                     logger.warning("skipping frame %d: %s", index, error)
                     stats.unreadable += 1
@@ -260,7 +339,7 @@ class Player:
                     frame_id = tagged_frame_id(
                         options.camera_frame, index, recorded_ns, stats.published
                     )
-                self.links.publish_frame(frame, stamp_ns, frame_id)
+                self.links.publish_frame(frame, stamp_ns, frame_id, raw_depth)
                 stats.published += 1
                 if progress:
                     progress(position + 1, len(indices))
