@@ -29,9 +29,9 @@ def capture_pose_inputs(dataset_path: Path, database: Path, indices: Iterable[in
     captured = []
     original = localizer.pose.estimate
 
-    def spy(query, ranked, use_motion=True):
+    def spy(query, ranked, use_motion=True, with_covariance=True):
         captured.append((query, list(ranked), use_motion))
-        return original(query, ranked, use_motion)
+        return original(query, ranked, use_motion, with_covariance)
 
     localizer.pose.estimate = spy
     dataset = open_dataset(dataset_path)

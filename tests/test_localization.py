@@ -125,7 +125,7 @@ def test_a_pose_that_is_not_finite_and_rigid_is_never_ok():
     localizer = make_localizer(landmark_map, search={"radius_m": 0.6})
     for broken in (np.full((4, 4), np.nan), np.diag([2.0, 1.0, 1.0, 1.0])):
 
-        def estimate(query, ranked, use_motion=True, pose=broken):
+        def estimate(query, ranked, use_motion=True, with_covariance=True, pose=broken):
             return EstimatedPose(pose, PoseSource.PNP)
 
         localizer.pose.estimate = estimate  # an estimator that degenerated

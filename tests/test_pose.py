@@ -77,9 +77,9 @@ def captured_queries(small_room, small_room_db, small_room_lap, count=4):
     captured = []
     original = localizer.pose.estimate
 
-    def spy(query, ranked, use_motion=True):
+    def spy(query, ranked, use_motion=True, with_covariance=True):
         captured.append((query, list(ranked)))
-        return original(query, ranked, use_motion)
+        return original(query, ranked, use_motion, with_covariance)
 
     localizer.pose.estimate = spy
     for index in range(small_room_lap + 10, small_room_lap + 10 + count):

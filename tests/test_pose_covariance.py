@@ -292,3 +292,17 @@ def test_the_covariance_bench_answers_help():
         timeout=120,
     )
     assert done.returncode == 0 and "usage" in done.stdout and "--json" in done.stdout
+
+
+def test_without_a_taker_the_covariance_is_not_computed_and_the_pose_is_the_same(
+    small_room, small_room_db, small_room_lap
+):
+    """A ROS node computes the covariance only while its topic has a subscriber
+    (``Localizer.covariance_wanted``): without, the same pose and no covariance."""
+    frame = open_dataset(small_room).load_frame(small_room_lap + 5, with_depth=True)
+    wanted = localizer_for(small_room_db).localize(frame)
+    skipping = localizer_for(small_room_db)
+    skipping.covariance_wanted = lambda: False
+    skipped = skipping.localize(frame)
+    assert wanted.world_covariance is not None and skipped.world_covariance is None
+    np.testing.assert_array_equal(skipped.world_from_cam, wanted.world_from_cam)

@@ -8,6 +8,7 @@ For each frame: extract ORB, run the paper's search around the previous location
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -101,6 +102,9 @@ class Localizer:
             landmark_map, resolve_pose_mode(pose.mode, landmark_map), pose, reprojection_px
         )
         self.prior_xyz: np.ndarray | None = None
+        # Whether a pose's covariance is wanted (about 1.5 ms a frame): always offline; a ROS
+        # node asks for it only while its covariance topic has a subscriber.
+        self.covariance_wanted: Callable[[], bool] = lambda: True
 
     @classmethod
     def from_config(
@@ -204,7 +208,9 @@ class Localizer:
             )
             return result
         pose_started = time.perf_counter()
-        estimated = self.pose.estimate(query, outcome.ranked, use_motion=use_prior)
+        estimated = self.pose.estimate(
+            query, outcome.ranked, use_motion=use_prior, with_covariance=self.covariance_wanted()
+        )
         world_from_cam, pose_source = estimated.world_from_cam, estimated.source
         result.timings_ms["pose"] = (time.perf_counter() - pose_started) * 1e3
         if not is_rigid(world_from_cam):  # a degenerate fit: never reported as a pose

@@ -193,7 +193,11 @@ class PoseEstimator:
         return self.map.landmark(candidate.landmark_id).world_from_cam
 
     def estimate(
-        self, query: QueryFeatures, ranked: Sequence[Candidate], use_motion: bool = True
+        self,
+        query: QueryFeatures,
+        ranked: Sequence[Candidate],
+        use_motion: bool = True,
+        with_covariance: bool = True,
     ) -> EstimatedPose:
         """The pose of the query, with its covariance, from its accepted candidates (best
         first).
@@ -201,8 +205,10 @@ class PoseEstimator:
         Args:
             use_motion: Let the motion of the last localized frames inform the pose (the
                 RGB-D pose's motion prior); False treats the frame on its own.
+            with_covariance: Compute the covariance (about 1.5 ms a frame); False leaves it
+                None (the same pose).
         """
-        estimated = self._estimate(query, ranked, use_motion)
+        estimated = self._estimate(query, ranked, use_motion, with_covariance)
         if estimated.source is PoseSource.RGBD:
             self._remember(query, estimated.world_from_cam)
         if estimated.world_covariance is None:
@@ -211,7 +217,11 @@ class PoseEstimator:
         return replace(estimated, world_covariance=estimated.world_covariance + floor)
 
     def _estimate(
-        self, query: QueryFeatures, ranked: Sequence[Candidate], use_motion: bool
+        self,
+        query: QueryFeatures,
+        ranked: Sequence[Candidate],
+        use_motion: bool,
+        with_covariance: bool,
     ) -> EstimatedPose:
         best = ranked[0]
         landmark = self.map.landmark(best.landmark_id)
@@ -246,8 +256,10 @@ class PoseEstimator:
             matcher,
         )
         if self.mode is not PoseSource.RGBD or query.keypoint_depth_m is None:
-            covariance = self._pnp_covariance(
-                query, estimate.world_from_cam, best, seed_points, matcher
+            covariance = (
+                self._pnp_covariance(query, estimate.world_from_cam, best, seed_points, matcher)
+                if with_covariance
+                else None
             )
             return EstimatedPose(estimate.world_from_cam, PoseSource.PNP, covariance)
         prediction = self._prediction(query.timestamp_ns) if use_motion else None
@@ -261,7 +273,9 @@ class PoseEstimator:
             prediction,
             previous,
         )
-        covariance = self._rgbd_covariance(query, cam_from_world, last_solve)
+        covariance = (
+            self._rgbd_covariance(query, cam_from_world, last_solve) if with_covariance else None
+        )
         return EstimatedPose(invert_pose(cam_from_world), PoseSource.RGBD, covariance)
 
     def _pnp_covariance(

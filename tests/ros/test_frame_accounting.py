@@ -52,6 +52,11 @@ class RecordingLinks:
     def publish_unlocalized(self, stamp_ns) -> TfOutcome:
         return TfOutcome.NONE
 
+    def covariance_wanted(self) -> bool:
+        return False
+
+    transforms = None
+
     def publish_status(self, text: str) -> None:
         self.statuses.append(json.loads(text))
 

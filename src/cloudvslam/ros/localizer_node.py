@@ -160,6 +160,9 @@ class Ros1LocalizerLinks(PublishingLocalizerLinks):
                 )
             )
 
+    def subscriber_count(self, publisher) -> int:
+        return int(publisher.get_num_connections())
+
     def running(self) -> bool:
         return not rospy.is_shutdown()
 

@@ -234,6 +234,9 @@ class Ros2LocalizerLinks(PublishingLocalizerLinks):
 
         self.services.append(self.node.create_service(Trigger, "~/relocalize", relocalize))
 
+    def subscriber_count(self, publisher) -> int:
+        return int(publisher.get_subscription_count())
+
     def running(self) -> bool:
         import rclpy
 

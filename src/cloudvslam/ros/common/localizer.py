@@ -91,6 +91,10 @@ class LocalizerLinks(Protocol):
         """The TF heard (None without TF)."""
         ...
 
+    def covariance_wanted(self) -> bool:
+        """Whether the pose's covariance has a subscriber (else it is not computed)."""
+        ...
+
 
 class PublishingLocalizerLinks:
     """``publish_localized`` and ``publish_status`` over one node layer's publishers, the same
@@ -193,6 +197,13 @@ class PublishingLocalizerLinks:
     def publish_status(self, text: str) -> None:
         self.status_publisher.publish(self.string_message(data=text))
 
+    def covariance_wanted(self) -> bool:
+        return self.subscriber_count(self.pose_covariance_publisher) > 0
+
+    def subscriber_count(self, publisher: Any) -> int:
+        """How many subscribers ``publisher`` has (the node layer's call)."""
+        raise NotImplementedError
+
 
 class HealthLevel(IntEnum):
     """``diagnostic_msgs/DiagnosticStatus`` levels."""
@@ -238,6 +249,8 @@ class LocalizerNode:
         self.backend = backend
         self.options = options
         self.links = links
+        # The covariance (~1.5 ms a frame) only while someone listens to it.
+        localizer.covariance_wanted = links.covariance_wanted
         self.image_topic = options.subscribed_topic
         self.frames_received = 0
         self.processed = 0
