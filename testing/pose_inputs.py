@@ -16,16 +16,22 @@ from cloudvslam.datasets import open_dataset
 from cloudvslam.localization import Localizer
 
 
+def inline_localizer(database: Path, **settings) -> Localizer:
+    """A localizer of ``database`` on the inline backend with ``settings`` (sections of
+    LocalizationConfig: ``pose={"mode": "pnp"}``), as ``cloudvslam localize`` builds it."""
+    loaded = load_map(database)
+    config = make_settings(LocalizationConfig, settings)
+    backend = inline_backend(loaded.landmark_map, task_settings_of(config))
+    return Localizer.from_config(
+        loaded.landmark_map, backend, loaded.extractor, config, loaded.retriever
+    )
+
+
 def capture_pose_inputs(dataset_path: Path, database: Path, indices: Iterable[int]) -> tuple:
     """``(landmark_map, pose settings, reprojection_px, captured)`` of an inline run of the
     default settings over the frames ``indices`` (with depth), where ``captured`` holds the
     arguments ``(query, ranked, use_motion)`` of every call of the pose stage."""
-    loaded = load_map(database)
-    config = make_settings(LocalizationConfig, {})
-    backend = inline_backend(loaded.landmark_map, task_settings_of(config))
-    localizer = Localizer.from_config(
-        loaded.landmark_map, backend, loaded.extractor, config, loaded.retriever
-    )
+    localizer = inline_localizer(database)
     captured = []
     original = localizer.pose.estimate
 
@@ -37,7 +43,7 @@ def capture_pose_inputs(dataset_path: Path, database: Path, indices: Iterable[in
     dataset = open_dataset(dataset_path)
     for index in indices:
         localizer.localize(dataset.load_frame(index, with_depth=True))
-    return loaded.landmark_map, localizer.pose.settings, localizer.pose.reprojection_px, captured
+    return localizer.map, localizer.pose.settings, localizer.pose.reprojection_px, captured
 
 
 def rotation_difference_rad(a: np.ndarray, b: np.ndarray) -> float:

@@ -4,26 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from testing.pose_inputs import inline_localizer
 
-from cloudvslam.assembly import load_map, task_settings_of
-from cloudvslam.backends.inline import inline_backend
-from cloudvslam.config import LocalizationConfig, make_settings
+from cloudvslam.assembly import load_map
 from cloudvslam.datasets import open_dataset
 from cloudvslam.errors import ConfigError
 from cloudvslam.geometry import invert_pose, pose_errors
-from cloudvslam.localization import Localizer
 from cloudvslam.pose import PoseEstimator, predict_constant_velocity, resolve_pose_mode
 from cloudvslam.rgbd_pose import keypoint_depths
 from cloudvslam.types import PoseSource, QueryFeatures, Status
 
-
-def localizer_for(database, **settings) -> Localizer:
-    loaded = load_map(database)
-    config = make_settings(LocalizationConfig, settings)
-    backend = inline_backend(loaded.landmark_map, task_settings_of(config))
-    return Localizer.from_config(
-        loaded.landmark_map, backend, loaded.extractor, config, loaded.retriever
-    )
+localizer_for = inline_localizer
 
 
 def test_auto_is_rgbd_where_the_query_has_depth_else_pnp(small_room, small_room_db, small_room_lap):

@@ -9,13 +9,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from testing.pose_inputs import inline_localizer
 
-from cloudvslam.assembly import load_map, task_settings_of
-from cloudvslam.backends.inline import inline_backend
-from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.datasets import open_dataset
 from cloudvslam.geometry import invert_pose, pose_from_rt, rotation_from_quat_xyzw
-from cloudvslam.localization import Localizer
 from cloudvslam.results import (
     COVARIANCE_COLUMNS,
     SIGMA_COLUMNS,
@@ -40,13 +37,7 @@ WORLD_FROM_CAM = pose_from_rt(
 TRIALS = 300
 
 
-def localizer_for(database, **settings) -> Localizer:
-    loaded = load_map(database)
-    config = make_settings(LocalizationConfig, settings)
-    backend = inline_backend(loaded.landmark_map, task_settings_of(config))
-    return Localizer.from_config(
-        loaded.landmark_map, backend, loaded.extractor, config, loaded.retriever
-    )
+localizer_for = inline_localizer
 
 
 def exp_rotation(vector) -> np.ndarray:
