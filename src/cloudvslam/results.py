@@ -37,6 +37,7 @@ from cloudvslam.datasets.tum import read_trajectory, write_trajectory
 from cloudvslam.errors import DatasetError
 from cloudvslam.geometry import pose_from_tum, tum_from_pose
 from cloudvslam.types import (
+    COVARIANCE_AXES,
     TIMING_STAGES,
     CameraRig,
     LocalizationResult,
@@ -54,8 +55,6 @@ _MAX_VALUE = 1e12  # pose values and timings beyond this are corruption
 
 TIMING_COLUMNS = (*TIMING_STAGES, "end_to_end")
 POSE_COLUMNS = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
-# ROS's PoseWithCovariance order: position, then the rotation about the fixed X, Y, Z axes.
-COVARIANCE_AXES = ("x", "y", "z", "rx", "ry", "rz")
 SIGMA_COLUMNS = tuple(
     f"sigma_{axis}_{'m' if index < 3 else 'rad'}" for index, axis in enumerate(COVARIANCE_AXES)
 )

@@ -529,11 +529,6 @@ def world_from_cam_of(cam_from_world: np.ndarray) -> np.ndarray:
     return invert_pose(cam_from_world)
 
 
-# The order of a ``world_covariance``: ROS's PoseWithCovariance (x, y, z, then the rotation
-# about the fixed X, Y and Z axes).
-COVARIANCE_AXES = ("x", "y", "z", "rx", "ry", "rz")
-
-
 def pose_covariance(
     cam_from_world: np.ndarray,
     points_world: np.ndarray,

@@ -435,6 +435,11 @@ class PoseSource(StrEnum):
     NONE = "none"
 
 
+# The order of a ``world_covariance``: ROS's PoseWithCovariance (x, y, z, then the rotation
+# about the fixed X, Y and Z axes).
+COVARIANCE_AXES = ("x", "y", "z", "rx", "ry", "rz")
+
+
 @dataclass
 class LocalizationResult:
     """The outcome of one frame, as written to the per-frame log."""
