@@ -348,7 +348,7 @@ class NodeParameters:
         value = declared_value(value)
         descriptor = ParameterDescriptor(
             description=description,
-            type=int(Parameter.Type.from_parameter_value(value)) if value is not None else 0,
+            type=int(Parameter.Type.from_parameter_value(value).value) if value is not None else 0,
             read_only=True,
             dynamic_typing=value is None,
         )
