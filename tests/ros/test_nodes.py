@@ -383,9 +383,14 @@ def test_map_to_odom_on_tf_composes_to_the_published_pose(
     mount.publish(transform(robot_tf.BASE_FRAME, PLAYER_CAMERA_FRAME, 0, robot_tf.BASE_FROM_CAMERA))
     heard = Collector(test_node, "/tf", TFMessage)
 
+    stamps = sorted(odometry)
+
     def odometry_of(count: int, image) -> None:
-        stamp = image.header.stamp.to_nsec()
-        tf.publish(transform(robot_tf.ODOM_FRAME, robot_tf.BASE_FRAME, stamp, odometry[stamp]))
+        # The odometry at this image's stamp and the next one's: a robot's odometry runs ahead
+        # of its camera's images (only the first image's may come after it).
+        at = stamps.index(image.header.stamp.to_nsec())
+        for ahead in stamps[at : at + 2]:
+            tf.publish(transform(robot_tf.ODOM_FRAME, robot_tf.BASE_FRAME, ahead, odometry[ahead]))
 
     statuses, poses, _, _, _ = localize_over_ros(
         nodes,

@@ -17,7 +17,8 @@ node code: plain rclpy and the message packages).
     ros2_probe.py robot ROBOT.json OUT.jsonl
         a robot's TF: ROBOT.json holds "mount" (base_link -> CAMERA, a 4x4 row list) and
         "odometry" ({stamp_ns: odom -> base_link}); publishes the mount on /tf_static (transient
-        local) and, for each colour image, odom -> base_link at its stamp on /tf; writes each
+        local) and, for each colour image, odom -> base_link at its stamp and the next on /tf;
+        writes each
         map -> odom heard on /tf to OUT.jsonl (stamp_ns, matrix).
     ros2_probe.py lifecycle TRANSITION
         calls NODE/change_state with TRANSITION (configure, activate, deactivate, cleanup,
@@ -216,12 +217,19 @@ def robot(node, robot_path: str, out: str) -> None:
     )
     tf = node.create_publisher(TFMessage, "/tf", QoSProfile(depth=100))
 
+    stamps = sorted(odometry)
+
     def on_image(message: Image) -> None:
+        # The odometry at this image's stamp and the next one's: a robot's odometry runs ahead
+        # of its camera's images (only the first image's may come after it).
         stamp = message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
-        if stamp in odometry:
-            tf.publish(
-                TFMessage(transforms=[transform("odom", "base_link", stamp, odometry[stamp])])
-            )
+        if stamp not in odometry:
+            return
+        at = stamps.index(stamp)
+        transforms = [
+            transform("odom", "base_link", ahead, odometry[ahead]) for ahead in stamps[at : at + 2]
+        ]
+        tf.publish(TFMessage(transforms=transforms))
 
     def on_tf(message: TFMessage) -> None:
         for entry in message.transforms:
