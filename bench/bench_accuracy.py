@@ -35,7 +35,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from bench.common import provenance, write_json
+from bench.common import cell, provenance, write_json
 from cloudvslam.building import build_database
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.datasets import RIG_FILE, FrameSelection, open_dataset, write_rig_file
@@ -239,10 +239,6 @@ def run_variant(
     }
 
 
-def _cell(value, spec: str) -> str:
-    return "-" if value is None else format(value, spec)
-
-
 def print_tables(console: Console, results: list[dict], split: tuple[str, str]) -> None:
     for sweep in dict.fromkeys(result["sweep"] for result in results):
         table = Table(title=f"7-Scenes redkitchen, map {split[0]}, queries {split[1]}: {sweep}")
@@ -264,16 +260,16 @@ def print_tables(console: Console, results: list[dict], split: tuple[str, str]) 
             median_m, rpe_m = result["median_translation_m"], result["rpe_per_frame_median_m"]
             table.add_row(
                 result["name"],
-                _cell(result["localized_share"], ".1%"),
-                _cell(result["within_5cm_5deg"], ".1%"),
-                _cell(result["within_10cm_10deg"], ".1%"),
-                _cell(None if median_m is None else median_m * 100, ".2f"),
-                _cell(result["median_rotation_deg"], ".2f"),
-                _cell(result["max_translation_m"], ".2f"),
+                cell(result["localized_share"], ".1%"),
+                cell(result["within_5cm_5deg"], ".1%"),
+                cell(result["within_10cm_10deg"], ".1%"),
+                cell(None if median_m is None else median_m * 100, ".2f"),
+                cell(result["median_rotation_deg"], ".2f"),
+                cell(result["max_translation_m"], ".2f"),
                 str(result["frames_over_50cm"]),
-                _cell(None if rpe_m is None else rpe_m * 1000, ".1f"),
-                _cell(result["latency_p50_ms"], ".1f"),
-                _cell(result["pose_p50_ms"], ".1f"),
+                cell(None if rpe_m is None else rpe_m * 1000, ".1f"),
+                cell(result["latency_p50_ms"], ".1f"),
+                cell(result["pose_p50_ms"], ".1f"),
             )
         console.print(table)
 

@@ -43,7 +43,7 @@ from rich.table import Table
 from scipy.optimize import brentq
 from scipy.stats import chi2
 
-from bench.common import provenance, write_json
+from bench.common import cell, provenance, write_json
 from cloudvslam.building import build_database
 from cloudvslam.config import LocalizationConfig, PoseSettings, make_settings
 from cloudvslam.datasets import FrameSelection, open_dataset
@@ -168,10 +168,6 @@ def evaluate(errors: Errors, mode: str) -> list[dict]:
     return rows
 
 
-def _cell(value, spec: str) -> str:
-    return "-" if value is None else format(value, spec)
-
-
 def print_table(console: Console, rows: list[dict], title: str) -> None:
     table = Table(title=title)
     for column in (
@@ -197,16 +193,16 @@ def print_table(console: Console, rows: list[dict], title: str) -> None:
             row["source"],
             row["covariance"],
             str(row["frames"]),
-            _cell(row["d2_q25"], ".2f"),
-            _cell(row["d2_median"], ".2f"),
-            _cell(row["d2_q75"], ".2f"),
-            _cell(row["d2_q95"], ".1f"),
-            _cell(row["share_below_chi2_50"], ".1%"),
-            _cell(row["share_below_chi2_95"], ".1%"),
-            _cell(row["median_position_error_mm"], ".1f"),
-            _cell(row["median_sigma_position_mm"], ".2f"),
-            _cell(row["median_rotation_error_deg"], ".2f"),
-            _cell(row["median_sigma_rotation_deg"], ".3f"),
+            cell(row["d2_q25"], ".2f"),
+            cell(row["d2_median"], ".2f"),
+            cell(row["d2_q75"], ".2f"),
+            cell(row["d2_q95"], ".1f"),
+            cell(row["share_below_chi2_50"], ".1%"),
+            cell(row["share_below_chi2_95"], ".1%"),
+            cell(row["median_position_error_mm"], ".1f"),
+            cell(row["median_sigma_position_mm"], ".2f"),
+            cell(row["median_rotation_error_deg"], ".2f"),
+            cell(row["median_sigma_rotation_deg"], ".3f"),
         )
     console.print(table)
 

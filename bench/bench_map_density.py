@@ -19,7 +19,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from bench.common import provenance, write_json
+from bench.common import cell, provenance, write_json
 from cloudvslam.building import build_database
 from cloudvslam.config import BuildConfig, LocalizationConfig, make_settings
 from cloudvslam.datasets import FrameSelection, open_dataset
@@ -100,10 +100,6 @@ def run(
     return rows
 
 
-def _cell(value, spec: str) -> str:
-    return "-" if value is None else format(value, spec)
-
-
 def print_table(console: Console, rows: list[dict], title: str) -> None:
     table = Table(title=title)
     for column in (
@@ -125,14 +121,14 @@ def print_table(console: Console, rows: list[dict], title: str) -> None:
             row["keyframes"],
             str(row["landmarks"]),
             f"{row['map_bytes'] / 1e6:.1f}",
-            _cell(row["within_5cm_5deg"], ".1%"),
-            _cell(row["within_10cm_10deg"], ".1%"),
-            _cell(row["median_translation_m"] and row["median_translation_m"] * 100, ".2f"),
-            _cell(row["median_rotation_deg"], ".2f"),
-            _cell(row["rpe_per_frame_median_m"] and row["rpe_per_frame_median_m"] * 1000, ".1f"),
-            _cell(row["latency_p50_ms"], ".1f"),
-            _cell(row["search_p50_ms"], ".1f"),
-            _cell(row["pose_p50_ms"], ".1f"),
+            cell(row["within_5cm_5deg"], ".1%"),
+            cell(row["within_10cm_10deg"], ".1%"),
+            cell(row["median_translation_m"] and row["median_translation_m"] * 100, ".2f"),
+            cell(row["median_rotation_deg"], ".2f"),
+            cell(row["rpe_per_frame_median_m"] and row["rpe_per_frame_median_m"] * 1000, ".1f"),
+            cell(row["latency_p50_ms"], ".1f"),
+            cell(row["search_p50_ms"], ".1f"),
+            cell(row["pose_p50_ms"], ".1f"),
         )
     console.print(table)
 

@@ -67,6 +67,11 @@ def provenance(*packages: str) -> dict:
     return {"machine": machine(), "versions": versions(*packages), "git": commit()}
 
 
+def cell(value, spec: str) -> str:
+    """A table cell: ``value`` formatted by ``spec``, ``-`` for None."""
+    return "-" if value is None else format(value, spec)
+
+
 def write_json(path: Path, data: dict) -> None:
     """Write a benchmark's results (numpy values and paths included), creating the folder."""
     path.parent.mkdir(parents=True, exist_ok=True)

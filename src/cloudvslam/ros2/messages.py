@@ -17,8 +17,8 @@ import numpy as np
 from cloudvslam.images import fill_compressed_message, fill_image_message
 from cloudvslam.ros.common.messages import (
     camera_info_matrices,
-    covariance_row_major,
     fill_pose,
+    fill_pose_with_covariance,
     fill_transform,
 )
 from cloudvslam.ros2.node import ros_time
@@ -50,8 +50,7 @@ def pose_with_covariance(
     message = PoseWithCovarianceStamped()
     message.header.stamp = ros_time(timestamp_ns)
     message.header.frame_id = frame_id
-    fill_pose(message.pose.pose, world_from_cam)
-    message.pose.covariance = covariance_row_major(world_covariance)
+    fill_pose_with_covariance(message.pose, world_from_cam, world_covariance)
     return message
 
 

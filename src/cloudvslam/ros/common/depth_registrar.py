@@ -74,12 +74,13 @@ class DepthRegistrar:
         if depth_camera is None:
             raise FrameError(f"no depth camera yet (CameraInfo on {self.topic})")
         color_from_depth = self._extrinsic(color_frame, depth_frame, stamp_ns)
-        key = (depth_camera, color_camera.pinhole(), color_from_depth.round(12).tobytes())
+        pinhole = color_camera.pinhole()
+        key = (depth_camera, pinhole, color_from_depth.round(12).tobytes())
         registration = self._registrations.get(key)
         if registration is None:
             if len(self._registrations) >= _KEPT:
                 self._registrations.clear()
-            registration = DepthRegistration(depth_camera, color_camera.pinhole(), color_from_depth)
+            registration = DepthRegistration(depth_camera, pinhole, color_from_depth)
             self._registrations[key] = registration
         return registration.register(depth_m)
 

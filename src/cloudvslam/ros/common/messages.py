@@ -58,6 +58,15 @@ class PoseFields(Protocol):
     def orientation(self) -> QuaternionFields: ...
 
 
+class PoseWithCovarianceFields(Protocol):
+    """A ``geometry_msgs/PoseWithCovariance``."""
+
+    @property
+    def pose(self) -> PoseFields: ...
+
+    covariance: list[float]
+
+
 class TransformFields(Protocol):
     """A ``geometry_msgs/Transform``."""
 
@@ -102,13 +111,17 @@ def fill_pose(pose: PoseFields, world_from_cam: np.ndarray) -> object:
     return pose
 
 
-def covariance_row_major(world_covariance: np.ndarray) -> list[float]:
-    """A (6, 6) covariance (x, y, z, rotation about the fixed X, Y, Z axes) as
-    ``geometry_msgs/PoseWithCovariance.covariance``: 36 floats, row-major."""
+def fill_pose_with_covariance(
+    pose: PoseWithCovarianceFields, world_from_cam: np.ndarray, world_covariance: np.ndarray
+) -> object:
+    """Fill a ``geometry_msgs/PoseWithCovariance`` from a (4, 4) pose and its (6, 6)
+    covariance (x, y, z, rotation about the fixed X, Y, Z axes; 36 floats row-major)."""
     covariance = np.asarray(world_covariance, dtype=np.float64)
     if covariance.shape != (6, 6):
         raise ValueError(f"a pose covariance is (6, 6), got {covariance.shape}")
-    return [float(value) for value in covariance.reshape(-1)]
+    fill_pose(pose.pose, world_from_cam)
+    pose.covariance = [float(value) for value in covariance.reshape(-1)]
+    return pose
 
 
 def position_of(pose: PoseFields) -> np.ndarray:
@@ -169,8 +182,8 @@ __all__ = [
     "FrameTag",
     "camera_from_info",
     "camera_info_matrices",
-    "covariance_row_major",
     "fill_pose",
+    "fill_pose_with_covariance",
     "fill_transform",
     "pose_of",
     "split_frame_id",
