@@ -355,6 +355,7 @@ def serving(cluster, emulation, database, workers, args, extra=()):
         str(database),
         "--listen",
         address,
+        "--insecure",  # the emulated link is a closed network of this machine's namespaces
         *_on_the_cluster(cluster, workers, args),
     ]
     with open(log, "w") as output:

@@ -8,6 +8,15 @@ addresses it takes as given, which keeps all traffic on the loopback interface.)
 
 Every node runs in a session of its own: stopping or killing a node ends exactly the processes
 that node started, never another Ray on the same machine (unlike ``ray stop``).
+
+Ray's servers (GCS, raylet, workers) listen on every interface whatever ``--node-ip-address``
+says; Ray 2.61 has no option to bind them to one address. Where this process may make network
+namespaces (root), the clusters therefore run in one namespace of their own, holding only a
+loopback interface and shared by every cluster of this process: nothing of them is reachable
+from outside or listed by the machine's ``ss -ltnp``. The thread that starts a cluster joins
+that namespace until the cluster stops, so that its Ray clients (``ray.init``, whose client
+threads stay in the namespace they started in) and the commands it starts reach the nodes.
+Elsewhere the nodes run in the machine's namespace, listening on every interface.
 """
 
 from __future__ import annotations
@@ -21,15 +30,29 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cloudvslam.backends.ray import private_network
 from cloudvslam.errors import BackendError
 from testing.processes import free_port
 
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 20.0
+
+_network_lock = threading.Lock()
+_network: list[int | None] = []  # the clusters' namespace (a descriptor), once made
+
+
+def cluster_network() -> int | None:
+    """The namespace every loopback cluster of this process runs in (made on first use), or
+    None where none can be made (not root) or entered (no ``nsenter``, from util-linux)."""
+    with _network_lock:
+        if not _network:
+            _network.append(private_network.create() if shutil.which("nsenter") else None)
+        return _network[0]
 
 
 def processes_in_group(group: int) -> list[tuple[int, str]]:
@@ -82,7 +105,10 @@ class LoopbackCluster:
         ray_executable: The ``ray`` command; by default the one next to this Python.
         object_store_bytes: Object store size per node.
         command_prefix: Runs every node behind this (e.g. ``emulate_robot.sh run cloud --``:
-            the nodes in the emulated cloud's network namespace).
+            the nodes in the emulated cloud's network namespace; then the prefix decides the
+            nodes' network).
+        isolate_network: Run the nodes in the clusters' own network namespace where one can be
+            made (see the module's docstring); False: in this machine's.
 
     Use as a context manager, or call ``stop`` (it is safe to call twice).
     """
@@ -94,6 +120,7 @@ class LoopbackCluster:
         ray_executable: Path | None = None,
         object_store_bytes: int = 512 * 1024**2,
         command_prefix: list[str] | None = None,
+        isolate_network: bool = True,
     ) -> None:
         self._own_root = root is None
         self.command_prefix = list(command_prefix or [])
@@ -104,6 +131,14 @@ class LoopbackCluster:
         self.port = 0
         self.nodes: list[LoopbackNode] = []
         self._groups: list[int] = []  # of every node ever started, for ``leftover_processes``
+        self.network = cluster_network() if isolate_network and not command_prefix else None
+        self._joined: private_network.PrivateNetwork | None = None
+
+    @property
+    def machine_network(self) -> int | None:
+        """While the thread that started the cluster is in the cluster's namespace: a
+        descriptor of the namespace it came from (the machine's); else None."""
+        return self._joined.original if self._joined is not None else None
 
     @property
     def address(self) -> str:
@@ -115,7 +150,7 @@ class LoopbackCluster:
         return {"RAY_AUTH_TOKEN": self.token}
 
     def start(self, num_cpus: int = 1, resources: dict | None = None) -> LoopbackNode:
-        """Start the head node.
+        """Start the head node; the calling thread joins the cluster's network until ``stop``.
 
         Raises:
             BackendError: If it does not come up (its log is quoted).
@@ -123,13 +158,16 @@ class LoopbackCluster:
         if self.nodes:
             raise BackendError("this loopback cluster already has a head node")
         self.port = free_port()
-        return self._start_node(
+        head = self._start_node(
             "127.0.0.2",
             ["--head", f"--port={self.port}", "--include-dashboard=false"],
             num_cpus,
             resources or {},
             head=True,
         )
+        if self.network is not None:
+            self._joined = private_network.join(self.network)
+        return head
 
     def add_node(
         self,
@@ -189,6 +227,10 @@ class LoopbackCluster:
         ]
         environment = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
         environment.update(self.client_env(), RAY_USAGE_STATS_ENABLED="0")
+        kept: tuple[int, ...] = ()
+        if self.network is not None:
+            command = ["nsenter", f"--net=/proc/self/fd/{self.network}", "--", *command]
+            kept = (self.network,)
         with open(log, "wb") as output:
             process = subprocess.Popen(
                 command,
@@ -197,6 +239,7 @@ class LoopbackCluster:
                 stderr=subprocess.STDOUT,
                 env=environment,
                 start_new_session=True,
+                pass_fds=kept,
             )
         node = LoopbackNode(ip, process, log, temp_dir, num_cpus, dict(resources), head)
         self.nodes.append(node)
@@ -233,6 +276,9 @@ class LoopbackCluster:
                     os.killpg(node.group, signal.SIGKILL)
                 time.sleep(0.1)
         self.nodes = []
+        if self._joined is not None:
+            self._joined.leave()
+            self._joined = None
         if self._own_root:
             shutil.rmtree(self.root, ignore_errors=True)
 

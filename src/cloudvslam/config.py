@@ -152,7 +152,7 @@ class SearchSettings(Settings):
     """The paper's 9-part neighbourhood search with expansion and full-database fallback."""
 
     radius_m: float = Field(
-        0.5, gt=0.0, le=1000.0, description="half-size r of the first neighbourhood"
+        0.5, ge=0.001, le=1000.0, description="half-size r of the first neighbourhood"
     )
     growth: float = Field(
         2.0, gt=1.0, le=100.0, description="r is multiplied by this on each failure"
@@ -352,7 +352,53 @@ class BackendSettings(Settings):
         gt=0.0,
         le=86_400.0,
         description="remote: a master that sends nothing for this long while frames are in "
-        "flight is lost: those frames and every later one are errors (never a hung robot)",
+        "flight is lost: those frames and every later one are errors (never a hung robot); "
+        "it bounds the connection and the master's welcome too",
+    )
+    token_file: str | None = Field(
+        None,
+        min_length=1,
+        description="remote: file holding the shared secret `cloudvslam serve --token-file` "
+        "checks (not readable by other users; without it, the CLOUDVSLAM_TOKEN variable)",
+    )
+    tls_ca: str | None = Field(
+        None,
+        min_length=1,
+        description="remote: TLS to the master, checked against this CA file (PEM)",
+    )
+    tls_pin_sha256: str | None = Field(
+        None,
+        pattern=r"^([0-9a-fA-F]{2}:?){31}[0-9a-fA-F]{2}$",
+        description="remote: TLS to the master, whose certificate must have this SHA-256 "
+        "fingerprint (hex; with or without tls_ca)",
+    )
+    tls_cert: str | None = Field(
+        None,
+        min_length=1,
+        description="remote: this robot's certificate (PEM) for a master that checks robots "
+        "(`serve --tls-client-ca`); needs tls_key and tls_ca or tls_pin_sha256",
+    )
+    tls_key: str | None = Field(
+        None, min_length=1, description="remote: the private key (PEM) of tls_cert"
+    )
+    idle_timeout_s: float = Field(
+        60.0,
+        gt=0.0,
+        le=86_400.0,
+        description="serve: a robot that sends nothing for this long is told and disconnected",
+    )
+    message_timeout_s: float = Field(
+        30.0,
+        gt=0.0,
+        le=3600.0,
+        description="serve: a message that has begun must arrive whole within this time",
+    )
+    hung_after_s: float = Field(
+        3.0,
+        gt=0.0,
+        le=3600.0,
+        description="process: a worker whose heartbeat has not moved this long is killed "
+        "(SIGKILL) and replaced; its parts are sent again",
     )
 
     @model_validator(mode="after")
@@ -361,7 +407,16 @@ class BackendSettings(Settings):
             raise ValueError("extract_on=cloud needs the ray or remote backend")
         if self.name == "remote" and not self.address:
             raise ValueError("the remote backend needs the master's address (HOST:PORT)")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together")
+        if self.tls_cert is not None and self.tls_ca is None and self.tls_pin_sha256 is None:
+            raise ValueError("tls_cert needs tls_ca or tls_pin_sha256 (to check the master)")
         return self
+
+    @property
+    def uses_tls(self) -> bool:
+        """Whether the remote backend talks TLS to its master."""
+        return self.tls_ca is not None or self.tls_pin_sha256 is not None
 
 
 class PlaybackSettings(Settings):

@@ -60,3 +60,47 @@ def _disconnect() -> None:
 
     if ray.is_initialized():
         ray.shutdown()
+
+
+def listening_processes(pids: set[int]) -> dict[str, set[str]]:
+    """Addresses that processes ``pids`` listen on in the machine's network namespace
+    (init's), by process name."""
+    inodes: dict[str, str] = {}
+    for table in ("/proc/1/net/tcp", "/proc/1/net/tcp6"):
+        with open(table) as lines:
+            next(lines)
+            for line in lines:
+                fields = line.split()
+                if fields[3] == "0A":  # LISTEN
+                    inodes[fields[9]] = fields[1]
+    found: dict[str, set[str]] = {}
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/comm") as comm:
+                name = comm.read().strip()
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+                if target.startswith("socket:[") and target[8:-1] in inodes:
+                    found.setdefault(name, set()).add(inodes[target[8:-1]])
+        except OSError:
+            continue
+    return found
+
+
+def descendants(root: int) -> set[int]:
+    """``root`` and every process below it."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as stat:
+                    parent = int(stat.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(parent, []).append(int(entry))
+    found, todo = set(), [root]
+    while todo:
+        pid = todo.pop()
+        found.add(pid)
+        todo.extend(children.get(pid, []))
+    return found

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import pytest
-from ray_fixtures import SESSION_TOKEN, ray_cluster, require_ray
+from ray_fixtures import SESSION_TOKEN, listening_processes, ray_cluster, require_ray
 
 require_ray()
 
@@ -24,7 +24,8 @@ import ray  # noqa: E402
 from cloudvslam.assembly import task_settings_of  # noqa: E402
 from cloudvslam.backends import SearchBackend, make_backend  # noqa: E402
 from cloudvslam.backends.inline import inline_backend  # noqa: E402
-from cloudvslam.backends.ray.runtime import NAMESPACE  # noqa: E402
+from cloudvslam.backends.ray import private_network  # noqa: E402
+from cloudvslam.backends.ray.runtime import NAMESPACE, check_reachable  # noqa: E402
 from cloudvslam.backends.ray.transport import RayTransport  # noqa: E402
 from cloudvslam.config import BackendSettings, LocalizationConfig, make_settings  # noqa: E402
 from cloudvslam.database import LandmarkDatabase, LandmarkMap  # noqa: E402
@@ -392,6 +393,43 @@ def test_connection_problems_are_clear_errors(ray_cluster):
     assert not ray.is_initialized()
 
 
+def _reachable_from(namespace: int, address: str) -> BackendError | None:
+    """``check_reachable(address)`` from a thread in ``namespace``: None, or what it raised."""
+    outcome: list[BackendError | None] = [None]
+
+    def probe() -> None:
+        joined = private_network.join(namespace)
+        assert joined is not None
+        try:
+            check_reachable(address)
+        except BackendError as error:
+            outcome[0] = error
+        finally:
+            joined.leave()
+
+    thread = threading.Thread(target=probe)
+    thread.start()
+    thread.join()
+    return outcome[0]
+
+
+def test_the_loopback_cluster_listens_on_nothing_outside(ray_cluster):
+    """Ray binds every interface, so the test cluster runs in a network namespace of its own:
+    none of its processes listens in the machine's, nobody there reaches its head, and this
+    thread (which joined the cluster's namespace) does."""
+    if os.geteuid() != 0:
+        pytest.skip("a network namespace of the clusters' own needs root")
+    processes = ray_cluster.leftover_processes()
+    assert {"gcs_server", "raylet"} <= {name for _, name in processes}
+    assert listening_processes({pid for pid, _ in processes}) == {}
+    check_reachable(ray_cluster.address)
+    assert ray_cluster.machine_network is not None
+    refused = _reachable_from(ray_cluster.machine_network, ray_cluster.address)
+    assert isinstance(refused, BackendError) and "cannot connect" in str(refused)
+    for node in ray_cluster.nodes:
+        assert "usage stats collection is enabled" not in node.log.read_text().lower()
+
+
 def test_without_an_address_a_local_ray_is_started_and_stopped(monkeypatch):
     from cloudvslam.types import Camera, Features, Landmark, QueryFeatures, SearchTask
 
@@ -480,105 +518,6 @@ def test_a_lost_node_is_survived_and_its_workers_move(
     assert victim.ip in nodes_used(results[:60])
     assert victim.ip not in nodes_used(results[61:])
     assert_accuracy_kept("killed node", results, inline_every_second, dataset)
-
-
-def listening_processes(pids: set[int]) -> dict[str, set[str]]:
-    """Addresses that processes ``pids`` listen on in the machine's network namespace
-    (init's), by process name."""
-    inodes: dict[str, str] = {}
-    for table in ("/proc/1/net/tcp", "/proc/1/net/tcp6"):
-        with open(table) as lines:
-            next(lines)
-            for line in lines:
-                fields = line.split()
-                if fields[3] == "0A":  # LISTEN
-                    inodes[fields[9]] = fields[1]
-    found: dict[str, set[str]] = {}
-    for pid in pids:
-        try:
-            with open(f"/proc/{pid}/comm") as comm:
-                name = comm.read().strip()
-            for fd in os.listdir(f"/proc/{pid}/fd"):
-                target = os.readlink(f"/proc/{pid}/fd/{fd}")
-                if target.startswith("socket:[") and target[8:-1] in inodes:
-                    found.setdefault(name, set()).add(inodes[target[8:-1]])
-        except OSError:
-            continue
-    return found
-
-
-def descendants(root: int) -> set[int]:
-    """``root`` and every process below it."""
-    children: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as stat:
-                    parent = int(stat.read().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(parent, []).append(int(entry))
-    found, todo = set(), [root]
-    while todo:
-        pid = todo.pop()
-        found.add(pid)
-        todo.extend(children.get(pid, []))
-    return found
-
-
-# A process of its own: the private namespace is for a process's first Ray (its gRPC threads
-# stay in the namespace they started in), and this test process has used Ray before.
-_LOCAL_RAY = """
-import sys
-import numpy as np
-from cloudvslam.assembly import task_settings_of
-from cloudvslam.backends.ray.transport import RayTransport
-from cloudvslam.config import LocalizationConfig
-from cloudvslam.database import LandmarkMap
-from cloudvslam.types import Camera, Features, Landmark
-
-camera = Camera(64, 48, 50.0, 50.0, 32.0, 24.0)
-rng = np.random.default_rng(0)
-features = Features(
-    rng.uniform(0, 60, (50, 2)).astype(np.float32), rng.integers(0, 256, (50, 32), dtype=np.uint8)
-)
-landmarks = LandmarkMap.from_landmarks([Landmark(0, 0, np.eye(4), camera, features)])
-transport = RayTransport("in-memory", task_settings_of(LocalizationConfig()), 1,
-                         landmark_map=landmarks)
-print("ready", flush=True)
-sys.stdin.readline()
-transport.close()
-"""
-
-
-def test_a_local_ray_listens_on_nothing_outside():
-    """A Ray started by the backend serves its process only: none of its servers listens in
-    the machine's network namespace (Ray itself binds every interface)."""
-    if os.geteuid() != 0:
-        pytest.skip("a private network namespace needs root (the backend warns instead)")
-    child = subprocess.Popen(
-        [sys.executable, "-c", _LOCAL_RAY],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "RAY_AUTH_TOKEN": SESSION_TOKEN},
-    )
-    try:
-        assert child.stdout.readline().strip() == "ready"
-        ray_processes = descendants(child.pid)
-        names = set()
-        for pid in ray_processes:
-            with open(f"/proc/{pid}/comm") as comm:
-                names.add(comm.read().strip())
-        assert {"gcs_server", "raylet"} <= names  # the local Ray is up, below the child
-        listeners = listening_processes(ray_processes)
-        assert not listeners, listeners
-        child.stdin.write("stop\n")
-        child.stdin.flush()
-        assert child.wait(timeout=120) == 0
-    finally:
-        if child.poll() is None:
-            child.kill()
 
 
 def test_two_nodes_on_one_address_each_get_an_actor(seven_scenes_db, dataset, monkeypatch):

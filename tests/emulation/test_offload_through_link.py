@@ -55,7 +55,8 @@ def test_offloaded_robot_crosses_the_link_and_answers_as_unconstrained(
     with open(log, "w") as output:
         master = subprocess.Popen(
             emulation.command(
-                "cloud", [*CLI, "serve", "--db", str(small_room_db), "--listen", address]
+                "cloud",
+                [*CLI, "serve", "--db", str(small_room_db), "--listen", address, "--insecure"],
             ),
             stdout=output,
             stderr=subprocess.STDOUT,

@@ -166,8 +166,8 @@ def test_a_frame_that_breaks_the_master_is_an_error_answer_and_the_session_goes_
     master, small_room
 ):
     """Keypoints holding NaN failed deep in the search (not a CloudVslamError) and ended the
-    session's worker thread: the robot waited for ever. Now that frame is answered with an
-    error and the next is localized."""
+    session's worker thread: the robot waited for ever. Now that frame is refused when it is
+    decoded, answered with an error naming what, and the next is localized."""
     frame = open_dataset(small_room).load_frame(30, with_depth=False)
     good = frame_message(frame, None, True, "raw", master.loaded.extractor)
     broken = frame_message(frame, None, True, "raw", master.loaded.extractor)
@@ -186,7 +186,7 @@ def test_a_frame_that_breaks_the_master_is_an_error_answer_and_the_session_goes_
         send_message(robot, BYE, b"")
     first, second = sorted(answers, key=lambda result: result.frame_index)
     assert first.frame_index == 29 and first.status is Status.ERROR
-    assert first.message.startswith("the master failed on this frame: ValueError"), first.message
+    assert first.message.startswith("the master refused this frame: frame 29: 5 keypoints are")
     assert second.frame_index == 30 and second.status is Status.OK
 
 

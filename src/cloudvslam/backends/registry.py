@@ -33,7 +33,10 @@ def _process(
 ) -> SearchBackend:
     from cloudvslam.backends.process import ProcessTransport
 
-    return SearchBackend(ProcessTransport(landmarks, task_settings, settings.workers))
+    transport = ProcessTransport(
+        landmarks, task_settings, settings.workers, hung_after_s=settings.hung_after_s
+    )
+    return SearchBackend(transport)
 
 
 def _ray(

@@ -5,10 +5,12 @@ read-only, so the map is held once per machine however many workers there are (a
 cannot corrupt it). Query features go through a ring of slots in a second file: per frame the
 master copies the keypoints and descriptors into the next slot and sends the workers only the
 slot's number and sequence; a worker copies them out and checks the sequence again, so a slot
-reused while a very late worker was reading it is detected, never silently mixed.
+reused while a very late worker was reading it is detected, never silently mixed. A third file
+holds one heartbeat counter per worker slot, the only memory workers write: the master's
+watchdog tells a stopped or wedged worker from a busy one by whether its counter still moves.
 
-Files are named ``cloudvslam-<pid>-<random>-map|queries``; files of processes that no longer
-run (a master that was killed) are removed when the next pool starts.
+Files are named ``cloudvslam-<pid>-<random>-map|queries|heartbeats``; files of processes that
+no longer run (a master that was killed) are removed when the next pool starts.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ _MAP_FIELDS = (
 )
 _ALIGNMENT = 64
 _SLOT_HEAD = struct.Struct("<QI")  # sequence, number of features
+_BEAT = struct.Struct("<Q")  # a worker's heartbeat counter
 
 
 def shared_folder() -> Path:
@@ -242,3 +245,48 @@ class QueryReader:
         if _SLOT_HEAD.unpack_from(self._memory, start)[0] != ref.sequence:
             return None  # overwritten while copying
         return QueryFeatures(ref.frame_index, ref.timestamp_ns, ref.camera, features)
+
+
+class HeartbeatBoard:
+    """The master's heartbeat counters, one per worker slot; ``close`` removes the file.
+
+    Args:
+        slots: Worker slots (a replacement worker takes over its predecessor's slot).
+    """
+
+    def __init__(self, slots: int) -> None:
+        self.slots = slots
+        self.path, self._memory = _new_file("heartbeats", slots * _BEAT.size)
+
+    def count(self, slot: int) -> int:
+        """The slot's counter now (it only has to change while its worker lives)."""
+        return int(_BEAT.unpack_from(self._memory, slot * _BEAT.size)[0])
+
+    def close(self) -> None:
+        with contextlib.suppress(ValueError, BufferError):
+            self._memory.close()
+        with contextlib.suppress(OSError):
+            self.path.unlink()
+
+
+class HeartbeatWriter:
+    """A worker's own counter on the master's board."""
+
+    def __init__(self, path: str, slot: int) -> None:
+        try:
+            descriptor = os.open(path, os.O_RDWR)
+        except OSError as error:
+            raise BackendError(f"cannot open heartbeats {path} ({error.strerror})") from None
+        try:
+            self._memory = mmap.mmap(descriptor, 0)
+        finally:
+            os.close(descriptor)
+        if (slot + 1) * _BEAT.size > len(self._memory):
+            raise BackendError(f"heartbeats {path} have no slot {slot}")
+        self._offset = slot * _BEAT.size
+        # Go on from the predecessor's count, so that the master sees the counter move.
+        self._count = int(_BEAT.unpack_from(self._memory, self._offset)[0])
+
+    def beat(self) -> None:
+        self._count = (self._count + 1) % (1 << 64)
+        _BEAT.pack_into(self._memory, self._offset, self._count)

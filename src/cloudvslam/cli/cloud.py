@@ -31,26 +31,50 @@ def serve(
     listen: Annotated[
         str, typer.Option(help="HOST:PORT to listen on (0.0.0.0 opens it to the network).")
     ] = "127.0.0.1:7447",
+    token_file: Annotated[
+        Path | None,
+        typer.Option(
+            help="File holding the shared secret robots must give (else CLOUDVSLAM_TOKEN)."
+        ),
+    ] = None,
+    tls_cert: Annotated[
+        Path | None, typer.Option(help="TLS: this master's certificate (PEM).")
+    ] = None,
+    tls_key: Annotated[Path | None, typer.Option(help="TLS: its private key (PEM).")] = None,
+    tls_client_ca: Annotated[
+        Path | None,
+        typer.Option(help="Mutual TLS: robots must show a certificate of this CA (PEM)."),
+    ] = None,
+    insecure: Annotated[
+        bool,
+        typer.Option(help="Listen beyond loopback without a token (a closed lab network only)."),
+    ] = False,
 ) -> None:
     """The master in the cloud: robots send frames (`localize --backend remote`), get poses."""
     from cloudvslam.remote.client import DEFAULT_PORT
     from cloudvslam.remote.protocol import parse_address
+    from cloudvslam.remote.security import check_exposure, read_token, server_tls
     from cloudvslam.remote.server import serve as serve_robots
 
     settings = localization_config(localization.config, localization.overrides())
     if settings.backend.name == "remote":
         raise ConfigError("serve runs the search itself: --backend inline, process, ray or ros")
     host, port = parse_address(listen, DEFAULT_PORT)
+    token = read_token(token_file)
+    check_exposure(host, token, insecure)
+    tls = server_tls(tls_cert, tls_key, tls_client_ca)
+    context = None if tls is None else tls.context()
+    link = ("TLS" if tls else "plain TCP") + (", token" if token else ", no token")
 
     def ready(where: tuple[str, int]) -> None:
         error_console.print(
-            f"ready: serving robots on {where[0]}:{where[1]} with the {settings.backend.name} "
-            f"backend ({settings.backend.workers} workers); Ctrl-C stops"
+            f"ready: serving robots on {where[0]}:{where[1]} ({link}) with the "
+            f"{settings.backend.name} backend ({settings.backend.workers} workers); Ctrl-C stops"
         )
 
     with sigterm_as_interrupt():
         try:
-            sessions = serve_robots(db, settings, host, port, ready)
+            sessions = serve_robots(db, settings, host, port, ready, token, context)
         except KeyboardInterrupt:
             sessions = []
     for session in sessions:

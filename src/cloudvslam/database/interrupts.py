@@ -1,4 +1,5 @@
-"""SIGTERM handled like Ctrl-C while a database file is being written.
+"""SIGTERM handled like Ctrl-C while a database file is being written; the interrupts a
+command reports (``Terminated``, ``Interrupted``).
 
 ``kill`` (and systemd, Docker, Kubernetes, a CI timeout) stops a process with SIGTERM, whose
 default action ends it at once: the cleanup of a writer (roll back, delete the temporary file)
@@ -14,6 +15,38 @@ import threading
 from collections.abc import Callable, Iterator
 from types import FrameType
 from typing import Any
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C would be, so that every command cleans up the same way
+    (and exits 143, not Ctrl-C's 130)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM stopped a command that kept what it had finished (a partial results
+    folder, whole keyframes); ``str()`` is the one line that says what was kept.
+
+    Args:
+        report: The line (``"interrupted after 40 of 120 frames; partial results in run"``).
+        cause: The interrupt (``Terminated`` for SIGTERM).
+    """
+
+    def __init__(self, report: str, cause: BaseException) -> None:
+        super().__init__(report)
+        self.terminated = is_termination(cause)
+
+
+def termination() -> KeyboardInterrupt:
+    """The ``KeyboardInterrupt`` a writer raises for SIGTERM, marked as SIGTERM's (a plain
+    ``KeyboardInterrupt`` to every handler, and in a traceback)."""
+    interrupt = KeyboardInterrupt("terminated (SIGTERM)")
+    interrupt.terminated = True  # type: ignore[attr-defined]
+    return interrupt
+
+
+def is_termination(interrupt: BaseException) -> bool:
+    """Whether an interrupt came from SIGTERM rather than Ctrl-C."""
+    return isinstance(interrupt, Terminated) or bool(getattr(interrupt, "terminated", False))
 
 
 class TerminateAsInterrupt:
@@ -47,7 +80,7 @@ class TerminateAsInterrupt:
             self._installed = False
         if self._pending and exc_info[0] is None:
             self._pending = False
-            raise KeyboardInterrupt("terminated (SIGTERM)")
+            raise termination()
 
     @contextlib.contextmanager
     def deferred(self) -> Iterator[None]:
@@ -59,13 +92,13 @@ class TerminateAsInterrupt:
             self._deferring -= 1
         if self._pending and not self._deferring:
             self._pending = False
-            raise KeyboardInterrupt("terminated (SIGTERM)")
+            raise termination()
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         if self._deferring:
             self._pending = True
             return
-        raise KeyboardInterrupt("terminated (SIGTERM)")
+        raise termination()
 
 
 @contextlib.contextmanager
@@ -79,3 +112,24 @@ def terminate_as_interrupt() -> Iterator[TerminateAsInterrupt]:
     """
     with TerminateAsInterrupt() as guard:
         yield guard
+
+
+@contextlib.contextmanager
+def sigint_ignored_by_children() -> Iterator[None]:
+    """Processes started inside the block ignore SIGINT (an ignored signal stays ignored
+    through fork and exec, and Python then installs no ``KeyboardInterrupt`` handler).
+
+    Ctrl-C at a terminal signals the whole process group: worker processes would each raise
+    ``KeyboardInterrupt`` and print a traceback, while their parent, which owns them, stops
+    them anyway. This process ignores Ctrl-C too while the block runs (SIGTERM still stops
+    it), so keep the block to the start of the workers. Outside the main thread (which alone
+    can set handlers) nothing changes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -14,11 +14,12 @@ import contextlib
 import logging
 import select
 import socket
+import ssl
 import threading
 import time
 
 from cloudvslam.config import BackendSettings, FeatureSettings
-from cloudvslam.errors import BackendError, FrameError
+from cloudvslam.errors import BackendError, CloudVslamError, FrameError
 from cloudvslam.features import FeatureExtractor
 from cloudvslam.image_codec import check_codec
 from cloudvslam.playback import Waker
@@ -27,6 +28,7 @@ from cloudvslam.remote.protocol import (
     ERROR,
     FRAME,
     HELLO,
+    MAX_HELLO_BYTES,
     RESULT,
     WELCOME,
     ProtocolError,
@@ -39,6 +41,8 @@ from cloudvslam.remote.protocol import (
     receive_message,
     send_message,
 )
+from cloudvslam.remote.security import ClientTls
+from cloudvslam.remote.tls_socket import Connection, LockedTlsSocket
 from cloudvslam.types import Frame, LocalizationResult, Status
 
 logger = logging.getLogger(__name__)
@@ -60,10 +64,15 @@ class RemoteMaster:
         window: Frames in flight at once.
         waker: Notified when a result arrives (the run loop sleeps on it).
         answer_timeout_s: A master silent this long while frames are in flight is lost: its
-            frames in flight and every later one are answered with an error.
+            frames in flight and every later one are answered with an error. It bounds the
+            connection (at most ``CONNECT_TIMEOUT_S``), the TLS handshake and the welcome too.
+        token: The shared secret the master checks (None: the master wants none).
+        tls: How to check the master over TLS (None: plain TCP).
 
     Raises:
-        BackendError: If the master cannot be reached or refuses the robot.
+        BackendError: If the master cannot be reached, fails the TLS check or refuses the
+            robot (its token, for example).
+        ConfigError: If a TLS file cannot be loaded.
     """
 
     def __init__(
@@ -75,24 +84,23 @@ class RemoteMaster:
         window: int = DEFAULT_WINDOW,
         waker: Waker | None = None,
         answer_timeout_s: float = BackendSettings().answer_timeout_s,
+        token: bytes | None = None,
+        tls: ClientTls | None = None,
     ) -> None:
         host, port = parse_address(address, DEFAULT_PORT)
         self.extract_on = extract_on
         self.codec = check_codec(image_codec)
         self.window = max(1, window)
         self._waker = waker or Waker()
-        try:
-            self._socket = socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S)
-        except OSError as error:
-            raise BackendError(
-                f"cannot reach the master at {host}:{port} ({error.strerror or error}); is "
-                "`cloudvslam serve` running there?"
-            ) from None
-        self._socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.answer_timeout_s = answer_timeout_s
+        self._socket = self._connect(host, port, tls)
         self.bytes_up = 0
         self.bytes_down = 0
-        self.welcome = self._hello(robot)
-        self.answer_timeout_s = answer_timeout_s
+        try:
+            self.welcome = self._hello(robot, token)
+        except BackendError:
+            self._socket.close()
+            raise
         self._socket.settimeout(answer_timeout_s)  # a message that stops halfway
         self.feature_settings = FeatureSettings.model_validate(self.welcome["features"])
         self._extractor = (
@@ -108,18 +116,53 @@ class RemoteMaster:
         self._reader = threading.Thread(target=self._read, name="cloudvslam-results", daemon=True)
         self._reader.start()
 
-    def _hello(self, robot: str) -> dict:
+    def _connect(self, host: str, port: int, tls: ClientTls | None) -> Connection:
+        """A connected socket (TLS-wrapped, the master checked), within the timeouts."""
+        where = f"{host}:{port}"
+        timeout_s = min(CONNECT_TIMEOUT_S, self.answer_timeout_s)
         try:
-            self.bytes_up += send_message(self._socket, HELLO, encode_json({"robot": robot}))
-            message = receive_message(self._socket)
+            connection = socket.create_connection((host, port), timeout=timeout_s)
+        except OSError as error:
+            raise BackendError(
+                f"cannot reach the master at {where} ({error.strerror or error}); is "
+                "`cloudvslam serve` running there?"
+            ) from None
+        connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if tls is None:
+            return connection
+        context = tls.context()
+        try:
+            connection.settimeout(self.answer_timeout_s)
+            wrapped = context.wrap_socket(connection, server_hostname=host)
+        except (OSError, ssl.SSLError) as error:
+            connection.close()
+            raise BackendError(f"TLS with the master at {where} failed ({error})") from None
+        try:
+            tls.check_pin(wrapped, where)
+        except CloudVslamError as error:
+            wrapped.close()
+            raise BackendError(str(error)) from None
+        return LockedTlsSocket(wrapped)
+
+    def _hello(self, robot: str, token: bytes | None) -> dict:
+        hello = {"robot": robot, "token": None if token is None else token.decode()}
+        try:
+            self.bytes_up += send_message(self._socket, HELLO, encode_json(hello))
+            message = receive_message(
+                self._socket, MAX_HELLO_BYTES, self.answer_timeout_s, self.answer_timeout_s
+            )
         except (OSError, ProtocolError) as error:
-            raise BackendError(f"the master did not welcome this robot ({error})") from None
+            hint = ""
+            if isinstance(self._socket, LockedTlsSocket) and isinstance(error, OSError):
+                hint = "; does the master want a robot certificate (backend.tls_cert)?"
+            raise BackendError(f"the master did not welcome this robot ({error}{hint})") from None
         if message is None:
             raise BackendError("the master closed the connection before its welcome")
         kind, body = message
         self.bytes_down += len(body) + 10
         if kind == ERROR:
-            raise BackendError(f"the master refused: {decode_json(body, 'error').get('message')}")
+            reason = decode_json(body, "error").get("message")
+            raise BackendError(f"the master refused this robot: {reason}")
         if kind != WELCOME:
             raise BackendError(f"expected the master's welcome, got message kind {kind}")
         return decode_json(body, "welcome")
@@ -180,7 +223,7 @@ class RemoteMaster:
     def _master_speaks(self) -> bool:
         """Wait until the master has sent something; False (and every frame failed) when it
         stays silent for ``answer_timeout_s`` while frames are in flight."""
-        while not select.select([self._socket], [], [], POLL_S)[0]:
+        while not self._has_bytes():
             with self._lock:
                 oldest = min(self._sent_at.values(), default=None)
             if oldest is None:
@@ -193,6 +236,12 @@ class RemoteMaster:
                 )
                 return False
         return True
+
+    def _has_bytes(self) -> bool:
+        """Whether the master sent something (in the socket, or decrypted in the TLS layer)."""
+        if isinstance(self._socket, LockedTlsSocket) and self._socket.pending():
+            return True
+        return bool(select.select([self._socket], [], [], POLL_S)[0])
 
     def _finish(self, result: LocalizationResult) -> None:
         with self._lock:

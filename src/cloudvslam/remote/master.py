@@ -37,6 +37,7 @@ class SessionStats:
 
     frames: int = 0
     localized: int = 0
+    refused: int = 0
     bytes_in: int = 0
     bytes_out: int = 0
 

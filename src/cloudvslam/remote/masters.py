@@ -39,9 +39,18 @@ def _remote_master(
     config: LocalizationConfig, database: Path | None, waker: Waker
 ) -> tuple[CloudMaster, dict]:
     from cloudvslam.remote.client import RemoteMaster
+    from cloudvslam.remote.security import ClientTls, read_token
 
     backend = config.backend
     assert backend.address is not None  # checked by BackendSettings
+    tls = None
+    if backend.uses_tls:
+        tls = ClientTls(
+            ca=None if backend.tls_ca is None else Path(backend.tls_ca),
+            pin_sha256=backend.tls_pin_sha256,
+            cert=None if backend.tls_cert is None else Path(backend.tls_cert),
+            key=None if backend.tls_key is None else Path(backend.tls_key),
+        )
     master = RemoteMaster(
         backend.address,
         extract_on=backend.extract_on,
@@ -49,6 +58,8 @@ def _remote_master(
         window=backend.in_flight,
         waker=waker,
         answer_timeout_s=backend.answer_timeout_s,
+        token=read_token(backend.token_file),
+        tls=tls,
     )
     return master, master.feature_settings.model_dump()
 

@@ -5,8 +5,10 @@ bind them to loopback), so a local Ray started by ``--backend ray`` would be rea
 network. Where this process may create network namespaces (root), the thread that starts the
 local Ray first moves into a new namespace holding only a loopback interface: the Ray processes
 it starts inherit it, and nothing of them is reachable from outside, nor visible in the
-machine's ``ss -ltnp``. ``leave`` moves the thread back once Ray has stopped. Elsewhere the
-caller is told, so that it can warn.
+machine's ``ss -ltnp``. ``leave`` moves the thread back as soon as ``ray.init`` has started
+Ray's processes and client threads (they stay inside): what the thread opens afterwards, such as
+the TCP server of ``serve``, is in the machine's namespace again. Elsewhere the caller is told,
+so that it can warn.
 
 Linux only (unshare(2) and setns(2) with CLONE_NEWNET; see namespaces(7)).
 """
@@ -21,6 +23,7 @@ import logging
 import os
 import socket
 import struct
+import threading
 from dataclasses import dataclass
 
 logger = logging.getLogger(__name__)
@@ -65,6 +68,41 @@ def enter() -> PrivateNetwork | None:
     except OSError as error:
         logger.debug("no loopback in the private namespace (%s); staying outside", error)
         PrivateNetwork(original).leave()
+        return None
+    return PrivateNetwork(original)
+
+
+def create() -> int | None:
+    """A new namespace holding only a loopback interface (up), without moving this thread:
+    a file descriptor that keeps it alive (for ``join``, or ``nsenter --net=/proc/self/fd/N``
+    in a child given the descriptor); None where none can be made (see ``enter``)."""
+    made: list[int | None] = [None]
+
+    def make() -> None:
+        network = enter()
+        if network is None:
+            return
+        try:
+            made[0] = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
+        finally:
+            network.leave()
+
+    helper = threading.Thread(target=make, name="cloudvslam-make-namespace")
+    helper.start()
+    helper.join()
+    return made[0]
+
+
+def join(namespace: int) -> PrivateNetwork | None:
+    """Move this thread into the namespace of the descriptor ``namespace`` (from ``create``);
+    ``leave`` moves it back. None, with the reason logged, where it cannot."""
+    libc = _libc()
+    if libc is None or not os.path.exists("/proc/thread-self/ns/net"):
+        return None
+    original = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
+    if libc.setns(namespace, CLONE_NEWNET) != 0:
+        logger.warning("cannot join network namespace (descriptor %d): %s", namespace, _error())
+        os.close(original)
         return None
     return PrivateNetwork(original)
 

@@ -10,11 +10,11 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import sys
 from dataclasses import dataclass
 from typing import Any
 
 from cloudvslam.backends.ray import private_network
-from cloudvslam.backends.ray.private_network import PrivateNetwork
 from cloudvslam.errors import BackendError, ConfigError
 
 logger = logging.getLogger(__name__)
@@ -22,7 +22,14 @@ logger = logging.getLogger(__name__)
 NAMESPACE = "cloudvslam"
 ACTOR_PREFIX = "cloudvslam"  # named actors: cloudvslam-<run>-node-<node id>-g<generation>
 REACH_TIMEOUT_S = 5.0
-LOCAL_ADDRESS = "127.0.0.1"
+# The node address of a local Ray. Not 127.0.0.1 on Linux: Ray "resolves" that one to the
+# machine's outward address by probing a route to 8.8.8.8:53 (and would advertise what it
+# finds); any other loopback address it takes as given, so the node stays on loopback. (Only
+# Linux answers on all of 127.0.0.0/8; elsewhere Ray keeps 127.0.0.1 without probing.)
+LOCAL_ADDRESS = "127.0.0.2" if sys.platform.startswith("linux") else "127.0.0.1"
+# Every Ray process started from here (GCS, raylet, workers inherit this process's
+# environment) is told not to collect or send usage statistics.
+NO_USAGE_STATS = {"RAY_USAGE_STATS_ENABLED": "0"}
 
 # Ray's client threads (gRPC) start with the first ``ray.init`` of a process and stay, in the
 # network namespace they started in: a later local Ray in a private namespace would be out of
@@ -43,7 +50,6 @@ class RayConnection:
     address: str | None
     started_local: bool
     owns_connection: bool
-    network: PrivateNetwork | None = None
 
     def disconnect(self) -> None:
         """Leave the cluster; a local Ray started by ``connect`` stops with it."""
@@ -52,9 +58,6 @@ class RayConnection:
         if self.owns_connection and ray.is_initialized():
             ray.shutdown()
         self.owns_connection = False
-        if self.network is not None:
-            self.network.leave()
-            self.network = None
 
 
 def connect(
@@ -95,26 +98,10 @@ def connect(
         "log_to_driver": False,
     }
     global _initialized_before
-    network = None
+    os.environ.update(NO_USAGE_STATS)
     try:
         if address is None:
-            # A Ray started here serves only this process: in a network namespace of its own
-            # where this process may make one (Ray's servers listen on every interface).
-            network = None if _initialized_before else private_network.enter()
-            _initialized_before = True
-            if network is None:
-                logger.warning(
-                    "the local Ray listens on every interface of this machine (Ray offers no "
-                    "loopback-only option; run as root for a private network namespace, or "
-                    "see docs/cluster.md); its token authenticates clients"
-                )
-            ray.init(
-                address="local",
-                num_cpus=num_cpus or os.cpu_count(),
-                include_dashboard=False,
-                _node_ip_address=LOCAL_ADDRESS,
-                **options,
-            )
+            _start_local(num_cpus, options)
         else:
             _initialized_before = True
             ray.init(address=address, **options)
@@ -124,12 +111,40 @@ def connect(
             "in ~/.ray/auth_token or RAY_AUTH_TOKEN (see docs/cluster.md)"
         ) from None
     except (ConnectionError, TimeoutError, RuntimeError, ValueError) as error:
-        if network is not None:
-            network.leave()
         target = address or "a local Ray"
         raise BackendError(f"cannot connect to {target}: {error}") from None
     logger.info("connected to Ray at %s", address or "a new local instance")
-    return RayConnection(address, address is None, owns_connection=True, network=network)
+    return RayConnection(address, address is None, owns_connection=True)
+
+
+def _start_local(num_cpus: int | None, options: dict[str, Any]) -> None:
+    """Start a Ray serving only this process: in a network namespace of its own where this
+    process may make one (Ray's servers listen on every interface), else with a warning."""
+    import ray
+
+    global _initialized_before
+    network = None if _initialized_before else private_network.enter()
+    _initialized_before = True
+    if network is None:
+        logger.warning(
+            "the local Ray listens on every interface of this machine (Ray offers no "
+            "loopback-only option; run as root for a private network namespace, or "
+            "see docs/cluster.md); its token authenticates clients"
+        )
+    try:
+        ray.init(
+            address="local",
+            num_cpus=num_cpus or os.cpu_count(),
+            include_dashboard=False,
+            _node_ip_address=LOCAL_ADDRESS,
+            **options,
+        )
+    finally:
+        # Ray's processes and its client threads, started by ``ray.init``, stay in the private
+        # namespace; this thread goes back, so that what it opens later (the TCP server of
+        # ``serve``, the threads it starts) is in the machine's namespace, reachable by robots.
+        if network is not None:
+            network.leave()
 
 
 def check_reachable(address: str, timeout_s: float = REACH_TIMEOUT_S) -> None:
