@@ -2,7 +2,8 @@
 `ros localize`, watched by `ros monitor`; publish stamp -> answer latency and drops, with the
 inline backend, the process backend, and `--backend ros` with 3 worker nodes; then the same
 over ROS 2 (`ros2 play | localize | monitor`, rclpy from the wheels): inline with the
-sensor-data image QoS (the default) and with a reliable image subscription, `--backend ros2`
+sensor-data image QoS (the default; also one frame at a time, without the feature stage
+running ahead) and with a reliable image subscription, `--backend ros2`
 with 3 worker nodes, and inline over JPEG (`--compressed`) at 15 Hz. The localizer subscribes
 to depth too (its default, the RGB-D pose).
 
@@ -54,13 +55,26 @@ CLIS = {
     "ros": [sys.executable, "-m", "cloudvslam.ros.cli"],
     "ros2": [sys.executable, "-m", "cloudvslam.ros2.cli"],
 }
+# The localizer without its feature stage ahead (`[playback] pipeline = false`), written into
+# the benchmark's folder: "{work}" in an argument is that folder.
+ONE_FRAME_AT_A_TIME = "{work}/one_frame_at_a_time.toml"
 # name -> (front-end, localize arguments, worker nodes[, play arguments, frame step])
 COMPRESSED_15_HZ = (["--compressed", "jpeg", "--no-raw"], 2)
 CONFIGURATIONS: dict[str, tuple] = {
     "ROS 1 inline": ("ros", ["--backend", "inline"], 0),
+    "ROS 1 inline, one frame at a time": (
+        "ros",
+        ["--backend", "inline", "--config", ONE_FRAME_AT_A_TIME],
+        0,
+    ),
     "ROS 1 process, 3 workers": ("ros", ["--backend", "process", "--workers", "3"], 0),
     "ROS 1 ros, 3 worker nodes": ("ros", ["--backend", "ros", "--workers", "3"], 3),
     "ROS 2 inline, sensor QoS": ("ros2", ["--backend", "inline", "--image-qos", "sensor"], 0),
+    "ROS 2 inline, sensor QoS, one frame at a time": (
+        "ros2",
+        ["--backend", "inline", "--image-qos", "sensor", "--config", ONE_FRAME_AT_A_TIME],
+        0,
+    ),
     "ROS 2 inline, reliable": ("ros2", ["--backend", "inline", "--image-qos", "reliable"], 0),
     "ROS 2 ros2, 3 worker nodes, reliable": (
         "ros2",
@@ -90,6 +104,7 @@ def run_configuration(
     work: Path,
 ) -> dict:
     front, backend, worker_nodes, *play = configuration
+    backend = [argument.replace("{work}", str(work)) for argument in backend]
     play_arguments, step = play if play else ([], 1)
     ros = CLIS[front]
     processes = []
@@ -245,6 +260,7 @@ def main() -> None:
     cpu = f"{report.cpu_model} ({', '.join(report.simd_flags)}), {os.cpu_count()} cores"
     console.print(f"CPU: {cpu}; kernel {report.auto_kernel} {report.native_path or ''}")
     work = Path(tempfile.mkdtemp(prefix="cloudvslam-ros-"))
+    Path(ONE_FRAME_AT_A_TIME.format(work=work)).write_text("[playback]\npipeline = false\n")
     database = work / "map.db"
     build_database(open_dataset(args.dataset), database, selection=FrameSelection(0, 500))
     chosen = {

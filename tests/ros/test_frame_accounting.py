@@ -35,7 +35,10 @@ class CountingLocalizer:
         self.prior_xyz = None
         self.searches: list[tuple] = []  # (prior, whether it was used) per frame
 
-    def localize(self, frame, deadline_s=None, use_prior=True) -> LocalizationResult:
+    def prepare(self, frame):
+        return frame  # the node hands it back to localize_prepared
+
+    def localize_prepared(self, frame, deadline_s=None, use_prior=True) -> LocalizationResult:
         self.frames.append(frame.index)
         prior = None if self.prior_xyz is None else tuple(self.prior_xyz)
         self.searches.append((prior, use_prior))

@@ -20,6 +20,7 @@ import dataclasses
 import json
 import logging
 import math
+import queue
 import threading
 import time
 from collections import deque
@@ -33,7 +34,7 @@ import numpy as np
 from cloudvslam.backends.base import SearchBackend, deadline_for
 from cloudvslam.errors import FrameError
 from cloudvslam.images import bgr_or_grey_from_message, image_from_compressed
-from cloudvslam.localization import Localizer
+from cloudvslam.localization import Localizer, PreparedQuery
 from cloudvslam.playback import Delivery, LatestFrameSlot, Waker
 from cloudvslam.ros.common.depth_pairing import DepthOutcome, DepthPairer, DepthPairing
 from cloudvslam.ros.common.depth_registrar import DepthRegistrar
@@ -226,6 +227,24 @@ class _Arrival:
     header: ImageHeader
     dataset_stamp_ns: int | None
     position: int  # images received before this one
+
+
+@dataclass
+class _Prepared:
+    """A frame through the first stage: its depth paired and its features extracted."""
+
+    delivery: Delivery
+    taken: _Arrival
+    frame: Frame  # with its depth, when one paired
+    pairing: DepthPairing
+    features: PreparedQuery | LocalizationResult  # a result: the frame failed already
+
+
+def _get(handover: queue.Queue[_Prepared], timeout_s: float) -> _Prepared | None:
+    try:
+        return handover.get(timeout=timeout_s)
+    except queue.Empty:
+        return None
 
 
 class LocalizerNode:
@@ -481,30 +500,107 @@ class LocalizerNode:
         tick_period_s: float = 10.0,
     ) -> None:
         """Localize frames until the node shuts down, ``stop`` is set, or ``idle_exit_s``
-        passes without a frame; call ``tick`` every ``tick_period_s`` (statistics)."""
+        passes without a frame; call ``tick`` every ``tick_period_s`` (statistics).
+
+        With ``options.pipeline`` a thread of its own pairs the next frame with its depth and
+        extracts its features while this one is searched and posed (as offline:
+        ``pipelining``); frames stay in order, so the poses are those of one at a time.
+        """
+        stopped = threading.Event()
+
+        def running() -> bool:
+            return self.links.running() and not (stop is not None and stop.is_set())
+
+        take: Callable[[], _Prepared | None] = self._take_prepared
+        features = None
+        if self.options.pipeline:
+            handover: queue.Queue[_Prepared] = queue.Queue(maxsize=1)
+            features = threading.Thread(
+                target=self._prepare_ahead,
+                args=(handover, lambda: running() and not stopped.is_set()),
+                name="cloudvslam-features",
+                daemon=True,
+            )
+            features.start()
+            take = lambda: _get(handover, 0.1)  # noqa: E731
         last_frame = next_tick = time.monotonic()
         next_tick += tick_period_s
-        while self.links.running() and not (stop is not None and stop.is_set()):
-            if tick is not None and time.monotonic() >= next_tick:
-                next_tick = time.monotonic() + tick_period_s
-                tick()
-            delivery = self._slot.take()
-            if delivery is None:
-                if idle_exit_s is not None and time.monotonic() - last_frame > idle_exit_s:
-                    return
-                self._waker.wait(0.1)
-                continue
-            last_frame = time.monotonic()
-            self.process(delivery)
+        try:
+            while running():
+                if tick is not None and time.monotonic() >= next_tick:
+                    next_tick = time.monotonic() + tick_period_s
+                    tick()
+                prepared = take()
+                if prepared is None:
+                    if idle_exit_s is not None and time.monotonic() - last_frame > idle_exit_s:
+                        return
+                    continue
+                last_frame = time.monotonic()
+                self._localize(prepared)
+        finally:
+            stopped.set()
+            if features is not None:
+                features.join(timeout=10)
+                while (left := _get(handover, 0.0)) is not None:  # the node stopped first
+                    self._drop(left)
+
+    def _drop(self, prepared: _Prepared) -> None:
+        with self._lock:
+            self._pending.pop(prepared.delivery.position, None)
+            self.dropped_total += 1
+            self._dropped_since += 1
+        frame = prepared.frame
+        result = LocalizationResult(frame.index, frame.timestamp_ns, Status.DROPPED)
+        self._finish(result, prepared.taken, None)
 
     def process(self, delivery: Delivery) -> LocalizationResult:
+        """Localize one delivered frame, start to end (one frame at a time)."""
+        return self._localize(self._prepare(delivery))
+
+    def _take_prepared(self) -> _Prepared | None:
+        delivery = self._slot.take()
+        if delivery is None:
+            self._waker.wait(0.1)
+            return None
+        return self._prepare(delivery)
+
+    def _prepare_ahead(self, handover: queue.Queue[_Prepared], running: Callable[[], bool]):
+        """The first stage: the newest frame, with its depth and features, handed over once
+        the second stage is free (frames arriving meanwhile replace it in the slot: dropped)."""
+        while running():
+            prepared = self._take_prepared()
+            while prepared is not None and running():
+                try:
+                    handover.put(prepared, timeout=0.1)
+                    prepared = None
+                except queue.Full:
+                    continue
+
+    def _prepare(self, delivery: Delivery) -> _Prepared:
+        """The part of a frame that does not depend on the frames before it: its depth and
+        its features. The frame stays pending (counted as waiting) until it is localized."""
         with self._lock:
-            taken = self._pending.pop(delivery.position)
+            taken = self._pending[delivery.position]
         frame, pairing = self._with_depth(taken.frame, delivery.arrival, taken.header)
+        try:
+            features = self.localizer.prepare(frame)
+        except Exception as error:  # a bug must not stop the node; the status says what
+            logger.exception("frame %s failed", frame.source)
+            features = LocalizationResult(frame.index, frame.timestamp_ns, Status.ERROR)
+            features.message = f"{type(error).__name__}: {error}"[:500]
+        return _Prepared(delivery, taken, frame, pairing, features)
+
+    def _localize(self, prepared: _Prepared) -> LocalizationResult:
+        """The second stage, in frame order: search, pose, publish."""
+        with self._lock:
+            self._pending.pop(prepared.delivery.position, None)
+        frame, taken = prepared.frame, prepared.taken
         self._stamps.append(frame.timestamp_ns)
         use_prior = self._search_prior()
         try:
-            result = self.localizer.localize(frame, self._deadline_s(), use_prior)
+            result = self.localizer.localize_prepared(
+                prepared.features, self._deadline_s(), use_prior
+            )
         except FrameError as error:  # too small for ORB, and the like: this frame only
             result = LocalizationResult(frame.index, frame.timestamp_ns, Status.ERROR)
             result.message = str(error)[:500]
@@ -513,6 +609,7 @@ class LocalizerNode:
             result = LocalizationResult(frame.index, frame.timestamp_ns, Status.ERROR)
             result.message = f"{type(error).__name__}: {error}"[:500]
         self.processed += 1
+        pairing = prepared.pairing
         if pairing.note and not result.message:
             result.message = pairing.note
         if result.status is Status.OK and result.world_from_cam is not None:
@@ -522,7 +619,7 @@ class LocalizerNode:
             )
         else:
             tf = self.links.publish_unlocalized(frame.timestamp_ns)
-        self._finish(result, taken, delivery.arrival, pairing.outcome, tf)
+        self._finish(result, taken, prepared.delivery.arrival, pairing.outcome, tf)
         return result
 
     def _with_depth(

@@ -52,6 +52,8 @@ class LocalizerNodeOptions:
             database's camera.
         deadline_ms: Per-frame search deadline; None derives it from the backend and the
             observed frame period (``deadline_for``).
+        pipeline: Extract the next frame's features on a thread of their own while this frame
+            is searched and posed (``playback.pipeline``; the same poses either way).
         use_prior: False searches every frame as if the robot had just been switched on.
         tf: What to publish on ``/tf`` (``map_transform``): by default ``map -> odom`` once
             the robot's odometry (``odom -> base_link``) is heard on TF.
@@ -82,6 +84,7 @@ class LocalizerNodeOptions:
     camera_info_topic: str = CAMERA_INFO_TOPIC
     camera: Camera | None = None
     deadline_ms: float | None = None
+    pipeline: bool = True  # the next frame's features while this one is searched
     use_prior: bool = True
     tf: TfMode = TfMode.AUTO
     tf_frames: TfFrames = field(default_factory=TfFrames)

@@ -142,6 +142,7 @@ class LocalizerSession:
         options.camera = camera
         options.map_name = node_settings.database.name
         options.deadline_ms = settings.backend.deadline_ms
+        options.pipeline = settings.playback.pipeline
         backend = self.backend = self._backend(loaded.landmark_map)
         localizer = make_localizer(loaded, settings, backend)
         # Depth only for a pose that uses it (``--pose pnp`` subscribes to colour only).
