@@ -4,6 +4,7 @@ grown after each failure, then the whole database.
 Each round is planned (``planner``), shortlisted by retrieval when large (``shortlist``), run
 by the round engine of a backend, and its candidates merged with the earlier rounds' and
 ranked (``ranking``). The outcome is a plain record; the localizer turns it into a pose.
+A ``SearchTrace`` (a viewer's recorder), when given, is told about every round.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Protocol
 import numpy as np
 
 from cloudvslam.config import SearchSettings
+from cloudvslam.search.plane import GroundPlane
 from cloudvslam.search.planner import SearchPlanner
 from cloudvslam.search.ranking import accepted, rank
 from cloudvslam.search.rounds import SearchRound
@@ -35,6 +37,38 @@ class RoundRunner(Protocol):
     def search(
         self, query: QueryFeatures, tasks: list[SearchTask], deadline_s: float | None = None
     ) -> SearchRound: ...
+
+
+@dataclass(frozen=True)
+class RoundPlan:
+    """What one round searched, for a ``SearchTrace``.
+
+    Attributes:
+        stage: The round's stage.
+        tasks: Its parts, as sent (after the shortlist).
+        center_xyz: (3,) the prior the square is centred on; None for the whole database.
+        radius_m: Half the square's side; None for the whole database.
+        plane: The ground plane the square lies in.
+        grid: Cells per side of the square (part ``p`` is cell ``(p % grid, p // grid)``).
+    """
+
+    stage: Stage
+    tasks: list[SearchTask]
+    center_xyz: np.ndarray | None
+    radius_m: float | None
+    plane: GroundPlane
+    grid: int
+
+
+class SearchTrace(Protocol):
+    """Told about each round of each frame's search (a viewer's recorder). Called on the
+    searching thread, so it should only hand the records on."""
+
+    def round_done(
+        self, query: QueryFeatures, plan: RoundPlan, answer: SearchRound, ranked: list[Candidate]
+    ) -> None:
+        """``answer`` came back for ``plan``; ``ranked`` is every candidate so far, best first."""
+        ...
 
 
 @dataclass
@@ -76,6 +110,7 @@ class FrameSearch:
         shortlist: Retrieval in front of large rounds.
         rounds: The backend that runs a round.
         settings: Radius, growth, failures before the whole database, inliers needed.
+        trace: Told about every round (None: nothing is recorded, at no cost).
     """
 
     def __init__(
@@ -84,11 +119,13 @@ class FrameSearch:
         shortlist: Shortlist,
         rounds: RoundRunner,
         settings: SearchSettings,
+        trace: SearchTrace | None = None,
     ) -> None:
         self.planner = planner
         self.shortlist = shortlist
         self.rounds = rounds
         self.settings = settings
+        self.trace = trace
 
     def run(
         self, query: QueryFeatures, prior_xyz: np.ndarray | None, deadline: float | None
@@ -110,7 +147,7 @@ class FrameSearch:
                 covered_all = self.planner.covers_all(prior_xyz, radius)
                 state.add_time("planning", planned)
                 stage = Stage.NEIGHBOURHOOD if attempt == 0 else Stage.EXPANDED
-                if self._round(state, tasks, stage) or covered_all:
+                if self._round(state, tasks, stage, prior_xyz, radius) or covered_all:
                     break
                 radius *= settings.growth
         outcome = state.outcome
@@ -128,8 +165,16 @@ class FrameSearch:
         self._round(state, tasks, Stage.FULL)
         return outcome
 
-    def _round(self, state: _FrameState, tasks: list[SearchTask], stage: Stage) -> bool:
-        """One round; whether a candidate is accepted after it."""
+    def _round(
+        self,
+        state: _FrameState,
+        tasks: list[SearchTask],
+        stage: Stage,
+        center_xyz: np.ndarray | None = None,
+        radius_m: float | None = None,
+    ) -> bool:
+        """One round (around ``center_xyz``, or of the whole database without it); whether a
+        candidate is accepted after it."""
         outcome = state.outcome
         shortlisted = time.perf_counter()
         tasks = self.shortlist.select(tasks, stage, state.words)
@@ -162,6 +207,11 @@ class FrameSearch:
                 )
         outcome.ranked = rank(candidates)
         outcome.best = accepted(outcome.ranked, self.settings.min_inliers)
+        if self.trace is not None:
+            plan = RoundPlan(
+                stage, tasks, center_xyz, radius_m, self.planner.plane, self.planner.grid
+            )
+            self.trace.round_done(state.query, plan, answer, outcome.ranked)
         return outcome.best is not None
 
 

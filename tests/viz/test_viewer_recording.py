@@ -1,0 +1,233 @@
+"""The recording of a run, read back with the Rerun SDK: one row per frame where the frame log
+has one, the search's rounds and parts as the search ran them, the map, the paths."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+
+import numpy as np
+import pytest
+from rrd_rows import at_frame, read_rows
+
+from cloudvslam.database import LandmarkMap
+from cloudvslam.errors import ConfigError
+from cloudvslam.results import read_frame_log
+from cloudvslam.search.plane import GroundPlane
+from cloudvslam.types import LocalizationResult, Status
+from cloudvslam.viz import require_rerun
+from cloudvslam.viz.frames import FrameRecorder, FrameView
+from cloudvslam.viz.live import LiveLogger, open_file_stream
+from cloudvslam.viz.recording import (
+    LATENCY_SERIES,
+    MAP_KEYFRAMES,
+    MAP_LANDMARKS,
+    PLANE_LANDMARKS,
+    EntityLayout,
+)
+from cloudvslam.viz.view import record_run
+
+ROBOT = EntityLayout("robot")
+GREEN = (40, 200, 80)
+
+
+def rgb(packed: int) -> tuple[int, int, int]:
+    """Rerun's 0xRRGGBBAA colour as (r, g, b)."""
+    return (packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255
+
+
+def rounds_by_frame(rows, frame: int) -> dict[int, dict]:
+    """The rounds shown at ``frame``: {round number: its parts row} (clears left out)."""
+    found = {}
+    for entity in rows:
+        prefix = f"/{ROBOT.search}/round_"
+        if entity.startswith(prefix) and entity.endswith("/parts"):
+            number = int(entity[len(prefix) :].split("/")[0])
+            for values in boxes(at_frame(rows, entity, frame)):
+                found[number] = values
+    return found
+
+
+def boxes(rows: list[dict]) -> list[dict]:
+    return [values for values in rows if values.get("Boxes2D:half_sizes") is not None]
+
+
+def cleared(rows: list[dict]) -> bool:
+    return any(values.get("Clear:is_recursive") is not None for values in rows)
+
+
+def test_every_frame_has_its_scalars_on_the_frame_timeline(live_run):
+    rows = read_rows(live_run.rrd)
+    rounds = rows[f"/{ROBOT.metric('rounds')}"]
+    inliers = rows[f"/{ROBOT.metric('inliers')}"]
+    latency = rows[f"/{ROBOT.metric('latency_ms')}"]
+    total = LATENCY_SERIES.index("total")
+    frames = [result.frame_index for result in live_run.results]
+    assert [at for at, _ in rounds] == frames
+    assert [values["Scalars:scalars"][0] for _, values in rounds] == [
+        result.rounds for result in live_run.results
+    ]
+    assert [values["Scalars:scalars"][0] for _, values in inliers] == [
+        result.inliers for result in live_run.results
+    ]
+    assert [
+        values["Scalars:scalars"][total] for at, values in latency if at is not None
+    ] == pytest.approx([result.timings_ms["total"] for result in live_run.results])
+    assert len(rows[f"/{ROBOT.image}"]) == len(frames)
+
+
+def test_the_rounds_and_their_parts_are_the_searchs(live_run):
+    rows = read_rows(live_run.rrd)
+    stages = {trace.stage for trace in live_run.rounds}
+    assert {"full", "neighbourhood", "expanded"} <= stages  # the run shows every kind
+    shown_before = 0
+    for result in live_run.results:
+        # The frame before's rounds are cleared, those this frame has not drawn over.
+        for number in range(result.rounds, shown_before):
+            assert cleared(at_frame(rows, f"/{ROBOT.round(number)}/parts", result.frame_index))
+        shown_before = result.rounds
+        traced = [trace for trace in live_run.rounds if trace.frame_index == result.frame_index]
+        logged = rounds_by_frame(rows, result.frame_index)
+        assert sorted(logged) == list(range(result.rounds)) == list(range(len(traced)))
+        for number, trace in enumerate(traced):
+            assert len(logged[number]["Boxes2D:half_sizes"]) == len(trace.parts)
+            square = boxes(at_frame(rows, f"/{ROBOT.round(number)}/square", result.frame_index))
+            if trace.radius_m is None:  # the whole database: parts only
+                assert square == []
+            else:
+                assert square[0]["Boxes2D:half_sizes"] == [[pytest.approx(trace.radius_m)] * 2]
+
+
+def test_each_part_names_the_worker_the_frame_log_names(live_run):
+    rows = read_rows(live_run.rrd)
+    for result in live_run.results:
+        answered = set()
+        for parts in rounds_by_frame(rows, result.frame_index).values():
+            for label in parts["Boxes2D:labels"]:
+                stage, _, part = label.split(":")[0].split(" ")
+                worker = label.split(", ")[1]
+                answered.add(f"{stage[0]}{part}:{worker}")
+        assert answered == set(result.workers.split())
+
+
+def test_inliers_of_the_best_candidate_are_green(live_run):
+    rows = read_rows(live_run.rrd)
+    for result in live_run.results:
+        [keypoints] = at_frame(rows, f"/{ROBOT.keypoints}", result.frame_index)
+        colours = [rgb(colour) for colour in keypoints["Points2D:colors"]]
+        assert len(colours) == result.num_features
+        assert colours.count(GREEN) == result.inliers
+
+
+def test_the_map_and_the_paths(live_run, small_room_db):
+    rows = read_rows(live_run.rrd)
+    landmark_map = LandmarkMap.load(small_room_db)
+    [(_, points)] = rows[f"/{MAP_LANDMARKS}"]
+    assert (
+        len(points["Points3D:positions"])
+        == np.all(np.isfinite(landmark_map.points_world), axis=1).sum()
+    )
+    keyframes = {entity for entity in rows if entity.startswith(f"/{MAP_KEYFRAMES}/")}
+    assert keyframes == {f"/{MAP_KEYFRAMES}/{landmark_id}" for landmark_id in landmark_map.ids}
+    assert len(rows[f"/{PLANE_LANDMARKS}"][0][1]["Points2D:positions"]) == len(landmark_map)
+    localized = sum(result.status is Status.OK for result in live_run.results)
+    [(_, estimate)] = rows[f"/{ROBOT.path_3d('estimate')}"]
+    [(_, truth)] = rows[f"/{ROBOT.path_3d('truth')}"]
+    assert len(estimate["LineStrips3D:strips"]) == localized - 1
+    assert len(truth["LineStrips3D:strips"]) == len(live_run.results) - 1
+
+
+def test_tracing_changes_nothing_of_the_run(live_run, results_folder):
+    logged = read_frame_log(results_folder / "frames.csv")
+    fields = ("frame_index", "status", "stage", "rounds", "inliers", "workers")
+    assert [[getattr(result, name) for name in fields] for result in live_run.results] == [
+        [getattr(result, name) for name in fields] for result in logged
+    ]
+
+
+def test_a_results_folder_is_rebuilt_with_the_same_rounds(live_run, results_folder, tmp_path):
+    path = tmp_path / "rebuilt.rrd"
+    stream = open_file_stream(path)
+    notes = record_run(stream, results_folder)
+    stream.disconnect()
+    assert any("replanned" in note for note in notes)
+    rebuilt, live = read_rows(path), read_rows(live_run.rrd)
+    for result in live_run.results:
+        frame = result.frame_index
+        replanned, searched = rounds_by_frame(rebuilt, frame), rounds_by_frame(live, frame)
+        assert replanned.keys() == searched.keys()
+        for number, parts in replanned.items():
+            if not boxes(at_frame(live, f"/{ROBOT.round(number)}/square", frame)):
+                continue  # the whole database: the shortlist (not replayed) picked its parts
+            for name in ("Boxes2D:centers", "Boxes2D:half_sizes"):
+                assert np.allclose(parts[name], searched[number][name])
+            assert _workers(parts) == _workers(searched[number])
+        [keypoints] = at_frame(rebuilt, f"/{ROBOT.keypoints}", frame)
+        assert {rgb(colour) for colour in keypoints["Points2D:colors"]} == {(200, 200, 200)}
+    assert "/notes" in rebuilt
+
+
+def _workers(parts: dict) -> list[str]:
+    """Each part's worker, from its label (the replanned labels know no inliers)."""
+    return [label.split(", ")[1] for label in parts["Boxes2D:labels"]]
+
+
+def test_a_run_whose_dataset_and_map_moved_is_shown_from_its_log(results_folder, tmp_path):
+    moved = tmp_path / "run"
+    shutil.copytree(results_folder, moved)
+    config = json.loads((moved / "config.json").read_text())
+    config["run"]["dataset"] = str(tmp_path / "gone")
+    config["run"]["database"] = str(tmp_path / "gone.db")
+    (moved / "config.json").write_text(json.dumps(config))
+    stream = open_file_stream(tmp_path / "moved.rrd")
+    notes = record_run(stream, moved)
+    stream.disconnect()
+    assert [note.split(":")[0] for note in notes[:2]] == ["dataset not shown", "map not shown"]
+    rows = read_rows(tmp_path / "moved.rrd")
+    logged = read_frame_log(moved / "frames.csv")
+    assert [values["Scalars:scalars"] for _, values in rows[f"/{ROBOT.metric('rounds')}"]] == [
+        [result.rounds] for result in logged
+    ]
+    assert f"/{ROBOT.image}" not in rows and f"/{MAP_LANDMARKS}" not in rows
+
+
+def test_each_robot_of_a_fleet_has_its_own_tree(tmp_path):
+    path = tmp_path / "fleet.rrd"
+    stream = open_file_stream(path)
+    for robot, frames in (("alpha", 3), ("beta/2", 2)):
+        recorder = FrameRecorder(stream, EntityLayout(robot), _flat_plane())
+        for index in range(frames):
+            result = LocalizationResult(index, index * 10**8, Status.LOST, rounds=1)
+            recorder.record(FrameView(result))
+    stream.disconnect()
+    rows = read_rows(path)
+    assert len(rows["/metrics/robots/alpha/rounds"]) == 3
+    assert len(rows["/metrics/robots/beta\\/2/rounds"]) == 2  # a slash stays in the name
+
+
+def test_a_broken_logger_never_stops_the_run(tmp_path, caplog):
+    class Broken(FrameRecorder):
+        def record(self, view):
+            raise RuntimeError("disk full")
+
+    stream = open_file_stream(tmp_path / "broken.rrd")
+    logger = LiveLogger(Broken(stream, EntityLayout(), _flat_plane()))
+    for index in range(3):
+        logger.progress(index + 1, 3, LocalizationResult(index, index, Status.LOST))
+    logger.close()
+    stream.disconnect()
+    assert isinstance(logger.failure, RuntimeError)
+    assert "disk full" in caplog.text
+
+
+def test_without_rerun_the_message_says_how_to_install_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "rerun", None)  # import rerun raises ImportError
+    with pytest.raises(ConfigError) as raised:
+        require_rerun()
+    assert "pip install 'cloudvslam[viz]'" in str(raised.value)
+    assert "\n" not in str(raised.value)
+
+
+def _flat_plane() -> GroundPlane:
+    return GroundPlane(np.zeros(3), np.eye(3)[:2])
