@@ -16,19 +16,24 @@ while [ "$#" -gt 0 ]; do
     --ros2)
       want_ros2=1
       if [ "$#" -gt 1 ] && [ "${2#--}" = "$2" ]; then distro=$2; shift; fi ;;
-    *) echo "usage: scripts/setup.sh [--test] [--ros2 [kilted|jazzy]]" >&2; exit 2 ;;
+    *)
+      echo "scripts/setup.sh: unknown option $1; nothing was installed." >&2
+      echo "usage: scripts/setup.sh [--test] [--ros2 [kilted|jazzy]] (--test: everything the tests need)" >&2
+      exit 2 ;;
   esac
   shift
 done
 case "$distro" in
   kilted) constraints=constraints.txt; test_extra=test ;;
   jazzy) constraints=constraints-jazzy.txt; test_extra=test-tools ;;
-  *) echo "--ros2 takes kilted or jazzy, got $distro" >&2; exit 2 ;;
+  *) echo "scripts/setup.sh: --ros2 takes kilted or jazzy, got $distro; nothing was installed." >&2; exit 2 ;;
 esac
 
 python=${PYTHON:-python3}
 if ! "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
-  echo "cloudvslam needs Python >= 3.11 ($python is $("$python" --version 2>&1))" >&2
+  echo "scripts/setup.sh: cloudvslam needs Python >= 3.11, and $python is" \
+    "$("$python" --version 2>&1); nothing was installed. Install Python 3.11 or newer" \
+    "(with its venv module and headers), then run PYTHON=python3.11 scripts/setup.sh" >&2
   exit 1
 fi
 
@@ -59,13 +64,24 @@ if [ "$want_test" = 1 ]; then
   command -v nsenter >/dev/null || tools+=(util-linux)
   command -v aarch64-linux-gnu-gcc >/dev/null || tools+=(gcc-aarch64-linux-gnu libc6-dev-arm64-cross)
   command -v qemu-aarch64 >/dev/null || command -v qemu-aarch64-static >/dev/null || tools+=(qemu-user)
+  # The remote link's tests make their certificates with it (tests/remote/conftest.py; the
+  # venv sees Debian's Python packages, as ROS 1 needs, scripts/setup_ros.sh).
+  dpkg-query -W -f='${Status}' python3-cryptography 2>/dev/null | grep -q "install ok installed" \
+    || tools+=(python3-cryptography)
   if [ "${#tools[@]}" -gt 0 ]; then
     if [ "$(id -u)" = 0 ]; then
       apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
         --no-install-recommends "${tools[@]}" >/dev/null
     else
-      echo "the robot emulation and kernel tests need: sudo apt-get install ${tools[*]}"
+      echo "the robot emulation tests (tests/emulation) and the NEON kernel test" \
+        "(tests/kernels) need ${tools[*]}; without them they skip (and fail under CI=true)." \
+        "Install them: sudo apt-get install -y --no-install-recommends ${tools[*]}"
     fi
   fi
 fi
-echo "cloudvslam installed in $(pwd)/.venv"
+if [ "$want_test" = 1 ]; then
+  next=".venv/bin/python -m pytest (the tests)"
+else
+  next=".venv/bin/cloudvslam demo (the demo) or .venv/bin/cloudvslam --help"
+fi
+echo "cloudvslam installed in $(pwd)/.venv; next: $next"

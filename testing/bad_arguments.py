@@ -32,7 +32,7 @@ BAD_ARGUMENTS = {
     ),
     "play-no-dataset": (["play", "/nonexistent"], "/nonexistent: no such file or folder"),
     "worker-no-database": (["worker", "--id", "0", "--db", "nonexist.db"], "no such database"),
-    "record-existing-folder": (["record", "-o", "{folder}"], "record into a new folder"),
+    "record-existing-folder": (["record", "-o", "{folder}"], "exists; write into a new path"),
     "localize-unknown-parameter": (
         ["localize", "--db", "{db}", "--ros-args", "-p", "image_topik:=/camera/x"],
         "unknown parameter /cloudvslam_localizer:image_topik (did you mean image_topic?)",
@@ -63,17 +63,37 @@ def busy_cores(count: int = 2) -> Iterator[None]:
             spinner.wait()
 
 
-def check_bad_argument(
-    cli: list[str], env: dict[str, str], case: str, database: Path, folder: Path
-) -> None:
-    """Run ``cli`` with the bad argument of ``case`` on a busy machine: exit code 1, and one
-    error line, the last, saying what is wrong."""
-    arguments, expected = BAD_ARGUMENTS[case]
-    arguments = [argument.format(db=database, folder=folder) for argument in arguments]
+def run_bad_arguments(
+    cli: list[str], env: dict[str, str], cases: list[str], database: Path, folder: Path
+) -> dict[str, subprocess.CompletedProcess]:
+    """Every case's command at once, beside ``busy_cores``: each its own process, so that they
+    load the machine for each other as well (a robot's computer is busy), in a fraction of the
+    time the cases take one after the other."""
+    commands = {
+        case: [*cli, *(argument.format(db=database, folder=folder) for argument in arguments)]
+        for case, (arguments, _) in BAD_ARGUMENTS.items()
+        if case in cases
+    }
     with busy_cores():
-        result = subprocess.run(
-            [*cli, *arguments], capture_output=True, text=True, env=env, timeout=120
-        )
+        running = {
+            case: subprocess.Popen(
+                command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+            )
+            for case, command in commands.items()
+        }
+        results = {}
+        for case, process in running.items():
+            stdout, stderr = process.communicate(timeout=300)
+            results[case] = subprocess.CompletedProcess(
+                commands[case], process.returncode, stdout, stderr
+            )
+    return results
+
+
+def check_bad_argument(case: str, result: subprocess.CompletedProcess) -> None:
+    """The command of ``case`` (``run_bad_arguments``): exit code 1, and one error line, the
+    last, saying what is wrong."""
+    _, expected = BAD_ARGUMENTS[case]
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
     assert result.returncode == 1, result.stderr
     assert errors == [result.stderr.strip().splitlines()[-1]], result.stderr

@@ -33,6 +33,7 @@ import numpy as np
 from cloudvslam.backends.shared_memory import shared_folder, sweep_stale_files
 from cloudvslam.datasets import Dataset
 from cloudvslam.errors import BackendError, DatasetError
+from cloudvslam.outputs import check_socket_path, remove_stale_socket
 from cloudvslam.playback import START_DELAY_S, Delivery, Waker, load_frame
 from cloudvslam.types import Camera, Frame, LocalizationResult, Status
 
@@ -57,6 +58,8 @@ class CameraPlayer:
 
     Raises:
         DatasetError: If there is nothing to play.
+        ConfigError: If anything but a stale socket is at ``socket_path`` (a file, a folder,
+            a socket another camera listens on): nothing is replaced, nothing is created.
         BackendError: If the socket or the shared memory cannot be created.
     """
 
@@ -75,24 +78,20 @@ class CameraPlayer:
         camera = dataset.camera
         self.pixel_bytes = camera.width * camera.height * 3
         self.slot_bytes = HEADER_BYTES + self.pixel_bytes + (JPEG_BYTES if with_jpeg else 0)
-        sweep_stale_files()
-        self.memory_path = (
-            shared_folder() / f"cloudvslam-{os.getpid()}-{os.urandom(6).hex()}-camera"
-        )
-        descriptor = os.open(self.memory_path, os.O_CREAT | os.O_EXCL | os.O_RDWR, 0o600)
-        try:
-            os.ftruncate(descriptor, SLOTS * self.slot_bytes)
-            self._memory = mmap.mmap(descriptor, SLOTS * self.slot_bytes)
-        finally:
-            os.close(descriptor)
-        with contextlib.suppress(FileNotFoundError):
-            self.socket_path.unlink()
+        check_socket_path(self.socket_path, (dataset.path,))  # before anything is created
+        remove_stale_socket(self.socket_path)
         self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             self._listener.bind(str(self.socket_path))
         except OSError as error:
-            self.close()
+            self._listener.close()
             raise BackendError(f"cannot listen on {self.socket_path} ({error.strerror})") from None
+        self._bound = True
+        try:
+            self._memory, self.memory_path = _create_ring(SLOTS * self.slot_bytes)
+        except BaseException:
+            self.close()
+            raise
         self._listener.listen(1)
         self.published = 0
 
@@ -185,12 +184,38 @@ class CameraPlayer:
     def close(self) -> None:
         with contextlib.suppress(OSError, AttributeError):
             self._listener.close()
-        with contextlib.suppress(OSError):
-            self.socket_path.unlink()
+        if getattr(self, "_bound", False):  # only the socket this player made
+            self._bound = False
+            remove_stale_socket(self.socket_path)
         with contextlib.suppress(ValueError, BufferError, AttributeError):
             self._memory.close()
-        with contextlib.suppress(OSError):
+        with contextlib.suppress(OSError, AttributeError):
             self.memory_path.unlink()
+
+
+def _create_ring(size: int) -> tuple[mmap.mmap, Path]:
+    """A new shared-memory file of ``size`` bytes in ``/dev/shm``, mapped; removed on error.
+
+    Raises:
+        BackendError: If it cannot be created (no space in ``/dev/shm``).
+    """
+    sweep_stale_files()
+    path = shared_folder() / f"cloudvslam-{os.getpid()}-{os.urandom(6).hex()}-camera"
+    try:
+        descriptor = os.open(path, os.O_CREAT | os.O_EXCL | os.O_RDWR, 0o600)
+    except OSError as error:
+        raise BackendError(f"{path}: cannot create the frame ring ({error.strerror})") from None
+    try:
+        os.ftruncate(descriptor, size)
+        return mmap.mmap(descriptor, size), path
+    except BaseException as error:
+        with contextlib.suppress(OSError):
+            path.unlink()
+        if isinstance(error, OSError):
+            raise BackendError(f"{path}: cannot create the frame ring ({error.strerror})") from None
+        raise
+    finally:
+        os.close(descriptor)
 
 
 class CameraFeed:

@@ -42,6 +42,9 @@ SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.10, 10.0)
 RPE_DELTA_S = 1.0
 # What the rigid alignment is fitted on.
 ALIGNMENT_FITS = ("positions", "poses")
+# ``alignment_fit`` of an evaluation under a given alignment (``evaluate(alignment=...)``):
+# a SLAM map's own fit onto the ground truth (``map_alignment``), not one fitted on the run.
+MAP_FIT = "the map's keyframes"
 # A pair for the per-second RPE is taken when its interval is off the delta by less than this share.
 RPE_DELTA_TOLERANCE = 0.1
 
@@ -155,6 +158,7 @@ def evaluate(
     align: bool = False,
     rpe_delta_s: float = RPE_DELTA_S,
     align_on: str = "positions",
+    alignment: np.ndarray | None = None,
 ) -> Evaluation:
     """Compare an estimated trajectory with ground truth.
 
@@ -171,6 +175,9 @@ def evaluate(
         rpe_delta_s: Interval of ``rpe_per_second``, in seconds.
         align_on: What that fit (and the aligned ATE) uses: "positions" (Umeyama) or
             "poses" (positions and orientations, ``geometry.align_poses``).
+        alignment: A given ``truth_from_estimate`` (4, 4) instead of a fit on the run (a
+            SLAM map's alignment onto the ground truth, ``map_alignment``): every error
+            and the aligned ATE are after it, and ``alignment_fit`` is ``MAP_FIT``.
 
     Raises:
         ValueError: If ``align_on`` is not one of ``ALIGNMENT_FITS``.
@@ -202,7 +209,14 @@ def evaluate(
     stamps = estimate_ns[has_truth]
 
     aligned_rmse, truth_from_estimate = None, None
-    if len(estimates) >= 3:
+    if alignment is not None:
+        align, align_on = True, MAP_FIT
+        truth_from_estimate = np.asarray(alignment, dtype=np.float64)
+        residual = transform_points(truth_from_estimate, estimates[:, :3, 3]) - truths[:, :3, 3]
+        aligned_rmse = (
+            float(np.sqrt(np.mean(np.sum(residual**2, axis=1)))) if len(residual) else None
+        )
+    elif len(estimates) >= 3:
         truth_from_estimate = (
             align_poses(estimates, truths)
             if align_on == "poses"

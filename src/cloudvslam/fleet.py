@@ -33,15 +33,17 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from cloudvslam.assembly import load_map, make_localizer, started_backend
 from cloudvslam.backends.base import deadline_for
 from cloudvslam.config import LocalizationConfig
+from cloudvslam.database.interrupts import Interrupted
 from cloudvslam.datasets import Dataset, FrameSelection, open_dataset
 from cloudvslam.errors import ConfigError
 from cloudvslam.evaluation import Evaluation, evaluate
 from cloudvslam.features import FeatureExtractor
-from cloudvslam.outputs import output_folder
+from cloudvslam.map_alignment import map_pose_source, slam_map_alignment
+from cloudvslam.outputs import FLEET, output_folder, write_marker
 from cloudvslam.pipeline import frame_period_s, ground_truth_of
 from cloudvslam.playback import RunRecord, run_sequence
 from cloudvslam.results import localized_trajectory, write_run
-from cloudvslam.types import Frame
+from cloudvslam.types import Frame, PoseSource
 
 
 class RobotSpec(BaseModel):
@@ -103,6 +105,7 @@ class ScaledCamera:
         self.path, self.format_name = dataset.path, dataset.format_name
         self.has_depth = dataset.has_depth
         self.camera = dataset.camera.scaled(scale)
+        self.rig = dataset.rig.with_color(self.camera)
 
     def __len__(self) -> int:
         return len(self._dataset)
@@ -157,10 +160,13 @@ def run_fleet(
         if not selections[robot.name].indices(len(dataset)):
             raise ConfigError(f"robot {robot.name}: frames {robot.frames} select no frame")
     loaded = load_map(database_path)
+    slam_map = map_pose_source(database_path) == "slam"
     runs: dict[str, RobotRun] = {}
     failures: list[BaseException] = []
+    stop = threading.Event()  # Ctrl-C or SIGTERM: every robot stops, keeping what it finished
+    inputs = (database_path, *(robot.dataset for robot in robots))
     with (
-        output_folder(out, force, "fleet") as staging,
+        output_folder(out, force, FLEET, inputs) as staging,
         started_backend(config, database_path, loaded) as backend,
     ):
 
@@ -169,38 +175,26 @@ def run_fleet(
                 dataset, selection = datasets[robot.name], selections[robot.name]
                 extractor = FeatureExtractor.from_settings(loaded.feature_settings)
                 localizer = make_localizer(loaded, config, backend, extractor)
-                deadline_s = (
-                    robot.deadline_ms / 1e3
-                    if robot.deadline_ms is not None
-                    else deadline_for(
-                        backend.networked,
-                        robot.realtime,
-                        frame_period_s(dataset, selection) / robot.rate,
-                    )
-                )
                 record = run_sequence(
                     dataset,
                     localizer,
                     selection,
                     realtime=robot.realtime,
                     rate=robot.rate,
-                    deadline_s=deadline_s,
+                    deadline_s=_deadline_s(robot, backend.networked, dataset, selection),
+                    with_depth=localizer.pose_mode is PoseSource.RGBD,  # as localize
+                    stop=stop,
                 )
-                truth_ns, truth_poses = ground_truth_of(dataset, selection)
-                stamps, poses = localized_trajectory(record.results)
-                evaluation = (
-                    evaluate(stamps, poses, truth_ns, truth_poses, record.results, record.wall_s)
-                    if len(truth_ns)
-                    else None
+                runs[robot.name] = _finished_robot(
+                    robot,
+                    dataset,
+                    selection,
+                    record,
+                    config,
+                    len(robots),
+                    database_path if slam_map else None,
+                    staging,
                 )
-                settings = config.model_dump(mode="json")
-                settings["run"] = {"robot": robot.model_dump(mode="json"), "fleet": len(robots)}
-                metrics = {
-                    "evaluation": None if evaluation is None else evaluation.to_dict(),
-                    "run": {"wall_s": record.wall_s, "processed": record.processed},
-                }
-                write_run(staging / robot.name, record.results, settings, metrics)
-                runs[robot.name] = RobotRun(robot, record, evaluation)
             except BaseException as error:  # reported after every robot has stopped
                 failures.append(error)
 
@@ -210,11 +204,90 @@ def run_fleet(
         ]
         for thread in threads:
             thread.start()
-        for thread in threads:
-            thread.join()
+        interrupted = _join_or_stop(threads, stop)
         if failures:
             raise failures[0]
+        if interrupted is not None:
+            write_marker(staging, FLEET, partial=True)
+    if interrupted is not None:
+        done = sum(len(run.record.results) for run in runs.values())
+        selected = sum(run.record.selected or 0 for run in runs.values())
+        raise Interrupted(
+            f"interrupted after {done} of {selected} frames of {len(robots)} robots; "
+            f"partial results in {out}",
+            interrupted,
+        )
     return [runs[robot.name] for robot in robots]
+
+
+def _deadline_s(
+    robot: RobotSpec, networked: bool, dataset: Dataset, selection: FrameSelection
+) -> float | None:
+    if robot.deadline_ms is not None:
+        return robot.deadline_ms / 1e3
+    return deadline_for(networked, robot.realtime, frame_period_s(dataset, selection) / robot.rate)
+
+
+def _finished_robot(
+    robot: RobotSpec,
+    dataset: Dataset,
+    selection: FrameSelection,
+    record: RunRecord,
+    config: LocalizationConfig,
+    fleet_size: int,
+    slam_map: Path | None,
+    staging: Path,
+) -> RobotRun:
+    """A robot's evaluation and results; on a SLAM map (``slam_map``, its database), scored
+    after the map's own alignment onto the ground truth, as localize does."""
+    truth_ns, truth_poses = ground_truth_of(dataset, selection)
+    alignment = (
+        slam_map_alignment(slam_map, dataset) if slam_map is not None and len(truth_ns) else None
+    )
+    stamps, poses = localized_trajectory(record.results, dataset.rig)
+    evaluation = (
+        evaluate(
+            stamps,
+            poses,
+            truth_ns,
+            truth_poses,
+            record.results,
+            record.wall_s,
+            alignment=None if alignment is None else alignment.truth_from_map,
+        )
+        if len(truth_ns) and record.results
+        else None
+    )
+    settings = config.model_dump(mode="json")
+    settings["run"] = {"robot": robot.model_dump(mode="json"), "fleet": fleet_size}
+    metrics = {
+        "evaluation": None if evaluation is None else evaluation.to_dict(),
+        "map_alignment": None if alignment is None else alignment.to_dict(),
+        "run": {
+            "wall_s": record.wall_s,
+            "processed": record.processed,
+            "partial": None
+            if record.interrupted is None
+            else {"frames": len(record.results), "of": record.selected},
+        },
+    }
+    write_run(staging / robot.name, record.results, settings, metrics, dataset.rig)
+    return RobotRun(robot, record, evaluation)
+
+
+def _join_or_stop(
+    threads: list[threading.Thread], stop: threading.Event
+) -> KeyboardInterrupt | None:
+    """Wait for every robot; on Ctrl-C (or SIGTERM) tell them to stop and wait again."""
+    try:
+        for thread in threads:
+            thread.join()
+        return None
+    except KeyboardInterrupt as interrupt:
+        stop.set()
+        for thread in threads:
+            thread.join()
+        return interrupt
 
 
 def _selection(frames: str | None) -> FrameSelection:

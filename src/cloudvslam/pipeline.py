@@ -19,9 +19,16 @@ from typing import Any
 import numpy as np
 
 from cloudvslam import __version__
-from cloudvslam.assembly import load_map, make_localizer, started_backend
+from cloudvslam.assembly import (
+    check_query_camera,
+    load_map,
+    make_localizer,
+    map_camera,
+    started_backend,
+)
 from cloudvslam.backends.base import deadline_for
 from cloudvslam.config import LocalizationConfig
+from cloudvslam.database.interrupts import Interrupted, is_termination
 from cloudvslam.datasets import (
     Dataset,
     FrameSelection,
@@ -33,7 +40,13 @@ from cloudvslam.datasets.tum import read_trajectory
 from cloudvslam.errors import ConfigError, DatasetError
 from cloudvslam.evaluation import Evaluation, evaluate
 from cloudvslam.geometry import pose_errors
-from cloudvslam.outputs import check_output, output_folder
+from cloudvslam.map_alignment import (
+    MapAlignment,
+    map_pose_source,
+    slam_map_alignment,
+    truth_in_map_frame,
+)
+from cloudvslam.outputs import RESULTS, check_output, output_folder, write_marker
 from cloudvslam.pipelining import PipelinedProcessor
 from cloudvslam.playback import (
     FrameProcessor,
@@ -45,7 +58,16 @@ from cloudvslam.playback import (
 )
 from cloudvslam.plots import plot_trajectories
 from cloudvslam.remote.masters import make_cloud_master, wants_cloud_master
-from cloudvslam.results import PLOT_FILE, localized_trajectory, read_run, write_run
+from cloudvslam.results import (
+    CONFIG_FILE,
+    PLOT_FILE,
+    localized_trajectory,
+    poses_in_convention,
+    read_json,
+    read_run,
+    write_run,
+)
+from cloudvslam.search.frame_search import SearchTrace
 from cloudvslam.search.plane import GroundPlane
 from cloudvslam.types import PoseSource, Status
 
@@ -99,7 +121,10 @@ class RunTarget:
 
 @contextlib.contextmanager
 def started_target(
-    config: LocalizationConfig, database_path: Path | None, waker: Waker
+    config: LocalizationConfig,
+    database_path: Path | None,
+    waker: Waker,
+    search_trace: SearchTrace | None = None,
 ) -> Iterator[RunTarget]:
     """A localizer here over the configured backend, or a master in the cloud (``remote``,
     or ``ray`` with ``extract_on = cloud``) to which this process only sends frames.
@@ -125,8 +150,10 @@ def started_target(
     if database_path is None:
         raise ConfigError(f"the {config.backend.name} backend needs --db")
     loaded = load_map(database_path)
-    with started_backend(config, database_path, loaded) as backend:
+    with contextlib.ExitStack() as stack:
+        backend = stack.enter_context(started_backend(config, database_path, loaded))
         localizer = make_localizer(loaded, config, backend)
+        localizer.search.trace = search_trace
         processor: LocalProcessor | PipelinedProcessor = (
             PipelinedProcessor(localizer, waker)
             if config.playback.pipeline
@@ -158,6 +185,8 @@ def localize_dataset(
     camera_socket: Path | None = None,
     force: bool = False,
     open_options: dict[str, Any] | None = None,
+    any_camera: bool = False,
+    search_trace: SearchTrace | None = None,
 ) -> LocalizationRun:
     """Localize the selected frames of a dataset and write the results folder.
 
@@ -168,19 +197,27 @@ def localize_dataset(
             instead of this process reading the dataset.
         force: Replace an existing results folder (one cloudvslam wrote).
         open_options: More ``open_dataset`` arguments (``rig``, ``bag``).
+        any_camera: Localize even if the dataset's camera does not fit the map's
+            (``assembly.check_query_camera``).
+        search_trace: Told about every search round (the viewer's recorder); a master in the
+            cloud searches elsewhere and tells it nothing.
 
     Raises:
         DatasetError, DatabaseError, ConfigError, BackendError: On bad input or a backend that
             cannot start. Bad single frames do not raise; they get a status in the log.
     """
-    check_output(out, force)  # before any work
+    inputs = (dataset_path, database_path, camera_socket)
+    check_output(out, force, RESULTS, inputs)  # before any work
     dataset = open_dataset(dataset_path, intrinsics, **(open_options or {}))
     indices = list((selection or FrameSelection()).indices(len(dataset)))
     if not indices:
         raise ConfigError(f"{dataset_path}: the selection {selection} holds no frame")
+    reference = None if database_path is None or any_camera else map_camera(database_path)
+    if reference is not None:
+        check_query_camera(dataset.rig.color, reference, dataset_path, database_path)
     playback = config.playback
     waker = Waker()
-    with started_target(config, database_path, waker) as target:
+    with started_target(config, database_path, waker, search_trace) as target:
         deadline_s = (
             config.backend.deadline_ms / 1e3
             if config.backend.deadline_ms is not None
@@ -214,9 +251,25 @@ def localize_dataset(
     # convention (7-Scenes: the depth camera), so the estimates are converted through its rig.
     truth_ns, truth_poses = ground_truth_of(dataset, selection)
     stamps, poses = localized_trajectory(record.results, dataset.rig)
+    map_poses = None if database_path is None else map_pose_source(database_path)
+    # A SLAM map's poses are in its own frame: scored after its own alignment onto the
+    # ground truth (fitted on its keyframes, not on these queries), and said so.
+    alignment = (
+        slam_map_alignment(database_path, dataset)
+        if map_poses == "slam" and database_path is not None and len(truth_ns)
+        else None
+    )
     evaluation = (
-        evaluate(stamps, poses, truth_ns, truth_poses, record.results, record.wall_s)
-        if len(truth_ns)
+        evaluate(
+            stamps,
+            poses,
+            truth_ns,
+            truth_poses,
+            record.results,
+            record.wall_s,
+            alignment=None if alignment is None else alignment.truth_from_map,
+        )
+        if len(truth_ns) and record.results
         else None  # a robot's own recording: results without scores
     )
     # config.json: the settings sections, loadable again with --config, and the run's metadata.
@@ -228,6 +281,7 @@ def localize_dataset(
         "dataset_format": dataset.format_name,
         "frames": str(selection or FrameSelection()),
         "database": None if database_path is None else str(database_path),
+        "map_poses": map_poses,  # where the map's keyframe poses came from: gt, slam, tf
         "camera": None if camera_socket is None else str(camera_socket),
         "features": target.feature_settings,
         "pose_mode": target.pose_mode,
@@ -237,6 +291,7 @@ def localize_dataset(
     }
     metrics = {
         "evaluation": None if evaluation is None else evaluation.to_dict(),
+        "map_alignment": None if alignment is None else alignment.to_dict(),
         "run": {
             "statuses": dict(Counter(result.status.value for result in record.results)),
             "ready_s": target.ready_s,
@@ -246,19 +301,40 @@ def localize_dataset(
             # This process's CPU while frames ran (on a robot: what the robot computed).
             "cpu_s": record.cpu_s,
             "cpu_ms_per_processed_frame": record.cpu_s * 1e3 / max(1, record.processed),
+            "partial": _partial_fields(record),
         },
     }
-    with output_folder(out, force, "results") as staging:
+    with output_folder(out, force, RESULTS, inputs) as staging:
+        if record.interrupted is not None:
+            write_marker(staging, RESULTS, partial=True)
         write_run(staging, record.results, effective, metrics, dataset.rig)
         plot_run(
             staging / PLOT_FILE,
             target.landmark_positions,
             record,
             truth_ns,
-            truth_poses,
+            truth_in_map_frame(truth_poses, dataset.rig, alignment),
             title=f"{dataset_path} ({target.pose_mode})",
         )
+    if record.interrupted is not None:
+        raise Interrupted(
+            f"interrupted after {len(record.results)} of {record.selected} frames; "
+            f"partial results in {out}",
+            record.interrupted,
+        )
     return LocalizationRun(record, evaluation, out, out / PLOT_FILE, effective, metrics)
+
+
+def _partial_fields(record: RunRecord) -> dict | None:
+    """metrics.json's ``run.partial``: None for a whole run; for one that Ctrl-C or SIGTERM
+    stopped, the frames it finished of those selected, and the signal."""
+    if record.interrupted is None:
+        return None
+    return {
+        "frames": len(record.results),
+        "of": record.selected,
+        "signal": "SIGTERM" if is_termination(record.interrupted) else "SIGINT",
+    }
 
 
 def plot_run(
@@ -269,7 +345,8 @@ def plot_run(
     truth_poses: np.ndarray,
     title: str = "",
 ) -> Path:
-    """The top-down plot of a run: landmarks (if known), ground truth, estimates, lost frames."""
+    """The top-down plot of a run: landmarks (if known), ground truth, estimates, lost frames;
+    ``truth_poses`` are the colour camera's in the map's frame (``truth_in_map_frame``)."""
     reference = landmark_positions if len(landmark_positions) else truth_poses[:, :3, 3]
     plane = GroundPlane.from_positions(reference)
     truth_of = {int(stamp): pose for stamp, pose in zip(truth_ns, truth_poses, strict=True)}
@@ -314,14 +391,47 @@ def evaluate_path(
     truth_path = Path(truth_path)
     if not truth_path.exists():
         raise DatasetError(f"{truth_path}: no such dataset or ground-truth file")
+    alignment = None
     if truth_path.is_dir() or _is_dataset(truth_path):
-        truth_ns, truth_poses = ground_truth_of(open_dataset(truth_path, intrinsics))
+        truth = open_dataset(truth_path, intrinsics)
+        truth_ns, truth_poses = ground_truth_of(truth)
+        poses = poses_in_convention(poses, metrics, truth.rig, run_path)
+        if not align:
+            alignment = _slam_map_alignment_of_run(run_path, truth)
     else:
         truth_ns, truth_poses = read_trajectory(truth_path)
     wall_s = metrics.get("run", {}).get("wall_s")
     return evaluate(
-        stamps, poses, truth_ns, truth_poses, log, wall_s, align=align, align_on=align_on
+        stamps,
+        poses,
+        truth_ns,
+        truth_poses,
+        log,
+        wall_s,
+        align=align,
+        align_on=align_on,
+        alignment=None if alignment is None else alignment.truth_from_map,
     )
+
+
+def _slam_map_alignment_of_run(run_path: Path, truth: Dataset) -> MapAlignment | None:
+    """The alignment of a run's SLAM map onto ``truth`` (None for a run on a map in the
+    dataset's frame, or a run that did not record its map).
+
+    Raises:
+        DatasetError: If the run's map was built by SLAM but is not there to align with.
+    """
+    config = read_json(run_path / CONFIG_FILE) if (run_path / CONFIG_FILE).is_file() else {}
+    run = config.get("run")
+    if not isinstance(run, dict) or run.get("map_poses") != "slam":
+        return None
+    database = Path(str(run.get("database")))
+    if not database.is_file():
+        raise DatasetError(
+            f"{run_path}: its map {database} was built by SLAM, in a frame of its own, and is "
+            "not there to align with the ground truth; pass --align (a fit on the run itself)"
+        )
+    return slam_map_alignment(database, truth)
 
 
 def _is_dataset(path: Path) -> bool:

@@ -120,6 +120,9 @@ class RunRecord:
     realtime: bool
     rate: float
     cpu_s: float = 0.0  # CPU time of this process (all threads) during the run
+    # Ctrl-C or SIGTERM stopped the run: ``results`` holds the frames finished before it.
+    interrupted: KeyboardInterrupt | None = None
+    selected: int | None = None  # frames selected (``len(results)`` unless interrupted)
 
     @property
     def processed(self) -> int:
@@ -302,14 +305,18 @@ def run_feed(
     progress: FrameProgress | None = None,
     clock: Callable[[], float] = time.perf_counter,
     idle_s: float = 0.05,
+    finished: dict[int, LocalizationResult] | None = None,
+    stop: threading.Event | None = None,
 ) -> dict[int, LocalizationResult]:
-    """Feed frames to the processor as it has room, newest first; collect its results.
+    """Feed frames to the processor as it has room, newest first; collect its results
+    (into ``finished``, if given: what an interrupt leaves of the run). ``stop`` set is an
+    interrupt from another thread (``KeyboardInterrupt``: a fleet's robots on Ctrl-C).
 
     Returns:
         The result of every position: delivered frames' results (with ``end_to_end`` from the
         frame's arrival to its result), and ``dropped`` for frames replaced before taken.
     """
-    by_position: dict[int, LocalizationResult] = {}
+    by_position: dict[int, LocalizationResult] = {} if finished is None else finished
     in_flight: dict[int, tuple[int, float]] = {}  # frame index -> (position, arrival)
 
     def finish(position: int, result: LocalizationResult, arrival: float) -> None:
@@ -319,6 +326,8 @@ def run_feed(
             progress(len(by_position) + len(feed.dropped_positions()), feed.total, result)
 
     while True:
+        if stop is not None and stop.is_set():
+            raise KeyboardInterrupt("stopped")
         collected = processor.collect()
         for result in collected:
             position, arrival = in_flight.pop(result.frame_index)
@@ -351,6 +360,7 @@ def run_sequence(
     feed: FrameFeed | None = None,
     with_jpeg: bool = False,
     with_depth: bool = False,
+    stop: threading.Event | None = None,
 ) -> RunRecord:
     """Localize the selected frames of ``dataset``.
 
@@ -365,6 +375,7 @@ def run_sequence(
         feed: Where frames come from instead of this process's player (a camera process).
         with_jpeg: Frames carry their JPEG file bytes (for a robot that sends them as they are).
         with_depth: Frames carry their depth (for the RGB-D pose).
+        stop: Set by another thread to stop the run as Ctrl-C does (a partial record).
     """
     if isinstance(processor, Localizer):
         processor = LocalProcessor(processor)
@@ -378,13 +389,23 @@ def run_sequence(
             if realtime
             else SequenceFeed(dataset, indices, with_jpeg, with_depth)
         )
+    by_position: dict[int, LocalizationResult] = {}
+    interrupted = None
     try:
-        by_position = run_feed(feed, processor, waker, deadline_s, use_prior, progress)
-        dropped = feed.dropped_positions()
+        run_feed(
+            feed, processor, waker, deadline_s, use_prior, progress, finished=by_position, stop=stop
+        )
+    except KeyboardInterrupt as interrupt:  # keep what finished: a partial run
+        interrupted = interrupt
     finally:
+        dropped = feed.dropped_positions()
         feed.close()
     cpu_s = time.process_time() - cpu_started
     wall = time.perf_counter() - (getattr(feed, "started_at", None) or started)
+    if interrupted is not None:
+        return _partial_record(
+            by_position, dropped, indices, dataset, wall, realtime, rate, cpu_s, interrupted
+        )
     for position in dropped:
         index = indices[position]
         by_position[position] = LocalizationResult(
@@ -397,4 +418,28 @@ def run_sequence(
             index, dataset.timestamp_ns(index), Status.DROPPED, message="never delivered"
         )
     results = [by_position[position] for position in range(len(indices))]
-    return RunRecord(results, wall, realtime=realtime, rate=rate, cpu_s=cpu_s)
+    return RunRecord(results, wall, realtime, rate, cpu_s, selected=len(indices))
+
+
+def _partial_record(
+    by_position: dict[int, LocalizationResult],
+    dropped: list[int],
+    indices: list[int],
+    dataset: Dataset,
+    wall_s: float,
+    realtime: bool,
+    rate: float,
+    cpu_s: float,
+    interrupt: KeyboardInterrupt,
+) -> RunRecord:
+    """The frames an interrupt left: those finished, and those dropped before the last of them
+    (frames still in flight, or never released, are not part of the run)."""
+    last = max(by_position, default=-1)
+    for position in dropped:
+        if position < last and position not in by_position:
+            index = indices[position]
+            by_position[position] = LocalizationResult(
+                index, dataset.timestamp_ns(index), Status.DROPPED
+            )
+    results = [by_position[position] for position in sorted(by_position)]
+    return RunRecord(results, wall_s, realtime, rate, cpu_s, interrupt, len(indices))

@@ -7,13 +7,16 @@ Files:
                     deviations ``sigma_x_m`` ... ``sigma_rz_rad`` and the 21 entries of its
                     upper triangle, ``cov_x_x``, ``cov_x_y``, ... ``cov_rz_rz`` (ROS's
                     PoseWithCovariance order and convention, metres and radians).
-    metrics.json    The evaluation (when ground truth exists) and run statistics.
+    metrics.json    The evaluation (when ground truth exists), run statistics, and which
+                    camera the poses describe (``trajectory``: ``pose_convention``).
     config.json     The effective settings, database and dataset of the run.
     trajectory.png  Top-down plot of ground truth and estimate.
 
 Poses in files are in the dataset's convention (the camera its ground truth describes: for
 7-Scenes the depth camera), converted from the colour camera's through the dataset's
-``CameraRig``, so that any evaluator compares them with that ground truth directly.
+``CameraRig``, so that any evaluator compares them with that ground truth directly. A
+front-end that knows no rig (a ROS camera) writes the colour camera's, and says so;
+``evaluate`` converts them into the ground truth's convention.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from cloudvslam.datasets.base import (
 )
 from cloudvslam.datasets.tum import read_trajectory, write_trajectory
 from cloudvslam.errors import DatasetError
-from cloudvslam.geometry import pose_from_tum, tum_from_pose
+from cloudvslam.geometry import is_rigid, pose_from_tum, tum_from_pose
 from cloudvslam.types import (
     COVARIANCE_AXES,
     TIMING_STAGES,
@@ -51,6 +54,7 @@ FRAME_LOG_FILE = "frames.csv"
 METRICS_FILE = "metrics.json"
 CONFIG_FILE = "config.json"
 PLOT_FILE = "trajectory.png"
+TRAJECTORY_SECTION = "trajectory"  # metrics.json: the camera its poses describe
 _MAX_VALUE = 1e12  # pose values and timings beyond this are corruption
 
 TIMING_COLUMNS = (*TIMING_STAGES, "end_to_end")
@@ -294,19 +298,57 @@ def write_run(
     results: Sequence[LocalizationResult],
     config: dict,
     metrics: dict,
-    rig: CameraRig | None = None,
+    rig: CameraRig | None,
 ) -> None:
     """Write trajectory, frame log, metrics and config into ``folder`` (created if needed).
 
+    Every front-end writes its results here, so that every results folder says which camera
+    its poses describe (``metrics.json``'s ``trajectory`` section, read by ``evaluate``).
+
     Args:
-        rig: The dataset's rig: trajectory and frame-log poses are written in its convention.
+        rig: The dataset's rig: trajectory and frame-log poses are written in its convention;
+            None where the sensor's rig is unknown (a ROS camera): the colour camera's poses.
     """
     folder.mkdir(parents=True, exist_ok=True)
     stamps, poses = localized_trajectory(results, rig)
     write_trajectory(folder / TRAJECTORY_FILE, stamps, poses)
     write_frame_log(folder / FRAME_LOG_FILE, results, rig)
-    write_json(folder / METRICS_FILE, metrics)
+    write_json(folder / METRICS_FILE, {**metrics, TRAJECTORY_SECTION: pose_convention(rig)})
     write_json(folder / CONFIG_FILE, config)
+
+
+def pose_convention(rig: CameraRig | None) -> dict:
+    """Which camera a run's written poses describe, and the transform back to the colour
+    camera's: ``{"camera": "color" | "depth", "color_from_depth": (4, 4) list or None}``."""
+    if rig is None or rig.identity_convention:
+        return {"camera": "color", "color_from_depth": None}
+    assert rig.color_from_depth is not None  # not the identity convention
+    return {"camera": rig.poses_of, "color_from_depth": rig.color_from_depth.tolist()}
+
+
+def poses_in_convention(
+    poses: np.ndarray, metrics: dict, rig: CameraRig, where: Path
+) -> np.ndarray:
+    """A run's poses (N, 4, 4), as read back, in ``rig``'s convention (its ground truth's).
+
+    A run written without a ``trajectory`` section (before it existed) is taken as written.
+
+    Raises:
+        DatasetError: If the section is malformed (``where`` names the run).
+    """
+    section = metrics.get(TRAJECTORY_SECTION)
+    if section is None:
+        return poses
+    camera = section.get("camera") if isinstance(section, dict) else None
+    if camera == "color":
+        return rig.dataset_pose(poses)
+    transform = np.array(section.get("color_from_depth") or [], dtype=np.float64)
+    if camera != "depth" or transform.shape != (4, 4) or not is_rigid(transform):
+        raise DatasetError(
+            f"{where}: metrics.json's {TRAJECTORY_SECTION} section is not a camera "
+            f"(color, or depth with a rigid color_from_depth): {section!r:.120}"
+        )
+    return rig.dataset_pose(poses @ np.linalg.inv(transform))
 
 
 def write_json(path: Path, data: dict) -> None:

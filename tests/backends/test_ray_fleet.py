@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from collections import Counter
 
 import pytest
 from ray_fixtures import SESSION_TOKEN, ray_cluster, require_ray
@@ -13,8 +14,11 @@ from ray_fixtures import SESSION_TOKEN, ray_cluster, require_ray
 require_ray()
 
 from cloudvslam.config import LocalizationConfig, make_settings  # noqa: E402
+from cloudvslam.datasets import FrameSelection, open_dataset  # noqa: E402
+from cloudvslam.datasets.tum import read_trajectory  # noqa: E402
 from cloudvslam.errors import ConfigError  # noqa: E402
 from cloudvslam.fleet import RobotSpec, read_robots, run_fleet  # noqa: E402
+from cloudvslam.types import Status  # noqa: E402
 
 __all__ = ["ray_cluster"]
 
@@ -65,17 +69,30 @@ def test_a_realtime_fleet_reports_each_robots_drops(
         {"backend": {"name": "ray", "workers": 4, "address": ray_cluster.address}},
     )
     runs = run_fleet(specs, seven_scenes_db, config, tmp_path / "fleet")
-    for run in runs:
-        statuses = run.evaluation.statuses
-        assert sum(statuses.values()) == 60
+    dataset = open_dataset(seven_scenes)
+    for spec, run in zip(specs, runs, strict=True):
+        # Each robot's results are the frames its player offered it, each once and in order,
+        # none of the other robot's (counted here from its frame range, not by the fleet).
+        offered = list(FrameSelection.parse(spec.frames).indices(len(dataset)))
+        results = run.record.results
+        assert [result.frame_index for result in results] == offered, spec.name
+        assert [result.timestamp_ns for result in results] == [
+            dataset.timestamp_ns(index) for index in offered
+        ]
+        statuses = Counter(result.status.value for result in results)
+        assert run.evaluation.statuses == dict(statuses)
+        assert run.evaluation.queries == len(offered)
         assert run.evaluation.dropped == statuses.get("dropped", 0)
-        assert run.evaluation.dropped_share == run.evaluation.dropped / 60
-        # How many are served in time at 30 Hz depends on the machine's load, and how many of
-        # those localize too (CI at 9b9b219: 19 of 60 localized for one robot; at b1b5415, with
-        # a quarter of the VM's CPU stolen by its host, 16 served, all past the workers'
-        # deadline, none localized); bench_offload measures that. Here: each robot was served.
-        served = run.evaluation.queries - run.evaluation.dropped
-        assert served >= 1, run.robot.name
+        # A dropped frame was never searched and has no pose.
+        for result in results:
+            if result.status is Status.DROPPED:
+                assert result.rounds == 0 and result.world_from_cam is None, spec.name
+        # Its trajectory file holds exactly its localized frames.
+        stamps, _ = read_trajectory(tmp_path / "fleet" / spec.name / "trajectory.txt")
+        assert list(stamps) == [result.timestamp_ns for result in results if result.localized]
+        # How many are served in time at 30 Hz depends on the machine's load (bench_offload
+        # measures it); the first frame finds the backend idle, so it is never dropped.
+        assert results[0].status is not Status.DROPPED, spec.name
 
 
 def test_two_drivers_share_one_cluster(ray_cluster, seven_scenes, seven_scenes_db, tmp_path):

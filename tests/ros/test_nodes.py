@@ -15,8 +15,14 @@ import numpy as np
 import pytest
 from ros_helpers import ROS_CLI, Collector, wait_for_subscribers
 from testing import robot_tf
-from testing.bad_arguments import BAD_ARGUMENTS, ROS2_ONLY, check_bad_argument
+from testing.bad_arguments import (
+    BAD_ARGUMENTS,
+    ROS2_ONLY,
+    check_bad_argument,
+    run_bad_arguments,
+)
 from testing.frame_counts import assert_every_frame_accounted
+from testing.front_ends import assert_same_trajectory
 
 from cloudvslam.building import build_database
 from cloudvslam.config import LocalizationConfig, make_settings
@@ -171,12 +177,15 @@ def latencies_ms(poses, images) -> np.ndarray:
 
 
 def test_play_into_localize_gives_the_poses_of_cloudvslam_localize(
-    nodes, test_node, seven_scenes, kitchen_map, reference
+    nodes, test_node, seven_scenes, kitchen_map, reference, tmp_path
 ):
+    out = tmp_path / "run"
     statuses, poses, images, echo_text, with_covariance = localize_over_ros(
-        nodes, test_node, seven_scenes, ["--db", str(kitchen_map)], rate=0.5
+        nodes, test_node, seven_scenes, ["--db", str(kitchen_map), "--out", str(out)], rate=0.5
     )
     assert_matches_reference(statuses, poses, echo_text, reference)
+    # Its results folder, as `evaluate` reads it (the node writes colour-camera poses).
+    assert_same_trajectory(out, reference.values(), seven_scenes)
     # ~pose_with_covariance (latched, as amcl_pose): every localized frame's, as offline.
     localized = {stamp: result for stamp, result in reference.items() if result.localized}
     assert sorted(message.header.stamp.to_nsec() for message in with_covariance) == sorted(
@@ -323,9 +332,18 @@ def test_a_worker_that_hangs_then_dies_costs_no_frame(
     assert all(worker.poll() is None for worker in workers[1:])
 
 
-@pytest.mark.parametrize("case", sorted(set(BAD_ARGUMENTS) - ROS2_ONLY))
-def test_a_bad_argument_is_one_error_line_and_exit_1(roscore, case, small_room_db, tmp_path):
-    check_bad_argument(ROS_CLI, roscore.env, case, small_room_db, tmp_path)
+ROS1_CASES = sorted(set(BAD_ARGUMENTS) - ROS2_ONLY)
+
+
+@pytest.fixture(scope="module")
+def bad_argument_runs(roscore, small_room_db, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("bad_arguments")
+    return run_bad_arguments(ROS_CLI, roscore.env, ROS1_CASES, small_room_db, folder)
+
+
+@pytest.mark.parametrize("case", ROS1_CASES)
+def test_a_bad_argument_is_one_error_line_and_exit_1(bad_argument_runs, case):
+    check_bad_argument(case, bad_argument_runs[case])
 
 
 def test_every_frame_played_at_camera_rate_is_accounted_for(

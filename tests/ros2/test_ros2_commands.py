@@ -8,7 +8,7 @@ import ipaddress
 import subprocess
 
 import pytest
-from testing.bad_arguments import BAD_ARGUMENTS, check_bad_argument
+from testing.bad_arguments import BAD_ARGUMENTS, check_bad_argument, run_bad_arguments
 
 
 @pytest.mark.parametrize("command", ["play", "localize", "worker", "monitor"])
@@ -22,9 +22,15 @@ def test_every_ros2_command_answers_help(ros2, command):
             assert option in result.stdout
 
 
+@pytest.fixture(scope="module")
+def bad_argument_runs(ros2, small_room_db, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("bad_arguments")
+    return run_bad_arguments(ros2.cli, ros2.env, list(BAD_ARGUMENTS), small_room_db, folder)
+
+
 @pytest.mark.parametrize("case", list(BAD_ARGUMENTS))
-def test_a_bad_argument_is_one_error_line_and_exit_1(ros2, case, small_room_db, tmp_path):
-    check_bad_argument(ros2.cli, ros2.env, case, small_room_db, tmp_path)
+def test_a_bad_argument_is_one_error_line_and_exit_1(bad_argument_runs, case):
+    check_bad_argument(case, bad_argument_runs[case])
 
 
 def _bound_addresses(pid: int) -> list[str]:

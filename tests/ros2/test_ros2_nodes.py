@@ -20,6 +20,7 @@ import pytest
 from ros2_helpers import read_records
 from testing import robot_tf
 from testing.frame_counts import assert_every_frame_accounted
+from testing.front_ends import assert_same_trajectory
 
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.datasets import FrameSelection, open_dataset
@@ -139,11 +140,14 @@ def assert_matches_reference(records, reference):
 def test_play_into_localize_gives_the_poses_of_cloudvslam_localize(
     nodes, tmp_path, seven_scenes, seven_scenes_db, reference
 ):
-    records, log = localize_over_ros2(
-        nodes, tmp_path, seven_scenes, ["--db", str(seven_scenes_db)], rate=0.5
-    )
+    out = tmp_path / "run"
+    arguments = ["--db", str(seven_scenes_db), "--out", str(out)]
+    records, log = localize_over_ros2(nodes, tmp_path, seven_scenes, arguments, rate=0.5)
     assert_matches_reference(records, reference)
     assert "ready: backend inline" in log
+    # Its results folder (colour-camera poses: the node knows no rig) is localize's, as
+    # `evaluate` reads it in the ground truth's convention (7-Scenes: the depth camera's).
+    assert_same_trajectory(out, reference.values(), seven_scenes)
 
 
 def start_workers(nodes, database, count=3):

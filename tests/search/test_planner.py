@@ -70,3 +70,15 @@ def test_pca_ground_plane_finds_the_floor_whatever_axis_is_up():
 def test_explicit_world_planes(mode):
     plane = GroundPlane.from_positions(np.zeros((3, 3)), mode)
     assert plane.axes.shape == (2, 3)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_a_tiny_square_holds_its_landmarks_in_their_cells_and_no_overflow():
+    """A square far smaller than the other landmarks' offsets from it (cells of 1e-300 m):
+    their quotients overflow any int, and are clipped before the cast, not cast."""
+    positions = np.array([[0.0, 0.0, 1.2], [2e-301, -2e-301, 1.2], [5.0, 3.0, 1.2], [-5, -3, 1.2]])
+    planner = SearchPlanner(np.arange(4), positions, GroundPlane.from_positions(positions, "xy"))
+    tasks = planner.neighbourhood(np.array([0.0, 0.0, 1.2]), 1e-300)
+    part_of = {landmark_id: task.part for task in tasks for landmark_id in task.landmark_ids}
+    # Offsets 0 and (0.2 r, -0.2 r): the middle cell of the 3 x 3 (thirds of 2r from -r).
+    assert part_of == {0: 4, 1: 4}

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -13,6 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cloudvslam.config import BuildConfig, KeyframeSettings
+from cloudvslam.database.interrupts import Interrupted
 from cloudvslam.database.store import LandmarkDatabase, read_metadata_json
 from cloudvslam.database.writer import DatabaseAppender, DatabaseWriter
 from cloudvslam.datasets import Dataset, FrameSelection
@@ -173,6 +175,27 @@ def _new_summary(path: Path, frames: int, keyframes: int, choice: PoseSourceChoi
     )
 
 
+@contextlib.contextmanager
+def _reported_interrupt(summary: BuildSummary, kept: str) -> Iterator[None]:
+    """Ctrl-C or SIGTERM in a writer's block (which then keeps nothing of it) becomes an
+    ``Interrupted`` that says how far the build got and what the file holds."""
+    try:
+        yield
+    except Interrupted:
+        raise
+    except KeyboardInterrupt as interrupt:
+        report = f"interrupted after {summary.landmarks} of {summary.keyframes} keyframes; {kept}"
+        raise Interrupted(report, interrupt) from None
+
+
+def _unwritten(path: Path) -> str:
+    return f"no database written ({path} is as it was: a build is published whole)"
+
+
+def _rolled_back(path: Path) -> str:
+    return f"{path} holds none of them (the addition is one transaction, rolled back)"
+
+
 def _posed_dataset(
     dataset: Dataset, selection: FrameSelection | None, poses: str
 ) -> tuple[PoseSourceChoice, Dataset]:
@@ -265,9 +288,12 @@ def build_database(
         summary.levelling = levelling
         summary.skipped = list(result.summary.unreadable)
         landmarks = landmarks_of(result, 0)
-        with DatabaseWriter(
-            out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
-        ) as writer:
+        with (
+            _reported_interrupt(summary, _unwritten(out)),
+            DatabaseWriter(
+                out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
+            ) as writer,
+        ):
             for done, landmark in enumerate(landmarks, start=1):
                 writer.add(landmark, _slam_source(dataset, result, done - 1))
                 summary.landmarks += 1
@@ -280,9 +306,12 @@ def build_database(
     keyframes, considered = _keyframes(dataset, selection, config.keyframes)
     extractor = FeatureExtractor.from_settings(config.features)
     summary = _new_summary(Path(out), considered, len(keyframes), choice)
-    with DatabaseWriter(
-        out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
-    ) as writer:
+    with (
+        _reported_interrupt(summary, _unwritten(out)),
+        DatabaseWriter(
+            out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
+        ) as writer,
+    ):
         _add_keyframes(dataset, keyframes, 0, extractor, config, writer.add, summary, progress)
         if config.vocabulary.enabled and summary.landmarks:
             summary.vocabulary_words = writer.index(config.vocabulary, progress).num_words
@@ -391,7 +420,7 @@ def add_to_database(
         summary = _new_summary(Path(path), result.summary.frames, result.summary.keyframes, choice)
         summary.mapping = result
         summary.skipped = list(result.summary.unreadable)
-        with appender:
+        with _reported_interrupt(summary, _rolled_back(path)), appender:
             landmarks = landmarks_of(result, appender.next_id)
             for done, landmark in enumerate(landmarks, start=1):
                 appender.add(landmark, _slam_source(dataset, result, done - 1))
@@ -403,7 +432,7 @@ def add_to_database(
     keyframes, considered = _keyframes(dataset, selection, keyframe_settings)
     extractor = FeatureExtractor.from_settings(appender.feature_settings)
     summary = _new_summary(Path(path), considered, len(keyframes), choice)
-    with appender:
+    with _reported_interrupt(summary, _rolled_back(path)), appender:
         first_id = appender.next_id
         _add_keyframes(
             dataset, keyframes, first_id, extractor, config, appender.add, summary, progress

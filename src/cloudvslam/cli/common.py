@@ -97,8 +97,10 @@ def sigterm_as_interrupt():
     """SIGTERM (kill, a service manager) stops a long command as Ctrl-C does: cleanly."""
     import signal
 
+    from cloudvslam.database.interrupts import Terminated
+
     def interrupt(*_: object) -> None:
-        raise KeyboardInterrupt
+        raise Terminated
 
     previous = signal.signal(signal.SIGTERM, interrupt)
     try:

@@ -4,6 +4,7 @@ export)."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -28,7 +29,17 @@ from cloudvslam.flags import (
 )
 
 if TYPE_CHECKING:
-    pass
+    from cloudvslam.mapping.mapper import MapResult
+    from cloudvslam.outputs import InputPaths
+
+
+def _map_plot_help(beside: str) -> str:
+    """The help of ``--plot``; ``beside``: the default's name next to ``map.db``."""
+    return (
+        "Where the top-down plot of a map made from the images goes (written with --poses "
+        f"slam, or auto without ground truth); default: beside the database, map.db -> {beside}."
+        " An existing plot is replaced only with --force."
+    )
 
 
 def synth(
@@ -46,8 +57,10 @@ def synth(
     force: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
 ) -> None:
     """Render a synthetic indoor RGB-D sequence with ground truth (TUM layout)."""
-    from cloudvslam.outputs import output_folder
+    from cloudvslam.outputs import SYNTHETIC_SCENE, check_output, output_folder
     from cloudvslam.synth import SynthSettings, synthesize
+
+    check_output(out, force, SYNTHETIC_SCENE)  # before the settings are worked out
 
     fx, fy, cx, cy = SynthSettings.intrinsics_for(width, height)  # the same field of view
     settings = SynthSettings(
@@ -65,7 +78,7 @@ def synth(
         size=size,
     )
     with (
-        output_folder(out, force, "synthetic scene") as staging,
+        output_folder(out, force, SYNTHETIC_SCENE) as staging,
         frame_progress("rendering") as update,
     ):
         summary = synthesize(staging, settings, progress=update)
@@ -83,6 +96,7 @@ def build_db(
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Database file to write.")],
     reading: DatasetFlags,
+    plot: Annotated[Path | None, typer.Option(help=_map_plot_help("map.map.png"))] = None,
     frames: FramesOption = None,
     rate: Annotated[
         float | None, typer.Option(help="Keyframes per second (default 2, the paper's).")
@@ -120,9 +134,16 @@ def build_db(
     """Phase 1: build the landmark database from keyframes of the first pass."""
     from cloudvslam import config as settings_module
     from cloudvslam.building import build_database
+    from cloudvslam.database.writer import is_landmark_database
     from cloudvslam.datasets import open_dataset
-    from cloudvslam.mapping.report import settings_from_file, write_mapping_report
+    from cloudvslam.mapping.report import settings_from_file
+    from cloudvslam.outputs import check_output_file
 
+    inputs = (dataset, config, reading.rig)
+    check_output_file(out, force, inputs, is_landmark_database, "landmark database")
+    plot = plot or out.with_suffix(".map.png")
+    if poses != "gt":  # only a map made from the images (or /tf) has a plot
+        check_output_file(plot, force, (*inputs, out), kind="map plot")
     flags: dict = {"features": {}, "keyframes": {}}
     for section, key, value in (
         ("features", "n_features", features),
@@ -166,9 +187,26 @@ def build_db(
         f"{summary.vocabulary_words} words) to {summary.path} in {summary.seconds:.1f} s"
     )
     if summary.mapping is not None:
-        for line in write_mapping_report(summary.mapping, out.with_suffix(".map.png")):
-            console.print(line)
+        _report_mapping(summary.mapping, plot, force, (*inputs, out))
     _report_skipped(summary.skipped)
+
+
+def _report_mapping(mapping: MapResult, plot: Path, force: bool, inputs: InputPaths) -> None:
+    """The mapping summary lines, and its plot written by the output rule (``output_file``)."""
+    from cloudvslam.mapping.plot import plot_map
+    from cloudvslam.mapping.report import summary_lines
+    from cloudvslam.outputs import output_file
+
+    with output_file(plot, force, inputs) as temporary:
+        drawn = temporary.with_name(temporary.name + ".png")  # matplotlib's format: the suffix
+        try:
+            plot_map(drawn, mapping)
+            os.replace(drawn, temporary)
+        finally:
+            drawn.unlink(missing_ok=True)
+    for line in summary_lines(mapping):
+        console.print(line)
+    console.print(f"plot: {plot}")
 
 
 def describe_map_frame(map_frame: dict) -> str:
@@ -213,12 +251,21 @@ def db_add(
         ),
     ] = "auto",
     config: ConfigOption = None,
+    plot: Annotated[Path | None, typer.Option(help=_map_plot_help("map.add.map.png"))] = None,
+    force: Annotated[
+        bool, typer.Option(help="Replace an existing --plot (the database is extended in place).")
+    ] = False,
 ) -> None:
     """Add keyframes of another pass; the retrieval index is updated, not rebuilt."""
     from cloudvslam.building import add_to_database
     from cloudvslam.datasets import open_dataset
-    from cloudvslam.mapping.report import settings_from_file, write_mapping_report
+    from cloudvslam.mapping.report import settings_from_file
+    from cloudvslam.outputs import check_output_file
 
+    inputs = (database, dataset, config, reading.rig)
+    plot = plot or database.with_suffix(".add.map.png")
+    if poses != "gt":  # only a map made from the images (or /tf) has a plot
+        check_output_file(plot, force, inputs, kind="map plot")
     selection = parse_selection(frames)
     mapping = settings_from_file(config)
     source = open_dataset(dataset, parse_intrinsics(intrinsics), **reading.open_options())
@@ -235,8 +282,7 @@ def db_add(
         f"{summary.path} in {summary.seconds:.1f} s"
     )
     if summary.mapping is not None:
-        for line in write_mapping_report(summary.mapping, database.with_suffix(".add.map.png")):
-            console.print(line)
+        _report_mapping(summary.mapping, plot, force, inputs)
     _report_skipped(summary.skipped)
 
 
@@ -280,7 +326,9 @@ def db_info(
     """Counts, spatial extent and settings of a database."""
     from dataclasses import asdict
 
+    from cloudvslam.assembly import describe_camera
     from cloudvslam.building import describe_database
+    from cloudvslam.types import Camera
 
     info = describe_database(database)
     if as_json:
@@ -296,14 +344,8 @@ def db_info(
         ("extent min x y z (m)", " ".join(f"{v:.3f}" for v in info.extent_min_xyz)),
         ("extent max x y z (m)", " ".join(f"{v:.3f}" for v in info.extent_max_xyz)),
         ("time span (s)", f"{info.time_span_s:.1f}"),
-        (
-            "cameras",
-            "; ".join(
-                f"{c['width']}x{c['height']} f={c['fx']:.1f},{c['fy']:.1f} "
-                f"c={c['cx']:.1f},{c['cy']:.1f}"
-                for c in info.cameras
-            ),
-        ),
+        # As a refused query names them (assembly.check_query_camera).
+        ("cameras", "; ".join(describe_camera(Camera(**camera)) for camera in info.cameras)),
         ("features", ", ".join(f"{k}={v}" for k, v in info.features.items())),
         ("keyframes", ", ".join(f"{k}={v}" for k, v in info.keyframes.items())),
         ("source", ", ".join(f"{k}={v}" for k, v in info.source.items())),
@@ -317,6 +359,8 @@ def db_info(
             else "none (cloudvslam db index builds one)",
         ),
     ]
+    table.add_column("setting")
+    table.add_column("value", overflow="fold")  # a long path whole, over lines, never cut
     for name, value in rows:
         table.add_row(name, value)
     console.print(table)
@@ -325,9 +369,10 @@ def db_info(
 def db_export_poses(
     database: Annotated[Path, typer.Argument(help="Database file.")],
     out: Annotated[Path, typer.Argument(help="Trajectory file to write (TUM format).")],
+    force: Annotated[bool, typer.Option(help="Replace an existing file.")] = False,
 ) -> None:
     """Write the keyframe poses of a database as a TUM trajectory."""
     from cloudvslam.database.export import export_poses
 
-    count = export_poses(database, out)
+    count = export_poses(database, out, force)
     console.print(f"wrote {count} keyframe poses to {out}")

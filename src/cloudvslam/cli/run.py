@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -17,6 +18,7 @@ from cloudvslam.cli.common import (
     sigterm_as_interrupt,
     value_text,
 )
+from cloudvslam.cli.view import VizOption, run_viewer
 from cloudvslam.errors import ConfigError
 from cloudvslam.flags import (
     DatasetFlags,
@@ -75,9 +77,22 @@ def localize(
         bool, typer.Option("--no-prior", help="Search every frame as if just switched on.")
     ] = False,
     intrinsics: IntrinsicsOption = None,
+    any_camera: Annotated[
+        bool,
+        typer.Option(
+            "--any-camera",
+            help="Localize even if the dataset's camera does not fit the one the map was built "
+            "from (another image size or lens).",
+        ),
+    ] = False,
+    viz: VizOption = None,
 ) -> None:
     """Phase 2: localize each frame against the database; write trajectory, log, metrics, plot."""
+    from cloudvslam.outputs import RESULTS, check_output
     from cloudvslam.pipeline import localize_dataset
+
+    # Before the progress bar starts: a refused --out is the only line printed.
+    check_output(out, force, RESULTS, (dataset, db, camera, localization.config))
 
     settings = localization_config(
         localization.config,
@@ -88,7 +103,10 @@ def localize(
         },
     )
     selection, cameras = parse_selection(frames), parse_intrinsics(intrinsics)
-    with frame_progress("localizing") as update:
+    viewer = run_viewer(
+        viz, out, dataset, db, selection, settings.search.plane, reading.open_options(), cameras
+    )
+    with viewer as watching, frame_progress("localizing") as update:
         run = localize_dataset(
             dataset,
             db,
@@ -97,10 +115,12 @@ def localize(
             selection,
             cameras,
             not no_prior,
-            update,
+            watching.progress(update),
             camera_socket=camera,
             force=force,
             open_options=reading.open_options(),
+            any_camera=any_camera,
+            search_trace=watching.trace,
         )
     console.print(f"ready in {run.metrics['run']['ready_s']:.1f} s (map loaded, workers warmed)")
     if run.evaluation is None:
@@ -111,6 +131,7 @@ def localize(
             run.evaluation, title=f"{dataset} against {db or settings.backend.address}"
         )
     console.print(f"results in {run.out}; plot {run.plot}")
+    watching.keep_serving()
 
 
 def evaluate(
@@ -121,6 +142,7 @@ def evaluate(
     json_out: Annotated[
         Path | None, typer.Option("--json", help="Also write the metrics as JSON here.")
     ] = None,
+    force: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
     intrinsics: IntrinsicsOption = None,
     align: Annotated[
         bool,
@@ -141,18 +163,25 @@ def evaluate(
     ] = AlignmentFit.positions,
 ) -> None:
     """Compare a run with ground truth: errors, RPE, success rates, latency, throughput, drops."""
+    from cloudvslam.outputs import check_output_file, output_file
     from cloudvslam.pipeline import evaluate_path
     from cloudvslam.results import write_json
 
+    inputs = (run, gt, intrinsics)
+    if json_out:
+        check_output_file(json_out, force, inputs)  # before the evaluation
     evaluation = evaluate_path(run, gt, parse_intrinsics(intrinsics), align, align_on.value)
     print_evaluation(evaluation, title=f"{run} against {gt}")
     if json_out:
-        write_json(json_out, evaluation.to_dict())
+        with output_file(json_out, force, inputs) as temporary:
+            write_json(temporary, evaluation.to_dict())
         console.print(f"metrics written to {json_out}")
 
 
 def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
     """The evaluation as one table on stdout."""
+    from cloudvslam.evaluation import MAP_FIT
+
     table = Table(title=title or "evaluation", show_header=True)
     table.add_column("metric")
     table.add_column("value", justify="right")
@@ -186,12 +215,12 @@ def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
         ("per frame", evaluation.rpe_per_frame),
         ("per second", evaluation.rpe_per_second),
     ):
-        add(
-            f"RPE {name}: median translation (m) / rotation (deg), pairs",
-            f"{value_text(rpe.translation_m.median, '{:.4f}')} / "
-            f"{value_text(rpe.rotation_deg.median, '{:.2f}')}, {rpe.pairs}",
-        )
-    if evaluation.aligned:
+        add(f"RPE {name}: median translation (m)", value_text(rpe.translation_m.median, "{:.4f}"))
+        add(f"RPE {name}: median rotation (deg)", value_text(rpe.rotation_deg.median, "{:.2f}"))
+        add(f"RPE {name}: frame pairs", str(rpe.pairs))
+    if evaluation.alignment_fit == MAP_FIT:  # a SLAM map, in a frame of its own
+        add("scored after one rigid alignment", "yes, the SLAM map's own onto the ground truth")
+    elif evaluation.aligned:
         add("scored after one rigid alignment", f"yes, fitted on {evaluation.alignment_fit}")
     if evaluation.statuses:
         add("statuses", ", ".join(f"{k} {v}" for k, v in sorted(evaluation.statuses.items())))
@@ -230,6 +259,23 @@ def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
     console.print(table)
 
 
+def print_demo_settings(config: dict) -> None:
+    """What the demo ran (from its ``config.json``): one setting a row, one value a cell."""
+    table = Table(title="demo settings", show_header=True)
+    table.add_column("setting")
+    table.add_column("value", justify="right")
+    playback = config["playback"]
+    rate = f"{playback['rate']:g}x recorded time" if playback["realtime"] else "every frame"
+    for name, value in (
+        ("backend", config["backend"]["name"]),
+        ("workers", str(config["backend"]["workers"])),
+        ("pose model", config["run"]["pose_mode"]),
+        ("playback rate", rate),
+    ):
+        table.add_row(name, value)
+    console.print(table)
+
+
 def _triple(stats: Any, fmt: str) -> str:
     return " / ".join(value_text(value, fmt) for value in (stats.median, stats.mean, stats.rmse))
 
@@ -246,9 +292,21 @@ def demo(
         float, typer.Option(help="With --dataset: share of frames that builds the database.")
     ] = 0.5,
     out: Annotated[
-        Path, typer.Option(help="Working folder (an earlier demo's folder is replaced).")
+        Path,
+        typer.Option(
+            help="Folder the demo writes (new, or an earlier demo's): scene/ (the synthetic "
+            "scene), map.db and run/ (the results); by default cloudvslam-demo in the current "
+            "folder."
+        ),
     ] = Path("cloudvslam-demo"),
-    workers: Annotated[int, typer.Option(help="Worker processes (the paper's 9 parts).")] = 9,
+    force: Annotated[bool, typer.Option(help="Replace an earlier demo's folder.")] = False,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            help="Worker processes searching the paper's 9 parts (default: one per CPU core; "
+            "more processes than cores only queue for the CPU and drop frames)."
+        ),
+    ] = None,
     backend: Annotated[str, typer.Option(help="Backend for the search tasks.")] = "process",
     realtime: Annotated[
         bool, typer.Option("--realtime/--no-realtime", help="Real-time playback of the queries.")
@@ -263,10 +321,11 @@ def demo(
     ] = "auto",
 ) -> None:
     """Synthesize a scene (or take --dataset), build the database from the first pass at 2 Hz,
-    localize the second pass with 9 workers in real-time playback, print the evaluation."""
+    localize the second pass (9 parts a frame, one worker per core) in real-time playback, print
+    the evaluation."""
     from cloudvslam.building import build_database
     from cloudvslam.datasets import FrameSelection, open_dataset
-    from cloudvslam.outputs import fresh_folder
+    from cloudvslam.outputs import DEMO, check_output, fresh_folder
     from cloudvslam.pipeline import localize_dataset
 
     if not 0.0 < split < 1.0:
@@ -275,16 +334,15 @@ def demo(
         None,
         {
             "backend.name": backend,
-            "backend.workers": workers,
+            "backend.workers": workers if workers is not None else len(os.sched_getaffinity(0)),
             "playback.realtime": realtime,
             "pose.mode": pose,
         },
     )
+    check_output(out, force, DEMO, (dataset,))
     if dataset is not None:
         real = open_dataset(dataset)  # every input is checked before the folder is touched
-        if Path(out).resolve() in (Path(dataset).resolve(), *Path(dataset).resolve().parents):
-            raise ConfigError(f"--out {out} would hold the dataset {dataset}; choose another")
-    fresh_folder(out, True, "demo")  # replaces only an earlier demo's folder
+    fresh_folder(out, force, DEMO, (dataset,))
     if dataset is None:
         from cloudvslam.synth import SynthSettings, synthesize
 
@@ -311,6 +369,7 @@ def demo(
             FrameSelection(boundary, None),
             progress=update,
         )
+    print_demo_settings(run.config)
     if run.evaluation is not None:
         print_evaluation(run.evaluation, title=f"demo: {dataset}")
     console.print(f"plot: {run.plot}")
@@ -328,8 +387,11 @@ def fleet(
     """Several robots at once against one map and one backend, each with its own camera,
     prior, deadline and results; a table of each robot's accuracy, latency and drops."""
     from cloudvslam.fleet import read_robots, run_fleet
+    from cloudvslam.outputs import FLEET, check_output
 
     specs = read_robots(robots)
+    inputs = (robots, db, localization.config, *(spec.dataset for spec in specs))
+    check_output(out, force, FLEET, inputs)  # before any robot's dataset is opened
     settings = localization_config(localization.config, localization.overrides())
     if settings.backend.name == "remote":
         raise ConfigError("fleet runs the masters itself: --backend inline, process, ray or ros")

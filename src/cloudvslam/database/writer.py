@@ -63,6 +63,24 @@ from cloudvslam.types import (
 
 logger = logging.getLogger(__name__)
 
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+_APPLICATION_ID_OFFSET = 68  # in the SQLite file header, big-endian
+
+
+def is_landmark_database(path: Path) -> bool:
+    """Whether ``path`` is a file cloudvslam wrote as a landmark database (its SQLite header
+    carries our application id); read without opening it as a database."""
+    try:
+        with open(path, "rb") as handle:
+            header = handle.read(100)
+    except OSError:
+        return False
+    offset = _APPLICATION_ID_OFFSET
+    return (
+        header.startswith(_SQLITE_MAGIC)
+        and int.from_bytes(header[offset : offset + 4], "big") == APPLICATION_ID
+    )
+
 
 class DatabaseWriter:
     """Writes a new database atomically: use as a context manager, add landmarks, commit on exit.
@@ -83,7 +101,8 @@ class DatabaseWriter:
             landmark.
 
     Raises:
-        DatabaseError: If ``path`` exists and ``overwrite`` is false, or its folder is missing.
+        DatabaseError: If ``path`` exists and ``overwrite`` is false, or is not a landmark
+            database (a file of the user's is never replaced), or its folder is missing.
     """
 
     def __init__(
@@ -100,6 +119,8 @@ class DatabaseWriter:
         self.rig = rig
         if self.path.exists() and not overwrite:
             raise DatabaseError(f"{self.path}: exists; pass --force to overwrite it")
+        if self.path.exists() and not is_landmark_database(self.path):
+            raise DatabaseError(f"{self.path}: not a database cloudvslam wrote; not replacing it")
         if not self.path.parent.is_dir():
             raise DatabaseError(f"{self.path.parent}: no such folder for the database")
         self._metadata = {

@@ -36,6 +36,9 @@ class Ros1Front:
 
     name = "ros"
 
+    def __init__(self) -> None:
+        self.started = False  # rospy imported and the node initialized (shutdown has work)
+
     def start_settings(
         self, node_name: str, arguments: list[str], anonymous: bool = False, lifecycle: bool = False
     ):
@@ -47,6 +50,7 @@ class Ros1Front:
         from cloudvslam.ros.common.settings import EffectiveSettings
         from cloudvslam.ros.node import NodeParameters, init_node, remapping_arguments
 
+        self.started = True
         init_node(node_name, remapping_arguments(arguments), anonymous=anonymous)
         stop_on_sigterm(self)
         return EffectiveSettings(NodeParameters())
@@ -92,6 +96,8 @@ class Ros1Front:
         return running()
 
     def shutdown(self, reason: str) -> None:
+        if not self.started:  # a command refused before its node (rospy is not imported)
+            return
         from cloudvslam.ros.node import shutdown
 
         shutdown(reason)

@@ -40,6 +40,7 @@ class Ros2Front:
 
     def __init__(self) -> None:
         self.node: Node | None = None
+        self.started = False  # rclpy imported and started (shutdown has work)
 
     def start_settings(
         self, node_name: str, arguments: list[str], anonymous: bool = False, lifecycle: bool = False
@@ -53,6 +54,7 @@ class Ros2Front:
 
         if anonymous:
             node_name = f"{node_name}_{os.getpid()}"
+        self.started = True
         started = runtime(ros_arguments(arguments))
         self.node = started.node(node_name, main=True, lifecycle=lifecycle)
         stop_on_sigterm(self)
@@ -108,6 +110,8 @@ class Ros2Front:
         return runtime().running()
 
     def shutdown(self, reason: str) -> None:
+        if not self.started:  # a command refused before its node (rclpy is not imported)
+            return
         from cloudvslam.ros2.node import shutdown_runtime
 
         shutdown_runtime(reason)

@@ -29,6 +29,9 @@ def register_record(app: typer.Typer, front: Any) -> None:
         ] = None,
     ) -> None:
         """Record topics into a ROS 2 bag (what `ros2 bag record` does, without ros2cli)."""
+        from cloudvslam.outputs import check_absent
+
+        check_absent(out)  # before rclpy and the node
         from cloudvslam.ros2.recorder import DEFAULT_TOPICS, Recorder  # imports rclpy
 
         front.start_settings("cloudvslam_recorder", context.args, anonymous=True)

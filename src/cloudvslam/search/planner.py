@@ -43,7 +43,9 @@ class SearchPlanner:
         offset = self.positions_uv - center_uv
         inside = np.all(np.abs(offset) <= radius, axis=1)
         cell_size = 2.0 * radius / self.grid
-        cells = np.clip(np.floor((offset + radius) / cell_size).astype(int), 0, self.grid - 1)
+        # Clipped before the cast: a tiny radius makes the quotients huge (no int holds them).
+        with np.errstate(over="ignore"):
+            cells = np.clip(np.floor((offset + radius) / cell_size), 0, self.grid - 1).astype(int)
         part_of = cells[:, 1] * self.grid + cells[:, 0]
         excluded = np.isin(
             self.landmark_ids, np.fromiter(exclude, dtype=np.int64, count=len(exclude))

@@ -45,7 +45,7 @@ def status(
     timeout: Annotated[float, typer.Option(help="Seconds to wait for each worker's answer.")] = 5.0,
 ) -> None:
     """Nodes, cloudvslam workers, what each holds, and recent latency per worker."""
-    from cloudvslam.backends.ray.status import collect_status
+    from cloudvslam.backends.ray.status import collect_status, print_whole_table
 
     cluster = collect_status(address, timeout)
     if as_json:
@@ -67,7 +67,7 @@ def status(
             ", ".join(f"{key}={value:g}" for key, value in node.custom_resources.items()) or "-",
             str(node.workers),
         )
-    console.print(nodes)
+    print_whole_table(console, nodes)
 
     if not cluster.workers:
         console.print("no cloudvslam workers are running on this cluster")
@@ -108,7 +108,7 @@ def status(
             f"{_mib(memory.get('rss'))}/{_mib(memory.get('uss'))}" if memory else "-",
             str(worker.generation),
         )
-    console.print(workers)
+    print_whole_table(console, workers)
     for run, source in sorted(sources.items()):
         console.print(f"run {run}: map from {source}")
     for service in cluster.feature_services:

@@ -9,6 +9,10 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict, dataclass, field
 
+from rich.console import Console
+from rich.measure import Measurement
+from rich.table import Table
+
 from cloudvslam.backends.ray.runtime import ACTOR_PREFIX, NAMESPACE, connect, list_nodes
 
 logger = logging.getLogger(__name__)
@@ -64,6 +68,15 @@ class ClusterStatus:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def print_whole_table(console: Console, table: Table) -> None:
+    """``table`` with every value whole ("127.0.0.1", never rich's "127.0.0…"): at its natural
+    width where the terminal is narrower (the terminal then wraps the lines)."""
+    natural = Measurement.get(console, console.options.update_width(10**6), table).maximum
+    if natural > console.width:
+        table.width = natural  # a table's own width overrides the console's
+    console.print(table, crop=False)
 
 
 def collect_status(

@@ -429,6 +429,12 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             Path | None,
             typer.Option("--out", "-o", help="Write a results folder at shutdown (SIGTERM too)."),
         ] = None,
+        force: Annotated[
+            bool | None,
+            typer.Option(
+                "--force", help="Replace an existing results folder cloudvslam wrote (--out)."
+            ),
+        ] = None,
         lifecycle: Annotated[
             bool,
             typer.Option(
@@ -445,6 +451,8 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             run_managed_localizer,
         )
 
+        # The flags before the node exists (a refused --out starts nothing), the parameters after.
+        check_results_folder(out, bool(force), db, localization.config, rig)
         settings = start_settings(front, "cloudvslam_localizer", context, lifecycle=lifecycle)
         value = settings.value
         if value("lifecycle", lifecycle or None, False, bool) != lifecycle:
@@ -455,6 +463,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         database = value("db", db and str(db), None)
         if not database:
             raise ConfigError("--db (or the db parameter) is required")
+        rig_file = value("rig", rig and str(rig), None)
         defaults = LocalizerNodeOptions()
         options = LocalizerNodeOptions(
             image_topic=value("image_topic", image_topic, defaults.image_topic),
@@ -485,7 +494,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
                 depth_camera_info_topic,
                 defaults.depth_camera_info_topic,
             ),
-            depth_rig=rig_of(value("rig", rig and str(rig), None)),
+            depth_rig=rig_of(rig_file),
             path_length=value("path_length", path_length, defaults.path_length, int),
             path_period_s=value("path_period", path_period, defaults.path_period_s, float),
         )
@@ -502,6 +511,14 @@ def register_commands(app: typer.Typer, front: Any) -> None:
             startup_timeout_s=value("startup_timeout", startup_timeout, STARTUP_TIMEOUT_S, float),
             out=value("out", out and str(out), None, Path),
             stats_period_s=value("stats_period", stats_period, 10.0, float),
+            force=value("force", force, False, bool),
+        )
+        check_results_folder(
+            node_settings.out,
+            node_settings.force,
+            node_settings.database,
+            localization.config,
+            rig_file,
         )
         localization_settings, backend_name = settings.localization(localization)
         settings.refuse_unknown()
@@ -570,13 +587,28 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         json_out: Annotated[
             Path | None, typer.Option("--json", help="Also write the summary as JSON here.")
         ] = None,
+        force: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
     ) -> None:
         """Watch a localizer node: a live summary, then latency (image -> answer) and drops."""
+        from cloudvslam.outputs import check_output_file
+
+        if json_out is not None:
+            check_output_file(json_out, force)  # before the node exists
         start_settings(front, "cloudvslam_monitor", context, anonymous=True)
         watcher, stop_watching = front.start_monitor(image_topic, status_topic)
-        watch(watcher, front.running, frames, idle_exit, every, json_out)
+        watch(watcher, front.running, frames, idle_exit, every, json_out, force)
         stop_watching()
         front.shutdown("done")
+
+
+def check_results_folder(out: Path | None, force: bool, *inputs: Path | str | None) -> None:
+    """The localizer's results folder by the output rule (``outputs.check_output``), before
+    any node or backend starts: an existing folder is replaced only with ``force`` and only if
+    it holds results, never an input (the database, the config and rig files)."""
+    from cloudvslam.outputs import RESULTS, check_output
+
+    if out is not None:
+        check_output(Path(out), force, RESULTS, inputs)
 
 
 def stop_on_sigterm(front: Any) -> None:
@@ -592,7 +624,9 @@ def _single_threaded() -> None:
     cv2.setNumThreads(1)
 
 
-def watch(watcher, running, frames, idle_exit: float, every: float, json_out) -> None:
+def watch(
+    watcher, running, frames, idle_exit: float, every: float, json_out, force: bool = False
+) -> None:
     """The monitor's loop: live summary lines on stderr, then the summary on stdout."""
     seen_any = False
     next_line = time.monotonic() + every
@@ -613,4 +647,6 @@ def watch(watcher, running, frames, idle_exit: float, every: float, json_out) ->
     summary = watcher.summary()
     typer.echo(summary.text())
     if json_out:
-        Path(json_out).write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
+        from cloudvslam.outputs import write_output_text
+
+        write_output_text(Path(json_out), json.dumps(summary.to_dict(), indent=2) + "\n", force)

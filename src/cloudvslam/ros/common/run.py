@@ -79,6 +79,7 @@ class NodeSettings:
     startup_timeout_s: float
     out: Path | None
     stats_period_s: float
+    force: bool = False  # replace an existing results folder at out
 
 
 @dataclass
@@ -228,19 +229,23 @@ class LocalizerSession:
         self.backend = self.node = self.links = None
 
     def write_results(self) -> None:
-        out = self.node_settings.out
+        """The results folder, staged and moved into place (``outputs.output_folder``)."""
+        from cloudvslam.outputs import RESULTS, output_folder
+
+        out, force = self.node_settings.out, self.node_settings.force
         if out is None or self.last_node is None:
             return
-        write_ros_results(
-            out,
-            self.results,
-            self.settings,
-            self.backend_name,
-            self.description,
-            self.last_node,
-            self.effective,
-            self.node_settings.database,
-        )
+        with output_folder(out, force, RESULTS, (self.node_settings.database,)) as staging:
+            write_ros_results(
+                staging,
+                self.results,
+                self.settings,
+                self.backend_name,
+                self.description,
+                self.last_node,
+                self.effective,
+                self.node_settings.database,
+            )
         self.say(f"results in {out}")
 
 
@@ -445,4 +450,4 @@ def write_ros_results(
             "statuses": statistics["statuses"],
         }
     }
-    write_run(out, ordered, effective_config, metrics)
+    write_run(out, ordered, effective_config, metrics, None)  # the colour camera's poses
