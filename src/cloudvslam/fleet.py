@@ -36,13 +36,13 @@ from cloudvslam.config import LocalizationConfig
 from cloudvslam.database.interrupts import Interrupted
 from cloudvslam.datasets import Dataset, FrameSelection, open_dataset
 from cloudvslam.errors import ConfigError
-from cloudvslam.evaluation import Evaluation, evaluate
+from cloudvslam.evaluation import Evaluation
 from cloudvslam.features import FeatureExtractor
-from cloudvslam.map_alignment import map_pose_source, slam_map_alignment
+from cloudvslam.map_alignment import map_pose_source
 from cloudvslam.outputs import FLEET, output_folder, write_marker
-from cloudvslam.pipeline import frame_period_s, ground_truth_of
+from cloudvslam.pipeline import evaluate_record, frame_period_s
 from cloudvslam.playback import RunRecord, run_sequence
-from cloudvslam.results import localized_trajectory, write_run
+from cloudvslam.results import write_run
 from cloudvslam.types import Frame, PoseSource
 
 
@@ -238,26 +238,8 @@ def _finished_robot(
     slam_map: Path | None,
     staging: Path,
 ) -> RobotRun:
-    """A robot's evaluation and results; on a SLAM map (``slam_map``, its database), scored
-    after the map's own alignment onto the ground truth, as localize does."""
-    truth_ns, truth_poses = ground_truth_of(dataset, selection)
-    alignment = (
-        slam_map_alignment(slam_map, dataset) if slam_map is not None and len(truth_ns) else None
-    )
-    stamps, poses = localized_trajectory(record.results, dataset.rig)
-    evaluation = (
-        evaluate(
-            stamps,
-            poses,
-            truth_ns,
-            truth_poses,
-            record.results,
-            record.wall_s,
-            alignment=None if alignment is None else alignment.truth_from_map,
-        )
-        if len(truth_ns) and record.results
-        else None
-    )
+    """A robot's evaluation (``pipeline.evaluate_record``, as localize) and results."""
+    evaluation, alignment = evaluate_record(dataset, selection, record, slam_map)
     settings = config.model_dump(mode="json")
     settings["run"] = {"robot": robot.model_dump(mode="json"), "fleet": fleet_size}
     metrics = {

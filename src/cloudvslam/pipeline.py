@@ -249,28 +249,10 @@ def localize_dataset(
         description = target.describe()
     # Estimates are colour-camera poses; the ground truth and the files are in the dataset's
     # convention (7-Scenes: the depth camera), so the estimates are converted through its rig.
-    truth_ns, truth_poses = ground_truth_of(dataset, selection)
-    stamps, poses = localized_trajectory(record.results, dataset.rig)
+    truth_ns, truth_poses = ground_truth_of(dataset, selection)  # for the plot
     map_poses = None if database_path is None else map_pose_source(database_path)
-    # A SLAM map's poses are in its own frame: scored after its own alignment onto the
-    # ground truth (fitted on its keyframes, not on these queries), and said so.
-    alignment = (
-        slam_map_alignment(database_path, dataset)
-        if map_poses == "slam" and database_path is not None and len(truth_ns)
-        else None
-    )
-    evaluation = (
-        evaluate(
-            stamps,
-            poses,
-            truth_ns,
-            truth_poses,
-            record.results,
-            record.wall_s,
-            alignment=None if alignment is None else alignment.truth_from_map,
-        )
-        if len(truth_ns) and record.results
-        else None  # a robot's own recording: results without scores
+    evaluation, alignment = evaluate_record(
+        dataset, selection, record, database_path if map_poses == "slam" else None
     )
     # config.json: the settings sections, loadable again with --config, and the run's metadata.
     effective = config.model_dump(mode="json")
@@ -323,6 +305,33 @@ def localize_dataset(
             record.interrupted,
         )
     return LocalizationRun(record, evaluation, out, out / PLOT_FILE, effective, metrics)
+
+
+def evaluate_record(
+    dataset: Dataset,
+    selection: FrameSelection | None,
+    record: RunRecord,
+    slam_map: Path | None = None,
+) -> tuple[Evaluation | None, MapAlignment | None]:
+    """A run's evaluation against its dataset's ground truth (None without one: a robot's own
+    recording), and the alignment it was scored after: a SLAM map's poses (``slam_map``, its
+    database) are in the map's own frame, so they are scored after the map's alignment onto
+    the ground truth (fitted on its keyframes, never on these queries), and say so."""
+    truth_ns, truth_poses = ground_truth_of(dataset, selection)
+    if not len(truth_ns) or not record.results:
+        return None, None
+    alignment = None if slam_map is None else slam_map_alignment(slam_map, dataset)
+    stamps, poses = localized_trajectory(record.results, dataset.rig)
+    evaluation = evaluate(
+        stamps,
+        poses,
+        truth_ns,
+        truth_poses,
+        record.results,
+        record.wall_s,
+        alignment=None if alignment is None else alignment.truth_from_map,
+    )
+    return evaluation, alignment
 
 
 def _partial_fields(record: RunRecord) -> dict | None:
