@@ -1,7 +1,9 @@
-"""Every offline front-end writes `cloudvslam localize`'s results for the same frames: `fleet`
-loads depth as localize does (the RGB-D pose) and writes the dataset's convention (7-Scenes:
-the depth camera's poses). The remote master: tests/remote; the ROS nodes: tests/ros,
-tests/ros2 (their folders hold colour-camera poses, converted as `evaluate` reads them)."""
+"""Every front-end writes `cloudvslam localize`'s results for the same frames (7-Scenes
+500:700:4, the ROS tests' queries): `fleet` loads depth as localize does (the RGB-D pose) and
+writes the dataset's convention (7-Scenes: the depth camera's poses); a robot of `serve`
+(`--backend remote`) writes the same bytes. The ROS 1 and ROS 2 nodes, on these frames:
+tests/ros/test_nodes.py and tests/ros2/test_ros2_nodes.py (their folders hold colour-camera
+poses, the same trajectory as `evaluate` reads them: ``testing.front_ends``)."""
 
 from __future__ import annotations
 
@@ -13,11 +15,13 @@ import numpy as np
 import pytest
 from testing.front_ends import assert_same_trajectory
 
-from cloudvslam.config import LocalizationConfig
+from cloudvslam.assembly import load_map, started_backend
+from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.datasets import FrameSelection
 from cloudvslam.errors import DatasetError
 from cloudvslam.fleet import RobotSpec, run_fleet
 from cloudvslam.pipeline import evaluate_path, localize_dataset
+from cloudvslam.remote.server import LocalizationServer
 from cloudvslam.results import (
     FRAME_LOG_FILE,
     METRICS_FILE,
@@ -27,7 +31,7 @@ from cloudvslam.results import (
 )
 from cloudvslam.types import PoseSource
 
-QUERIES = "500:600:10"
+QUERIES = "500:700:4"  # tests/ros*/ QUERIES
 LOG_COLUMNS = ("frame_index", "status", "pose_source", "best_landmark", "inliers", "tx", "tz", "qw")
 
 
@@ -54,6 +58,30 @@ def test_fleet_writes_what_localize_writes(localized, seven_scenes, seven_scenes
     # The frame logs agree but for the timings (measured, so never equal).
     assert poses_in_log(folder) == poses_in_log(localized.out)
     assert run.evaluation.success_of_queries == localized.evaluation.success_of_queries
+
+
+def test_a_robot_of_serve_writes_what_localize_writes(
+    localized, seven_scenes, seven_scenes_db, tmp_path
+):
+    config = LocalizationConfig()
+    loaded = load_map(seven_scenes_db)
+    with started_backend(config, seven_scenes_db, loaded) as backend:
+        server = LocalizationServer(loaded, config, backend, "127.0.0.1", 0)
+        thread = server.start()
+        try:
+            address = f"{server.address[0]}:{server.address[1]}"
+            robot = make_settings(
+                LocalizationConfig, {"backend": {"name": "remote", "address": address}}
+            )
+            localize_dataset(
+                seven_scenes, None, tmp_path / "remote", robot, FrameSelection.parse(QUERIES)
+            )
+        finally:
+            server.stop()
+            thread.join(timeout=10)
+    written = (tmp_path / "remote" / TRAJECTORY_FILE).read_bytes()
+    assert written == (localized.out / TRAJECTORY_FILE).read_bytes()
+    assert poses_in_log(tmp_path / "remote") == poses_in_log(localized.out)
 
 
 def test_colour_camera_poses_are_scored_in_the_ground_truths_convention(

@@ -194,6 +194,22 @@ def test_a_full_disk_is_one_error_line(scene, tmp_path):
     assert sorted(tmp_path.iterdir()) == []  # no folder, no staging left
 
 
+def test_a_full_disk_under_synth_is_one_error_line(tmp_path):
+    """OpenCV says an image was not written only by a False: the scene is not published
+    half-written, and the error says which image."""
+    out = tmp_path / "scene"
+    arguments = [*CLI, "synth", str(out), "--width", "160", "--height", "120", "--fps", "2"]
+    completed = subprocess.run(
+        arguments, capture_output=True, text=True, preexec_fn=_small_files, timeout=GIVE_UP_S
+    )
+    errors = [line for line in completed.stderr.splitlines() if line.startswith("error:")]
+    assert completed.returncode == 1 and "Traceback" not in completed.stderr, completed.stderr
+    assert len(errors) == 1 and errors[0].startswith(
+        f"error: {out}: cannot write the synthetic scene (could not write the image "
+    ), errors
+    assert sorted(tmp_path.iterdir()) == []  # no folder, no staging left
+
+
 def test_an_interrupted_addition_leaves_the_database_as_it_was(scene, tmp_path):
     from cloudvslam.building import add_to_database
     from cloudvslam.datasets import FrameSelection, open_dataset

@@ -76,6 +76,17 @@ _JPEG_FRAME_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 _HOST_BIG_ENDIAN = sys.byteorder == "big"
 
 
+def write_image(path: object, image: np.ndarray, parameters: list[int] | None = None) -> None:
+    """Write an image file as OpenCV encodes it (the format from the name's suffix).
+
+    Raises:
+        OSError: If the file could not be written (``cv2.imwrite`` says so only by returning
+            False: a full disk, a file-size limit, a missing folder).
+    """
+    if not cv2.imwrite(str(path), image, parameters or []):
+        raise OSError(f"could not write the image {path}")
+
+
 def image_from_message(message: object, source: str = "image message") -> np.ndarray:
     """The pixels of a ``sensor_msgs/Image`` as a numpy array in the message's channel order.
 

@@ -39,6 +39,7 @@ from cloudvslam.datasets.intrinsics import (
 from cloudvslam.datasets.rig import RIG_FILE, read_rig_file
 from cloudvslam.errors import DatasetError, FrameError
 from cloudvslam.geometry import pose_from_tum, tum_from_pose
+from cloudvslam.images import write_image
 from cloudvslam.registration import RigDepth
 from cloudvslam.types import Camera, CameraRig, Frame
 
@@ -305,16 +306,16 @@ def write_tum_sequence(folder: Path, frames: Iterable[Frame], *, source: str = "
     for frame in frames:
         stamp = format_timestamp(frame.timestamp_ns)
         camera = frame.camera
-        cv2.imwrite(
-            str(folder / "rgb" / f"{stamp}.png"), frame.color_bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1]
+        write_image(
+            folder / "rgb" / f"{stamp}.png", frame.color_bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1]
         )
         rgb_lines.append(f"{stamp} rgb/{stamp}.png")
         if frame.depth_m is not None:
             (folder / "depth").mkdir(exist_ok=True)
             depth = np.nan_to_num(frame.depth_m, nan=0.0) * DEPTH_UNITS_PER_METRE
             depth_raw = np.clip(np.round(depth), 0, 65535).astype(np.uint16)
-            cv2.imwrite(
-                str(folder / "depth" / f"{stamp}.png"), depth_raw, [cv2.IMWRITE_PNG_COMPRESSION, 1]
+            write_image(
+                folder / "depth" / f"{stamp}.png", depth_raw, [cv2.IMWRITE_PNG_COMPRESSION, 1]
             )
             depth_lines.append(f"{stamp} depth/{stamp}.png")
         if frame.world_from_cam is not None:

@@ -18,6 +18,7 @@ import numpy as np
 from cloudvslam.datasets.rig import RIG_FILE, write_rig_file
 from cloudvslam.errors import ConfigError
 from cloudvslam.features import undistort_keypoints
+from cloudvslam.images import write_image
 from cloudvslam.synth.generate import SynthSettings, make_scene, make_trajectory, render_frame
 from cloudvslam.types import Camera, CameraRig
 
@@ -70,9 +71,9 @@ def synthesize_rig_sequence(folder: Path, settings: SynthSettings, rig: CameraRi
         color, _ = render_frame(scene, rig.color.pinhole(), world_from_color)
         _, depth = render_frame(scene, depth_camera, world_from_color @ color_from_depth)
         stem = folder / f"frame-{index:06d}"
-        cv2.imwrite(f"{stem}.color.png", distort_image(color, rig.color))
+        write_image(f"{stem}.color.png", distort_image(color, rig.color))
         millimetres = np.nan_to_num(depth, nan=0.0) * DEPTH_UNITS_PER_METRE
-        cv2.imwrite(f"{stem}.depth.png", np.clip(np.round(millimetres), 0, 65534).astype(np.uint16))
+        write_image(f"{stem}.depth.png", np.clip(np.round(millimetres), 0, 65534).astype(np.uint16))
         np.savetxt(f"{stem}.pose.txt", rig.dataset_pose(world_from_color), fmt="%.12f")
     write_rig_file(folder / RIG_FILE, rig)
     return len(trajectory)
