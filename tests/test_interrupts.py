@@ -54,6 +54,13 @@ def scene(tmp_path_factory) -> tuple[Path, Path, int]:
     return root / "scene", database, lap
 
 
+def _ctrl_c_as_at_a_terminal() -> None:
+    """The child's SIGINT as a shell in the foreground gives it (the default): a process
+    inherits an ignored SIGINT, and the test process's may have been left ignored by an
+    earlier test in the same session (ROS's in-process nodes install their own handlers)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def run_and_signal(arguments: list[str], sent: signal.Signals, group: bool) -> tuple[int, str, int]:
     """Run ``cloudvslam ARGUMENTS`` with stderr on a terminal; once its progress bar shows
     ``FRAMES_BEFORE_SIGNAL`` frames, send ``sent`` (to its process group, as a terminal's
@@ -65,6 +72,7 @@ def run_and_signal(arguments: list[str], sent: signal.Signals, group: bool) -> t
         stdout=terminal,
         stderr=terminal,
         start_new_session=True,
+        preexec_fn=_ctrl_c_as_at_a_terminal,
     )
     os.close(terminal)
     seen, signalled = b"", False
@@ -273,10 +281,16 @@ def test_an_interrupted_fleet_keeps_what_each_robot_finished(scene, tmp_path, mo
         if all(event.wait(GIVE_UP_S) for event in started):
             os.kill(os.getpid(), signal.SIGINT)  # as Ctrl-C: it wakes the main thread's wait
 
-    threading.Thread(target=interrupt_once_both_run, daemon=True).start()
-    out = tmp_path / "fleet"
-    with pytest.raises(Interrupted, match=r"^interrupted after \d+ of \d+ frames of 2 robots"):
-        fleet.run_fleet(robots, database, LocalizationConfig(), out)
+    # Ctrl-C's default in this process, whatever an earlier test of the session left.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Thread(target=interrupt_once_both_run, daemon=True).start()
+        out = tmp_path / "fleet"
+        with pytest.raises(Interrupted, match=r"^interrupted after \d+ of \d+ frames of 2 robots"):
+            fleet.run_fleet(robots, database, LocalizationConfig(), out)
+    finally:
+        if previous is not None:  # None: a handler set outside Python, left as it is
+            signal.signal(signal.SIGINT, previous)
     assert json.loads((out / MARKER).read_text()) == {"kind": "fleet", "partial": True}
     for name in "ab":
         stamps, _, log, metrics = read_run(out / name)

@@ -265,6 +265,8 @@ def lifecycle(node, transition: str, prefix: str) -> None:
         request.transition.id = ids[transition]
         changed = call(node, node.create_client(ChangeState, f"{prefix}/change_state"), request)
         print(f"changed success={changed.success}", flush=True)
+        if transition == "shutdown":
+            return  # finalized: the node's process ends, nothing is left to ask its state
     state = call(node, node.create_client(GetState, f"{prefix}/get_state"), GetState.Request())
     print(f"state {state.current_state.label}", flush=True)
 

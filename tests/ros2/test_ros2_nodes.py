@@ -498,7 +498,7 @@ def test_the_lifecycle_localizer_follows_its_transitions(
     assert player.poll() is None, "the player ended before the deactivation was checked"
     assert transition("cleanup") == "state unconfigured"
     assert "unconfigured: backend stopped, map freed" in nodes.log(localizer)
-    assert transition("shutdown") == "state finalized"
+    assert transition("shutdown") == "changed success=True"  # finalized: the process ends
     assert localizer.wait(timeout=30) == 0, nodes.log(localizer)
     localized = [status for status in statuses_of(read_records(records_path))]
     assert sum(status["status"] == "ok" for status in localized) >= 0.8 * len(localized)
@@ -575,7 +575,7 @@ def test_the_nav2_launch_file_and_parameters_run_the_managed_localizer(
     )
     assert lifecycle_transition(nodes, "deactivate") == "state inactive"
     assert lifecycle_transition(nodes, "cleanup") == "state unconfigured"
-    assert lifecycle_transition(nodes, "shutdown") == "state finalized"
+    assert lifecycle_transition(nodes, "shutdown") == "changed success=True"  # the process ends
     assert process.wait(timeout=30) == 0, nodes.log(process)
 
 
