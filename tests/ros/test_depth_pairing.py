@@ -11,6 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from cloudvslam.images import fill_image_message
+from cloudvslam.ros.common import depth_pairing
 from cloudvslam.ros.common.depth_pairing import DepthOutcome, DepthPairer
 
 SHAPE = (4, 6)
@@ -74,9 +75,24 @@ def test_a_depth_of_another_size_is_malformed():
     assert "not a depth encoding" in pairer.pair(0, time.perf_counter(), SHAPE).note
 
 
-def test_a_camera_that_sends_no_depth_costs_no_wait():
-    pairer = DepthPairer("/depth", slop_s=0.001, wait_s=30.0)
+def test_the_first_frame_waits_for_the_first_depth():
+    """The first colour image may come before the first depth image (their topics have
+    connections of their own): it waits for it as a later frame would."""
+    pairer = DepthPairer("/depth", slop_s=0.001, wait_s=5.0)
+    later = threading.Timer(0.05, pairer.add, (depth_message(np.ones(SHAPE, np.float32)), 7 * MS))
+    later.start()
+    pairing = pairer.pair(7 * MS, time.perf_counter(), SHAPE)
+    later.join()
+    assert pairing.outcome is DepthOutcome.PAIRED
+
+
+def test_a_camera_that_sends_no_depth_costs_the_wait_of_its_first_frames_only(monkeypatch):
+    monkeypatch.setattr(depth_pairing, "ALIVE_S", 0.2)
+    pairer = DepthPairer("/depth", slop_s=0.001, wait_s=0.5)
     started = time.perf_counter()
-    pairing = pairer.pair(7 * MS, started, SHAPE)
-    assert pairing.outcome is DepthOutcome.MISSING
-    assert time.perf_counter() - started < 10.0  # not the 30 s wait
+    assert pairer.pair(7 * MS, started, SHAPE).outcome is DepthOutcome.MISSING
+    assert time.perf_counter() - started >= 0.5  # the first frame waited; the grace is over
+    late = time.perf_counter()
+    pairing = pairer.pair(40 * MS, late, SHAPE)
+    assert pairing.outcome is DepthOutcome.MISSING and "none received yet" in pairing.note
+    assert time.perf_counter() - late < 0.4  # no wait

@@ -6,8 +6,9 @@ came, a few of them: converting one costs a copy, which only a paired frame need
 localizer's loop takes a colour frame, ``pair`` looks for the depth image whose stamp is
 nearest the colour stamp within the slop, and waits for it until ``wait_s`` after the colour
 image arrived: a camera driver may publish the depth image a little after the colour one. It
-waits only while depth images come (one within ``ALIVE_S``): a camera that sends no depth
-costs no frame the wait. The
+waits only while depth images come (one within ``ALIVE_S``) or, before the first one, for
+the colour frames of the first ``ALIVE_S``: the first colour image may come before the first
+depth image. A camera that sends no depth costs the wait of its first second's frames only. The
 outcome says what the frame's status reports: paired, missing (none in time) or malformed.
 """
 
@@ -65,6 +66,7 @@ class DepthPairer:
         self.wait_s = wait_s
         self.received = 0
         self._last_arrival = -float("inf")
+        self._first_arrival: float | None = None  # the first colour frame's (a start's grace)
         self._depths: deque[_Depth] = deque(maxlen=KEPT)
         self._arrived = threading.Condition()
 
@@ -87,7 +89,11 @@ class DepthPairer:
         """The depth image, of ``shape`` (rows, columns: ``size_of``'s), of a colour frame
         stamped ``stamp_ns`` that arrived at ``arrival`` (``time.perf_counter``)."""
         with self._arrived:
-            alive = time.perf_counter() - self._last_arrival < ALIVE_S
+            if self._first_arrival is None:
+                self._first_arrival = arrival
+            alive = time.perf_counter() - self._last_arrival < ALIVE_S or (
+                self.received == 0 and arrival - self._first_arrival < ALIVE_S
+            )
             give_up = arrival + self.wait_s if alive else arrival
             while (found := self._nearest(stamp_ns)) is None:
                 remaining = give_up - time.perf_counter()

@@ -32,6 +32,7 @@ from cloudvslam.ros.common.messages import tagged_frame_id
 from cloudvslam.types import Camera, Frame
 
 logger = logging.getLogger(__name__)
+DEPTH_GRACE_S = 2.0  # how long the player waits for the depth topics' subscribers
 
 COLOR_ENCODINGS = ("rgb8", "bgr8", "mono8")
 
@@ -133,6 +134,11 @@ class PlayerLinks(Protocol):
         """Subscribers of the colour topic (raw, else compressed)."""
         ...
 
+    def depth_subscribers(self) -> int | None:
+        """The fewest subscribers of a depth topic (image, camera info); None if no depth
+        is published."""
+        ...
+
     def running(self) -> bool: ...
 
 
@@ -219,6 +225,10 @@ class PublishingLinks:
             raise ConfigError("--no-raw needs --compressed: nothing is published")
         return self.subscribers(topic)
 
+    def depth_subscribers(self) -> int | None:
+        topics = [topic for topic in (self.depth, self.depth_info) if topic is not None]
+        return min((self.subscribers(topic) for topic in topics), default=None)
+
     def publishers(self) -> list[Any]:
         """Every publisher the links made."""
         candidates = (
@@ -270,7 +280,20 @@ class Player:
             logger.warning(
                 "only %d of %d subscribers after %.0f s", count, wanted, self.options.wait_timeout_s
             )
+        elif count:
+            self._wait_for_depth_subscribers(min(give_up, time.monotonic() + DEPTH_GRACE_S))
         return count
+
+    def _wait_for_depth_subscribers(self, give_up: float) -> None:
+        """A node that takes colour and depth connects to each topic on its own (ROS 1 makes
+        one connection a topic): depth published before its connection is lost, and the
+        first frames would have no depth. Wait a little for the depth topics' subscribers;
+        a colour-only subscriber costs this wait once."""
+        while time.monotonic() < give_up and self.links.running():
+            count = self.links.depth_subscribers()
+            if count is None or count > 0:
+                return
+            time.sleep(0.02)
 
     def _depth_camera(self) -> Camera | None:
         """The depth camera whose own images are published (``depth_registered`` False), its
