@@ -54,17 +54,7 @@ def small_room_lap() -> int:
 def _small_room_settings():
     from cloudvslam.synth import SynthSettings
 
-    return SynthSettings(
-        scene="room",
-        width=320,
-        height=240,
-        fx=262.5,
-        fy=262.5,
-        cx=159.5,
-        cy=119.5,
-        fps=10.0,
-        lap_seconds=12.0,
-    )
+    return SynthSettings.at_size(320, 240, scene="room", fps=10.0, lap_seconds=12.0)
 
 
 SMALL_ROOM = _small_room_settings()

@@ -53,11 +53,7 @@ LAP_FRAMES = 30
 def doc_scene(tmp_path_factory) -> Path:
     from cloudvslam.synth import SynthSettings, synthesize
 
-    fx, fy, cx, cy = SynthSettings.intrinsics_for(320, 240)
-    settings = SynthSettings(
-        scene="room", width=320, height=240, fx=fx, fy=fy, cx=cx, cy=cy, fps=10.0,
-        lap_seconds=3.0, laps=2,
-    )  # fmt: skip
+    settings = SynthSettings.at_size(320, 240, scene="room", fps=10.0, lap_seconds=3.0, laps=2)
     folder = tmp_path_factory.mktemp("docs") / "room"
     summary = synthesize(folder, settings, workers=1)
     assert list(summary.lap_start_indices) == [0, LAP_FRAMES]

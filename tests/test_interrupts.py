@@ -43,10 +43,7 @@ def scene(tmp_path_factory) -> tuple[Path, Path, int]:
     from cloudvslam.synth import SynthSettings, synthesize
 
     root = tmp_path_factory.mktemp("interrupts")
-    fx, fy, cx, cy = SynthSettings.intrinsics_for(160, 120)
-    settings = SynthSettings(
-        scene="room", width=160, height=120, fx=fx, fy=fy, cx=cx, cy=cy, fps=4.0, lap_seconds=6.0
-    )
+    settings = SynthSettings.at_size(160, 120, scene="room", fps=4.0, lap_seconds=6.0)
     summary = synthesize(root / "scene", settings, workers=1)
     lap = summary.lap_start_indices[1]
     database = root / "map.db"

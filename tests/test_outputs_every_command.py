@@ -175,19 +175,7 @@ def inputs(tmp_path_factory) -> Inputs:
 
     root = tmp_path_factory.mktemp("inputs")
     dataset = root / "scene"
-    fx, fy, cx, cy = SynthSettings.intrinsics_for(64, 48)
-    tiny = SynthSettings(
-        scene="room",
-        laps=1,
-        width=64,
-        height=48,
-        fx=fx,
-        fy=fy,
-        cx=cx,
-        cy=cy,
-        fps=2.0,
-        lap_seconds=2.0,
-    )
+    tiny = SynthSettings.at_size(64, 48, scene="room", laps=1, fps=2.0, lap_seconds=2.0)
     synthesize(dataset, tiny, workers=1)
     maps = root / "maps"
     maps.mkdir()

@@ -62,17 +62,12 @@ def synth(
 
     check_output(out, force, SYNTHETIC_SCENE)  # before the settings are worked out
 
-    fx, fy, cx, cy = SynthSettings.intrinsics_for(width, height)  # the same field of view
-    settings = SynthSettings(
+    settings = SynthSettings.at_size(  # the default field of view at any size
+        width,
+        height,
         scene=scene,
         seed=seed,
         laps=laps,
-        width=width,
-        height=height,
-        fx=fx,
-        fy=fy,
-        cx=cx,
-        cy=cy,
         fps=fps,
         lap_seconds=lap_seconds,
         size=size,

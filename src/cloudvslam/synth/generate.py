@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -106,12 +107,15 @@ class SynthSettings:
     def camera(self) -> Camera:
         return Camera(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
 
-    @staticmethod
-    def intrinsics_for(width: int, height: int) -> tuple[float, float, float, float]:
-        """fx, fy, cx, cy of the default camera's field of view (fx 525 at 640 columns, a
-        Kinect's) at another image size, the principal point at the image centre."""
+    @classmethod
+    def at_size(cls, width: int, height: int, **settings: Any) -> SynthSettings:
+        """Settings of ``width`` x ``height`` images with the default camera's field of view
+        (fx 525 at 640 columns, a Kinect's), the principal point at the image centre."""
         focal = 525.0 * width / 640.0
-        return focal, focal, (width - 1) / 2.0, (height - 1) / 2.0
+        centre_x, centre_y = (width - 1) / 2.0, (height - 1) / 2.0
+        return cls(
+            width=width, height=height, fx=focal, fy=focal, cx=centre_x, cy=centre_y, **settings
+        )
 
 
 @dataclass(frozen=True)
