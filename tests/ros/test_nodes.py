@@ -24,7 +24,6 @@ from testing.bad_arguments import (
 from testing.frame_counts import assert_every_frame_accounted
 from testing.front_ends import assert_same_trajectory
 
-from cloudvslam.building import build_database
 from cloudvslam.config import LocalizationConfig, make_settings
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.geometry import quat_xyzw_from_rotation
@@ -40,10 +39,9 @@ PLAYER_CAMERA_FRAME = "openni_rgb_optical_frame"  # the player's default --camer
 
 
 @pytest.fixture(scope="module")
-def kitchen_map(seven_scenes, tmp_path_factory):
-    path = tmp_path_factory.mktemp("kitchen") / "map.db"
-    build_database(open_dataset(seven_scenes), path, selection=FrameSelection(0, 500))
-    return path
+def kitchen_map(seven_scenes_db):
+    """The core issue's map (7-Scenes 0:500), built once for the session."""
+    return seven_scenes_db
 
 
 def localized_offline(dataset, database, out, pose_mode):
