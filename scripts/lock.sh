@@ -11,7 +11,7 @@ cd "$(dirname "$0")/.."
 
 case "${1:-kilted}" in
   kilted) extras="test,bench"; out=constraints.txt ;;
-  jazzy) extras="test-tools,bench,ros2-jazzy"; out=constraints-jazzy.txt ;;
+  jazzy) extras="test-tools,bench,ros2-jazzy,viz"; out=constraints-jazzy.txt ;;
   *) echo "usage: scripts/lock.sh [kilted|jazzy]" >&2; exit 2 ;;
 esac
 python=${PYTHON:-python3}

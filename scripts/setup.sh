@@ -25,7 +25,7 @@ while [ "$#" -gt 0 ]; do
 done
 case "$distro" in
   kilted) constraints=constraints.txt; test_extra=test ;;
-  jazzy) constraints=constraints-jazzy.txt; test_extra=test-tools ;;
+  jazzy) constraints=constraints-jazzy.txt; test_extra=test-tools,viz ;;
   *) echo "scripts/setup.sh: --ros2 takes kilted or jazzy, got $distro; nothing was installed." >&2; exit 2 ;;
 esac
 
