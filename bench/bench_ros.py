@@ -239,6 +239,32 @@ def results_table(title: str, results: dict, offline_ms: float) -> Table:
     return table
 
 
+def markdown_table(data: dict) -> list[str]:
+    """The docs' table of a run's JSON (bench/doc_figures.py renders docs/results.md's from
+    it): one row a configuration, the median run's figures and every run's answered count."""
+    results, offline_ms = data["results"], data["offline_processing_ms"]
+    played = {summary["played"] for summary in results.values()}
+    played_text = str(played.pop()) if len(played) == 1 else "played"
+    lines = [
+        f"| front-end, backend | answered of {played_text} (the {data['runs']} runs) | dropped "
+        "while busy / lost before the node | stamp -> answer p50 / p95 (ms) | in the node p50 / "
+        "p95 (ms) | processing p50, x localize |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, summary in results.items():
+        done, latency = answered(summary), summary["stamp_to_answer_ms"]
+        node, processing = summary["node_latency_ms"], summary["node_processing_ms"]["p50"]
+        runs = ", ".join(map(str, summary["answered_runs"]))
+        lines.append(
+            f"| {name} | {done}, {100 * done / summary['played']:.1f} % ({runs}) | "
+            f"{summary['dropped']} / {summary['lost']} | "
+            f"{latency['p50']:.1f} / {latency['p95']:.1f} | "
+            f"{node['p50']:.1f} / {node['p95']:.1f} | "
+            f"{processing:.1f} ms, {processing / offline_ms:.2f}x |"
+        )
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path, default=DEFAULT_DATASET)

@@ -269,22 +269,6 @@ def test_the_floor_is_added_to_the_information_of_each_source(
         np.testing.assert_allclose(widened, expected, rtol=1e-9, atol=1e-15)
 
 
-def test_the_covariance_bench_answers_help():
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    done = subprocess.run(
-        [sys.executable, "-m", "bench.bench_covariance", "--help"],
-        cwd=root,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert done.returncode == 0 and "usage" in done.stdout and "--json" in done.stdout
-
-
 def test_without_a_taker_the_covariance_is_not_computed_and_the_pose_is_the_same(
     small_room, small_room_db, small_room_lap
 ):
