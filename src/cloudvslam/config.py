@@ -355,6 +355,13 @@ class BackendSettings(Settings):
         "flight is lost: those frames and every later one are errors (never a hung robot); "
         "it bounds the connection and the master's welcome too",
     )
+    connect_timeout_s: float = Field(
+        10.0,
+        gt=0.0,
+        le=3600.0,
+        description="remote: the connection to the master, its TLS handshake and its welcome "
+        "must all be done within this time (and within answer_timeout_s), or the run fails",
+    )
     token_file: str | None = Field(
         None,
         min_length=1,

@@ -176,23 +176,28 @@ def _new_summary(path: Path, frames: int, keyframes: int, choice: PoseSourceChoi
 
 
 @contextlib.contextmanager
-def _reported_interrupt(summary: BuildSummary, kept: str) -> Iterator[None]:
-    """Ctrl-C or SIGTERM in a writer's block (which then keeps nothing of it) becomes an
-    ``Interrupted`` that says how far the build got and what the file holds."""
+def _reported_interrupt(
+    summary: BuildSummary, writer: DatabaseWriter | DatabaseAppender
+) -> Iterator[None]:
+    """Ctrl-C or SIGTERM in a writer's block becomes an ``Interrupted`` that says how far the
+    build got and what the file holds: nothing of it, or all of it when the interrupt came
+    while the writer was publishing (it waits for that to end)."""
     try:
         yield
     except Interrupted:
         raise
     except KeyboardInterrupt as interrupt:
-        report = f"interrupted after {summary.landmarks} of {summary.keyframes} keyframes; {kept}"
-        raise Interrupted(report, interrupt) from None
+        report = f"interrupted after {summary.landmarks} of {summary.keyframes} keyframes; "
+        raise Interrupted(report + _kept(summary.path, writer), interrupt) from None
 
 
-def _unwritten(path: Path) -> str:
-    return f"no database written ({path} is as it was: a build is published whole)"
-
-
-def _rolled_back(path: Path) -> str:
+def _kept(path: Path, writer: DatabaseWriter | DatabaseAppender) -> str:
+    if isinstance(writer, DatabaseWriter):
+        if writer.published:
+            return f"{path} holds all of them (the database was published before it stopped)"
+        return f"no database written ({path} is as it was: a build is published whole)"
+    if writer.committed:
+        return f"{path} holds all of them (the addition was committed before it stopped)"
     return f"{path} holds none of them (the addition is one transaction, rolled back)"
 
 
@@ -288,12 +293,10 @@ def build_database(
         summary.levelling = levelling
         summary.skipped = list(result.summary.unreadable)
         landmarks = landmarks_of(result, 0)
-        with (
-            _reported_interrupt(summary, _unwritten(out)),
-            DatabaseWriter(
-                out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
-            ) as writer,
-        ):
+        writer = DatabaseWriter(
+            out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
+        )
+        with _reported_interrupt(summary, writer), writer:
             for done, landmark in enumerate(landmarks, start=1):
                 writer.add(landmark, _slam_source(dataset, result, done - 1))
                 summary.landmarks += 1
@@ -306,12 +309,10 @@ def build_database(
     keyframes, considered = _keyframes(dataset, selection, config.keyframes)
     extractor = FeatureExtractor.from_settings(config.features)
     summary = _new_summary(Path(out), considered, len(keyframes), choice)
-    with (
-        _reported_interrupt(summary, _unwritten(out)),
-        DatabaseWriter(
-            out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
-        ) as writer,
-    ):
+    writer = DatabaseWriter(
+        out, config.features, config.keyframes, metadata, overwrite, rig=dataset.rig
+    )
+    with _reported_interrupt(summary, writer), writer:
         _add_keyframes(dataset, keyframes, 0, extractor, config, writer.add, summary, progress)
         if config.vocabulary.enabled and summary.landmarks:
             summary.vocabulary_words = writer.index(config.vocabulary, progress).num_words
@@ -420,7 +421,7 @@ def add_to_database(
         summary = _new_summary(Path(path), result.summary.frames, result.summary.keyframes, choice)
         summary.mapping = result
         summary.skipped = list(result.summary.unreadable)
-        with _reported_interrupt(summary, _rolled_back(path)), appender:
+        with _reported_interrupt(summary, appender), appender:
             landmarks = landmarks_of(result, appender.next_id)
             for done, landmark in enumerate(landmarks, start=1):
                 appender.add(landmark, _slam_source(dataset, result, done - 1))
@@ -432,7 +433,7 @@ def add_to_database(
     keyframes, considered = _keyframes(dataset, selection, keyframe_settings)
     extractor = FeatureExtractor.from_settings(appender.feature_settings)
     summary = _new_summary(Path(path), considered, len(keyframes), choice)
-    with _reported_interrupt(summary, _rolled_back(path)), appender:
+    with _reported_interrupt(summary, appender), appender:
         first_id = appender.next_id
         _add_keyframes(
             dataset, keyframes, first_id, extractor, config, appender.add, summary, progress

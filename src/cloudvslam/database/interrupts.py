@@ -49,21 +49,27 @@ def is_termination(interrupt: BaseException) -> bool:
     return isinstance(interrupt, Terminated) or bool(getattr(interrupt, "terminated", False))
 
 
+_Handler = Callable[[int, FrameType | None], Any] | int | None
+_DEFERRED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 class TerminateAsInterrupt:
     """While entered, SIGTERM raises ``KeyboardInterrupt`` in the main thread.
 
     Only the main thread can own signal handlers; elsewhere, and when SIGTERM already has a
     handler other than the default (the application chose what SIGTERM does, or an outer
-    writer installed this one), entering changes nothing. Inside ``deferred()`` a SIGTERM is
-    remembered instead of raised (cleanup and publishing are not cut in half) and raised
-    when the deferred section ends.
+    writer installed this one), entering changes nothing. Inside ``deferred()`` Ctrl-C and
+    SIGTERM are remembered instead of acted on, whoever handles them (the command line has
+    handlers of its own), so that committing, publishing and cleaning up are never cut in
+    half; the first one is delivered to its handler when the deferred section ends.
     """
 
     def __init__(self) -> None:
-        self._previous: Callable[[int, FrameType | None], Any] | int | None = None
+        self._previous: _Handler = None
         self._installed = False
         self._deferring = 0
-        self._pending = False
+        self._held: dict[int, _Handler] = {}
+        self._pending: list[int] = []
 
     def __enter__(self) -> TerminateAsInterrupt:
         if threading.current_thread() is not threading.main_thread():
@@ -78,26 +84,45 @@ class TerminateAsInterrupt:
         if self._installed:
             signal.signal(signal.SIGTERM, self._previous)
             self._installed = False
-        if self._pending and exc_info[0] is None:
-            self._pending = False
-            raise termination()
 
     @contextlib.contextmanager
     def deferred(self) -> Iterator[None]:
-        """A section that a SIGTERM does not interrupt; the interrupt follows its end."""
+        """A section that neither Ctrl-C nor SIGTERM interrupts; the interrupt follows its
+        end (raised there by the signal's handler)."""
+        if self._deferring == 0:
+            self._hold_signals()
         self._deferring += 1
         try:
             yield
         finally:
             self._deferring -= 1
-        if self._pending and not self._deferring:
-            self._pending = False
-            raise termination()
+            if self._deferring == 0:
+                self._release_signals()
+
+    def _hold_signals(self) -> None:
+        """Remember Ctrl-C and SIGTERM from now on (main thread; an ignored signal or one
+        handled outside Python is left as it is)."""
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for signum in _DEFERRED_SIGNALS:
+            handler = signal.getsignal(signum)
+            if handler is signal.SIG_IGN or handler is None:
+                continue
+            self._held[signum] = signal.signal(signum, self._remember)
+
+    def _release_signals(self) -> None:
+        """Give the signals back to their handlers, then deliver the first one that came."""
+        held, self._held = self._held, {}
+        for signum, handler in held.items():
+            signal.signal(signum, handler)
+        pending, self._pending = self._pending, []
+        if pending:
+            signal.raise_signal(pending[0])  # its handler runs (and raises) before this returns
+
+    def _remember(self, signum: int, frame: FrameType | None) -> None:
+        self._pending.append(signum)
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
-        if self._deferring:
-            self._pending = True
-            return
         raise termination()
 
 

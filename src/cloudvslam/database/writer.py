@@ -133,18 +133,13 @@ class DatabaseWriter:
         self._connection: sqlite3.Connection | None = None
         self._rows: _RowWriter | None = None
         self._signals = TerminateAsInterrupt()
+        self.published = False  # the database is at ``path``, whole (an interrupt may follow)
 
     def __enter__(self) -> DatabaseWriter:
         self._signals.__enter__()
         try:
-            sweep_stale_partials(self.path)
-            self._temporary = create_partial(self.path)
-            self._connection = connect(self._temporary, "rw")
-            self._connection.execute(f"PRAGMA application_id = {APPLICATION_ID}")
-            self._connection.execute("BEGIN")
-            for statement in CREATE_STATEMENTS:
-                self._connection.execute(statement)
-            self._rows = _RowWriter(self._connection, self._temporary, self.rig)
+            with self._signals.deferred():  # never a temporary file this writer does not know
+                self._start()
         except BaseException as error:
             with self._signals.deferred():
                 self._discard()
@@ -153,6 +148,17 @@ class DatabaseWriter:
                 raise DatabaseError(f"{self.path}: cannot create the database ({error})") from None
             raise
         return self
+
+    def _start(self) -> None:
+        """The temporary file, its tables, and the open transaction that fills them."""
+        sweep_stale_partials(self.path)
+        self._temporary = create_partial(self.path)
+        self._connection = connect(self._temporary, "rw")
+        self._connection.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+        self._connection.execute("BEGIN")
+        for statement in CREATE_STATEMENTS:
+            self._connection.execute(statement)
+        self._rows = _RowWriter(self._connection, self._temporary, self.rig)
 
     @property
     def rows(self) -> _RowWriter:
@@ -196,6 +202,7 @@ class DatabaseWriter:
             connection.commit()
             connection.close()
             publish(self._temporary, self.path, self.overwrite)
+            self.published = True
         except BaseException as error:
             self._discard()
             if isinstance(error, (*SQLITE_ERRORS, OSError)):
@@ -248,18 +255,22 @@ class DatabaseAppender:
         self.next_id = int(ids.max()) + 1 if len(ids) else 0
         self._rows: _RowWriter | None = None
         self._signals = TerminateAsInterrupt()
+        self.committed = False  # the landmarks are in the file (an interrupt may follow)
 
     def __enter__(self) -> DatabaseAppender:
         self._signals.__enter__()
         try:
-            connection = connect(self.path, "rw", isolation_level=None)
-            try:
-                connection.execute("BEGIN IMMEDIATE")
-            except SQLITE_ERRORS:
-                connection.close()
-                raise
-            self._rows = _RowWriter(connection, self.path, self.rig)
+            with self._signals.deferred():  # never an open connection this appender does not know
+                connection = connect(self.path, "rw", isolation_level=None)
+                try:
+                    connection.execute("BEGIN IMMEDIATE")
+                except SQLITE_ERRORS:
+                    connection.close()
+                    raise
+                self._rows = _RowWriter(connection, self.path, self.rig)
         except BaseException as error:
+            if self._rows is not None:
+                self._rows.connection.close()  # rolls the transaction back
             self._signals.__exit__(None, None, None)
             if isinstance(error, SQLITE_ERRORS):
                 raise DatabaseError(
@@ -297,6 +308,7 @@ class DatabaseAppender:
                             (str(self._rows.count_landmarks()),),
                         )
                         connection.execute("COMMIT")
+                        self.committed = True
                     else:
                         connection.execute("ROLLBACK")
                 except SQLITE_ERRORS as error:

@@ -86,6 +86,24 @@ class PoseGraphResult:
     edge_chi2: list[float] = field(default_factory=list)
 
 
+def _load_gtsam() -> None:
+    """Import gtsam (its first import takes a while, so Ctrl-C may land in it).
+
+    gtsam's extension module turns an exception raised while it initializes, the
+    ``KeyboardInterrupt`` of a Ctrl-C included, into ``ImportError("initialization failed")``
+    raised from it. That is an interrupt, not a missing or broken gtsam: it is raised as the
+    interrupt it was (``KeyboardInterrupt``, or its SIGTERM subclass), so that the run stops
+    as every interrupted run does.
+    """
+    try:
+        import gtsam  # noqa: F401
+    except ImportError as error:
+        for cause in (error.__cause__, error.__context__):
+            if isinstance(cause, KeyboardInterrupt):
+                raise cause from None
+        raise
+
+
 def optimize_pose_graph(
     keyframes: Sequence[Keyframe],
     edges: Sequence[Edge],
@@ -106,7 +124,8 @@ def optimize_pose_graph(
     Raises:
         PoseGraphError: If there are no keyframes or an edge names an unknown keyframe.
     """
-    import gtsam
+    _load_gtsam()
+    import gtsam  # loaded: a lookup
 
     if settings.robust_loss not in ROBUST_LOSSES:
         raise PoseGraphError(

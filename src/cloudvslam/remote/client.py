@@ -48,7 +48,6 @@ from cloudvslam.types import Frame, LocalizationResult, Status
 logger = logging.getLogger(__name__)
 
 DEFAULT_PORT = 7447
-CONNECT_TIMEOUT_S = 10.0
 DEFAULT_WINDOW = 2
 POLL_S = 0.25  # how often the reader checks for a silent master
 
@@ -64,8 +63,10 @@ class RemoteMaster:
         window: Frames in flight at once.
         waker: Notified when a result arrives (the run loop sleeps on it).
         answer_timeout_s: A master silent this long while frames are in flight is lost: its
-            frames in flight and every later one are answered with an error. It bounds the
-            connection (at most ``CONNECT_TIMEOUT_S``), the TLS handshake and the welcome too.
+            frames in flight and every later one are answered with an error.
+        connect_timeout_s: The connection, the TLS handshake and the master's welcome must
+            all be done within this time (and within ``answer_timeout_s``): a master that
+            accepts the connection but never answers is an error, not a hung robot.
         token: The shared secret the master checks (None: the master wants none).
         tls: How to check the master over TLS (None: plain TCP).
 
@@ -84,6 +85,7 @@ class RemoteMaster:
         window: int = DEFAULT_WINDOW,
         waker: Waker | None = None,
         answer_timeout_s: float = BackendSettings().answer_timeout_s,
+        connect_timeout_s: float = BackendSettings().connect_timeout_s,
         token: bytes | None = None,
         tls: ClientTls | None = None,
     ) -> None:
@@ -93,11 +95,12 @@ class RemoteMaster:
         self.window = max(1, window)
         self._waker = waker or Waker()
         self.answer_timeout_s = answer_timeout_s
-        self._socket = self._connect(host, port, tls)
+        handshake = _Handshake(f"{host}:{port}", connect_timeout_s, answer_timeout_s)
+        self._socket = self._connect(host, port, tls, handshake)
         self.bytes_up = 0
         self.bytes_down = 0
         try:
-            self.welcome = self._hello(robot, token)
+            self.welcome = self._hello(robot, token, handshake)
         except BackendError:
             self._socket.close()
             raise
@@ -116,12 +119,16 @@ class RemoteMaster:
         self._reader = threading.Thread(target=self._read, name="cloudvslam-results", daemon=True)
         self._reader.start()
 
-    def _connect(self, host: str, port: int, tls: ClientTls | None) -> Connection:
-        """A connected socket (TLS-wrapped, the master checked), within the timeouts."""
-        where = f"{host}:{port}"
-        timeout_s = min(CONNECT_TIMEOUT_S, self.answer_timeout_s)
+    def _connect(
+        self, host: str, port: int, tls: ClientTls | None, handshake: _Handshake
+    ) -> Connection:
+        """A connected socket (TLS-wrapped, the master checked), within the handshake's time."""
+        where = handshake.where
         try:
-            connection = socket.create_connection((host, port), timeout=timeout_s)
+            connection = socket.create_connection((host, port), timeout=handshake.remaining_s())
+        except TimeoutError:
+            reason = handshake.spent()
+            raise BackendError(f"cannot reach the master at {where} ({reason})") from None
         except OSError as error:
             raise BackendError(
                 f"cannot reach the master at {where} ({error.strerror or error}); is "
@@ -132,8 +139,13 @@ class RemoteMaster:
             return connection
         context = tls.context()
         try:
-            connection.settimeout(self.answer_timeout_s)
+            connection.settimeout(handshake.remaining_s())
             wrapped = context.wrap_socket(connection, server_hostname=host)
+        except TimeoutError:
+            connection.close()
+            raise BackendError(
+                f"TLS with the master at {where} failed (no handshake: {handshake.spent()})"
+            ) from None
         except (OSError, ssl.SSLError) as error:
             connection.close()
             raise BackendError(f"TLS with the master at {where} failed ({error})") from None
@@ -144,27 +156,33 @@ class RemoteMaster:
             raise BackendError(str(error)) from None
         return LockedTlsSocket(wrapped)
 
-    def _hello(self, robot: str, token: bytes | None) -> dict:
+    def _hello(self, robot: str, token: bytes | None, handshake: _Handshake) -> dict:
         hello = {"robot": robot, "token": None if token is None else token.decode()}
+        where = handshake.where
         try:
+            self._socket.settimeout(handshake.remaining_s())
             self.bytes_up += send_message(self._socket, HELLO, encode_json(hello))
-            message = receive_message(
-                self._socket, MAX_HELLO_BYTES, self.answer_timeout_s, self.answer_timeout_s
-            )
+            remaining_s = handshake.remaining_s()
+            message = receive_message(self._socket, MAX_HELLO_BYTES, remaining_s, remaining_s)
         except (OSError, ProtocolError) as error:
             hint = ""
             if isinstance(self._socket, LockedTlsSocket) and isinstance(error, OSError):
                 hint = "; does the master want a robot certificate (backend.tls_cert)?"
-            raise BackendError(f"the master did not welcome this robot ({error}{hint})") from None
+            raise BackendError(
+                f"the master at {where} did not welcome this robot ({error}; "
+                f"{handshake.spent()}){hint}"
+            ) from None
         if message is None:
-            raise BackendError("the master closed the connection before its welcome")
+            raise BackendError(f"the master at {where} closed the connection before its welcome")
         kind, body = message
         self.bytes_down += len(body) + 10
         if kind == ERROR:
             reason = decode_json(body, "error").get("message")
-            raise BackendError(f"the master refused this robot: {reason}")
+            raise BackendError(f"the master at {where} refused this robot: {reason}")
         if kind != WELCOME:
-            raise BackendError(f"expected the master's welcome, got message kind {kind}")
+            raise BackendError(
+                f"expected the welcome of the master at {where}, got message kind {kind}"
+            )
         return decode_json(body, "welcome")
 
     def submit(self, frame: Frame, deadline_s: float | None, use_prior: bool) -> None:
@@ -283,3 +301,31 @@ class RemoteMaster:
         self._reader.join(timeout=5)
         with contextlib.suppress(OSError):
             self._socket.close()
+
+
+class _Handshake:
+    """The one time budget of connecting, the TLS handshake and the welcome together.
+
+    Args:
+        where: ``HOST:PORT`` of the master (in every message).
+        connect_timeout_s: The budget (``backend.connect_timeout_s``)...
+        answer_timeout_s: ...unless ``backend.answer_timeout_s`` is shorter.
+    """
+
+    def __init__(self, where: str, connect_timeout_s: float, answer_timeout_s: float) -> None:
+        self.where = where
+        self.timeout_s = min(connect_timeout_s, answer_timeout_s)
+        self.setting = (
+            "backend.connect_timeout_s"
+            if connect_timeout_s <= answer_timeout_s
+            else "backend.answer_timeout_s"
+        )
+        self._deadline = time.monotonic() + self.timeout_s
+
+    def remaining_s(self) -> float:
+        """What is left of the budget (a small positive floor: 0 would mean non-blocking)."""
+        return max(self._deadline - time.monotonic(), 1e-3)
+
+    def spent(self) -> str:
+        """Why the handshake was given up, naming the setting."""
+        return f"not done within {self.setting} = {self.timeout_s:g} s"

@@ -58,6 +58,7 @@ def _remote_master(
         window=backend.in_flight,
         waker=waker,
         answer_timeout_s=backend.answer_timeout_s,
+        connect_timeout_s=backend.connect_timeout_s,
         token=read_token(backend.token_file),
         tls=tls,
     )
