@@ -11,7 +11,13 @@ paper's third step, after the neighbourhood searches failed), inline against the
 backend with 2 workers, on the 7-Scenes map and on the 20,000-landmark synthetic building
 (kept in --work, shared with bench_offload).
 
+With --viz-overhead, a section measures what the viewer costs (issue 23 §3): the same frames
+localized with and without ``--viz rrd``'s session (its logger thread, its search trace), runs
+alternating in this one process, and the per-frame times (p50, p90) of each side and their
+difference. --only-viz-overhead runs that section alone.
+
     python -m bench.bench_localization --out bench/results/localization.json
+    python -m bench.bench_localization --only-viz-overhead --queries 500:600
 """
 
 from __future__ import annotations
@@ -32,7 +38,9 @@ from cloudvslam.database import LandmarkMap
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.kernels import make_kernel
 from cloudvslam.pipeline import localize_dataset
+from cloudvslam.playback import RunRecord
 from cloudvslam.types import TIMING_STAGES as STAGES
+from cloudvslam.types import Status
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "7scenes_redkitchen"
 
@@ -160,6 +168,145 @@ def whole_database_rows(args, database: Path, work: Path, console: Console) -> l
     return rows
 
 
+# The viewer's cost is measured on these (name, settings): offline runs for the per-frame
+# times, a real-time run at the recorded 30 Hz for the drops.
+VIZ_CONFIGURATIONS = (
+    ("inline", {"backend": {"name": "inline"}}),
+    ("process-2", {"backend": {"name": "process", "workers": 2}}),
+    (
+        "process-2 realtime",
+        {"backend": {"name": "process", "workers": 2}, "playback": {"realtime": True}},
+    ),
+)
+
+
+def localize_watched(
+    dataset: Path,
+    database: Path,
+    out: Path,
+    config: LocalizationConfig,
+    selection: FrameSelection,
+    watched: bool,
+) -> tuple[RunRecord, float, float]:
+    """One run, with the viewer (``--viz rrd``: a recording in ``out``) or without; its record,
+    the seconds the viewer took after the run to log what was left, and the CPU seconds of
+    the viewer's logger thread (0 and 0 without)."""
+    if not watched:
+        return localize_dataset(dataset, database, out, config, selection).record, 0.0, 0.0
+    from cloudvslam.viz.session import start_viz
+
+    session = start_viz("rrd", out, dataset, database, selection, config.search.plane)
+    run = localize_dataset(
+        dataset,
+        database,
+        out,
+        config,
+        selection,
+        progress=session.logger.progress,
+        search_trace=session.logger.search_recorder,
+    )
+    started = time.perf_counter()
+    session.close(out)
+    return run.record, time.perf_counter() - started, session.logger.cpu_s
+
+
+def frame_times_ms(records: list[RunRecord], stage: str) -> np.ndarray:
+    """The ``stage`` time (ms) of every processed frame of ``records``."""
+    return np.array(
+        [
+            result.timings_ms[stage]
+            for record in records
+            for result in record.results
+            if result.status is not Status.DROPPED and stage in result.timings_ms
+        ]
+    )
+
+
+def viz_overhead_row(name, settings, args, database: Path, work: Path, console) -> dict:
+    """One configuration run ``--viz-repeats`` times each way, alternating (the order flips
+    every repeat, so that a drift of the machine falls on both sides)."""
+    config = make_settings(LocalizationConfig, settings)
+    selection = FrameSelection.parse(args.queries)
+    warm_up = FrameSelection(selection.start, (selection.start or 0) + 20)
+    records: dict[bool, list[RunRecord]] = {False: [], True: []}
+    drains, logger_cpu_ms = [], []
+    for watched in (False, True):  # imports, worker start-up, Rerun's first recording
+        out = work / f"viz-warm-up-{name}-{watched}"
+        localize_watched(args.dataset, database, out, config, warm_up, watched)
+    for repeat in range(args.viz_repeats):
+        for watched in (False, True) if repeat % 2 == 0 else (True, False):
+            console.print(f"running {name}, {'with' if watched else 'without'} the viewer ...")
+            out = work / f"viz-{name}-{repeat}-{watched}"
+            record, drain_s, cpu_s = localize_watched(
+                args.dataset, database, out, config, selection, watched
+            )
+            records[watched].append(record)
+            if watched:
+                drains.append(drain_s)
+                logger_cpu_ms.append(1e3 * cpu_s / max(1, record.processed))
+    row: dict = {"name": name, "settings": settings, "repeats": args.viz_repeats}
+    for watched, side in ((False, "without"), (True, "with")):
+        totals = frame_times_ms(records[watched], "total")
+        row[side] = {
+            "frames": len(totals),
+            "total_ms_p50": float(np.percentile(totals, 50)),
+            "total_ms_p90": float(np.percentile(totals, 90)),
+            "end_to_end_ms_p50": float(np.median(frame_times_ms(records[watched], "end_to_end"))),
+            "frames_per_s": float(np.mean([record.throughput_hz for record in records[watched]])),
+            "dropped": int(
+                sum(len(record.results) - record.processed for record in records[watched])
+            ),
+        }
+    row["difference_ms_p50"] = row["with"]["total_ms_p50"] - row["without"]["total_ms_p50"]
+    row["difference_ms_p90"] = row["with"]["total_ms_p90"] - row["without"]["total_ms_p90"]
+    row["drain_after_run_s_max"] = max(drains)
+    row["logger_cpu_ms_per_frame"] = float(np.mean(logger_cpu_ms))
+    return row
+
+
+def viz_overhead_rows(args, database: Path, work: Path, console: Console) -> list[dict]:
+    """The viewer's cost on each of ``VIZ_CONFIGURATIONS``, and its table."""
+    rows = [
+        viz_overhead_row(name, settings, args, database, work, console)
+        for name, settings in VIZ_CONFIGURATIONS
+    ]
+    table = Table(
+        title=f"the viewer's cost (--viz rrd), queries {args.queries}, {args.viz_repeats} runs "
+        "each way, alternating; per-frame total (features to pose) in ms"
+    )
+    for column in (
+        "configuration",
+        "frames each way",
+        "p50 without / with",
+        "p90 without / with",
+        "p50 difference",
+        "p90 difference",
+        "end-to-end p50 without / with",
+        "frames/s without / with",
+        "dropped without / with",
+        "logging after the run (s)",
+        "logger CPU per frame (ms)",
+    ):
+        table.add_column(column, justify="right")
+    for row in rows:
+        without, watched = row["without"], row["with"]
+        table.add_row(
+            row["name"],
+            f"{without['frames']} / {watched['frames']}",
+            f"{without['total_ms_p50']:.1f} / {watched['total_ms_p50']:.1f}",
+            f"{without['total_ms_p90']:.1f} / {watched['total_ms_p90']:.1f}",
+            f"{row['difference_ms_p50']:+.2f}",
+            f"{row['difference_ms_p90']:+.2f}",
+            f"{without['end_to_end_ms_p50']:.1f} / {watched['end_to_end_ms_p50']:.1f}",
+            f"{without['frames_per_s']:.1f} / {watched['frames_per_s']:.1f}",
+            f"{without['dropped']} / {watched['dropped']}",
+            f"{row['drain_after_run_s_max']:.2f}",
+            f"{row['logger_cpu_ms_per_frame']:.1f}",
+        )
+    console.print(table)
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path, default=DEFAULT_DATASET)
@@ -173,6 +320,13 @@ def main() -> None:
     parser.add_argument(
         "--building-queries", type=int, default=10, help="building queries of the whole search"
     )
+    parser.add_argument(
+        "--viz-overhead", action="store_true", help="also measure the viewer's per-frame cost"
+    )
+    parser.add_argument(
+        "--only-viz-overhead", action="store_true", help="measure the viewer's cost only"
+    )
+    parser.add_argument("--viz-repeats", type=int, default=2, help="runs each way per setting")
     args = parser.parse_args()
     console = Console(width=200)
     selection = FrameSelection.parse(args.queries)
@@ -181,6 +335,18 @@ def main() -> None:
     database = work / "map.db"
     built = build_database(open_dataset(args.dataset), database, selection=FrameSelection(0, 500))
     console.print(f"database: {built.landmarks} landmarks in {built.seconds:.1f} s")
+    if args.only_viz_overhead:
+        write_json(
+            args.out,
+            {
+                "benchmark": "localization, the viewer's cost",
+                **provenance("rerun-sdk"),
+                "queries": args.queries,
+                "viz_overhead": viz_overhead_rows(args, database, work, console),
+            },
+        )
+        console.print(f"JSON written to {args.out}")
+        return
 
     configurations = [
         ("inline", {"backend": {"name": "inline"}}),
@@ -285,6 +451,7 @@ def main() -> None:
             f"{rate:.2e}" if rate else "n/a",
         )
     console.print(kernel_table)
+    viz = viz_overhead_rows(args, database, work, console) if args.viz_overhead else None
     console.print(
         "Chosen: the native AVX-512 VPOPCNTDQ kernel, the fastest exact option measured "
         "(python -m bench.bench_kernels compares faiss, OpenCV, numpy, simsimd, numkong, usearch); "
@@ -294,7 +461,7 @@ def main() -> None:
         args.out,
         {
             "benchmark": "localization",
-            **provenance("faiss-cpu"),
+            **provenance("faiss-cpu", "rerun-sdk"),
             "repeats": 1,
             "process_2_over_inline_paper_search": speedup,
             "whole_database_search": whole,
@@ -302,6 +469,7 @@ def main() -> None:
             "warm_up_frames": 20,
             "configurations": results,
             "kernels": kernels,
+            "viz_overhead": viz,
         },
     )
     console.print(f"JSON written to {args.out}")

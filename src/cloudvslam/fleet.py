@@ -23,9 +23,10 @@ from __future__ import annotations
 
 import threading
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
+from typing import Protocol, cast
 
 import cv2
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -43,7 +44,8 @@ from cloudvslam.outputs import FLEET, output_folder, write_marker
 from cloudvslam.pipeline import evaluate_record, frame_period_s
 from cloudvslam.playback import RunRecord, run_sequence
 from cloudvslam.results import write_run
-from cloudvslam.types import Frame, PoseSource
+from cloudvslam.search.frame_search import SearchTrace
+from cloudvslam.types import Frame, LocalizationResult, PoseSource
 
 
 class RobotSpec(BaseModel):
@@ -127,6 +129,24 @@ class ScaledCamera:
         return frame
 
 
+class RobotWatch(Protocol):
+    """What watches one robot's run (the viewer's logger, ``viz.live.LiveLogger``)."""
+
+    @property
+    def search_recorder(self) -> SearchTrace:
+        """Told about every round of the robot's search."""
+        ...
+
+    def progress(self, done: int, total: int, result: LocalizationResult) -> None:
+        """Told about every frame's result (a ``FrameProgress``)."""
+        ...
+
+
+# Given a robot's name, the dataset it plays (as its camera sees it) and its frames, before
+# any robot starts: what watches its run.
+WatchRobot = Callable[[str, Dataset, FrameSelection], RobotWatch]
+
+
 @dataclass
 class RobotRun:
     robot: RobotSpec
@@ -140,8 +160,12 @@ def run_fleet(
     config: LocalizationConfig,
     out: Path,
     force: bool = False,
+    watch: WatchRobot | None = None,
 ) -> list[RobotRun]:
     """Localize every robot's frames at once against one map and one backend.
+
+    Args:
+        watch: Gives each robot's watcher (the viewer), told about its rounds and results.
 
     Returns:
         Each robot's run, in the order of ``robots``; results folders ``out/<name>/``.
@@ -159,6 +183,11 @@ def run_fleet(
         selections[robot.name] = _selection(robot.frames)
         if not selections[robot.name].indices(len(dataset)):
             raise ConfigError(f"robot {robot.name}: frames {robot.frames} select no frame")
+    watches = {
+        robot.name: watch(robot.name, datasets[robot.name], selections[robot.name])
+        for robot in robots
+        if watch is not None
+    }
     loaded = load_map(database_path)
     slam_map = map_pose_source(database_path) == "slam"
     runs: dict[str, RobotRun] = {}
@@ -175,6 +204,9 @@ def run_fleet(
                 dataset, selection = datasets[robot.name], selections[robot.name]
                 extractor = FeatureExtractor.from_settings(loaded.feature_settings)
                 localizer = make_localizer(loaded, config, backend, extractor)
+                watcher = watches.get(robot.name)
+                if watcher is not None:
+                    localizer.search.trace = watcher.search_recorder
                 record = run_sequence(
                     dataset,
                     localizer,
@@ -184,6 +216,7 @@ def run_fleet(
                     deadline_s=_deadline_s(robot, backend.networked, dataset, selection),
                     with_depth=localizer.pose_mode is PoseSource.RGBD,  # as localize
                     stop=stop,
+                    progress=None if watcher is None else watcher.progress,
                 )
                 runs[robot.name] = _finished_robot(
                     robot,

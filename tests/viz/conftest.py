@@ -71,6 +71,7 @@ def live_run(small_room, small_room_db, small_room_lap, tmp_path_factory) -> Liv
     out.mkdir()
     rrd = session.close(out)
     assert rrd == out / "recording.rrd"
+    assert session.logger.cpu_s > 0  # the logger thread's CPU time, for bench_localization
     return LiveRun(rrd, record.results, tee.rounds)
 
 

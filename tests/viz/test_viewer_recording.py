@@ -7,6 +7,7 @@ import json
 import shutil
 import sys
 
+import cv2
 import numpy as np
 import pytest
 from rrd_rows import at_frame, read_rows
@@ -15,16 +16,19 @@ from cloudvslam.database import LandmarkMap
 from cloudvslam.errors import ConfigError
 from cloudvslam.results import read_frame_log
 from cloudvslam.search.plane import GroundPlane
-from cloudvslam.types import LocalizationResult, Status
+from cloudvslam.types import Camera, LocalizationResult, Status
 from cloudvslam.viz import require_rerun
 from cloudvslam.viz.frames import FrameRecorder, FrameView
 from cloudvslam.viz.live import LiveLogger, open_file_stream
 from cloudvslam.viz.recording import (
+    JPEG_QUALITY,
     LATENCY_SERIES,
     MAP_KEYFRAMES,
     MAP_LANDMARKS,
     PLANE_LANDMARKS,
     EntityLayout,
+    ImageUndistortion,
+    log_query_image,
 )
 from cloudvslam.viz.view import record_run
 
@@ -219,6 +223,28 @@ def test_a_broken_logger_never_stops_the_run(tmp_path, caplog):
     stream.disconnect()
     assert isinstance(logger.failure, RuntimeError)
     assert "disk full" in caplog.text
+
+
+def test_the_image_is_undistorted_as_opencv_undistorts_it(tmp_path):
+    """The maps computed once give cv2.undistort's image, frame after frame."""
+    camera = Camera(160, 120, 140.0, 141.0, 80.5, 59.5, k1=-0.13, k2=0.09, p1=0.001)
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (120, 160, 3), dtype=np.uint8) for _ in range(2)]
+    stream = open_file_stream(tmp_path / "images.rrd")
+    undistortion = ImageUndistortion(camera)
+    for index, image in enumerate(images):
+        stream.set_time("frame", sequence=index)
+        log_query_image(stream, ROBOT, image, undistortion)
+    stream.disconnect()
+    logged = [
+        values["EncodedImage:blob"][0]
+        for _, values in read_rows(tmp_path / "images.rrd")[f"/{ROBOT.image}"]
+    ]
+    for image, blob in zip(images, logged, strict=True):
+        expected = cv2.undistort(image, camera.matrix(), camera.distortion)
+        assert not np.array_equal(expected, image)  # the lens does distort
+        _, jpeg = cv2.imencode(".jpg", expected, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        assert bytes(blob) == jpeg.tobytes()
 
 
 def test_without_rerun_the_message_says_how_to_install_it(monkeypatch):

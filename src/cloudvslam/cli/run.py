@@ -18,7 +18,7 @@ from cloudvslam.cli.common import (
     sigterm_as_interrupt,
     value_text,
 )
-from cloudvslam.cli.view import VizOption, run_viewer
+from cloudvslam.cli.view import VizOption, fleet_viewer, require_viewer, run_viewer
 from cloudvslam.errors import ConfigError
 from cloudvslam.flags import (
     DatasetFlags,
@@ -319,6 +319,7 @@ def demo(
             "only), rgbd, landmark."
         ),
     ] = "auto",
+    viz: VizOption = None,
 ) -> None:
     """Synthesize a scene (or take --dataset), build the database from the first pass at 2 Hz,
     localize the second pass (9 parts a frame, one worker per core) in real-time playback, print
@@ -330,6 +331,7 @@ def demo(
 
     if not 0.0 < split < 1.0:
         raise ConfigError(f"--split must be between 0 and 1, got {split}")
+    require_viewer(viz)
     settings = localization_config(
         None,
         {
@@ -360,20 +362,25 @@ def demo(
             source, database_path, selection=FrameSelection(0, boundary), progress=update
         )
     console.print(f"database: {built.landmarks} landmarks from frames 0:{boundary}")
-    with frame_progress(f"localizing frames {boundary}:{len(source)}") as update:
+    queries = FrameSelection(boundary, None)
+    viewer = run_viewer(viz, out / "run", dataset, database_path, queries, settings.search.plane)
+    progress = frame_progress(f"localizing frames {boundary}:{len(source)}")
+    with viewer as watching, progress as update:
         run = localize_dataset(
             dataset,
             database_path,
             out / "run",
             settings,
-            FrameSelection(boundary, None),
-            progress=update,
+            queries,
+            progress=watching.progress(update),
+            search_trace=watching.trace,
         )
     print_demo_settings(run.config)
     if run.evaluation is not None:
         print_evaluation(run.evaluation, title=f"demo: {dataset}")
     console.print(f"plot: {run.plot}")
     console.print(f"results: {run.out}")
+    watching.keep_serving()
 
 
 @localization_options
@@ -383,6 +390,7 @@ def fleet(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the robots' results.")],
     localization: LocalizationFlags,
     force: Annotated[bool, typer.Option(help="Replace an earlier fleet's results.")] = False,
+    viz: VizOption = None,
 ) -> None:
     """Several robots at once against one map and one backend, each with its own camera,
     prior, deadline and results; a table of each robot's accuracy, latency and drops."""
@@ -395,8 +403,11 @@ def fleet(
     settings = localization_config(localization.config, localization.overrides())
     if settings.backend.name == "remote":
         raise ConfigError("fleet runs the masters itself: --backend inline, process, ray or ros")
-    with sigterm_as_interrupt():
-        runs = run_fleet(specs, db, settings, out, force)
+    require_viewer(viz)
+    names = tuple(spec.name for spec in specs)
+    viewer = fleet_viewer(viz, out, db, names, settings.search.plane)
+    with sigterm_as_interrupt(), viewer as watching:
+        runs = run_fleet(specs, db, settings, out, force, watching.watch)
     table = Table(title=f"fleet of {len(runs)} robots on the {settings.backend.name} backend")
     columns = ("robot", "camera", "frames", "dropped", "within 5 cm, 5 deg", "within 10 cm, 10 deg")
     for column in (*columns, "end-to-end p50 / p95 ms"):
@@ -419,3 +430,4 @@ def fleet(
         )
     console.print(table)
     console.print(f"results in {out}/<robot>/")
+    watching.keep_serving()

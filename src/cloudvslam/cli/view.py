@@ -1,5 +1,6 @@
-"""The ``view`` command (a results folder or a map in the Rerun viewer), and ``localize
---viz`` (its viewer while it runs): docs/viewer.md. Rerun is imported only when asked for."""
+"""The ``view`` command (a results folder or a map in the Rerun viewer), and the ``--viz``
+of ``localize``, ``demo`` and ``fleet`` (the viewer while they run): docs/viewer.md. Rerun
+is imported only when asked for."""
 
 from __future__ import annotations
 
@@ -19,9 +20,10 @@ RRD_MAGIC = b"RRF2"  # the first bytes of an .rrd file (Rerun 0.47's encoding)
 
 if TYPE_CHECKING:
     from cloudvslam.datasets import FrameSelection, Intrinsics
+    from cloudvslam.fleet import WatchRobot
     from cloudvslam.playback import FrameProgress
     from cloudvslam.search.frame_search import SearchTrace
-    from cloudvslam.viz.session import VizSession
+    from cloudvslam.viz.session import FleetViz, VizSession
 
 
 def view(
@@ -111,7 +113,7 @@ def _record(stream, path: Path, robot: str) -> None:
 
 
 class VizMode(StrEnum):
-    """``localize --viz``: a recording in the results folder, or the web viewer served live."""
+    """``--viz``: a recording in the results folder, or the web viewer served live."""
 
     rrd = "rrd"
     live = "live"
@@ -127,12 +129,20 @@ VizOption = Annotated[
 ]
 
 
+def require_viewer(mode: VizMode | None) -> None:
+    """With ``--viz``: stop before any work if the Rerun SDK is missing (one line, how to
+    install it)."""
+    if mode is not None:
+        from cloudvslam.viz import require_rerun
+
+        require_rerun()
+
+
 class RunViewer:
     """What ``localize`` hands the run when ``--viz`` is given (nothing happens without it)."""
 
     def __init__(self, session: VizSession | None = None) -> None:
         self.session = session
-        self.finished = False
 
     @property
     def trace(self) -> SearchTrace | None:
@@ -149,10 +159,15 @@ class RunViewer:
 
     def keep_serving(self) -> None:
         """``--viz live``: serve the viewer until Ctrl-C (the run is over)."""
-        if self.session is not None and self.session.url is not None:
-            console.print(f"viewer at {self.session.url} (Ctrl-C stops)")
-            while True:
-                time.sleep(1.0)
+        keep_serving(self.session)
+
+
+def keep_serving(session: VizSession | None) -> None:
+    """``--viz live``: serve the session's viewer until Ctrl-C (the run is over)."""
+    if session is not None and session.url is not None:
+        console.print(f"viewer at {session.url} (Ctrl-C stops)")
+        while True:
+            time.sleep(1.0)
 
 
 @contextmanager
@@ -166,24 +181,61 @@ def run_viewer(
     open_options: dict[str, Any] | None = None,
     intrinsics: Intrinsics | None = None,
 ) -> Iterator[RunViewer]:
-    """The viewer of a ``localize`` run; on leaving, the recording is closed (``rrd``: moved
-    into the results folder ``out`` once the run wrote it, dropped if the run failed)."""
+    """The viewer of a ``localize`` (or ``demo``) run; on leaving, the recording is closed
+    (``rrd``: moved into the results folder ``out`` once the run wrote it, dropped if the run
+    failed)."""
     if mode is None:
         yield RunViewer()
         return
-    from cloudvslam.viz import require_rerun
-
-    require_rerun()
+    require_viewer(mode)
     from cloudvslam.viz.session import start_viz
 
     session = start_viz(
         mode.value, out, dataset, database, selection, plane_mode, open_options, intrinsics
     )
+    with _closed_at_end(session, out):
+        yield RunViewer(session)
+
+
+class FleetViewer:
+    """What ``fleet`` hands ``run_fleet`` when ``--viz`` is given: ``watch``, which gives each
+    robot its logger (None without ``--viz``)."""
+
+    def __init__(self, fleet: FleetViz | None = None) -> None:
+        self.session = None if fleet is None else fleet.session
+        self.watch: WatchRobot | None = None if fleet is None else fleet.watch
+
+    def keep_serving(self) -> None:
+        """``--viz live``: serve the viewer until Ctrl-C (the fleet is over)."""
+        keep_serving(self.session)
+
+
+@contextmanager
+def fleet_viewer(
+    mode: VizMode | None, out: Path, database: Path, robots: tuple[str, ...], plane_mode: str
+) -> Iterator[FleetViewer]:
+    """The viewer of a ``fleet``: one recording, one entity tree per robot; on leaving, as
+    ``run_viewer`` (``rrd``: ``recording.rrd`` in the fleet's folder ``out``)."""
+    if mode is None:
+        yield FleetViewer()
+        return
+    require_viewer(mode)
+    from cloudvslam.viz.session import FleetViz
+
+    fleet = FleetViz(mode.value, out, database, robots, plane_mode)
+    with _closed_at_end(fleet.session, out):
+        yield FleetViewer(fleet)
+
+
+@contextmanager
+def _closed_at_end(session: VizSession, out: Path) -> Iterator[None]:
+    """Close the session on leaving: its recording moved into ``out`` if the block completed,
+    dropped if it failed."""
     if session.url is not None:
         console.print(f"viewer at {session.url}")
     completed = False
     try:
-        yield RunViewer(session)
+        yield
         completed = True
     finally:
         recording = session.close(out if completed else None)

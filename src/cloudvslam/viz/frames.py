@@ -12,9 +12,10 @@ import rerun as rr
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.datasets import Dataset, FrameSelection
 from cloudvslam.search.plane import GroundPlane
-from cloudvslam.types import Camera, Frame, LocalizationResult, Status
+from cloudvslam.types import Frame, LocalizationResult, Status
 from cloudvslam.viz.recording import (
     EntityLayout,
+    ImageUndistortion,
     clear_rounds,
     log_keypoints,
     log_map,
@@ -94,7 +95,7 @@ class FrameRecorder:
         self.dropped = 0
         self.estimates: list[np.ndarray] = []
         self.errors: list[float] = []
-        self._camera: Camera | None = None
+        self._undistortion: ImageUndistortion | None = None  # of the camera of the last image
         self._rounds_shown = 0  # rounds of the frame before, cleared at the next frame
         log_series_names(stream, layout)
 
@@ -137,10 +138,10 @@ class FrameRecorder:
             self._log_estimate(result)
 
     def _log_image(self, frame: Frame) -> None:
-        if self._camera != frame.camera:
-            self._camera = frame.camera
+        if self._undistortion is None or self._undistortion.camera != frame.camera:
+            self._undistortion = ImageUndistortion(frame.camera)
             log_pinhole(self.stream, self.layout.camera, frame.camera.pinhole(), CAMERA_FRUSTUM_M)
-        log_query_image(self.stream, self.layout, frame.color_bgr, frame.camera)
+        log_query_image(self.stream, self.layout, frame.color_bgr, self._undistortion)
 
     def _log_estimate(self, result: LocalizationResult) -> None:
         assert result.world_from_cam is not None  # only localized frames come here

@@ -16,6 +16,7 @@ import logging
 import queue
 import socket
 import threading
+import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -87,6 +88,7 @@ class LiveLogger:
         self.search_recorder = SearchRecorder(self._hold)
         self._results = 0
         self.failure: BaseException | None = None
+        self.cpu_s = 0.0  # CPU time of the logger thread, once it stopped (``close``)
         self._thread = threading.Thread(target=self._drain, name="viz-logger", daemon=True)
         self._thread.start()
 
@@ -118,6 +120,7 @@ class LiveLogger:
                 self._log(item)
             except Exception as error:  # a viewer's fault must never stop the localization
                 self.failure = error
+        self.cpu_s = time.thread_time()  # what the viewer took from the run's CPU
 
     def _log(self, item: object) -> None:
         assert isinstance(item, tuple)  # only (result, dropped, rounds) are queued

@@ -237,12 +237,38 @@ def log_pinhole(
     )
 
 
+class ImageUndistortion:
+    """Undistorts one camera's images (as ``cv2.undistort``) with maps computed once:
+    ``cv2.undistort`` computes them again at every call, most of its time."""
+
+    def __init__(self, camera: Camera) -> None:
+        self.camera = camera
+        self._maps = None
+        if camera.has_distortion:
+            self._maps = cv2.initUndistortRectifyMap(
+                camera.matrix(),
+                camera.distortion,
+                None,
+                camera.matrix(),
+                (camera.width, camera.height),
+                cv2.CV_16SC2,
+            )
+
+    def apply(self, color_bgr: np.ndarray) -> np.ndarray:
+        """(H, W, 3) the undistorted image (the image itself without distortion)."""
+        if self._maps is None:
+            return color_bgr
+        return cv2.remap(color_bgr, self._maps[0], self._maps[1], cv2.INTER_LINEAR)
+
+
 def log_query_image(
-    stream: rr.RecordingStream, layout: EntityLayout, color_bgr: np.ndarray, camera: Camera
+    stream: rr.RecordingStream,
+    layout: EntityLayout,
+    color_bgr: np.ndarray,
+    undistortion: ImageUndistortion,
 ) -> None:
     """The query frame as JPEG, undistorted (so that the undistorted keypoints lie on it)."""
-    if camera.has_distortion:
-        color_bgr = cv2.undistort(color_bgr, camera.matrix(), camera.distortion)
+    color_bgr = undistortion.apply(color_bgr)
     ok, encoded = cv2.imencode(".jpg", color_bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     if ok:
         stream.log(

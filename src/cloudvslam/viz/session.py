@@ -1,5 +1,6 @@
 """A run's viewer from start to end: ``--viz rrd`` (``recording.rrd`` in the results folder)
-or ``--viz live`` (the web viewer served on this machine while the run goes on).
+or ``--viz live`` (the web viewer served on this machine while the run goes on); for one robot
+(``start_viz``) or a fleet (``FleetViz``: one recording, one entity tree per robot).
 
 The recording is written next to the results folder while the run writes that folder, and
 moved into it at the end (the folder is staged and replaced as a whole by the run).
@@ -9,7 +10,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,7 @@ from cloudvslam.errors import ConfigError
 from cloudvslam.search.plane import GroundPlane
 from cloudvslam.viz.frames import FrameRecorder, color_truth
 from cloudvslam.viz.live import APPLICATION_ID, LiveLogger, open_file_stream, serve_live
-from cloudvslam.viz.recording import EntityLayout
+from cloudvslam.viz.recording import EntityLayout, log_map
 
 RECORDING_FILE = "recording.rrd"
 VIZ_MODES = ("rrd", "live")
@@ -30,25 +31,31 @@ VIZ_MODES = ("rrd", "live")
 
 @dataclass
 class VizSession:
-    """A run's live logger and where its recording goes.
+    """A run's live loggers (one per robot) and where its recording goes.
 
     Attributes:
-        logger: Give ``logger.progress`` to the run and ``logger.search_recorder`` to its
-            ``FrameSearch`` (``localizer.search.trace``).
         stream: The recording.
+        loggers: One per robot: give ``logger.progress`` to its run and
+            ``logger.search_recorder`` to its ``FrameSearch`` (``localizer.search.trace``).
         staged: The ``.rrd`` being written (``rrd`` mode), moved into the results at ``close``.
         url: The web viewer's address (``live`` mode).
     """
 
-    logger: LiveLogger
     stream: rr.RecordingStream
+    loggers: list[LiveLogger] = field(default_factory=list)
     staged: Path | None = None
     url: str | None = None
+
+    @property
+    def logger(self) -> LiveLogger:
+        """The logger of a run of one robot."""
+        return self.loggers[0]
 
     def close(self, results_folder: Path | None = None) -> Path | None:
         """Log what is left and close the recording; the ``.rrd``'s place in the results
         folder (``rrd`` mode), else None. The live viewer is served until the process ends."""
-        self.logger.close()
+        for logger in self.loggers:
+            logger.close()
         if self.staged is None:
             return None
         self.stream.disconnect()  # the file's footer is written here
@@ -80,23 +87,32 @@ def start_viz(
     Raises:
         ConfigError: On an unknown mode. DatasetError, DatabaseError: On bad inputs.
     """
+    check_mode(mode)
+    dataset = open_dataset(dataset_path, intrinsics, **(open_options or {}))
+    session = open_session(mode, out, (robot,))
+    recorder = make_recorder(
+        session.stream, EntityLayout(robot), dataset, database_path, selection, plane_mode
+    )
+    session.loggers.append(LiveLogger(recorder, dataset))
+    return session
+
+
+def check_mode(mode: str) -> None:
+    """Raises ConfigError unless ``mode`` is one of ``VIZ_MODES``."""
     if mode not in VIZ_MODES:
         raise ConfigError(f"--viz {mode!r}: expected one of {', '.join(VIZ_MODES)}")
-    dataset = open_dataset(dataset_path, intrinsics, **(open_options or {}))
-    staged = None
-    if mode == "rrd":
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{Path(out).name}.viz-", dir=Path(out).parent))
-        staged = staging / RECORDING_FILE
-        stream = open_file_stream(staged, (robot,))
-        url = None
-    else:
+
+
+def open_session(mode: str, out: Path, robots: tuple[str, ...]) -> VizSession:
+    """A session without loggers yet: its recording staged next to ``out`` (``rrd``) or
+    served with the web viewer (``live``), with the layout for ``robots``."""
+    if mode != "rrd":
         stream = rr.RecordingStream(APPLICATION_ID)
-        url = serve_live(stream, robots=(robot,))
-    recorder = make_recorder(
-        stream, EntityLayout(robot), dataset, database_path, selection, plane_mode
-    )
-    return VizSession(LiveLogger(recorder, dataset), stream, staged, url)
+        return VizSession(stream, url=serve_live(stream, robots=robots))
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{Path(out).name}.viz-", dir=Path(out).parent))
+    staged = staging / RECORDING_FILE
+    return VizSession(open_file_stream(staged, robots), staged=staged)
 
 
 def make_recorder(
@@ -115,3 +131,46 @@ def make_recorder(
         return FrameRecorder.with_map(stream, layout, landmark_map, plane_mode, truth_of)
     positions = np.array([pose[:3, 3] for pose in truth_of.values()]).reshape(-1, 3)
     return FrameRecorder(stream, layout, GroundPlane.from_positions(positions), None, truth_of)
+
+
+class FleetViz:
+    """The viewer of a fleet: one recording, the map logged once, and one entity tree (and
+    logger) per robot, added by ``watch`` as the fleet starts each robot.
+
+    Args:
+        mode: ``rrd`` (``recording.rrd`` in the fleet's folder ``out`` at ``close``) or
+            ``live``.
+        robots: The robots' names, in the fleet's order (the viewer's layout).
+        plane_mode: The fleet's ``search.plane``.
+
+    Raises:
+        ConfigError: On an unknown mode. DatabaseError: If the map cannot be read.
+    """
+
+    def __init__(
+        self,
+        mode: str,
+        out: Path,
+        database_path: Path,
+        robots: tuple[str, ...],
+        plane_mode: str = "pca",
+    ) -> None:
+        check_mode(mode)
+        self.landmark_map = LandmarkMap.load(Path(database_path))
+        self.session = open_session(mode, out, robots)
+        self.plane = GroundPlane.from_positions(self.landmark_map.positions_xyz, plane_mode)
+        log_map(self.session.stream, self.landmark_map, self.plane)
+
+    def watch(self, robot: str, dataset: Dataset, selection: FrameSelection) -> LiveLogger:
+        """The logger of one robot (``fleet.WatchRobot``): its frames from ``dataset`` (as its
+        camera sees them) under ``robots/<robot>``."""
+        recorder = FrameRecorder(
+            self.session.stream,
+            EntityLayout(robot),
+            self.plane,
+            self.landmark_map,
+            color_truth(dataset, selection),
+        )
+        logger = LiveLogger(recorder, dataset)
+        self.session.loggers.append(logger)
+        return logger
