@@ -150,6 +150,41 @@ def test_play_into_localize_gives_the_poses_of_cloudvslam_localize(
     assert_same_trajectory(out, reference.values(), seven_scenes)
 
 
+def test_the_viewer_records_every_frame_the_node_localized(
+    nodes, tmp_path, seven_scenes, seven_scenes_db
+):
+    """``--viz rrd``: the node's recording (read back with the Rerun SDK) holds the map and
+    every frame of its results folder, with its search rounds and its image as received."""
+    from testing.rrd_rows import frames_and_rounds, read_rows
+
+    from cloudvslam.results import read_frame_log
+    from cloudvslam.viz.recording import MAP_LANDMARKS, EntityLayout
+
+    out = tmp_path / "run"
+    records_path, localizer = start_listened_localizer(
+        nodes, tmp_path, "--db", str(seven_scenes_db), "--out", str(out), "--viz", "rrd"
+    )
+    player = nodes.start(
+        "play", "play", str(seven_scenes), "--frames", "500:560:4", "--rate", "0.5",
+        "--wait-subscribers", "1",
+    )  # fmt: skip
+    assert player.wait(timeout=120) == 0, nodes.log(player)
+    give_up = time.monotonic() + 60
+    while len(statuses_of(read_records(records_path))) < 15 and time.monotonic() < give_up:
+        time.sleep(0.05)
+    nodes.stop(localizer)
+    assert localizer.returncode == 0, nodes.log(localizer)
+    assert f"recording in {out / 'recording.rrd'}" in nodes.log(localizer)
+    logged = [row for row in read_frame_log(out / "frames.csv") if row.status is not Status.DROPPED]
+    assert len(logged) >= 10  # 15 played, at half speed: one may come while one is busy
+    rows = read_rows(out / "recording.rrd")
+    robot = EntityLayout("robot")
+    assert frames_and_rounds(rows, robot) == [(row.frame_index, row.rounds) for row in logged]
+    assert [at for at, _ in rows[f"/{robot.image}"]] == [row.frame_index for row in logged]
+    assert f"/{MAP_LANDMARKS}" in rows
+    assert not [path for path in tmp_path.iterdir() if ".viz-" in path.name]
+
+
 def start_workers(nodes, database, count=3):
     workers = [
         nodes.start(f"worker{k}", "worker", "--id", str(k), "--db", str(database))

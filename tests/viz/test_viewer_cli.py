@@ -11,7 +11,7 @@ import urllib.request
 
 import pytest
 import typer
-from rrd_rows import at_frame, read_rows
+from testing.rrd_rows import at_frame, read_rows
 from typer.testing import CliRunner
 
 from cloudvslam.cli.view import view

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from rrd_rows import read_rows
+from testing.rrd_rows import frames_and_rounds, read_rows
 from typer.testing import CliRunner
 
 from cloudvslam.cli import app
@@ -26,10 +26,7 @@ def tiny_scene(tmp_path_factory) -> Path:
     """Two laps of 2 s at 10 Hz, 320 x 240: the demo builds its map from the first (40 frames)."""
     from cloudvslam.synth import SynthSettings, synthesize
 
-    settings = SynthSettings(
-        scene="room", width=320, height=240, fx=262.5, fy=262.5, cx=159.5, cy=119.5, fps=10.0,
-        lap_seconds=2.0, laps=2,
-    )  # fmt: skip
+    settings = SynthSettings.at_size(320, 240, scene="room", fps=10.0, lap_seconds=2.0, laps=2)
     folder = tmp_path_factory.mktemp("tiny") / "scene"
     synthesize(folder, settings, workers=1)
     return folder
@@ -40,12 +37,6 @@ def cloudvslam(*arguments) -> str:
     completed = CliRunner().invoke(app, [str(argument) for argument in arguments])
     assert completed.exit_code == 0, completed.output + repr(completed.exception)
     return completed.output
-
-
-def frames_and_rounds(rows, layout: EntityLayout) -> list[tuple[int, float]]:
-    return [
-        (at, values["Scalars:scalars"][0]) for at, values in rows[f"/{layout.metric('rounds')}"]
-    ]
 
 
 def test_demo_viz_rrd_records_every_query(tiny_scene, tmp_path):

@@ -9,8 +9,8 @@ import subprocess
 import sys
 import urllib.request
 
-from rrd_rows import read_rows
 from small_run import frames_of
+from testing.rrd_rows import read_rows
 
 from cloudvslam.results import read_frame_log
 from cloudvslam.viz.recording import EntityLayout

@@ -10,7 +10,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
-from rrd_rows import at_frame, read_rows
+from testing.rrd_rows import at_frame, read_rows
 
 from cloudvslam.database import LandmarkMap
 from cloudvslam.errors import ConfigError

@@ -4,7 +4,6 @@ is imported only when asked for."""
 
 from __future__ import annotations
 
-import shutil
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -239,7 +238,5 @@ def _closed_at_end(session: VizSession, out: Path) -> Iterator[None]:
         completed = True
     finally:
         recording = session.close(out if completed else None)
-        if not completed and recording is not None:
-            shutil.rmtree(recording.parent, ignore_errors=True)
     if recording is not None:
         console.print(f"recording in {recording}")

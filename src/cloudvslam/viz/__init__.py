@@ -19,3 +19,15 @@ def require_rerun() -> None:
         raise ConfigError(
             f"the viewer needs the Rerun SDK, which is not installed: {INSTALL_HINT}"
         ) from None
+
+
+VIZ_MODES = ("rrd", "live")
+
+
+def check_mode(mode: str, results_folder: bool = True) -> None:
+    """Raises ConfigError unless ``mode`` is one of ``VIZ_MODES`` (``rrd`` only with a
+    results folder to hold the recording)."""
+    if mode not in VIZ_MODES:
+        raise ConfigError(f"--viz {mode!r}: expected one of {', '.join(VIZ_MODES)}")
+    if mode == "rrd" and not results_folder:
+        raise ConfigError("--viz rrd writes recording.rrd into the results folder: give --out")

@@ -94,10 +94,20 @@ class LiveLogger:
 
     def progress(self, done: int, total: int, result: LocalizationResult) -> None:
         """A ``FrameProgress``: hands the result on, with the frames dropped so far (those
-        done that gave no result)."""
+        done that gave no result); the image is read from the dataset."""
         self._results += 1
+        self._put(result, done - self._results, None)
+
+    def record(self, result: LocalizationResult, frame: Frame, dropped: int) -> None:
+        """A result with its frame, from a caller that has no dataset to read it from (a ROS
+        node), and the frames dropped so far. The frame is not held while the logger is
+        behind by more than ``IMAGE_BACKLOG`` frames (its image would be skipped anyway)."""
+        kept = frame if self._queue.qsize() <= IMAGE_BACKLOG else None
+        self._put(result, dropped, kept)
+
+    def _put(self, result: LocalizationResult, dropped: int, frame: Frame | None) -> None:
         rounds = self._rounds.pop(result.frame_index, [])
-        self._queue.put((result, done - self._results, rounds))
+        self._queue.put((result, dropped, rounds, frame))
 
     def _hold(self, raw: RawRound) -> None:
         self._rounds.setdefault(raw.query.frame_index, []).append(raw)
@@ -123,11 +133,12 @@ class LiveLogger:
         self.cpu_s = time.thread_time()  # what the viewer took from the run's CPU
 
     def _log(self, item: object) -> None:
-        assert isinstance(item, tuple)  # only (result, dropped, rounds) are queued
-        result, dropped, raw_rounds = item
+        assert isinstance(item, tuple)  # only (result, dropped, rounds, frame) are queued
+        result, dropped, raw_rounds, frame = item
         rounds = [describe_round(raw) for raw in raw_rounds]
-        frame = None
-        if self._queue.qsize() <= IMAGE_BACKLOG and result.status is not Status.DROPPED:
+        if self._queue.qsize() > IMAGE_BACKLOG or result.status is Status.DROPPED:
+            frame = None
+        elif frame is None:
             frame = self._frame(result.frame_index)
         self.recorder.record(FrameView(result, frame, rounds, dropped=dropped))
 

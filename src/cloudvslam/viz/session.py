@@ -1,6 +1,7 @@
 """A run's viewer from start to end: ``--viz rrd`` (``recording.rrd`` in the results folder)
 or ``--viz live`` (the web viewer served on this machine while the run goes on); for one robot
-(``start_viz``) or a fleet (``FleetViz``: one recording, one entity tree per robot).
+(``start_viz``; a ROS node, ``start_node_viz``) or a fleet (``FleetViz``: one recording, one
+entity tree per robot).
 
 The recording is written next to the results folder while the run writes that folder, and
 moved into it at the end (the folder is staged and replaced as a whole by the run).
@@ -19,14 +20,13 @@ import rerun as rr
 
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.datasets import Dataset, FrameSelection, Intrinsics, open_dataset
-from cloudvslam.errors import ConfigError
 from cloudvslam.search.plane import GroundPlane
+from cloudvslam.viz import check_mode
 from cloudvslam.viz.frames import FrameRecorder, color_truth
 from cloudvslam.viz.live import APPLICATION_ID, LiveLogger, open_file_stream, serve_live
 from cloudvslam.viz.recording import EntityLayout, log_map
 
 RECORDING_FILE = "recording.rrd"
-VIZ_MODES = ("rrd", "live")
 
 
 @dataclass
@@ -53,14 +53,16 @@ class VizSession:
 
     def close(self, results_folder: Path | None = None) -> Path | None:
         """Log what is left and close the recording; the ``.rrd``'s place in the results
-        folder (``rrd`` mode), else None. The live viewer is served until the process ends."""
+        folder (``rrd`` mode), else None. Without a results folder (the run failed) the staged
+        recording is dropped. The live viewer is served until the process ends."""
         for logger in self.loggers:
             logger.close()
         if self.staged is None:
             return None
         self.stream.disconnect()  # the file's footer is written here
         if results_folder is None:
-            return self.staged
+            shutil.rmtree(self.staged.parent, ignore_errors=True)
+            return None
         target = Path(results_folder) / RECORDING_FILE
         shutil.move(self.staged, target)
         self.staged.parent.rmdir()
@@ -97,10 +99,25 @@ def start_viz(
     return session
 
 
-def check_mode(mode: str) -> None:
-    """Raises ConfigError unless ``mode`` is one of ``VIZ_MODES``."""
-    if mode not in VIZ_MODES:
-        raise ConfigError(f"--viz {mode!r}: expected one of {', '.join(VIZ_MODES)}")
+def start_node_viz(
+    mode: str, out: Path | None, database_path: Path, plane_mode: str = "pca"
+) -> VizSession:
+    """Start the viewer of a ROS localizer node: the map, and the frames the node hands its
+    logger (``LiveLogger.record``: a node has no dataset to read images from, nor ground
+    truth). ``rrd`` stages ``recording.rrd`` next to the node's results folder ``out``.
+
+    Raises:
+        ConfigError: On an unknown mode, or ``rrd`` without a results folder.
+        DatabaseError: If the map cannot be read.
+    """
+    check_mode(mode, out is not None)
+    session = open_session(mode, out or Path("."), ("robot",))
+    landmark_map = LandmarkMap.load(Path(database_path))
+    recorder = FrameRecorder.with_map(
+        session.stream, EntityLayout("robot"), landmark_map, plane_mode
+    )
+    session.loggers.append(LiveLogger(recorder))
+    return session
 
 
 def open_session(mode: str, out: Path, robots: tuple[str, ...]) -> VizSession:

@@ -435,6 +435,13 @@ def register_commands(app: typer.Typer, front: Any) -> None:
                 "--force", help="Replace an existing results folder cloudvslam wrote (--out)."
             ),
         ] = None,
+        viz: Annotated[
+            str | None,
+            typer.Option(
+                help="Watch the node in Rerun: rrd writes recording.rrd into --out's folder at "
+                "shutdown; live serves the web viewer on 127.0.0.1 (its address is printed).",
+            ),
+        ] = None,
         lifecycle: Annotated[
             bool,
             typer.Option(
@@ -500,6 +507,7 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         )
         if ros == "ros2":
             options.image_qos = value("image_qos", image_qos, defaults.image_qos)
+        results_folder = value("out", out and str(out), None, Path)
         node_settings = NodeSettings(
             database=Path(database),
             options=options,
@@ -509,9 +517,10 @@ def register_commands(app: typer.Typer, front: Any) -> None:
                 "heartbeat_timeout", heartbeat_timeout, HEARTBEAT_TIMEOUT_S, float
             ),
             startup_timeout_s=value("startup_timeout", startup_timeout, STARTUP_TIMEOUT_S, float),
-            out=value("out", out and str(out), None, Path),
+            out=results_folder,
             stats_period_s=value("stats_period", stats_period, 10.0, float),
             force=value("force", force, False, bool),
+            viz=viz_mode(value("viz", viz, None), results_folder is not None),
         )
         check_results_folder(
             node_settings.out,
@@ -599,6 +608,22 @@ def register_commands(app: typer.Typer, front: Any) -> None:
         watch(watcher, front.running, frames, idle_exit, every, json_out, force)
         stop_watching()
         front.shutdown("done")
+
+
+def viz_mode(mode: str | None, results_folder: bool) -> str | None:
+    """``--viz``: rrd (with a results folder to hold the recording) or live, with the Rerun
+    SDK installed; checked before the node starts.
+
+    Raises:
+        ConfigError: For another mode, rrd without --out, or no Rerun SDK.
+    """
+    if mode is None:
+        return None
+    from cloudvslam.viz import check_mode, require_rerun
+
+    check_mode(mode, results_folder)
+    require_rerun()
+    return mode
 
 
 def check_results_folder(out: Path | None, force: bool, *inputs: Path | str | None) -> None:

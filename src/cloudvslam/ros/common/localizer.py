@@ -280,6 +280,8 @@ class LocalizerNode:
         self.tagged_frames = 0  # images whose frame_id carried the player's frame info
         self.statuses: dict[str, int] = {}
         self.on_result: Callable[[LocalizationResult], None] | None = None
+        # Each localized frame with its result (the viewer's logger, ``--viz``).
+        self.on_frame: Callable[[LocalizationResult, Frame], None] | None = None
         self.results: list[LocalizationResult] = []
         self._dropped_since = 0
         self._lost_since = 0
@@ -620,6 +622,8 @@ class LocalizerNode:
         else:
             tf = self.links.publish_unlocalized(frame.timestamp_ns)
         self._finish(result, taken, prepared.delivery.arrival, pairing.outcome, tf)
+        if self.on_frame is not None:
+            self.on_frame(result, frame)
         return result
 
     def _with_depth(

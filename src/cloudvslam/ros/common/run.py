@@ -80,6 +80,7 @@ class NodeSettings:
     out: Path | None
     stats_period_s: float
     force: bool = False  # replace an existing results folder at out
+    viz: str | None = None  # rrd (recording.rrd in out) or live (the web viewer); None: none
 
 
 @dataclass
@@ -129,6 +130,7 @@ class LocalizerSession:
         self.results: list[LocalizationResult] = []  # of the sessions cleaned up
         self.description: dict = {}
         self.last_node: LocalizerNode | None = None  # for the results' statistics
+        self.viz: Any = None  # the viewer's session (viz.session.VizSession), with --viz
 
     def configure(self) -> None:
         """The map, the backend, the localizer and its publishers (not yet subscribed)."""
@@ -152,6 +154,28 @@ class LocalizerSession:
             lambda node_links: LocalizerNode(localizer, backend, options, node_links), options
         )
         self.last_node = self.node
+        self._watch(localizer, self.node)
+
+    def _watch(self, localizer: Any, node: LocalizerNode) -> None:
+        """``--viz``: the viewer's logger is told of every search round and every frame with
+        its image (started once: a managed node may be configured again)."""
+        mode = self.node_settings.viz
+        if mode is None:
+            return
+        if self.viz is None:
+            from cloudvslam.viz.session import start_node_viz
+
+            self.viz = start_node_viz(
+                mode,
+                self.node_settings.out,
+                self.node_settings.database,
+                self.settings.search.plane,
+            )
+            if self.viz.url is not None:
+                self.say(f"viewer at {self.viz.url}")
+        viewer = self.viz.logger
+        localizer.search.trace = viewer.search_recorder
+        node.on_frame = lambda result, frame: viewer.record(result, frame, node.dropped_total)
 
     def _backend(self, landmark_map: Any) -> SearchBackend:
         from cloudvslam.assembly import task_settings_of
@@ -234,6 +258,7 @@ class LocalizerSession:
 
         out, force = self.node_settings.out, self.node_settings.force
         if out is None or self.last_node is None:
+            self._close_viz(None)
             return
         with output_folder(out, force, RESULTS, (self.node_settings.database,)) as staging:
             write_ros_results(
@@ -247,6 +272,13 @@ class LocalizerSession:
                 self.node_settings.database,
             )
         self.say(f"results in {out}")
+        self._close_viz(out)
+
+    def _close_viz(self, results_folder: Path | None) -> None:
+        """The viewer's recording into the results folder (dropped without one)."""
+        viz, self.viz = self.viz, None
+        if viz is not None and (recording := viz.close(results_folder)) is not None:
+            self.say(f"recording in {recording}")
 
 
 def run_localizer(

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from collections import defaultdict
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from cloudvslam.viz.recording import EntityLayout
 
 Rows = dict[str, list[tuple[int | None, dict]]]
 
@@ -26,3 +30,10 @@ def read_rows(path: Path) -> Rows:
 
 def at_frame(rows: Rows, entity: str, frame: int) -> list[dict]:
     return [values for at, values in rows.get(entity, []) if at == frame]
+
+
+def frames_and_rounds(rows: Rows, layout: EntityLayout) -> list[tuple[int | None, float]]:
+    """(frame, search rounds) of every frame one robot's recording logged."""
+    return [
+        (at, values["Scalars:scalars"][0]) for at, values in rows[f"/{layout.metric('rounds')}"]
+    ]
