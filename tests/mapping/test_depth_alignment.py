@@ -7,8 +7,6 @@ import numpy as np
 
 from cloudvslam.geometry import pose_errors, pose_from_rt, rotation_from_quat_xyzw
 from cloudvslam.mapping.depth_alignment import (
-    _cloud,
-    _linearize,
     align_depth,
     alignment_residuals,
     subsample_depth,
@@ -120,17 +118,20 @@ def test_too_little_valid_depth_is_refused():
 
 def test_the_information_is_the_curvature_of_the_error_for_a_right_perturbation():
     """xi^T I xi against the point-to-plane error at T * Exp(+-xi), computed afresh."""
-    # Exact depth and no Huber weights: the residuals' floor and the pairs' cap set the scale.
-    settings = DepthAlignmentSettings(huber_scale=1e9)
+    # Exact depth: the residuals' floor and the pairs' cap set the scale. A voxel finer than
+    # the grid's spacing keeps every pixel: on the default 3 cm voxels a 1e-3 step (2 mm at
+    # the walls) re-pairs points across voxels and the measured curvature carries that
+    # sampling (up to 15 % about the optical axis), which is not the Hessian's to match.
+    settings = DepthAlignmentSettings(voxel_m=0.01)
     reference, query = pair(ROOM, noise_m=0.0)
     fit = align_depth(reference, query, motion(), settings)
     assert fit.information is not None and fit.reference_from_query is not None
-    reference_cloud, query_cloud = _cloud(reference, settings), _cloud(query, settings)
     scale = min(1.0, settings.effective_points / fit.correspondences) / settings.min_residual_m**2
 
     def error(pose: np.ndarray) -> float:
-        linear = _linearize(reference_cloud, reference.camera, query_cloud, pose, settings)
-        return float(np.sum(linear.residuals**2)) * scale
+        # The pairs are found afresh at each pose, as the alignment pairs them.
+        residuals = alignment_residuals(reference, query, pose, settings)
+        return float(np.sum(residuals**2)) * scale
 
     at_solution = error(fit.reference_from_query)
     for axis in range(6):  # rotations about x, y, z, then translations along them

@@ -1,36 +1,54 @@
-"""Point-to-plane ICP between two depth images: the edge a PnP fit starts, refined on depth.
+"""ICP between two depth images: the edge a PnP fit starts, refined on depth.
 
 PnP places a camera from the few hundred keypoints that carry a depth; their errors (the
 keypoint's pixel, the depth at that pixel) do not average out over a keyframe step. Depth ICP
-uses every valid pixel of both depth images: each query point is projected into the
-reference depth image (projective data association, as in R. Newcombe et al., "KinectFusion:
-Real-Time Dense Surface Mapping and Tracking", ISMAR 2011), and the distance to the tangent
-plane there is minimised (Y. Chen and G. Medioni, "Object modelling by registration of
-multiple range images", 1992) by Gauss-Newton on a small motion (K.-L. Low, "Linear
-least-squares optimization for point-to-plane ICP surface registration", UNC TR04-004, 2004),
-with Huber weights on a robust (MAD) scale.
+uses the whole surface both depth images see: the valid pixels of each become a point cloud,
+thinned on a voxel grid, and small_gicp (K. Koide, "small_gicp: Efficient and parallel
+algorithms for point cloud registration", JOSS 2024) aligns them, pairing every query point
+with its nearest reference point (a k-d tree). The pose is Generalized-ICP's (A. Segal et al.,
+"Generalized-ICP", RSS 2009: each point's local surface from its neighbours, on both sides),
+in two passes: pairs up to a coarse correspondence distance from the PnP start, then up to a
+fine one from there. Dropping the pairs farther apart is the robustness small_gicp offers;
+the fine pass keeps the flying pixels of depth edges and the parts one image sees and the
+other does not out of the final fit.
 
-The information of the fit is J^T W J / sigma^2 at the solution, capped to an effective number
-of correspondences (neighbouring pixels' errors are correlated; 10,000 pixels are not 10,000
-independent looks). A fit that moves the PnP pose too far, finds too few correspondences or
-leaves a direction unconstrained (a corridor's walls say nothing about motion along it) is
-refused, and the PnP pose stands.
+The information is point-to-plane's (Y. Chen and G. Medioni, "Object modelling by
+registration of multiple range images", 1992) at that pose, with the coarse distance:
+small_gicp's Hessian J^T J for a right perturbation ``T * Exp(xi)``, xi = (rotation,
+translation), as in gtsam, over the residuals' variance, in metres (GICP's own is in units of
+its normalised covariances), capped to an effective number of correspondences (neighbouring
+pixels' errors are correlated; 10,000 points are not 10,000 independent looks). A fit that
+moves the PnP pose too far, finds too few correspondences or leaves a direction
+unconstrained (a corridor's walls say nothing about motion along it) is refused, and the PnP
+pose stands.
+
+The schedule was chosen on 7-Scenes 0:500 (keyframe ATE after the pose graph, ``--poses
+slam``), which docs/mapping.md reports, so that figure is not held out: the projective numpy
+ICP this replaces 2.27 cm; small_gicp point-to-plane in one pass 4.84 cm, in three passes
+3.35 cm; GICP in one pass 3.21 cm, in two passes 2.02 cm. Checked on 500:1000 mapped alone
+(not used to choose): numpy 3.61 cm, GICP in one pass 5.80 cm, in two passes 3.76 cm
+(odometry before the pose graph 3.86, 5.44 and 2.96 cm). bench/bench_icp.py times them.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
+import small_gicp
 
-from cloudvslam.geometry import pose_from_rt, rotation_angle_deg, se3_adjoint
+from cloudvslam.geometry import rotation_angle_deg
 from cloudvslam.mapping.settings import DepthAlignmentSettings
 from cloudvslam.types import Camera
 
-# An update smaller than this ends the iterations (0.1 mm, 0.006 deg: far below depth noise).
-_CONVERGED_M = 1e-4
-_CONVERGED_RAD = 1e-4
+# An update smaller than this ends the iterations (0.5 mm, 0.03 deg: below depth noise; on the
+# synthetic corridor, where the walls leave the motion along it weak and the steps creep,
+# point-to-plane took 45 % less time than at 0.1 mm, for the same error against the truth).
+_CONVERGED_M = 5e-4
+_CONVERGED_RAD = 5e-4
+# Neighbours that fit a point's local surface (small_gicp's default; on the
+# default voxel grid they span about 15 cm of surface).
+_NEIGHBOURS = 20
 
 
 @dataclass(frozen=True)
@@ -77,89 +95,52 @@ class DepthFit:
     problem: str = ""
 
 
-@dataclass(frozen=True)
-class _Cloud:
-    points: np.ndarray  # (N, 3) camera coordinates of the valid pixels
-    normals: np.ndarray  # (N, 3) unit normals, facing the camera
-    grid_points: np.ndarray  # (H, W, 3), for lookups by pixel
-    grid_normals: np.ndarray  # (H, W, 3)
-    grid_valid: np.ndarray  # (H, W) bool
-
-
-def _cloud(depth: DepthMap, settings: DepthAlignmentSettings) -> _Cloud:
-    """Points and normals (from the neighbouring pixels) of a depth grid."""
+def camera_points(depth: DepthMap, settings: DepthAlignmentSettings) -> np.ndarray:
+    """(N, 3) camera coordinates (metres) of the grid's pixels with a depth in range."""
     camera = depth.camera
     z = depth.depth_m.astype(np.float64)
     rows, cols = np.mgrid[0 : z.shape[0], 0 : z.shape[1]]
-    points = np.stack(
-        [(cols - camera.cx) / camera.fx * z, (rows - camera.cy) / camera.fy * z, z], axis=-1
-    )
-    normals = np.full_like(points, np.nan)
-    valid = np.zeros(z.shape, dtype=bool)
-    if z.shape[0] >= 3 and z.shape[1] >= 3:
-        across = points[1:-1, 2:] - points[1:-1, :-2]
-        down = points[2:, 1:-1] - points[:-2, 1:-1]
-        normal = np.cross(across, down)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-            centre = z[1:-1, 1:-1]
-            # A depth edge between the neighbours gives no surface normal.
-            jump = np.maximum(np.abs(across[..., 2]), np.abs(down[..., 2]))
-            inner = (
-                np.isfinite(normal).all(axis=-1)
-                & (centre >= settings.min_depth_m)
-                & (centre <= settings.max_depth_m)
-                & (jump <= settings.max_depth_jump * centre)
-            )
-        # Normals face the camera (a point's normal and its ray point opposite ways).
-        facing = np.sum(normal * points[1:-1, 1:-1], axis=-1) > 0
-        normal[facing] *= -1
-        normals[1:-1, 1:-1] = normal
-        valid[1:-1, 1:-1] = inner
-    return _Cloud(points[valid], normals[valid], points, normals, valid)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(z) & (z >= settings.min_depth_m) & (z <= settings.max_depth_m)
+    z, rows, cols = z[valid], rows[valid], cols[valid]
+    return np.stack([(cols - camera.cx) / camera.fx * z, (rows - camera.cy) / camera.fy * z, z], 1)
 
 
 @dataclass(frozen=True)
-class _Linearized:
-    jacobian: np.ndarray  # (M, 6) d residual / d (omega, v), left perturbation in the reference
-    residuals: np.ndarray  # (M,) point-to-plane distances, metres
-    weights: np.ndarray  # (M,) Huber weights
+class _Surface:
+    """A cloud ready for GICP: thinned points with the normals and covariances of their
+    neighbourhoods, and their k-d tree (on the reference side, the one that pairs)."""
+
+    cloud: small_gicp.PointCloud
+    tree: small_gicp.KdTree
 
 
-def _linearize(
-    reference: _Cloud,
-    camera: Camera,
-    query: _Cloud,
-    reference_from_query: np.ndarray,
-    settings: DepthAlignmentSettings,
-) -> _Linearized:
-    """Pairs by projecting the query points into the reference grid, and their Jacobian."""
-    rotation, translation = reference_from_query[:3, :3], reference_from_query[:3, 3]
-    moved = query.points @ rotation.T + translation
-    turned = query.normals @ rotation.T
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cols = np.round(camera.fx * moved[:, 0] / moved[:, 2] + camera.cx)
-        rows = np.round(camera.fy * moved[:, 1] / moved[:, 2] + camera.cy)
-    height, width = reference.grid_valid.shape
-    inside = (moved[:, 2] > 0) & (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
-    index = np.flatnonzero(inside)
-    cols_i, rows_i = cols[index].astype(np.intp), rows[index].astype(np.intp)
-    keep = reference.grid_valid[rows_i, cols_i]
-    index, cols_i, rows_i = index[keep], cols_i[keep], rows_i[keep]
-    target = reference.grid_points[rows_i, cols_i]
-    target_normals = reference.grid_normals[rows_i, cols_i]
-    source = moved[index]
-    close = np.linalg.norm(source - target, axis=1) <= settings.max_distance_m
-    alike = np.sum(turned[index] * target_normals, axis=1) >= settings.min_normal_cosine
-    pair = close & alike
-    source, target, target_normals = source[pair], target[pair], target_normals[pair]
-    residuals = np.sum((source - target) * target_normals, axis=1)
-    # d r / d(omega, v) for source <- Exp(omega, v) source: n . (omega x p + v).
-    jacobian = np.concatenate([np.cross(source, target_normals), target_normals], axis=1)
-    scale = 1.4826 * float(np.median(np.abs(residuals))) if len(residuals) else 0.0
-    threshold = settings.huber_scale * max(scale, 1e-6)
-    weights = np.minimum(1.0, threshold / np.maximum(np.abs(residuals), 1e-12))
-    return _Linearized(jacobian, residuals, weights)
+def _surface(points: np.ndarray, settings: DepthAlignmentSettings) -> _Surface:
+    cloud = small_gicp.voxelgrid_sampling(points, settings.voxel_m)
+    tree = small_gicp.KdTree(cloud)
+    small_gicp.estimate_normals_covariances(cloud, tree, num_neighbors=_NEIGHBOURS)
+    return _Surface(cloud, tree)
+
+
+def _register(
+    reference: _Surface,
+    query: _Surface,
+    start: np.ndarray,
+    kind: str,
+    distance_m: float,
+    iterations: int,
+) -> small_gicp.RegistrationResult:
+    return small_gicp.align(
+        reference.cloud,
+        query.cloud,
+        reference.tree,
+        init_T_target_source=start,
+        registration_type=kind,
+        max_correspondence_distance=distance_m,
+        max_iterations=iterations,
+        rotation_epsilon=_CONVERGED_RAD,
+        translation_epsilon=_CONVERGED_M,
+    )
 
 
 def align_depth(
@@ -174,34 +155,28 @@ def align_depth(
         reference: The reference keyframe's depth.
         query: The query image's depth.
         reference_from_query: (4, 4) starting pose, the PnP fit.
-        settings: Association, iterations and acceptance.
+        settings: Sampling, pairing, iterations and acceptance.
 
     Returns:
         The refined pose and its information, or a refusal with its reason.
     """
-    reference_cloud = _cloud(reference, settings)
-    query_cloud = _cloud(query, settings)
-    if len(query_cloud.points) < settings.min_correspondences:
-        return DepthFit(None, None, 0, 0.0, f"{len(query_cloud.points)} valid query points")
-    pose = np.array(reference_from_query, dtype=np.float64)
-    for _ in range(settings.iterations):
-        linear = _linearize(reference_cloud, reference.camera, query_cloud, pose, settings)
-        if len(linear.residuals) < settings.min_correspondences:
-            return DepthFit(None, None, len(linear.residuals), 0.0, "too few correspondences")
-        weighted = linear.jacobian * linear.weights[:, None]
-        hessian = weighted.T @ linear.jacobian
-        gradient = weighted.T @ linear.residuals
-        # A little damping keeps an unconstrained direction still instead of wild.
-        damping = 1e-9 * float(np.trace(hessian)) * np.eye(6)
-        step = -np.linalg.solve(hessian + damping, gradient)
-        pose = pose_from_rt(cv2.Rodrigues(step[:3].reshape(3, 1))[0], step[3:]) @ pose
-        if np.linalg.norm(step[:3]) < _CONVERGED_RAD and np.linalg.norm(step[3:]) < _CONVERGED_M:
-            break
-    linear = _linearize(reference_cloud, reference.camera, query_cloud, pose, settings)
-    count = len(linear.residuals)
+    query_points = camera_points(query, settings)
+    if len(query_points) < settings.min_correspondences:
+        return DepthFit(None, None, 0, 0.0, f"{len(query_points)} valid query points")
+    target = _surface(camera_points(reference, settings), settings)
+    source = _surface(query_points, settings)
+    pose = np.asarray(reference_from_query, dtype=np.float64)
+    for distance_m in (settings.max_distance_m, settings.fine_distance_m):
+        fitted = _register(target, source, pose, "GICP", distance_m, settings.iterations)
+        pose = np.array(fitted.T_target_source, dtype=np.float64)
+    # One linearisation at the pose (its step is not taken): the point-to-plane Hessian there.
+    plane = _register(target, source, pose, "PLANE_ICP", settings.max_distance_m, 1)
+    count = int(plane.num_inliers)
     if count < settings.min_correspondences:
         return DepthFit(None, None, count, 0.0, "too few correspondences")
-    rms = float(np.sqrt(np.mean(linear.residuals**2)))
+    # small_gicp's error is half the sum of the squared point-to-plane distances.
+    variance = 2.0 * float(plane.error) / count
+    rms = float(np.sqrt(variance))
     correction = np.linalg.inv(reference_from_query) @ pose
     moved = float(np.linalg.norm(correction[:3, 3]))
     turned = rotation_angle_deg(correction[:3, :3])
@@ -209,8 +184,8 @@ def align_depth(
         return DepthFit(
             None, None, count, rms, f"moved the PnP pose {moved * 100:.1f} cm, {turned:.1f} deg"
         )
-    information = _right_information(linear, pose, settings)
-    weakest = _weakest_constraint(information, float(np.median(query_cloud.points[:, 2])))
+    information = _capped_information(np.asarray(plane.H), variance, count, settings)
+    weakest = _weakest_constraint(information, float(np.median(query_points[:, 2])))
     if weakest < settings.min_constraint:
         return DepthFit(
             None, None, count, rms, f"weakly constrained (weakest direction {weakest:.2g})"
@@ -225,15 +200,18 @@ def alignment_residuals(
     settings: DepthAlignmentSettings,
 ) -> np.ndarray:
     """The point-to-plane distances (metres) that a given pose leaves between two depth
-    images, with the alignment's own pairing: how well that pose explains both images."""
-    linear = _linearize(
-        _cloud(reference, settings),
-        reference.camera,
-        _cloud(query, settings),
-        np.asarray(reference_from_query, dtype=np.float64),
-        settings,
-    )
-    return linear.residuals
+    images, with the alignment's own sampling and pairing: how well that pose explains both
+    images."""
+    surface = _surface(camera_points(reference, settings), settings)
+    source = small_gicp.voxelgrid_sampling(camera_points(query, settings), settings.voxel_m)
+    pose = np.asarray(reference_from_query, dtype=np.float64)
+    moved = source.points()[:, :3] @ pose[:3, :3].T + pose[:3, 3]
+    found, squared_m2 = surface.tree.batch_nearest_neighbor_search(moved)
+    nearest = np.asarray(found, dtype=np.int64)
+    paired = (nearest >= 0) & (np.asarray(squared_m2) <= settings.max_distance_m**2)
+    targets = surface.cloud.points()[nearest[paired], :3]
+    normals = surface.cloud.normals()[nearest[paired], :3]
+    return np.sum((moved[paired] - targets) * normals, axis=1)
 
 
 def _weakest_constraint(information: np.ndarray, depth_m: float) -> float:
@@ -245,16 +223,11 @@ def _weakest_constraint(information: np.ndarray, depth_m: float) -> float:
     return float(max(eigenvalues[0], 0.0) / eigenvalues[-1]) if eigenvalues[-1] > 0 else 0.0
 
 
-def _right_information(
-    linear: _Linearized, pose: np.ndarray, settings: DepthAlignmentSettings
+def _capped_information(
+    hessian: np.ndarray, variance: float, count: int, settings: DepthAlignmentSettings
 ) -> np.ndarray:
-    """J^T W J / sigma^2, capped, moved from the left perturbation to gtsam's right one."""
-    weights = linear.weights
-    variance = float(np.sum(weights * linear.residuals**2) / max(np.sum(weights), 1e-12))
-    weighted = linear.jacobian * weights[:, None]
-    left = weighted.T @ linear.jacobian / max(variance, settings.min_residual_m**2)
-    left *= min(1.0, settings.effective_points / len(linear.residuals))
-    # Exp(xi_left) T = T Exp(xi_right) with xi_left = Ad_T xi_right.
-    adjoint = se3_adjoint(pose)
-    right = adjoint.T @ left @ adjoint
-    return 0.5 * (right + right.T)
+    """J^T J / sigma^2 (already for gtsam's right perturbation), capped to the effective
+    number of correspondences."""
+    information = hessian / max(variance, settings.min_residual_m**2)
+    information *= min(1.0, settings.effective_points / count)
+    return 0.5 * (information + information.T)

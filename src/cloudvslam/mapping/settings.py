@@ -100,34 +100,36 @@ class TrackingSettings(Settings):
 
 
 class DepthAlignmentSettings(Settings):
-    """Point-to-plane ICP refining every edge's PnP pose on the two keyframes' depth."""
+    """ICP (small_gicp) refining every edge's PnP pose on the two keyframes' depth."""
 
-    # Measured on 7-Scenes 0:500 (keyframe ATE after the pose graph, docs/mapping.md):
-    # PnP edges 3.46 cm; ICP at every 4th pixel 3.14 cm, at every 2nd 2.79 cm.
+    # Measured on 7-Scenes 0:500 (keyframe ATE after the pose graph, docs/mapping.md), with the
+    # numpy ICP small_gicp replaced: PnP edges 3.46 cm; ICP at every 4th pixel 3.14 cm, at
+    # every 2nd 2.79 cm.
     enabled: bool = Field(True, description="refine edges on depth at all")
     step: int = Field(2, ge=1, le=16, description="use every step-th pixel of the depth image")
-    iterations: int = Field(30, gt=0, le=1000, description="Gauss-Newton iterations (at most)")
+    iterations: int = Field(30, gt=0, le=1000, description="ICP iterations per pass (at most)")
     min_depth_m: float = Field(0.2, ge=0.0, le=100.0, description="nearer depth is not aligned")
     max_depth_m: float = Field(4.0, gt=0.0, le=1000.0, description="farther depth is not aligned")
-    max_depth_jump: float = Field(
+    voxel_m: float = Field(
+        0.03,
+        gt=0.0,
+        le=10.0,
+        description="both clouds keep one point per voxel of this size (the reference's "
+        "normals come from its neighbours there)",
+    )
+    max_distance_m: float = Field(
         0.05,
         gt=0.0,
         le=10.0,
-        description="a pixel whose neighbours' depths differ by more than this share of its "
-        "own lies on an edge and gets no normal",
+        description="farther point pairs are not pairs in the first pass and in the "
+        "information (the alignment's robustness)",
     )
-    max_distance_m: float = Field(
-        0.05, gt=0.0, le=10.0, description="farther point pairs are not pairs"
-    )
-    min_normal_cosine: float = Field(
-        0.8, ge=-1.0, le=1.0, description="paired points' normals agree at least this much"
-    )
-    huber_scale: float = Field(
-        2.0,
+    # On 7-Scenes 0:500: one pass at 5 cm 3.21 cm keyframe ATE, then 1.5 cm 2.02 cm.
+    fine_distance_m: float = Field(
+        0.015,
         gt=0.0,
-        le=1e12,
-        description="Huber threshold in robust standard deviations of the residual (a huge "
-        "value: plain least squares)",
+        le=10.0,
+        description="farther point pairs are not pairs in the second pass, from the first's pose",
     )
     min_correspondences: int = Field(
         1000, ge=6, le=10_000_000, description="fewer pairs: the PnP pose stands"
