@@ -126,4 +126,6 @@ def test_realtime_localize_against_a_silent_master_exits_1_with_one_line(tiny_sc
     assert len(errors) == 1, completed.stderr
     assert errors[0].startswith(f"error: the master at {address} did not welcome this robot")
     assert "backend.connect_timeout_s = 0.5 s" in errors[0]
+    # No progress bar before it: the display starts with the first frame.
+    assert completed.stderr.strip().splitlines() == errors, completed.stderr
     assert not out.exists()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -21,9 +22,12 @@ def say(console_: Console, label: str, style: str, text: str) -> None:
 
 @contextmanager
 def frame_progress(description: str, total: int | None = None):
+    """A progress display of frames, updated as ``update(done, total, result?)``. It starts at
+    the first update, so that a command that fails before its first frame (a backend or a
+    master that does not start) prints its error line alone."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    with Progress(
+    progress = Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
@@ -31,17 +35,26 @@ def frame_progress(description: str, total: int | None = None):
         TextColumn("{task.fields[status]}"),
         console=error_console,
         transient=False,
-    ) as progress:
-        task = progress.add_task(description, total=total, status="")
+    )
+    tasks: list[Any] = []  # the one task, once the first update came
+    started = threading.Lock()
 
-        def update(done: int, total: int, *extra: Any) -> None:
-            status = ""
-            if extra and hasattr(extra[0], "status"):
-                result = extra[0]
-                status = f"{result.status.value} {result.stage.value} {result.inliers} inliers"
-            progress.update(task, completed=done, total=total, status=status)
+    def update(done: int, total: int, *extra: Any) -> None:
+        with started:
+            if not tasks:
+                progress.start()
+                tasks.append(progress.add_task(description, total=total, status=""))
+        status = ""
+        if extra and hasattr(extra[0], "status"):
+            result = extra[0]
+            status = f"{result.status.value} {result.stage.value} {result.inliers} inliers"
+        progress.update(tasks[0], completed=done, total=total, status=status)
 
+    try:
         yield update
+    finally:
+        if tasks:
+            progress.stop()
 
 
 @contextmanager
