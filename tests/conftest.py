@@ -35,6 +35,18 @@ def small_room(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_room(tmp_path_factory) -> Path:
+    """A synthetic room at 160 x 120 and 2 Hz, one lap of 4 s: 8 frames, each a keyframe (a
+    map's pose graph in a second)."""
+    from cloudvslam.synth import SynthSettings, synthesize
+
+    settings = SynthSettings.at_size(160, 120, scene="room", fps=2.0, laps=1, lap_seconds=4.0)
+    folder = tmp_path_factory.mktemp("tiny_room") / "scene"
+    synthesize(folder, settings, workers=1)
+    return folder
+
+
+@pytest.fixture(scope="session")
 def small_room_db(small_room, tmp_path_factory) -> Path:
     """Database of the first lap of ``small_room`` at 2 Hz (with a vocabulary)."""
     from cloudvslam.building import build_database

@@ -42,14 +42,9 @@ def write_interrupting_gtsam(folder: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> Path:
+def scene(tiny_room) -> Path:
     """A few frames of a synthetic room with depth (enough for a slam map's pose graph)."""
-    from cloudvslam.synth import SynthSettings, synthesize
-
-    settings = SynthSettings.at_size(160, 120, scene="room", fps=2.0, laps=1, lap_seconds=4.0)
-    folder = tmp_path_factory.mktemp("gtsam-import") / "scene"
-    synthesize(folder, settings, workers=1)
-    return folder
+    return tiny_room
 
 
 def _ctrl_c_as_at_a_terminal() -> None:

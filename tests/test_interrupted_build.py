@@ -170,20 +170,17 @@ class Scene:
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> Scene:
-    """A room at 160 x 120 and 2 Hz (8 frames, each a keyframe) and a map of the first 4."""
+def scene(tiny_room, tmp_path_factory) -> Scene:
+    """The tiny room (8 frames, each a keyframe) and a map of its first 4."""
     from cloudvslam.building import build_database
     from cloudvslam.datasets import FrameSelection, open_dataset
-    from cloudvslam.synth import SynthSettings, synthesize
 
     root = tmp_path_factory.mktemp("interrupted-build")
-    settings = SynthSettings.at_size(160, 120, scene="room", fps=2.0, laps=1, lap_seconds=4.0)
-    synthesize(root / "scene", settings, workers=1)
     old = root / "old.db"
-    summary = build_database(open_dataset(root / "scene"), old, selection=FrameSelection(0, 4))
-    whole = build_database(open_dataset(root / "scene"), root / "whole.db")
+    summary = build_database(open_dataset(tiny_room), old, selection=FrameSelection(0, 4))
+    whole = build_database(open_dataset(tiny_room), root / "whole.db")
     assert 0 < summary.landmarks < whole.landmarks
-    return Scene(root / "scene", old, summary.landmarks, whole.landmarks)
+    return Scene(tiny_room, old, summary.landmarks, whole.landmarks)
 
 
 def landmark_ids(path: Path) -> list[int]:
