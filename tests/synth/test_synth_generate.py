@@ -4,6 +4,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -17,6 +18,7 @@ from cloudvslam.synth import (
     read_synth_settings,
     synthesize,
 )
+from cloudvslam.synth.generate import render_frame
 
 # Small and short: 160 x 120 (the 640 x 480 camera scaled by 1/4), 1 s laps at 12 Hz.
 SMALL = SynthSettings(
@@ -136,6 +138,7 @@ def test_depth_and_poses_agree_between_the_laps(tmp_path):
         ({"seed": -1}, "seed"),
         ({"pixels_per_metre": float("nan")}, "pixels_per_metre"),
         ({"width": 64.5}, "width"),
+        ({"color_format": "bmp"}, "color_format"),
     ],
 )
 def test_invalid_settings_raise_config_error_naming_the_setting(change, named):
@@ -153,6 +156,41 @@ def test_a_folder_of_other_files_is_refused_and_an_earlier_sequence_replaced(tmp
     assert summary.frames == 24 and len(list((tmp_path / "rgb").iterdir())) == 24
     with pytest.raises(ConfigError, match="workers"):
         synthesize(tmp_path, SMALL, workers=0)
+
+
+def grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).astype(float)
+
+
+def test_colour_is_written_as_jpeg_by_default_and_as_lossless_png_on_request(tmp_path):
+    """The same frames either way: the PNG holds the rendered pixels exactly; the JPEG
+    (quality 95, chroma at half resolution) differs from them, but its grey image (what ORB
+    sees) by about one level on average; an earlier sequence's files of the other format are
+    removed when it is replaced."""
+    lossless = replace(SMALL, color_format="png")
+    synthesize(tmp_path / "png", lossless)
+    synthesize(tmp_path / "jpg", SMALL)
+    assert {path.suffix for path in (tmp_path / "png" / "rgb").iterdir()} == {".png"}
+    assert {path.suffix for path in (tmp_path / "jpg" / "rgb").iterdir()} == {".jpg"}
+    scene = make_scene(lossless)
+    pose = make_trajectory(lossless, scene).world_from_cam[5]
+    rendered, _ = render_frame(scene, lossless.camera, pose)
+    exact = open_dataset(tmp_path / "png").load_frame(5).color_bgr
+    lossy = open_dataset(tmp_path / "jpg").load_frame(5).color_bgr
+    assert np.array_equal(exact, rendered)
+    grey_error = np.abs(grey(lossy) - grey(rendered))
+    assert 0 < grey_error.mean() < 1.5
+    synthesize(tmp_path / "png", SMALL)  # replaced: only the JPEGs remain
+    assert {path.suffix for path in (tmp_path / "png" / "rgb").iterdir()} == {".jpg"}
+    assert read_synth_settings(tmp_path / "png") == SMALL
+
+
+def test_settings_saved_before_the_colour_format_read_as_png(tmp_path):
+    synthesize(tmp_path, replace(SMALL, color_format="png"))
+    info = json.loads((tmp_path / "synth.json").read_text())
+    del info["settings"]["color_format"]
+    (tmp_path / "synth.json").write_text(json.dumps(info))
+    assert read_synth_settings(tmp_path) == replace(SMALL, color_format="png")
 
 
 def test_the_command_keeps_the_field_of_view_at_another_image_size(tmp_path):

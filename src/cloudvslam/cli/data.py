@@ -54,6 +54,10 @@ def synth(
         float | None, typer.Option(help="Duration of one lap (scene default if unset).")
     ] = None,
     size: Annotated[int, typer.Option(help="Scale of the building scene (segments).")] = 1,
+    color_format: Annotated[
+        str | None,
+        typer.Option(help="Colour files: jpg (JPEG at quality 95; the default) or png (lossless)."),
+    ] = None,
     force: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
 ) -> None:
     """Render a synthetic indoor RGB-D sequence with ground truth (TUM layout)."""
@@ -71,6 +75,7 @@ def synth(
         fps=fps,
         lap_seconds=lap_seconds,
         size=size,
+        **({} if color_format is None else {"color_format": color_format}),
     )
     with (
         output_folder(out, force, SYNTHETIC_SCENE) as staging,

@@ -37,7 +37,7 @@ from cloudvslam.datasets.intrinsics import (
     write_camera_file,
 )
 from cloudvslam.datasets.rig import RIG_FILE, read_rig_file
-from cloudvslam.errors import DatasetError, FrameError
+from cloudvslam.errors import ConfigError, DatasetError, FrameError
 from cloudvslam.geometry import pose_from_tum, tum_from_pose
 from cloudvslam.images import write_image
 from cloudvslam.registration import RigDepth
@@ -242,6 +242,10 @@ class TumDataset:
         truth = self._truth_of[index]
         return None if truth < 0 else self._truth_poses[truth].copy()
 
+    def color_file(self, index: int) -> Path:
+        """The file of frame ``index``'s colour image (the camera's size, as recorded)."""
+        return self.path / self._colors[index].relative_path
+
     def load_frame(self, index: int, *, with_depth: bool = True) -> Frame:
         entry = self._colors[index]
         depth = None
@@ -291,12 +295,35 @@ class TumDataset:
         return None
 
 
-def write_tum_sequence(folder: Path, frames: Iterable[Frame], *, source: str = "cloudvslam") -> int:
+JPEG_QUALITY = 95
+# Colour file formats ``write_tum_sequence`` writes, with their OpenCV encoder parameters.
+COLOR_FORMATS: dict[str, list[int]] = {
+    "png": [cv2.IMWRITE_PNG_COMPRESSION, 1],
+    "jpg": [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY],
+}
+
+
+def write_tum_sequence(
+    folder: Path,
+    frames: Iterable[Frame],
+    *,
+    source: str = "cloudvslam",
+    color_format: str = "png",
+) -> int:
     """Write frames in the TUM RGB-D layout, with ``camera.json``; return the frame count.
 
-    Colour goes to ``rgb/<timestamp>.png``, depth (if any) to ``depth/<timestamp>.png`` as
-    uint16 at 5000 units per metre (0 = invalid), poses to ``groundtruth.txt``.
+    Colour goes to ``rgb/<timestamp>.png`` (lossless, as TUM's) or, with ``color_format``
+    "jpg", to ``rgb/<timestamp>.jpg`` at quality ``JPEG_QUALITY`` (lossy, as 7-Scenes' colour;
+    a textured image's JPEG is smaller and several times faster to decode than its PNG);
+    depth (if any) to ``depth/<timestamp>.png`` as uint16 at 5000 units per metre (0 =
+    invalid), poses to ``groundtruth.txt``.
+
+    Raises:
+        ConfigError: If ``color_format`` is neither "png" nor "jpg".
     """
+    if color_format not in COLOR_FORMATS:
+        known = ", ".join(COLOR_FORMATS)
+        raise ConfigError(f"color_format={color_format!r} is unknown; known: {known}")
     folder = Path(folder)
     (folder / "rgb").mkdir(parents=True, exist_ok=True)
     rgb_lines = [f"# color images\n# file: '{source}'\n# timestamp filename"]
@@ -306,10 +333,9 @@ def write_tum_sequence(folder: Path, frames: Iterable[Frame], *, source: str = "
     for frame in frames:
         stamp = format_timestamp(frame.timestamp_ns)
         camera = frame.camera
-        write_image(
-            folder / "rgb" / f"{stamp}.png", frame.color_bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1]
-        )
-        rgb_lines.append(f"{stamp} rgb/{stamp}.png")
+        color_name = f"rgb/{stamp}.{color_format}"
+        write_image(folder / color_name, frame.color_bgr, COLOR_FORMATS[color_format])
+        rgb_lines.append(f"{stamp} {color_name}")
         if frame.depth_m is not None:
             (folder / "depth").mkdir(exist_ok=True)
             depth = np.nan_to_num(frame.depth_m, nan=0.0) * DEPTH_UNITS_PER_METRE

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from cloudvslam.datasets.intrinsics import CAMERA_FILE
-from cloudvslam.datasets.tum import write_tum_sequence
+from cloudvslam.datasets.tum import COLOR_FORMATS, write_tum_sequence
 from cloudvslam.errors import ConfigError, DatasetError
 from cloudvslam.synth.render import render
 from cloudvslam.synth.scene import SCENE_BUILDERS, Scene
@@ -67,6 +67,9 @@ class SynthSettings:
         size: Scale of the "building" scene: its number of corridor-row pairs.
         pixels_per_metre: Texture resolution on the surfaces.
         start_timestamp_ns: Timestamp of the first frame.
+        color_format: The colour images' files: "jpg" (JPEG at quality 95, as 7-Scenes'
+            colour: several times faster to decode than a PNG of these textures, which a
+            real-time replay feels) or "png" (lossless, as TUM's).
     """
 
     scene: str = "room"
@@ -83,11 +86,17 @@ class SynthSettings:
     size: int = 1
     pixels_per_metre: float = 200.0
     start_timestamp_ns: int = 0
+    color_format: str = "jpg"
 
     def __post_init__(self) -> None:
         if self.scene not in SCENE_BUILDERS:
             known = ", ".join(SCENE_BUILDERS)
             raise ConfigError(f"synth setting scene={self.scene!r} is unknown; known: {known}")
+        if self.color_format not in COLOR_FORMATS:
+            known = ", ".join(COLOR_FORMATS)
+            raise ConfigError(
+                f"synth setting color_format={self.color_format!r} is unknown; known: {known}"
+            )
         _require_int(self, "seed", minimum=0)
         _require_int(self, "start_timestamp_ns", minimum=0)
         for name in ("width", "height", "laps", "size"):
@@ -227,7 +236,7 @@ def synthesize(
     if workers == 1:
         camera = settings.camera
         images = (render_frame(scene, camera, pose) for pose in trajectory.world_from_cam)
-        _write(folder, trajectory, camera, images, progress)
+        _write(folder, trajectory, settings, images, progress)
     else:
         _write_in_workers(folder, settings, total, workers, progress)
     summary = SynthSummary(
@@ -282,6 +291,7 @@ def read_synth_settings(folder: Path) -> SynthSettings | None:
         return None
     read_synth_info(folder)
     saved = json.loads(path.read_text())["settings"]
+    saved.setdefault("color_format", "png")  # written before the setting: PNG colour
     names = {field.name for field in fields(SynthSettings)}
     return SynthSettings(**{name: value for name, value in saved.items() if name in names})
 
@@ -289,10 +299,11 @@ def read_synth_settings(folder: Path) -> SynthSettings | None:
 def _write(
     folder: Path,
     trajectory: Trajectory,
-    camera: Camera,
+    settings: SynthSettings,
     images: Iterable[tuple],
     progress: Callable[[int, int], None] | None,
 ) -> None:
+    camera, color_format = settings.camera, settings.color_format
     total = len(trajectory)
 
     def frames() -> Iterator[Frame]:
@@ -302,7 +313,7 @@ def _write(
             if progress is not None:
                 progress(index + 1, total)
 
-    write_tum_sequence(folder, frames(), source=SOURCE)
+    write_tum_sequence(folder, frames(), source=SOURCE, color_format=color_format)
 
 
 def _write_in_workers(
@@ -399,8 +410,9 @@ def _prepare_folder(folder: Path) -> None:
         )
     for kind in ("rgb", "depth"):
         if (folder / kind).is_dir():
-            for image in (folder / kind).glob("*.png"):
-                image.unlink()
+            for image in (folder / kind).iterdir():
+                if image.suffix in (".png", ".jpg"):
+                    image.unlink()
     for name in (*_LIST_FILES, CAMERA_FILE, INFO_FILE):
         (folder / name).unlink(missing_ok=True)
     shutil.rmtree(folder / PARTS_FOLDER, ignore_errors=True)
@@ -415,7 +427,10 @@ def _start_worker(settings: SynthSettings) -> None:
     cv2.setNumThreads(1)
     scene = make_scene(settings)
     _worker_state.update(
-        scene=scene, camera=settings.camera, trajectory=make_trajectory(settings, scene)
+        scene=scene,
+        camera=settings.camera,
+        trajectory=make_trajectory(settings, scene),
+        color_format=settings.color_format,
     )
 
 
@@ -429,7 +444,7 @@ def _write_chunk(chunk: tuple[str, int, int]) -> str:
             range(start, stop), trajectory.world_from_cam[start:stop], strict=True
         )
     )
-    write_tum_sequence(Path(part), frames, source=SOURCE)
+    write_tum_sequence(Path(part), frames, source=SOURCE, color_format=state["color_format"])
     return part
 
 
