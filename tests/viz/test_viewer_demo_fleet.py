@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from cloudvslam.cli import app
 from cloudvslam.errors import ConfigError
 from cloudvslam.results import read_frame_log
-from cloudvslam.viz.recording import MAP_LANDMARKS, EntityLayout
+from cloudvslam.viz.recording import DECODED_IMAGE_SCALE, MAP_LANDMARKS, EntityLayout
 
 # The fleet's robots: (name, frames, camera scale); the second sees through a smaller camera.
 ROBOTS = (("alpha", "120:200:16", 1.0), ("beta", "130:190:20", 0.5))
@@ -82,9 +82,12 @@ def test_fleet_viz_rrd_has_one_tree_per_robot(small_room, small_room_db, tmp_pat
         assert frames_and_rounds(rows, layout) == [(row.frame_index, row.rounds) for row in logged]
         images = rows[f"/{layout.image}"]
         assert [at for at, _ in images] == [row.frame_index for row in logged]
-        # Each robot's images are as its camera sees them (the small camera's are smaller).
+        # Each robot's images are as its camera sees them (the small camera's are smaller):
+        # the dataset's own files as they are, or, resized by the fleet (decoded), at the
+        # viewer's scale of decoded images.
+        shown = scale * (1.0 if scale == 1.0 else DECODED_IMAGE_SCALE)
         jpeg = np.asarray(images[0][1]["EncodedImage:blob"][0], dtype=np.uint8)
-        assert cv2.imdecode(jpeg, cv2.IMREAD_COLOR).shape[:2] == (240 * scale, 320 * scale)
+        assert cv2.imdecode(jpeg, cv2.IMREAD_COLOR).shape[:2] == (240 * shown, 320 * shown)
 
 
 def test_a_fleet_that_fails_leaves_no_recording(small_room, small_room_db, tmp_path):

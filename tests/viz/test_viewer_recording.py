@@ -204,6 +204,7 @@ def test_each_robot_of_a_fleet_has_its_own_tree(tmp_path):
         for index in range(frames):
             result = LocalizationResult(index, index * 10**8, Status.LOST, rounds=1)
             recorder.record(FrameView(result))
+        recorder.flush()  # the scalars it gathered (FrameColumns) are sent
     stream.disconnect()
     rows = read_rows(path)
     assert len(rows["/metrics/robots/alpha/rounds"]) == 3

@@ -147,6 +147,10 @@ class SevenScenesDataset:
             return None
         return read_depth(depth_file, DEPTH_UNITS_PER_METRE, INVALID_DEPTH)
 
+    def color_file(self, index: int) -> Path:
+        """The file of frame ``index``'s colour image (the camera's size, as recorded)."""
+        return Path(self._colors[index])
+
     def load_frame(self, index: int, *, with_depth: bool = True) -> Frame:
         depth = None
         if with_depth and self._depth_path(index).is_file():

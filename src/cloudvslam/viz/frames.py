@@ -12,20 +12,21 @@ import rerun as rr
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.datasets import Dataset, FrameSelection
 from cloudvslam.search.plane import GroundPlane
-from cloudvslam.types import Frame, LocalizationResult, Status
+from cloudvslam.types import Camera, Frame, LocalizationResult, Status
+from cloudvslam.viz.columns import FrameColumns
+from cloudvslam.viz.image_files import ImageFile, decode_image_file
 from cloudvslam.viz.recording import (
+    DECODED_IMAGE_SCALE,
     EntityLayout,
     ImageUndistortion,
-    clear_rounds,
+    clear_entities,
+    log_encoded_image,
     log_keypoints,
     log_map,
     log_path,
     log_pinhole,
-    log_pose,
-    log_position,
     log_query_image,
     log_rounds,
-    log_scalars,
     log_series_names,
     set_frame_time,
 )
@@ -50,7 +51,10 @@ class FrameView:
 
     Attributes:
         result: The frame's result (its pose in the map's convention: the colour camera's).
-        frame: The decoded frame, for its image (None: no image is shown).
+        frame: The decoded frame, for its image (None: no image is shown, unless
+            ``image_file`` is given).
+        image_file: The frame's colour file as stored, shown as it is where its camera has
+            no distortion (it is decoded otherwise); None: ``frame``'s image is shown.
         rounds: The frame's search rounds, in order (empty: none known).
         keypoints_uv: (N, 2) keypoints to draw when no round carries them (a re-extraction).
         dropped: Frames dropped so far in the run (None: counted from the ``dropped`` results
@@ -62,6 +66,7 @@ class FrameView:
     rounds: list[RoundTrace] = field(default_factory=list)
     keypoints_uv: np.ndarray | None = None
     dropped: int | None = None
+    image_file: ImageFile | None = None
 
 
 class FrameRecorder:
@@ -74,6 +79,11 @@ class FrameRecorder:
         landmark_map: The map (its keyframe positions place the whole-database parts);
             None when the map is elsewhere.
         truth_of: Ground-truth ``world_from_cam`` of the colour camera by timestamp (ns).
+        image_scale: The scale of the images it decodes (``DECODED_IMAGE_SCALE``); the
+            keypoints are drawn at the scale of the image shown.
+
+    Raises:
+        ConfigError: If ``image_scale`` is not in (0, 1].
     """
 
     def __init__(
@@ -83,7 +93,10 @@ class FrameRecorder:
         plane: GroundPlane,
         landmark_map: LandmarkMap | None = None,
         truth_of: dict[int, np.ndarray] | None = None,
+        image_scale: float = DECODED_IMAGE_SCALE,
     ) -> None:
+        ImageUndistortion.check_scale(image_scale)
+        self.image_scale = image_scale
         self.stream = stream
         self.layout = layout
         self.plane = plane
@@ -96,7 +109,8 @@ class FrameRecorder:
         self.estimates: list[np.ndarray] = []
         self.errors: list[float] = []
         self._undistortion: ImageUndistortion | None = None  # of the camera of the last image
-        self._rounds_shown = 0  # rounds of the frame before, cleared at the next frame
+        self._rounds_shown: set[str] = set()  # the frame before's, cleared where not redrawn
+        self.columns = FrameColumns(stream, layout, plane)
         log_series_names(stream, layout)
 
     @classmethod
@@ -120,28 +134,76 @@ class FrameRecorder:
         self.dropped += result.status is Status.DROPPED
         if view.dropped is not None:
             self.dropped = view.dropped
-        log_scalars(self.stream, self.layout, result, self.dropped)
-        if view.frame is not None:
-            self._log_image(view.frame)
-        if self._rounds_shown:
-            clear_rounds(self.stream, self.layout, self._rounds_shown)
-        log_rounds(self.stream, self.layout, view.rounds, self.landmark_uv)
-        self._rounds_shown = len(view.rounds)
+        self.columns.add_scalars(result, self.dropped)
+        self._log_image(view)
+        shown = log_rounds(self.stream, self.layout, view.rounds, self.landmark_uv)
+        clear_entities(self.stream, self._rounds_shown - shown)
+        self._rounds_shown = shown
         last = view.rounds[-1] if view.rounds else None
         if last is not None and last.keypoints_uv is not None:
-            log_keypoints(self.stream, self.layout, last.keypoints_uv, last.inlier_query_indices)
+            self._log_keypoints(last.keypoints_uv, last.inlier_query_indices)
         elif view.keypoints_uv is not None:
-            log_keypoints(self.stream, self.layout, view.keypoints_uv, None)
+            self._log_keypoints(view.keypoints_uv, None)
         else:  # none known for this frame: the frame before's would mislead
             self.stream.log(self.layout.keypoints, rr.Clear(recursive=False))
         if result.status is Status.OK and result.world_from_cam is not None:
             self._log_estimate(result)
+        self.columns.send_if_due()
 
-    def _log_image(self, frame: Frame) -> None:
-        if self._undistortion is None or self._undistortion.camera != frame.camera:
-            self._undistortion = ImageUndistortion(frame.camera)
-            log_pinhole(self.stream, self.layout.camera, frame.camera.pinhole(), CAMERA_FRUSTUM_M)
-        log_query_image(self.stream, self.layout, frame.color_bgr, self._undistortion)
+    def flush(self) -> None:
+        """Send the scalars and poses still gathered (``FrameColumns``)."""
+        self.columns.flush()
+
+    def _log_image(self, view: FrameView) -> None:
+        """The dataset's file as it is where no undistortion is needed, else the image
+        (the file's or the decoded frame's) undistorted at ``image_scale``."""
+        stored = view.image_file
+        if stored is not None:
+            self._log_image_file(stored)
+            return
+        frame = view.frame
+        if frame is None:
+            return
+        if frame.color_jpeg is not None and not frame.camera.has_distortion:
+            self._show_camera(frame.camera, 1.0)  # a camera's JPEG, logged as it came
+            log_encoded_image(self.stream, self.layout, frame.color_jpeg, "image/jpeg")
+            return
+        undistortion = self._show_camera(frame.camera, self.image_scale)
+        log_query_image(self.stream, self.layout, frame.color_bgr, undistortion)
+
+    def _log_image_file(self, stored: ImageFile) -> None:
+        if not stored.camera.has_distortion:
+            self._show_camera(stored.camera, 1.0)
+            log_encoded_image(self.stream, self.layout, stored.contents, stored.media_type)
+            return
+        decoded = decode_image_file(stored, self.image_scale)
+        if decoded is not None:
+            image, decoded_scale = decoded
+            undistortion = self._show_camera(stored.camera, self.image_scale, decoded_scale)
+            log_query_image(self.stream, self.layout, image, undistortion)
+
+    def _show_camera(
+        self, camera: Camera, scale: float, input_scale: float = 1.0
+    ) -> ImageUndistortion:
+        """The undistortion of ``camera``'s images (given at ``input_scale``) to ``scale``;
+        the robot camera's pinhole is logged again when the image's camera or scale changes."""
+        current = self._undistortion
+        if (
+            current is None
+            or current.camera != camera
+            or (current.scale, current.input_scale) != (scale, input_scale)
+        ):
+            current = self._undistortion = ImageUndistortion(camera, scale, input_scale)
+            log_pinhole(
+                self.stream, self.layout.camera, current.shown_camera.pinhole(), CAMERA_FRUSTUM_M
+            )
+        return current
+
+    def _log_keypoints(self, keypoints_uv: np.ndarray, inliers: np.ndarray | None) -> None:
+        """Keypoints (undistorted pixels of the frame's camera) on the image as shown."""
+        if self._undistortion is not None:
+            keypoints_uv = self._undistortion.keypoints(keypoints_uv)
+        log_keypoints(self.stream, self.layout, keypoints_uv, inliers)
 
     def _log_estimate(self, result: LocalizationResult) -> None:
         assert result.world_from_cam is not None  # only localized frames come here
@@ -151,13 +213,14 @@ class FrameRecorder:
             if truth is not None
             else float("nan")
         )
-        log_pose(self.stream, self.layout.camera, result.world_from_cam)
-        log_position(self.stream, self.layout, self.plane, result.world_from_cam, error)
+        self.columns.add_estimate(result, error)
         self.estimates.append(result.world_from_cam[:3, 3])
         self.errors.append(error)
 
     def finish(self) -> None:
-        """The whole estimated path (coloured by error) and ground-truth path, static."""
+        """What is still gathered (``flush``), then the whole estimated path (coloured by
+        error) and ground-truth path, static."""
+        self.flush()
         estimates = np.array(self.estimates).reshape(-1, 3)
         log_path(self.stream, self.layout, "estimate", estimates, np.array(self.errors))
         truth = np.array([pose[:3, 3] for _, pose in sorted(self.truth_of.items())])

@@ -3,8 +3,9 @@
 The localizer's threads only keep references: each round of the search (``SearchRecorder``,
 as the ``FrameSearch``'s trace) is held by its frame until the frame's result comes
 (``progress``, a ``FrameProgress``), which puts them on a queue together. A logger thread
-converts them, reads the frame's image from the dataset, and logs them, so the run pays a
-list append per round and one queue put per frame.
+converts them, reads the frame's image from the dataset (its file's bytes as they are, where
+no undistortion is needed; else decoded), and logs them, so the run pays a list append per
+round and one queue put per frame.
 
 Where the recording goes: an ``.rrd`` file (``open_file_stream``), or the web viewer served on
 this machine (``serve_live``).
@@ -27,6 +28,7 @@ from cloudvslam.datasets import Dataset
 from cloudvslam.errors import FrameError
 from cloudvslam.types import Frame, LocalizationResult, Status
 from cloudvslam.viz.frames import FrameRecorder, FrameView
+from cloudvslam.viz.image_files import ImageFile, read_image_file
 from cloudvslam.viz.recording import default_blueprint
 from cloudvslam.viz.trace import RawRound, SearchRecorder, describe_round
 
@@ -136,11 +138,22 @@ class LiveLogger:
         assert isinstance(item, tuple)  # only (result, dropped, rounds, frame) are queued
         result, dropped, raw_rounds, frame = item
         rounds = [describe_round(raw) for raw in raw_rounds]
+        image_file = None
         if self._queue.qsize() > IMAGE_BACKLOG or result.status is Status.DROPPED:
             frame = None
         elif frame is None:
-            frame = self._frame(result.frame_index)
-        self.recorder.record(FrameView(result, frame, rounds, dropped=dropped))
+            image_file = self._image_file(result.frame_index)
+            if image_file is None:
+                frame = self._frame(result.frame_index)
+        view = FrameView(result, frame, rounds, dropped=dropped, image_file=image_file)
+        self.recorder.record(view)
+
+    def _image_file(self, index: int) -> ImageFile | None:
+        """The frame's file as stored (None: the dataset has none): shown as it is where its
+        camera has no distortion, else decoded at the size it is shown."""
+        if self.dataset is None:
+            return None
+        return read_image_file(self.dataset, index)
 
     def _frame(self, index: int) -> Frame | None:
         if self.dataset is None:

@@ -25,6 +25,8 @@ frame, so a frame shows its own rounds only.
 
 from __future__ import annotations
 
+import functools
+import math
 import zlib
 from dataclasses import dataclass, field
 
@@ -34,8 +36,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from cloudvslam.database.landmark_map import LandmarkMap
+from cloudvslam.errors import ConfigError
 from cloudvslam.search.plane import GroundPlane
-from cloudvslam.types import TIMING_STAGES, Camera, LocalizationResult, Stage, Status
+from cloudvslam.types import TIMING_STAGES, Camera, Stage
 from cloudvslam.viz.trace import RoundTrace, cell_bounds
 
 FRAME_TIMELINE = "frame"
@@ -46,6 +49,10 @@ PLANE_LANDMARKS = "plane/map/landmarks"
 MAX_MAP_POINTS = 200_000  # more are thinned evenly: the viewer stays responsive
 ERROR_SCALE_M = 0.5  # errors from 0 (green) to this (red) and beyond
 JPEG_QUALITY = 85
+# Images the viewer must decode (to undistort them, or given as arrays) are shown at this
+# scale: a quarter of the pixels to remap and encode. A dataset's file that needs no
+# undistortion is logged as it is, at full size (``image_files``).
+DECODED_IMAGE_SCALE = 0.5
 LATENCY_SERIES = (*TIMING_STAGES, "end_to_end")  # the series of ``latency_ms``, in order
 
 _INLIER = (40, 200, 80)
@@ -147,6 +154,7 @@ def landmark_colours(landmark_ids: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(hsv.astype(np.uint8)[None], cv2.COLOR_HSV2RGB)[0]
 
 
+@functools.cache
 def worker_colour(worker: str) -> tuple[int, int, int]:
     """A stable colour per worker label (the same in every frame and run)."""
     if not worker:
@@ -162,6 +170,18 @@ def error_colours(errors_m: np.ndarray) -> np.ndarray:
     colours = np.stack([255 * share, 200 * (1 - share), np.full_like(share, 60)], axis=1)
     colours[~np.isfinite(share)] = _PLAIN
     return colours.astype(np.uint8)
+
+
+def packed_colours(colours_rgb: np.ndarray) -> np.ndarray:
+    """(N,) uint32 0xRRGGBBAA (opaque) of (N, 3) uint8 RGB: Rerun takes these as they are
+    (per-frame entities log them so, instead of having Rerun convert every colour)."""
+    rgb = np.asarray(colours_rgb, np.uint32).reshape(-1, 3)
+    return (rgb[:, 0] << 24) | (rgb[:, 1] << 16) | (rgb[:, 2] << 8) | np.uint32(255)
+
+
+_PACKED_PLAIN, _PACKED_INLIER, _PACKED_OUTLIER = packed_colours(
+    np.array([_PLAIN, _INLIER, _OUTLIER])
+)
 
 
 def set_frame_time(stream: rr.RecordingStream, frame_index: int, timestamp_ns: int) -> None:
@@ -238,27 +258,67 @@ def log_pinhole(
 
 
 class ImageUndistortion:
-    """Undistorts one camera's images (as ``cv2.undistort``) with maps computed once:
-    ``cv2.undistort`` computes them again at every call, most of its time."""
+    """Undistorts one camera's images (as ``cv2.undistort``) and scales them by ``scale``, in
+    one remap with maps computed once: ``cv2.undistort`` computes them again at every call,
+    most of its time. ``shown_camera`` is the camera of the images it gives.
 
-    def __init__(self, camera: Camera) -> None:
+    Args:
+        camera: The camera whose images it is given.
+        scale: The size of the images it gives, relative to ``camera``'s.
+        input_scale: The size of the images it is given, relative to ``camera``'s (a JPEG
+            decoded at a reduced size, ``image_files.decode_image_file``).
+
+    Raises:
+        ConfigError: If a scale is not in (0, 1].
+    """
+
+    def __init__(self, camera: Camera, scale: float = 1.0, input_scale: float = 1.0) -> None:
+        self.check_scale(scale)
+        self.check_scale(input_scale)
         self.camera = camera
+        self.scale = scale
+        self.input_scale = input_scale
+        self.shown_camera = camera if scale == 1.0 else camera.scaled(scale)
+        given = camera if input_scale == 1.0 else camera.scaled(input_scale)
+        self._resize = (given.width, given.height) != (
+            self.shown_camera.width,
+            self.shown_camera.height,
+        )
         self._maps = None
         if camera.has_distortion:
+            shown = self.shown_camera
             self._maps = cv2.initUndistortRectifyMap(
-                camera.matrix(),
-                camera.distortion,
+                given.matrix(),
+                given.distortion,
                 None,
-                camera.matrix(),
-                (camera.width, camera.height),
+                shown.matrix(),
+                (shown.width, shown.height),
                 cv2.CV_16SC2,
             )
 
+    @staticmethod
+    def check_scale(scale: float) -> None:
+        """Raises ConfigError unless ``scale`` is in (0, 1]."""
+        if not (math.isfinite(scale) and 0.0 < scale <= 1.0):
+            raise ConfigError(f"the viewer's image scale {scale!r} is not in (0, 1]")
+
     def apply(self, color_bgr: np.ndarray) -> np.ndarray:
-        """(H, W, 3) the undistorted image (the image itself without distortion)."""
-        if self._maps is None:
+        """(h, w, 3) the undistorted image at ``shown_camera``'s size, from one at
+        ``input_scale`` (the image itself where there is nothing to undistort or resize)."""
+        if self._maps is not None:
+            return cv2.remap(color_bgr, self._maps[0], self._maps[1], cv2.INTER_LINEAR)
+        if not self._resize:
             return color_bgr
-        return cv2.remap(color_bgr, self._maps[0], self._maps[1], cv2.INTER_LINEAR)
+        size = (self.shown_camera.width, self.shown_camera.height)
+        return cv2.resize(color_bgr, size, interpolation=cv2.INTER_AREA)
+
+    def keypoints(self, keypoints_uv: np.ndarray) -> np.ndarray:
+        """(N, 2) undistorted pixels of ``camera`` as pixels of ``shown_camera`` (pixel
+        centres kept, as ``Camera.scaled``)."""
+        if self.shown_camera is self.camera:
+            return keypoints_uv
+        factor = self.shown_camera.fx / self.camera.fx
+        return (np.asarray(keypoints_uv, np.float64) + 0.5) * factor - 0.5
 
 
 def log_query_image(
@@ -267,13 +327,19 @@ def log_query_image(
     color_bgr: np.ndarray,
     undistortion: ImageUndistortion,
 ) -> None:
-    """The query frame as JPEG, undistorted (so that the undistorted keypoints lie on it)."""
+    """The query frame as JPEG, undistorted (so that the undistorted keypoints lie on it), at
+    the size of ``undistortion.shown_camera``."""
     color_bgr = undistortion.apply(color_bgr)
     ok, encoded = cv2.imencode(".jpg", color_bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     if ok:
-        stream.log(
-            layout.image, rr.EncodedImage(contents=encoded.tobytes(), media_type="image/jpeg")
-        )
+        log_encoded_image(stream, layout, encoded.tobytes(), "image/jpeg")
+
+
+def log_encoded_image(
+    stream: rr.RecordingStream, layout: EntityLayout, contents: bytes, media_type: str
+) -> None:
+    """The query frame as encoded bytes (a JPEG or PNG file's), logged as they are."""
+    stream.log(layout.image, rr.EncodedImage(contents=contents, media_type=media_type))
 
 
 def log_keypoints(
@@ -284,18 +350,17 @@ def log_keypoints(
 ) -> None:
     """The query's keypoints: inliers of the best candidate green, the others red; all grey
     when the inliers are unknown (``inlier_indices`` None)."""
-    colours = np.tile(np.array(_PLAIN, np.uint8), (len(keypoints_uv), 1))
+    colours = np.full(len(keypoints_uv), _PACKED_PLAIN, np.uint32)
     if inlier_indices is not None:
-        colours[:] = _OUTLIER
-        colours[np.asarray(inlier_indices, dtype=np.int64)] = _INLIER
+        colours[:] = _PACKED_OUTLIER
+        colours[np.asarray(inlier_indices, dtype=np.int64)] = _PACKED_INLIER
     stream.log(layout.keypoints, rr.Points2D(keypoints_uv, colors=colours, radii=1.5))
 
 
-def clear_rounds(stream: rr.RecordingStream, layout: EntityLayout, shown: int) -> None:
-    """Clear the ``shown`` rounds of the frame before (squares and parts)."""
-    for number in range(shown):
-        for name in ("square", "parts"):
-            stream.log(f"{layout.round(number)}/{name}", rr.Clear(recursive=False))
+def clear_entities(stream: rr.RecordingStream, entities: set[str]) -> None:
+    """Clear ``entities`` (a frame's rounds that the next frame did not draw over)."""
+    for entity in sorted(entities):
+        stream.log(entity, rr.Clear(recursive=False))
 
 
 def log_rounds(
@@ -303,38 +368,47 @@ def log_rounds(
     layout: EntityLayout,
     rounds: list[RoundTrace],
     landmark_uv: dict[int, np.ndarray],
-) -> None:
+) -> set[str]:
     """A frame's rounds: each round's square and its parts, coloured by worker (grey: no
     answer), labelled with the part's result; the whole-database round's parts as the
-    bounds of their landmarks."""
+    bounds of their landmarks. Returns the entities logged."""
+    logged = set()
     for trace in rounds:
         colour = _STAGE_COLOURS.get(trace.stage, _PLAIN)
         if trace.center_uv is not None and trace.radius_m is not None:
+            logged.add(f"{layout.round(trace.number)}/square")
             stream.log(
                 f"{layout.round(trace.number)}/square",
                 rr.Boxes2D(
-                    centers=[trace.center_uv],
-                    half_sizes=[[trace.radius_m, trace.radius_m]],
-                    colors=[colour],
+                    centers=np.asarray(trace.center_uv, np.float64).reshape(1, 2),
+                    half_sizes=np.full((1, 2), trace.radius_m),
+                    colors=packed_colours(np.array([colour])),
                     labels=[f"round {trace.number}: {trace.stage.value}"],
                     show_labels=False,
                 ),
             )
-        bounds = [
-            _part_bounds(trace, part.part, part.landmark_ids, landmark_uv) for part in trace.parts
-        ]
+        corners = np.array(
+            [_part_bounds(trace, part.part, part.landmark_ids, landmark_uv) for part in trace.parts]
+        ).reshape(-1, 2, 2)
+        logged.add(f"{layout.round(trace.number)}/parts")
         stream.log(
             f"{layout.round(trace.number)}/parts",
             rr.Boxes2D(
-                mins=[low for low, _ in bounds],
-                sizes=[high - low for low, high in bounds],
-                colors=[
-                    worker_colour(part.worker if part.answered else "") for part in trace.parts
-                ],
+                mins=corners[:, 0],
+                sizes=corners[:, 1] - corners[:, 0],
+                colors=packed_colours(
+                    np.array(
+                        [
+                            worker_colour(part.worker if part.answered else "")
+                            for part in trace.parts
+                        ]
+                    )
+                ),
                 labels=[_part_label(trace, index) for index in range(len(trace.parts))],
                 show_labels=False,
             ),
         )
+    return logged
 
 
 def _part_bounds(
@@ -362,20 +436,6 @@ def _part_label(trace: RoundTrace, index: int) -> str:
     return f"{trace.stage.value} part {part.part}: {size} landmarks, {where}, {result}"
 
 
-def log_position(
-    stream: rr.RecordingStream,
-    layout: EntityLayout,
-    plane: GroundPlane,
-    world_from_cam: np.ndarray,
-    error_m: float,
-) -> None:
-    """This frame's estimate, in 3D and in the ground plane, coloured by its error."""
-    colour = error_colours(np.array([error_m]))
-    xyz = world_from_cam[:3, 3][None]
-    stream.log(layout.position_3d, rr.Points3D(xyz, colors=colour, radii=0.03))
-    stream.log(layout.position_2d, rr.Points2D(plane.project(xyz), colors=colour, radii=0.04))
-
-
 def log_path(
     stream: rr.RecordingStream,
     layout: EntityLayout,
@@ -401,16 +461,3 @@ def log_path(
 def log_series_names(stream: rr.RecordingStream, layout: EntityLayout) -> None:
     """The names of the latency plot's series (static, once per robot)."""
     stream.log(layout.metric("latency_ms"), rr.SeriesLines(names=LATENCY_SERIES), static=True)
-
-
-def log_scalars(
-    stream: rr.RecordingStream, layout: EntityLayout, result: LocalizationResult, dropped: int
-) -> None:
-    """Per-stage latency (ms; NaN where the frame has none, a gap in its series), inliers,
-    rounds, and the frames dropped so far."""
-    latency = [result.timings_ms.get(stage, float("nan")) for stage in LATENCY_SERIES]
-    stream.log(layout.metric("latency_ms"), rr.Scalars(latency))
-    if result.status is not Status.DROPPED:
-        stream.log(layout.metric("inliers"), rr.Scalars(float(result.inliers)))
-        stream.log(layout.metric("rounds"), rr.Scalars(float(result.rounds)))
-    stream.log(layout.metric("dropped"), rr.Scalars(float(dropped)))

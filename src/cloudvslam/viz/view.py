@@ -36,6 +36,7 @@ from cloudvslam.search.plane import GroundPlane
 from cloudvslam.search.planner import SearchPlanner
 from cloudvslam.types import Frame, LocalizationResult, SearchTask, Stage, Status
 from cloudvslam.viz.frames import FrameRecorder, FrameView, color_truth
+from cloudvslam.viz.image_files import ImageFile, read_image_file
 from cloudvslam.viz.recording import EntityLayout, log_map
 from cloudvslam.viz.trace import PartTrace, RoundTrace
 
@@ -103,7 +104,9 @@ def record_run(stream: rr.RecordingStream, run_dir: Path, robot: str = "robot") 
             else []
         )
         frame = _frame(inputs.dataset, result)
-        recorder.record(FrameView(result, frame, rounds, _keypoints(inputs.extractor, frame)))
+        view = FrameView(result, frame, rounds, _keypoints(inputs.extractor, frame))
+        view.image_file = _image_file(inputs.dataset, frame)
+        recorder.record(view)
         if result.status is Status.OK and result.world_from_cam is not None:
             prior = result.world_from_cam[:3, 3]
     recorder.finish()
@@ -190,6 +193,14 @@ def _frame(dataset: Dataset | None, result: LocalizationResult) -> Frame | None:
         return dataset.load_frame(result.frame_index, with_depth=False)
     except (FrameError, IndexError):
         return None
+
+
+def _image_file(dataset: Dataset | None, frame: Frame | None) -> ImageFile | None:
+    """The frame's file, to be shown as it is (as the live logger does), where its camera
+    has no distortion; elsewhere the frame decoded here is undistorted (not decoded again)."""
+    if dataset is None or frame is None or frame.camera.has_distortion:
+        return None
+    return read_image_file(dataset, frame.index)
 
 
 def _keypoints(extractor: FeatureExtractor | None, frame: Frame | None) -> np.ndarray | None:
