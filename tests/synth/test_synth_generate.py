@@ -1,5 +1,6 @@
 """synthesize: determinism, the written TUM sequence, ground-truth consistency, bad settings."""
 
+import hashlib
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -34,9 +35,12 @@ SMALL = SynthSettings(
 )
 
 
-def folder_bytes(folder: Path) -> dict[str, bytes]:
+def folder_bytes(folder: Path) -> dict[str, str]:
+    """Each file's SHA-256 by its path: equal digests are equal bytes, and a failed
+    comparison prints names and digests (pytest's diff of megabytes of image bytes takes
+    hours)."""
     return {
-        str(path.relative_to(folder)): path.read_bytes()
+        str(path.relative_to(folder)): hashlib.sha256(path.read_bytes()).hexdigest()
         for path in sorted(folder.rglob("*"))
         if path.is_file()
     }
