@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -37,3 +38,56 @@ def frames_and_rounds(rows: Rows, layout: EntityLayout) -> list[tuple[int | None
     return [
         (at, values["Scalars:scalars"][0]) for at, values in rows[f"/{layout.metric('rounds')}"]
     ]
+
+
+@dataclass
+class PartBox:
+    """One part of a round as its box was logged."""
+
+    part: int
+    center: list[float]
+    half_size: list[float]
+    worker: str  # "no answer" where none came
+    label: str
+
+
+@dataclass
+class RoundBoxes:
+    """One round of a frame as its boxes were logged (``EntityLayout.rounds``)."""
+
+    stage: str
+    square: tuple[list[float], list[float]] | None = None  # centre, half size; None: none
+    parts: list[PartBox] = field(default_factory=list)
+
+
+def rounds_at(rows: Rows, layout: EntityLayout, frame: int) -> dict[int, RoundBoxes]:
+    """The rounds one robot showed at ``frame``, by number, from their boxes' labels
+    (``round <k> <stage> square`` / ``round <k> <stage> part <p>: <n> landmarks, <worker>,
+    <result>``); none where the frame logged none or cleared them."""
+    found: dict[int, RoundBoxes] = {}
+    for values in at_frame(rows, f"/{layout.rounds}", frame):
+        if values.get("Boxes2D:half_sizes") is None:
+            continue  # a clear
+        for center, half_size, label in zip(
+            values["Boxes2D:centers"],
+            values["Boxes2D:half_sizes"],
+            values["Boxes2D:labels"],
+            strict=True,
+        ):
+            head, _, result = label.partition(": ")
+            word, number, stage, kind, *part = head.split(" ")
+            assert word == "round" and kind in ("square", "part"), label
+            shown = found.setdefault(int(number), RoundBoxes(stage))
+            if kind == "square":
+                shown.square = (center, half_size)
+            else:
+                worker = result.split(", ")[1]
+                shown.parts.append(PartBox(int(part[0]), center, half_size, worker, label))
+    return found
+
+
+def cleared(rows: Rows, entity: str, frame: int) -> bool:
+    """Whether ``entity`` was cleared at ``frame``."""
+    return any(
+        values.get("Clear:is_recursive") is not None for values in at_frame(rows, entity, frame)
+    )

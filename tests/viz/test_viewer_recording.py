@@ -10,13 +10,13 @@ import sys
 import cv2
 import numpy as np
 import pytest
-from testing.rrd_rows import at_frame, read_rows
+from testing.rrd_rows import at_frame, cleared, read_rows, rounds_at
 
 from cloudvslam.database import LandmarkMap
 from cloudvslam.errors import ConfigError
 from cloudvslam.results import read_frame_log
 from cloudvslam.search.plane import GroundPlane
-from cloudvslam.types import Camera, LocalizationResult, Status
+from cloudvslam.types import Camera, LocalizationResult, Stage, Status
 from cloudvslam.viz import require_rerun
 from cloudvslam.viz.frames import FrameRecorder, FrameView
 from cloudvslam.viz.live import LiveLogger, open_file_stream
@@ -30,6 +30,7 @@ from cloudvslam.viz.recording import (
     ImageUndistortion,
     log_query_image,
 )
+from cloudvslam.viz.trace import PartTrace, RoundTrace
 from cloudvslam.viz.view import record_run
 
 ROBOT = EntityLayout("robot")
@@ -39,26 +40,6 @@ GREEN = (40, 200, 80)
 def rgb(packed: int) -> tuple[int, int, int]:
     """Rerun's 0xRRGGBBAA colour as (r, g, b)."""
     return (packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255
-
-
-def rounds_by_frame(rows, frame: int) -> dict[int, dict]:
-    """The rounds shown at ``frame``: {round number: its parts row} (clears left out)."""
-    found = {}
-    for entity in rows:
-        prefix = f"/{ROBOT.search}/round_"
-        if entity.startswith(prefix) and entity.endswith("/parts"):
-            number = int(entity[len(prefix) :].split("/")[0])
-            for values in boxes(at_frame(rows, entity, frame)):
-                found[number] = values
-    return found
-
-
-def boxes(rows: list[dict]) -> list[dict]:
-    return [values for values in rows if values.get("Boxes2D:half_sizes") is not None]
-
-
-def cleared(rows: list[dict]) -> bool:
-    return any(values.get("Clear:is_recursive") is not None for values in rows)
 
 
 def test_every_frame_has_its_scalars_on_the_frame_timeline(live_run):
@@ -85,33 +66,54 @@ def test_the_rounds_and_their_parts_are_the_searchs(live_run):
     rows = read_rows(live_run.rrd)
     stages = {trace.stage for trace in live_run.rounds}
     assert {"full", "neighbourhood", "expanded"} <= stages  # the run shows every kind
-    shown_before = 0
     for result in live_run.results:
-        # The frame before's rounds are cleared, those this frame has not drawn over.
-        for number in range(result.rounds, shown_before):
-            assert cleared(at_frame(rows, f"/{ROBOT.round(number)}/parts", result.frame_index))
-        shown_before = result.rounds
         traced = [trace for trace in live_run.rounds if trace.frame_index == result.frame_index]
-        logged = rounds_by_frame(rows, result.frame_index)
+        logged = rounds_at(rows, ROBOT, result.frame_index)  # a frame's replace the last's
         assert sorted(logged) == list(range(result.rounds)) == list(range(len(traced)))
         for number, trace in enumerate(traced):
-            assert len(logged[number]["Boxes2D:half_sizes"]) == len(trace.parts)
-            square = boxes(at_frame(rows, f"/{ROBOT.round(number)}/square", result.frame_index))
+            shown = logged[number]
+            assert shown.stage == trace.stage
+            assert [part.part for part in shown.parts] == list(trace.parts)
             if trace.radius_m is None:  # the whole database: parts only
-                assert square == []
+                assert shown.square is None
             else:
-                assert square[0]["Boxes2D:half_sizes"] == [[pytest.approx(trace.radius_m)] * 2]
+                assert shown.square is not None
+                assert shown.square[1] == [pytest.approx(trace.radius_m)] * 2
+
+
+def test_a_frame_without_rounds_clears_the_frame_befores(tmp_path):
+    parts = (PartTrace(0, (1, 2), "w1@n", 12, 1, None), PartTrace(3, (4,), "", 0, None, "lost"))
+    centre = np.array([1.0, 2.0])
+    square = RoundTrace(0, 0, Stage.NEIGHBOURHOOD, centre, 0.5, 3, parts, 1, 12, None, None)
+    stream = open_file_stream(tmp_path / "rounds.rrd")
+    recorder = FrameRecorder(stream, ROBOT, _flat_plane())
+    for index, rounds in enumerate(([square], [], [], [square])):
+        recorder.record(FrameView(LocalizationResult(index, index, Status.LOST), rounds=rounds))
+    recorder.finish()
+    stream.disconnect()
+    rows = read_rows(tmp_path / "rounds.rrd")
+    shown = [rounds_at(rows, ROBOT, index) for index in range(4)]
+    assert [sorted(rounds) for rounds in shown] == [[0], [], [], [0]]
+    assert [cleared(rows, f"/{ROBOT.rounds}", index) for index in range(4)] == [
+        False, True, False, False
+    ]  # fmt: skip
+    [first] = shown[0].values()
+    # Parts 0 and 3 of a 3 x 3 cut of the 1 m square centred at (1, 2): cells 1/3 m wide.
+    assert first.square == ([1.0, 2.0], [0.5, 0.5])
+    assert [(part.part, part.worker) for part in first.parts] == [(0, "w1@n"), (3, "no answer")]
+    sixth = 1.0 / 6.0
+    assert first.parts[0].center == pytest.approx([0.5 + sixth, 1.5 + sixth])
+    assert first.parts[1].center == pytest.approx([0.5 + sixth, 1.5 + 3 * sixth])
+    assert first.parts[1].half_size == pytest.approx([sixth, sixth])
 
 
 def test_each_part_names_the_worker_the_frame_log_names(live_run):
     rows = read_rows(live_run.rrd)
     for result in live_run.results:
         answered = set()
-        for parts in rounds_by_frame(rows, result.frame_index).values():
-            for label in parts["Boxes2D:labels"]:
-                stage, _, part = label.split(":")[0].split(" ")
-                worker = label.split(", ")[1]
-                answered.add(f"{stage[0]}{part}:{worker}")
+        for shown in rounds_at(rows, ROBOT, result.frame_index).values():
+            for part in shown.parts:
+                answered.add(f"{shown.stage[0]}{part.part}:{part.worker}")
         assert answered == set(result.workers.split())
 
 
@@ -159,22 +161,28 @@ def test_a_results_folder_is_rebuilt_with_the_same_rounds(live_run, results_fold
     rebuilt, live = read_rows(path), read_rows(live_run.rrd)
     for result in live_run.results:
         frame = result.frame_index
-        replanned, searched = rounds_by_frame(rebuilt, frame), rounds_by_frame(live, frame)
+        replanned, searched = rounds_at(rebuilt, ROBOT, frame), rounds_at(live, ROBOT, frame)
         assert replanned.keys() == searched.keys()
-        for number, parts in replanned.items():
-            if not boxes(at_frame(live, f"/{ROBOT.round(number)}/square", frame)):
+        for number, shown in replanned.items():
+            if searched[number].square is None:
                 continue  # the whole database: the shortlist (not replayed) picked its parts
-            for name in ("Boxes2D:centers", "Boxes2D:half_sizes"):
-                assert np.allclose(parts[name], searched[number][name])
-            assert _workers(parts) == _workers(searched[number])
+            assert shown.square is not None
+            assert np.allclose(shown.square, searched[number].square)
+            for name in ("center", "half_size"):
+                assert np.allclose(_boxes(shown, name), _boxes(searched[number], name))
+            assert _workers(shown) == _workers(searched[number])
         [keypoints] = at_frame(rebuilt, f"/{ROBOT.keypoints}", frame)
         assert {rgb(colour) for colour in keypoints["Points2D:colors"]} == {(200, 200, 200)}
     assert "/notes" in rebuilt
 
 
-def _workers(parts: dict) -> list[str]:
-    """Each part's worker, from its label (the replanned labels know no inliers)."""
-    return [label.split(", ")[1] for label in parts["Boxes2D:labels"]]
+def _workers(shown) -> list[str]:
+    """Each part's worker (the replanned labels know no inliers)."""
+    return [part.worker for part in shown.parts]
+
+
+def _boxes(shown, name: str) -> list[list[float]]:
+    return [getattr(part, name) for part in shown.parts]
 
 
 def test_a_run_whose_dataset_and_map_moved_is_shown_from_its_log(results_folder, tmp_path):

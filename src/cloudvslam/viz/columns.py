@@ -27,7 +27,9 @@ from cloudvslam.viz.recording import (
     packed_colours,
 )
 
-COLUMNS_EVERY_S = 0.25  # the longest the per-frame scalars and poses wait before being sent
+# The longest the per-frame scalars and poses wait before being sent: a send (7 entities) costs
+# ~2.5 ms of the logger's CPU, ~0.25 ms a frame at 10 frames/s.
+COLUMNS_EVERY_S = 1.0
 POSITION_RADIUS_M = 0.03  # of this frame's estimate in 3D
 PLANE_POSITION_RADIUS_M = 0.04  # and in the ground plane
 

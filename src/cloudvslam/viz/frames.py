@@ -17,19 +17,21 @@ from cloudvslam.viz.columns import FrameColumns
 from cloudvslam.viz.image_files import ImageFile, decode_image_file
 from cloudvslam.viz.recording import (
     DECODED_IMAGE_SCALE,
+    DEFAULT_IMAGE_MODE,
     EntityLayout,
     ImageUndistortion,
-    clear_entities,
+    RawImage,
+    check_image_mode,
     log_encoded_image,
     log_keypoints,
     log_map,
     log_path,
     log_pinhole,
     log_query_image,
-    log_rounds,
     log_series_names,
     set_frame_time,
 )
+from cloudvslam.viz.rounds import log_rounds
 from cloudvslam.viz.trace import RoundTrace
 
 CAMERA_FRUSTUM_M = 0.2  # how far the robot camera's image plane is drawn from its centre
@@ -53,8 +55,9 @@ class FrameView:
         result: The frame's result (its pose in the map's convention: the colour camera's).
         frame: The decoded frame, for its image (None: no image is shown, unless
             ``image_file`` is given).
-        image_file: The frame's colour file as stored, shown as it is where its camera has
-            no distortion (it is decoded otherwise); None: ``frame``'s image is shown.
+        image_file: The frame's colour file as stored, shown as it is unless its camera has
+            distortion and the recorder shows images undistorted (``image_mode``); None:
+            ``frame``'s image is shown.
         rounds: The frame's search rounds, in order (empty: none known).
         keypoints_uv: (N, 2) keypoints to draw when no round carries them (a re-extraction).
         dropped: Frames dropped so far in the run (None: counted from the ``dropped`` results
@@ -81,9 +84,12 @@ class FrameRecorder:
         truth_of: Ground-truth ``world_from_cam`` of the colour camera by timestamp (ns).
         image_scale: The scale of the images it decodes (``DECODED_IMAGE_SCALE``); the
             keypoints are drawn at the scale of the image shown.
+        image_mode: How a camera with distortion's file (or JPEG) is shown
+            (``IMAGE_MODES``): ``raw``, as recorded, the keypoints re-distorted onto it;
+            ``undistorted``, decoded and undistorted at ``image_scale``.
 
     Raises:
-        ConfigError: If ``image_scale`` is not in (0, 1].
+        ConfigError: If ``image_scale`` is not in (0, 1], or ``image_mode`` is unknown.
     """
 
     def __init__(
@@ -94,9 +100,12 @@ class FrameRecorder:
         landmark_map: LandmarkMap | None = None,
         truth_of: dict[int, np.ndarray] | None = None,
         image_scale: float = DECODED_IMAGE_SCALE,
+        image_mode: str = DEFAULT_IMAGE_MODE,
     ) -> None:
         ImageUndistortion.check_scale(image_scale)
+        check_image_mode(image_mode)
         self.image_scale = image_scale
+        self.image_mode = image_mode
         self.stream = stream
         self.layout = layout
         self.plane = plane
@@ -108,8 +117,9 @@ class FrameRecorder:
         self.dropped = 0
         self.estimates: list[np.ndarray] = []
         self.errors: list[float] = []
-        self._undistortion: ImageUndistortion | None = None  # of the camera of the last image
-        self._rounds_shown: set[str] = set()  # the frame before's, cleared where not redrawn
+        # How the last image was shown (its camera, and the keypoints' place on it).
+        self._shown: ImageUndistortion | RawImage | None = None
+        self._rounds_shown = False  # whether the frame before showed rounds
         self.columns = FrameColumns(stream, layout, plane)
         log_series_names(stream, layout)
 
@@ -136,9 +146,9 @@ class FrameRecorder:
             self.dropped = view.dropped
         self.columns.add_scalars(result, self.dropped)
         self._log_image(view)
-        shown = log_rounds(self.stream, self.layout, view.rounds, self.landmark_uv)
-        clear_entities(self.stream, self._rounds_shown - shown)
-        self._rounds_shown = shown
+        self._rounds_shown = log_rounds(
+            self.stream, self.layout, view.rounds, self.landmark_uv, self._rounds_shown
+        )
         last = view.rounds[-1] if view.rounds else None
         if last is not None and last.keypoints_uv is not None:
             self._log_keypoints(last.keypoints_uv, last.inlier_query_indices)
@@ -154,9 +164,14 @@ class FrameRecorder:
         """Send the scalars and poses still gathered (``FrameColumns``)."""
         self.columns.flush()
 
+    def _shows_raw(self, camera: Camera) -> bool:
+        """Whether ``camera``'s encoded images are logged as they are."""
+        return self.image_mode == "raw" or not camera.has_distortion
+
     def _log_image(self, view: FrameView) -> None:
-        """The dataset's file as it is where no undistortion is needed, else the image
-        (the file's or the decoded frame's) undistorted at ``image_scale``."""
+        """The dataset's file (or a camera's JPEG) as it is, unless its camera has distortion
+        and images are shown undistorted; else the image (the file's or the decoded frame's)
+        undistorted at ``image_scale``."""
         stored = view.image_file
         if stored is not None:
             self._log_image_file(stored)
@@ -164,16 +179,16 @@ class FrameRecorder:
         frame = view.frame
         if frame is None:
             return
-        if frame.color_jpeg is not None and not frame.camera.has_distortion:
-            self._show_camera(frame.camera, 1.0)  # a camera's JPEG, logged as it came
+        if frame.color_jpeg is not None and self._shows_raw(frame.camera):
+            self._show_raw(frame.camera)  # a camera's JPEG, logged as it came
             log_encoded_image(self.stream, self.layout, frame.color_jpeg, "image/jpeg")
             return
         undistortion = self._show_camera(frame.camera, self.image_scale)
         log_query_image(self.stream, self.layout, frame.color_bgr, undistortion)
 
     def _log_image_file(self, stored: ImageFile) -> None:
-        if not stored.camera.has_distortion:
-            self._show_camera(stored.camera, 1.0)
+        if self._shows_raw(stored.camera):
+            self._show_raw(stored.camera)
             log_encoded_image(self.stream, self.layout, stored.contents, stored.media_type)
             return
         decoded = decode_image_file(stored, self.image_scale)
@@ -187,22 +202,33 @@ class FrameRecorder:
     ) -> ImageUndistortion:
         """The undistortion of ``camera``'s images (given at ``input_scale``) to ``scale``;
         the robot camera's pinhole is logged again when the image's camera or scale changes."""
-        current = self._undistortion
+        current = self._shown
         if (
-            current is None
+            not isinstance(current, ImageUndistortion)
             or current.camera != camera
             or (current.scale, current.input_scale) != (scale, input_scale)
         ):
-            current = self._undistortion = ImageUndistortion(camera, scale, input_scale)
-            log_pinhole(
-                self.stream, self.layout.camera, current.shown_camera.pinhole(), CAMERA_FRUSTUM_M
-            )
+            current = self._shown = ImageUndistortion(camera, scale, input_scale)
+            self._log_frustum(current.shown_camera)
         return current
+
+    def _show_raw(self, camera: Camera) -> None:
+        """``camera``'s images shown as recorded; its pinhole is logged again when the
+        image's camera changes (or images were shown otherwise before)."""
+        current = self._shown
+        if not isinstance(current, RawImage) or current.camera != camera:
+            self._shown = RawImage(camera)
+            self._log_frustum(camera)
+
+    def _log_frustum(self, camera: Camera) -> None:
+        """The robot camera's frustum for images of ``camera`` (its pinhole: a raw image is
+        not rectified, so in 3D it is off by the lens distortion)."""
+        log_pinhole(self.stream, self.layout.camera, camera.pinhole(), CAMERA_FRUSTUM_M)
 
     def _log_keypoints(self, keypoints_uv: np.ndarray, inliers: np.ndarray | None) -> None:
         """Keypoints (undistorted pixels of the frame's camera) on the image as shown."""
-        if self._undistortion is not None:
-            keypoints_uv = self._undistortion.keypoints(keypoints_uv)
+        if self._shown is not None:
+            keypoints_uv = self._shown.keypoints(keypoints_uv)
         log_keypoints(self.stream, self.layout, keypoints_uv, inliers)
 
     def _log_estimate(self, result: LocalizationResult) -> None:

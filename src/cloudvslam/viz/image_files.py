@@ -1,6 +1,6 @@
 """A frame's colour image as its dataset stores it: the file's own bytes, for the viewer to
-log as they are (no decoding, no encoding) where the image needs no undistortion, and to
-decode at the size it is shown where it does.
+log as they are (no decoding, no encoding: the image mode ``raw``, and any camera without
+distortion), or to decode at the size it is shown where it undistorts them.
 
 Only readers whose frames are image files, one file per frame at the camera's size, are
 known here (``color_file``); any other dataset (a bag, a downscaling wrapper) is decoded.

@@ -3,9 +3,9 @@
 The localizer's threads only keep references: each round of the search (``SearchRecorder``,
 as the ``FrameSearch``'s trace) is held by its frame until the frame's result comes
 (``progress``, a ``FrameProgress``), which puts them on a queue together. A logger thread
-converts them, reads the frame's image from the dataset (its file's bytes as they are, where
-no undistortion is needed; else decoded), and logs them, so the run pays a list append per
-round and one queue put per frame.
+converts them, reads the frame's image from the dataset (its file's bytes, logged as they are
+unless the recorder shows a camera with distortion undistorted; a frame that is no file is
+decoded), and logs them, so the run pays a list append per round and one queue put per frame.
 
 Where the recording goes: an ``.rrd`` file (``open_file_stream``), or the web viewer served on
 this machine (``serve_live``).
@@ -149,8 +149,8 @@ class LiveLogger:
         self.recorder.record(view)
 
     def _image_file(self, index: int) -> ImageFile | None:
-        """The frame's file as stored (None: the dataset has none): shown as it is where its
-        camera has no distortion, else decoded at the size it is shown."""
+        """The frame's file as stored (None: the dataset has none): shown as it is, or decoded
+        at the size it is shown (``FrameRecorder.image_mode``)."""
         if self.dataset is None:
             return None
         return read_image_file(self.dataset, index)

@@ -6,28 +6,25 @@ Three spaces, each with one subtree per robot (so a fleet's robots show and hide
 world/map/landmarks                      Points3D, static: the map's points, coloured by landmark
 world/map/keyframes/<id>                 Transform3D + Pinhole, static: the keyframes' frusta
 world/robots/<robot>/camera              Transform3D: the estimated pose (+ its Pinhole)
-world/robots/<robot>/camera/image        EncodedImage: the query frame (undistorted)
+world/robots/<robot>/camera/image        EncodedImage: the query frame (as recorded, or undistorted)
 world/robots/<robot>/camera/image/keypoints  Points2D: inliers green, outliers red (or grey)
 world/robots/<robot>/position            Points3D: this frame's estimate, coloured by error
 world/robots/<robot>/path/estimate|truth LineStrips3D, static: the whole paths
 plane/map/landmarks                      Points2D, static: keyframe positions in the ground plane
-plane/robots/<robot>/search/round_<k>/square  Boxes2D: round k's neighbourhood
-plane/robots/<robot>/search/round_<k>/parts   Boxes2D: its parts, coloured by worker
+plane/robots/<robot>/search/rounds      Boxes2D: the frame's rounds, squares and parts (``rounds``)
 plane/robots/<robot>/position            Points2D: this frame's estimate, coloured by error
 metrics/robots/<robot>/latency_ms       Scalars: one series per stage (``LATENCY_SERIES``)
 metrics/robots/<robot>/{inliers,rounds,dropped}  Scalars
 ```
 
 Every per-frame entity is logged on the ``frame`` timeline (the frame's index) and the
-``time`` timeline (its capture time). The rounds of the frame before are cleared at each
-frame, so a frame shows its own rounds only.
+``time`` timeline (its capture time). A frame's rounds replace the frame before's (a frame
+without rounds clears them), so a frame shows its own rounds only.
 """
 
 from __future__ import annotations
 
-import functools
 import math
-import zlib
 from dataclasses import dataclass, field
 
 import cv2
@@ -38,8 +35,7 @@ import rerun.blueprint as rrb
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import ConfigError
 from cloudvslam.search.plane import GroundPlane
-from cloudvslam.types import TIMING_STAGES, Camera, Stage
-from cloudvslam.viz.trace import RoundTrace, cell_bounds
+from cloudvslam.types import TIMING_STAGES, Camera
 
 FRAME_TIMELINE = "frame"
 TIME_TIMELINE = "time"
@@ -50,20 +46,19 @@ MAX_MAP_POINTS = 200_000  # more are thinned evenly: the viewer stays responsive
 ERROR_SCALE_M = 0.5  # errors from 0 (green) to this (red) and beyond
 JPEG_QUALITY = 85
 # Images the viewer must decode (to undistort them, or given as arrays) are shown at this
-# scale: a quarter of the pixels to remap and encode. A dataset's file that needs no
-# undistortion is logged as it is, at full size (``image_files``).
+# scale: a quarter of the pixels to remap and encode. A dataset's file shown as recorded is
+# logged as it is, at full size (``image_files``).
 DECODED_IMAGE_SCALE = 0.5
+# How a dataset's file from a camera with distortion is shown: "raw", its bytes as recorded
+# (nothing decoded, the keypoints re-distorted onto it), or "undistorted", decoded,
+# undistorted and encoded again at ``DECODED_IMAGE_SCALE`` (its pixels meet the frustum's).
+IMAGE_MODES = ("raw", "undistorted")
+DEFAULT_IMAGE_MODE = "raw"
 LATENCY_SERIES = (*TIMING_STAGES, "end_to_end")  # the series of ``latency_ms``, in order
 
 _INLIER = (40, 200, 80)
 _OUTLIER = (230, 60, 50)
 _PLAIN = (200, 200, 200)
-_NO_ANSWER = (120, 120, 120)
-_STAGE_COLOURS = {
-    Stage.NEIGHBOURHOOD: (255, 255, 255),
-    Stage.EXPANDED: (255, 190, 60),
-    Stage.FULL: (255, 90, 200),
-}
 
 
 @dataclass(frozen=True)
@@ -104,8 +99,9 @@ class EntityLayout:
     def search(self) -> str:
         return f"plane/robots/{self._part}/search"
 
-    def round(self, number: int) -> str:
-        return f"{self.search}/round_{number}"
+    @property
+    def rounds(self) -> str:
+        return f"{self.search}/rounds"
 
     def metric(self, name: str) -> str:
         return f"metrics/robots/{self._part}/{name}"
@@ -152,15 +148,6 @@ def landmark_colours(landmark_ids: np.ndarray) -> np.ndarray:
     hues = np.mod(np.asarray(landmark_ids, dtype=np.float64) * 0.618033988749895, 1.0)
     hsv = np.stack([hues * 179.0, np.full_like(hues, 200.0), np.full_like(hues, 230.0)], axis=1)
     return cv2.cvtColor(hsv.astype(np.uint8)[None], cv2.COLOR_HSV2RGB)[0]
-
-
-@functools.cache
-def worker_colour(worker: str) -> tuple[int, int, int]:
-    """A stable colour per worker label (the same in every frame and run)."""
-    if not worker:
-        return _NO_ANSWER
-    red, green, blue = landmark_colours(np.array([zlib.crc32(worker.encode()) % 997]))[0]
-    return int(red), int(green), int(blue)
 
 
 def error_colours(errors_m: np.ndarray) -> np.ndarray:
@@ -321,6 +308,41 @@ class ImageUndistortion:
         return (np.asarray(keypoints_uv, np.float64) + 0.5) * factor - 0.5
 
 
+def check_image_mode(mode: str) -> None:
+    """Raises ConfigError unless ``mode`` is one of ``IMAGE_MODES``."""
+    if mode not in IMAGE_MODES:
+        raise ConfigError(f"the viewer's image mode {mode!r} is none of {', '.join(IMAGE_MODES)}")
+
+
+class RawImage:
+    """One camera's images as it recorded them (not undistorted): undistorted keypoints are
+    drawn where its lens put them, by its own distortion model (OpenCV's k1, k2, p1, p2, k3,
+    as ``features.distort_points``, in numpy: ``cv2.projectPoints`` takes ~0.5 ms for the
+    2,000 keypoints of a 7-Scenes frame, this ~0.1).
+
+    Args:
+        camera: The camera whose images are shown; ``shown_camera`` is the same.
+    """
+
+    def __init__(self, camera: Camera) -> None:
+        self.camera = camera
+        self.shown_camera = camera
+
+    def keypoints(self, keypoints_uv: np.ndarray) -> np.ndarray:
+        """(N, 2) undistorted pixels of ``camera`` as pixels of its raw image."""
+        camera = self.camera
+        if not camera.has_distortion:
+            return keypoints_uv
+        uv = np.asarray(keypoints_uv, np.float64).reshape(-1, 2)
+        x = (uv[:, 0] - camera.cx) / camera.fx
+        y = (uv[:, 1] - camera.cy) / camera.fy
+        xy, r2 = x * y, x * x + y * y
+        radial = 1.0 + r2 * (camera.k1 + r2 * (camera.k2 + r2 * camera.k3))
+        x_raw = x * radial + 2.0 * camera.p1 * xy + camera.p2 * (r2 + 2.0 * x * x)
+        y_raw = y * radial + camera.p1 * (r2 + 2.0 * y * y) + 2.0 * camera.p2 * xy
+        return np.column_stack([camera.fx * x_raw + camera.cx, camera.fy * y_raw + camera.cy])
+
+
 def log_query_image(
     stream: rr.RecordingStream,
     layout: EntityLayout,
@@ -355,85 +377,6 @@ def log_keypoints(
         colours[:] = _PACKED_OUTLIER
         colours[np.asarray(inlier_indices, dtype=np.int64)] = _PACKED_INLIER
     stream.log(layout.keypoints, rr.Points2D(keypoints_uv, colors=colours, radii=1.5))
-
-
-def clear_entities(stream: rr.RecordingStream, entities: set[str]) -> None:
-    """Clear ``entities`` (a frame's rounds that the next frame did not draw over)."""
-    for entity in sorted(entities):
-        stream.log(entity, rr.Clear(recursive=False))
-
-
-def log_rounds(
-    stream: rr.RecordingStream,
-    layout: EntityLayout,
-    rounds: list[RoundTrace],
-    landmark_uv: dict[int, np.ndarray],
-) -> set[str]:
-    """A frame's rounds: each round's square and its parts, coloured by worker (grey: no
-    answer), labelled with the part's result; the whole-database round's parts as the
-    bounds of their landmarks. Returns the entities logged."""
-    logged = set()
-    for trace in rounds:
-        colour = _STAGE_COLOURS.get(trace.stage, _PLAIN)
-        if trace.center_uv is not None and trace.radius_m is not None:
-            logged.add(f"{layout.round(trace.number)}/square")
-            stream.log(
-                f"{layout.round(trace.number)}/square",
-                rr.Boxes2D(
-                    centers=np.asarray(trace.center_uv, np.float64).reshape(1, 2),
-                    half_sizes=np.full((1, 2), trace.radius_m),
-                    colors=packed_colours(np.array([colour])),
-                    labels=[f"round {trace.number}: {trace.stage.value}"],
-                    show_labels=False,
-                ),
-            )
-        corners = np.array(
-            [_part_bounds(trace, part.part, part.landmark_ids, landmark_uv) for part in trace.parts]
-        ).reshape(-1, 2, 2)
-        logged.add(f"{layout.round(trace.number)}/parts")
-        stream.log(
-            f"{layout.round(trace.number)}/parts",
-            rr.Boxes2D(
-                mins=corners[:, 0],
-                sizes=corners[:, 1] - corners[:, 0],
-                colors=packed_colours(
-                    np.array(
-                        [
-                            worker_colour(part.worker if part.answered else "")
-                            for part in trace.parts
-                        ]
-                    )
-                ),
-                labels=[_part_label(trace, index) for index in range(len(trace.parts))],
-                show_labels=False,
-            ),
-        )
-    return logged
-
-
-def _part_bounds(
-    trace: RoundTrace, part: int, landmark_ids: tuple[int, ...], landmark_uv: dict[int, np.ndarray]
-) -> np.ndarray:
-    """(2, 2) corners of a part: its cell of the square, or the bounds of its landmarks."""
-    if trace.center_uv is not None and trace.radius_m is not None:
-        return cell_bounds(trace.center_uv, trace.radius_m, trace.grid, part)
-    known = [landmark_uv[landmark_id] for landmark_id in landmark_ids if landmark_id in landmark_uv]
-    if not known:
-        return np.zeros((2, 2))
-    points = np.array(known)
-    return np.array([points.min(axis=0), points.max(axis=0)])
-
-
-def _part_label(trace: RoundTrace, index: int) -> str:
-    part = trace.parts[index]
-    where = part.worker or "no answer"
-    result = part.error or (
-        f"{part.best_inliers} inliers (landmark {part.best_landmark_id})"
-        if part.best_landmark_id is not None
-        else "no candidate"
-    )
-    size = len(part.landmark_ids)
-    return f"{trace.stage.value} part {part.part}: {size} landmarks, {where}, {result}"
 
 
 def log_path(

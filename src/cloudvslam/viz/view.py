@@ -105,7 +105,7 @@ def record_run(stream: rr.RecordingStream, run_dir: Path, robot: str = "robot") 
         )
         frame = _frame(inputs.dataset, result)
         view = FrameView(result, frame, rounds, _keypoints(inputs.extractor, frame))
-        view.image_file = _image_file(inputs.dataset, frame)
+        view.image_file = _image_file(inputs.dataset, frame, recorder.image_mode)
         recorder.record(view)
         if result.status is Status.OK and result.world_from_cam is not None:
             prior = result.world_from_cam[:3, 3]
@@ -195,10 +195,13 @@ def _frame(dataset: Dataset | None, result: LocalizationResult) -> Frame | None:
         return None
 
 
-def _image_file(dataset: Dataset | None, frame: Frame | None) -> ImageFile | None:
-    """The frame's file, to be shown as it is (as the live logger does), where its camera
-    has no distortion; elsewhere the frame decoded here is undistorted (not decoded again)."""
-    if dataset is None or frame is None or frame.camera.has_distortion:
+def _image_file(dataset: Dataset | None, frame: Frame | None, image_mode: str) -> ImageFile | None:
+    """The frame's file, to be shown as it is (as the live logger does), unless its camera
+    has distortion and images are shown undistorted (``image_mode``): then the frame decoded
+    here is undistorted (not decoded again)."""
+    if dataset is None or frame is None:
+        return None
+    if frame.camera.has_distortion and image_mode != "raw":
         return None
     return read_image_file(dataset, frame.index)
 
