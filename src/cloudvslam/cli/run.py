@@ -284,6 +284,10 @@ def _percentile_text(values: dict[str, float | None]) -> str:
     return " / ".join(value_text(values.get(key), "{:.1f}") for key in ("p50", "p95", "max"))
 
 
+# The demo's backend "auto" picks worker processes from this many cores on (see --backend).
+PROCESS_MIN_CORES = 3
+
+
 def demo(
     dataset: Annotated[
         Path | None, typer.Option(help="Use this real dataset instead of a synthetic scene.")
@@ -307,7 +311,15 @@ def demo(
             "more processes than cores only queue for the CPU and drop frames)."
         ),
     ] = None,
-    backend: Annotated[str, typer.Option(help="Backend for the search tasks.")] = "process",
+    backend: Annotated[
+        str,
+        typer.Option(
+            help="Backend for the search tasks; auto: process (worker processes) where the "
+            f"machine has {PROCESS_MIN_CORES} cores or more, else inline (on 2 cores inline "
+            "already uses both: the next frame's features are extracted while this one is "
+            "searched, and worker processes would only add their hand-over)."
+        ),
+    ] = "auto",
     realtime: Annotated[
         bool, typer.Option("--realtime/--no-realtime", help="Real-time playback of the queries.")
     ] = True,
@@ -322,8 +334,8 @@ def demo(
     viz: VizOption = None,
 ) -> None:
     """Synthesize a scene (or take --dataset), build the database from the first pass at 2 Hz,
-    localize the second pass (9 parts a frame, one worker per core) in real-time playback, print
-    the evaluation."""
+    localize the second pass in real-time playback (9 parts a frame, on worker processes where
+    the machine has cores to spare), print the evaluation."""
     from cloudvslam.building import build_database
     from cloudvslam.datasets import FrameSelection, open_dataset
     from cloudvslam.outputs import DEMO, check_output, fresh_folder
@@ -332,11 +344,14 @@ def demo(
     if not 0.0 < split < 1.0:
         raise ConfigError(f"--split must be between 0 and 1, got {split}")
     require_viewer(viz)
+    cores = len(os.sched_getaffinity(0))
+    if backend == "auto":
+        backend = "process" if cores >= PROCESS_MIN_CORES else "inline"
     settings = localization_config(
         None,
         {
             "backend.name": backend,
-            "backend.workers": workers if workers is not None else len(os.sched_getaffinity(0)),
+            "backend.workers": workers if workers is not None else cores,
             "playback.realtime": realtime,
             "pose.mode": pose,
         },
