@@ -82,3 +82,18 @@ def seven_scenes_db(seven_scenes, tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("seven_scenes_db") / "map.db"
     build_database(open_dataset(seven_scenes), path, selection=FrameSelection(0, 500))
     return path
+
+
+@pytest.fixture(scope="session")
+def seven_scenes_inline_run(seven_scenes, seven_scenes_db, tmp_path_factory):
+    """The 7-Scenes split localized offline with the default settings (inline, the prior on):
+    queries 500:1000 against ``seven_scenes_db``; its results folder is ``run.out``. Shared by
+    the acceptance test and the backends' whole-split comparisons (one run of ~20 s)."""
+    from cloudvslam.config import LocalizationConfig
+    from cloudvslam.datasets import FrameSelection
+    from cloudvslam.pipeline import localize_dataset
+
+    out = tmp_path_factory.mktemp("seven_scenes_inline") / "run"
+    return localize_dataset(
+        seven_scenes, seven_scenes_db, out, LocalizationConfig(), FrameSelection(500, 1000)
+    )

@@ -35,9 +35,8 @@ def test_the_database_holds_every_15th_frame(seven_scenes_db):
 
 
 @pytest.mark.slow
-def test_the_default_pose_meets_the_targets(seven_scenes, seven_scenes_db, tmp_path):
-    run = localize(seven_scenes, seven_scenes_db, tmp_path)
-    evaluation = run.evaluation
+def test_the_default_pose_meets_the_targets(seven_scenes, seven_scenes_inline_run):
+    evaluation = seven_scenes_inline_run.evaluation
     assert evaluation.queries == 500
     assert evaluation.pose_sources == {"rgbd": evaluation.localized}
     assert evaluation.success_of_queries["10cm_10deg"] >= 0.92
@@ -48,7 +47,7 @@ def test_the_default_pose_meets_the_targets(seven_scenes, seven_scenes_db, tmp_p
     assert evaluation.rpe_per_frame.translation_m.median <= 0.005
     # The trajectory file is in the ground truth's convention (the depth camera's): scored
     # from the file against the published poses, it gives the same errors.
-    stamps, poses = read_trajectory(tmp_path / "run" / "trajectory.txt")
+    stamps, poses = read_trajectory(seven_scenes_inline_run.out / "trajectory.txt")
     dataset = open_dataset(seven_scenes)
     published = np.array([dataset.ground_truth(round(stamp * 30 / 1e9)) for stamp in stamps])
     errors = np.linalg.norm(poses[:, :3, 3] - published[:, :3, 3], axis=1)
@@ -108,3 +107,7 @@ def test_process_backend_gives_the_inline_results(seven_scenes, seven_scenes_db,
         )
         if a.world_from_cam is not None:
             assert abs(a.world_from_cam - b.world_from_cam).max() < 1e-9
+    # Offline, the results file is the same byte for byte (the Ray test checks the whole
+    # split on a cluster).
+    trajectory = (tmp_path / "inline" / "run" / "trajectory.txt").read_bytes()
+    assert (tmp_path / "process" / "run" / "trajectory.txt").read_bytes() == trajectory

@@ -175,24 +175,20 @@ def collections_count(values) -> list[int]:
 
 @pytest.mark.slow
 def test_the_whole_split_equals_inline_through_localize_dataset(
-    ray_cluster, seven_scenes, seven_scenes_db, tmp_path
+    ray_cluster, seven_scenes, seven_scenes_db, seven_scenes_inline_run, tmp_path
 ):
-    def localize(backend: dict):
-        config = make_settings(LocalizationConfig, {"backend": backend})
-        return localize_dataset(
-            seven_scenes, seven_scenes_db, tmp_path / backend["name"], config, QUERIES
-        )
-
-    # Offline runs have no deadline and warm every worker first: every backend gives the very
-    # same trajectory file, byte for byte.
-    inline = localize({"name": "inline"})
-    process = localize({"name": "process", "workers": 2})
-    clustered = localize({"name": "ray", "workers": 9, "address": ray_cluster.address})
+    # Offline runs have no deadline and warm every worker first: the cluster gives the very
+    # same trajectory file as inline, byte for byte (the process backend's is checked so in
+    # test_seven_scenes_acceptance.py).
+    inline = seven_scenes_inline_run
+    config = make_settings(
+        LocalizationConfig,
+        {"backend": {"name": "ray", "workers": 9, "address": ray_cluster.address}},
+    )
+    clustered = localize_dataset(seven_scenes, seven_scenes_db, tmp_path / "ray", config, QUERIES)
     assert len(clustered.record.results) == 500
     assert_same_results(inline.record.results, clustered.record.results)
-    assert_same_results(inline.record.results, process.record.results)
-    trajectory = (tmp_path / "inline" / "trajectory.txt").read_bytes()
-    assert (tmp_path / "process" / "trajectory.txt").read_bytes() == trajectory
+    trajectory = (inline.out / "trajectory.txt").read_bytes()
     assert (tmp_path / "ray" / "trajectory.txt").read_bytes() == trajectory
     assert clustered.evaluation.success_of_queries == inline.evaluation.success_of_queries
     saved = json.loads((tmp_path / "ray" / "config.json").read_text())
