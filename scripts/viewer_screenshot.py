@@ -1,12 +1,14 @@
 #!/usr/bin/env python3
-"""The screenshot of docs/viewer.md: a small synthetic run, watched live in the web viewer,
-photographed by headless Chromium (Debian's ``chromium``).
+"""The screenshot of docs/viewer.md: a run watched live in the web viewer, photographed by
+headless Chromium (Debian's ``chromium``).
 
-    python scripts/viewer_screenshot.py [--out docs/viewer.png] [--work DIR]
+    python scripts/viewer_screenshot.py --dataset ../shared/datasets/7scenes_redkitchen \
+        --map-frames 0:500 --query-frames 500:560:2 --work /tmp/shot --out docs/viewer.png
+    python scripts/viewer_screenshot.py --out room.png   # a small synthetic room instead
 
-Synthesizes a small room (two laps, 320 x 240), maps its first lap, localizes frames of the
-second with ``--viz live``'s session, and photographs the served viewer once the frames are
-logged. Prints the PNG's path and size.
+Maps the dataset's ``--map-frames`` (kept in ``--work``; without ``--dataset``, a small
+synthesized room's first lap), localizes ``--query-frames`` with ``--viz live``'s session,
+and photographs the served viewer once the frames are logged. Prints the PNG's path and size.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ WINDOW = (1400, 860)
 
 
 def make_inputs(work: Path) -> tuple[Path, Path]:
+    """The synthetic room and its map of the first lap, in ``work``."""
     scene, database = work / "scene", work / "map.db"
     if not scene.exists():
         synthesize(scene, ROOM, workers=1)
@@ -60,10 +63,19 @@ def make_inputs(work: Path) -> tuple[Path, Path]:
     return scene, database
 
 
-def localize_live(scene: Path, database: Path, frames: FrameSelection):
+def make_map(dataset: Path, frames: FrameSelection, work: Path) -> Path:
+    """The map of ``dataset``'s ``frames`` (default settings), in ``work``."""
+    database = work / "map.db"
+    if not database.exists():
+        build_database(open_dataset(dataset), database, selection=frames)
+    return database
+
+
+def localize_live(
+    scene: Path, database: Path, frames: FrameSelection, config: LocalizationConfig, work: Path
+):
     """The frames localized with the live viewer on; the session (still serving)."""
-    config = LocalizationConfig.model_validate({"search": {"radius_m": 0.3}})
-    session = start_viz("live", scene.parent / "run", scene, database, frames, config.search.plane)
+    session = start_viz("live", work / "run", scene, database, frames, config.search.plane)
     loaded = load_map(database)
     with started_backend(config, database, loaded) as backend:
         localizer = make_localizer(loaded, config, backend)
@@ -200,13 +212,25 @@ class DevTools:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("docs/viewer.png"))
-    parser.add_argument("--work", type=Path, default=None, help="keep the synthetic data here")
+    parser.add_argument("--work", type=Path, default=None, help="keep the map (and scene) here")
     parser.add_argument("--wait-s", type=float, default=60.0, help="page time before the shot")
+    parser.add_argument("--dataset", type=Path, default=None, help="a dataset (default: a room)")
+    parser.add_argument("--map-frames", type=FrameSelection.parse, default=None)
+    parser.add_argument("--query-frames", type=FrameSelection.parse, default=None)
     arguments = parser.parse_args()
     work = arguments.work or Path(tempfile.mkdtemp(prefix="viewer_screenshot_"))
     work.mkdir(parents=True, exist_ok=True)
-    scene, database = make_inputs(work)
-    session = localize_live(scene, database, FrameSelection(LAP, LAP + 60, 2))
+    if arguments.dataset is None:
+        scene, database = make_inputs(work)
+        queries = arguments.query_frames or FrameSelection(LAP, LAP + 60, 2)
+        config = LocalizationConfig.model_validate({"search": {"radius_m": 0.3}})
+    else:
+        if arguments.map_frames is None or arguments.query_frames is None:
+            parser.error("--dataset needs --map-frames and --query-frames")
+        scene = arguments.dataset
+        database = make_map(scene, arguments.map_frames, work)
+        queries, config = arguments.query_frames, LocalizationConfig()
+    session = localize_live(scene, database, queries, config, work)
     assert session.url is not None  # live mode serves
     time.sleep(1.0)
     photograph(session.url, arguments.out.resolve(), arguments.wait_s)
