@@ -14,7 +14,6 @@ from testing.rrd_rows import read_rows
 
 from cloudvslam.datasets import open_dataset
 from cloudvslam.errors import ConfigError
-from cloudvslam.features import distort_points
 from cloudvslam.search.plane import GroundPlane
 from cloudvslam.types import Camera, LocalizationResult, Status
 from cloudvslam.viz.frames import FrameRecorder, FrameView
@@ -103,8 +102,12 @@ def test_a_distorted_datasets_files_are_logged_raw_with_the_keypoints_distorted(
         (keypoints_uv[:, 1] - camera.cy) / camera.fy,
     )
     expected = np.stack(_brown_conrady(camera, x, y), axis=1)
-    # The formula is OpenCV's model (cv2.projectPoints, in features.distort_points).
-    assert np.abs(distort_points(keypoints_uv, camera) - expected).max() < 1e-6
+    # The formula is OpenCV's model.
+    rays = np.column_stack([x, y, np.ones(len(x))])
+    opencv, _ = cv2.projectPoints(
+        rays, np.zeros(3), np.zeros(3), camera.matrix(), camera.distortion
+    )
+    assert np.abs(opencv.reshape(-1, 2) - expected).max() < 1e-6
     assert np.abs(expected - keypoints_uv).max() > 5.0  # the lens moves the corners
     for _, points in rows[f"/{ROBOT.keypoints}"]:
         logged = np.asarray(points["Points2D:positions"], np.float64)

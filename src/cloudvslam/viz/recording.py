@@ -34,6 +34,7 @@ import rerun.blueprint as rrb
 
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.errors import ConfigError
+from cloudvslam.features import distort_points
 from cloudvslam.search.plane import GroundPlane
 from cloudvslam.types import TIMING_STAGES, Camera
 
@@ -316,9 +317,7 @@ def check_image_mode(mode: str) -> None:
 
 class RawImage:
     """One camera's images as it recorded them (not undistorted): undistorted keypoints are
-    drawn where its lens put them, by its own distortion model (OpenCV's k1, k2, p1, p2, k3,
-    as ``features.distort_points``, in numpy: ``cv2.projectPoints`` takes ~0.5 ms for the
-    2,000 keypoints of a 7-Scenes frame, this ~0.1).
+    drawn where its lens put them, by its own distortion model (``features.distort_points``).
 
     Args:
         camera: The camera whose images are shown; ``shown_camera`` is the same.
@@ -330,17 +329,9 @@ class RawImage:
 
     def keypoints(self, keypoints_uv: np.ndarray) -> np.ndarray:
         """(N, 2) undistorted pixels of ``camera`` as pixels of its raw image."""
-        camera = self.camera
-        if not camera.has_distortion:
+        if not self.camera.has_distortion:
             return keypoints_uv
-        uv = np.asarray(keypoints_uv, np.float64).reshape(-1, 2)
-        x = (uv[:, 0] - camera.cx) / camera.fx
-        y = (uv[:, 1] - camera.cy) / camera.fy
-        xy, r2 = x * y, x * x + y * y
-        radial = 1.0 + r2 * (camera.k1 + r2 * (camera.k2 + r2 * camera.k3))
-        x_raw = x * radial + 2.0 * camera.p1 * xy + camera.p2 * (r2 + 2.0 * x * x)
-        y_raw = y * radial + camera.p1 * (r2 + 2.0 * y * y) + 2.0 * camera.p2 * xy
-        return np.column_stack([camera.fx * x_raw + camera.cx, camera.fy * y_raw + camera.cy])
+        return distort_points(keypoints_uv, self.camera)
 
 
 def log_query_image(
