@@ -130,6 +130,38 @@ def test_refine_rgbd_with_a_prior_gives_the_old_answer(implementation, seed):
     assert_same_pose(new.cam_from_world, old.cam_from_world)
 
 
+COVARIANCE_SETTINGS = [
+    {},
+    {"depth_weight": 3.0, "huber": 2.0},
+    {"depth_weight": 0.0, "huber": 1e9},
+    {"pixel_sigma": 2.5, "huber": 1.0},
+]
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("settings", COVARIANCE_SETTINGS)
+def test_pose_covariance_in_c_equals_the_numpy_sums(monkeypatch, seed, settings):
+    """The covariance's sums in C (``rgbd_covariance_sums``) against the numpy terms of
+    ``_weighted_rows`` / ``_huber_hessian`` on problems with outliers beyond both Huber
+    thresholds, missing depth, non-finite points and points behind the camera."""
+    if NATIVE is None:
+        skip_or_fail("the pose kernels (cloudvslam._pose_kernels) are not built")
+    rng = np.random.default_rng(200 + seed)
+    count = [0, 6, 7, 40, 300, 1500][seed]
+    start, points_world, keypoints_uv, depth = rgbd_problem(rng, count)
+    weights = rng.uniform(0.05, 1.0, count) if seed % 2 else None
+    prior = PosePrior(nudge(rng, start, 0.005), 0.002, 0.001) if seed % 3 == 2 else None
+    arguments = (start, points_world, keypoints_uv, depth, CAMERA)
+    options = {"weights": weights, "prior": prior, **settings}
+    native = rgbd_pose.pose_covariance(*arguments, **options)
+    monkeypatch.setattr(rgbd_pose, "_pose_kernels", None)
+    expected = rgbd_pose.pose_covariance(*arguments, **options)
+    assert (native is None) == (expected is None)
+    if expected is not None:
+        np.testing.assert_allclose(native, expected, rtol=1e-9, atol=1e-12 * np.abs(expected).max())
+    assert (expected is None) == (count < 7)
+
+
 def test_refine_rgbd_keeps_a_pose_with_every_point_behind(implementation):
     rng = np.random.default_rng(7)
     start, points_world, keypoints_uv, depth = rgbd_problem(rng, 50)

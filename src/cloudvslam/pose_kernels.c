@@ -1555,7 +1555,118 @@ done:
     return result;
 }
 
+/* ---- the covariance's sums --------------------------------------------------------------- */
+
+/* The two (6, 6) sums of rgbd_pose.pose_covariance over the correspondences in front at the
+ * pose (its _huber_hessian and _sandwich_covariance, the same terms one point at a time):
+ * the Huber cost's Gauss-Newton Hessian sum_i J_i^T C_i J_i (beyond the threshold, the
+ * reprojection term along the residual and the depth term left out) and sum_i g_i g_i^T,
+ * g_i = J_i^T W_i r_i. Returns how many correspondences lie in front. */
+static Py_ssize_t covariance_sums(const NormalProblem *p, double hessian[36], double meat[36]) {
+    memset(hessian, 0, 36 * sizeof(double));
+    memset(meat, 0, 36 * sizeof(double));
+    const double *m = p->pose;
+    const double variance = p->pixel_sigma * p->pixel_sigma;
+    Py_ssize_t front = 0;
+    for (Py_ssize_t i = 0; i < p->count; i++) {
+        if (!p->usable[i]) continue;
+        const double *w = p->points + 3 * i;
+        const double x = w[0] * m[0] + w[1] * m[1] + w[2] * m[2] + m[3];
+        const double y = w[0] * m[4] + w[1] * m[5] + w[2] * m[6] + m[7];
+        const double z = w[0] * m[8] + w[1] * m[9] + w[2] * m[10] + m[11];
+        if (!(z > 1e-3)) continue;
+        front++;
+        const double inverse = 1.0 / z;
+        const double a = p->fx * inverse, b = p->fy * inverse;
+        const double c = -a * x * inverse, e = -b * y * inverse;
+        const double ru = p->fx * x * inverse + p->cx - p->keypoints_uv[2 * i];
+        const double rv = p->fy * y * inverse + p->cy - p->keypoints_uv[2 * i + 1];
+        const double rz = z - p->measured[i];
+        const double scale_z = p->depth_scale[i];
+        const double length = sqrt(ru * ru + rv * rv);
+        const double pixel_error = length / p->pixel_sigma;
+        const double depth_error = fabs(rz * scale_z);
+        const double weight_uv = huber_weight(pixel_error, p->huber) * p->weights[i] / variance;
+        const double weight_z =
+            huber_weight(depth_error, p->huber) * p->weights[i] * (scale_z * scale_z);
+        const double ju[6] = {y * c, z * a - x * c, -y * a, a, 0.0, c};
+        const double jv[6] = {y * e - z * b, -x * e, x * b, 0.0, b, e};
+        const double jz[6] = {y, -x, 0.0, 0.0, 0.0, 1.0};
+        const int beyond_uv = pixel_error > p->huber, beyond_z = depth_error > p->huber;
+        double radial[6] = {0.0}, g[6];
+        for (int k = 0; k < 6; k++) {
+            if (beyond_uv) radial[k] = (ru / length) * ju[k] + (rv / length) * jv[k];
+            g[k] = ju[k] * (weight_uv * ru) + jv[k] * (weight_uv * rv) + jz[k] * (weight_z * rz);
+        }
+        for (int r = 0; r < 6; r++) {
+            for (int k = 0; k < 6; k++) {
+                double term = weight_uv * (ju[r] * ju[k] + jv[r] * jv[k]);
+                if (!beyond_z) term += weight_z * jz[r] * jz[k];
+                if (beyond_uv) term -= weight_uv * radial[r] * radial[k];
+                hessian[6 * r + k] += term;
+                meat[6 * r + k] += g[r] * g[k];
+            }
+        }
+    }
+    return front;
+}
+
+static PyObject *rgbd_covariance_sums(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer points, keypoints_uv, measured, depth_scale, weights, usable, pose, hessian, meat;
+    NormalProblem problem;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*ddddddy*w*w*:rgbd_covariance_sums", &points,
+                          &keypoints_uv, &measured, &depth_scale, &weights, &usable, &problem.fx,
+                          &problem.fy, &problem.cx, &problem.cy, &problem.pixel_sigma,
+                          &problem.huber, &pose, &hessian, &meat)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    const Py_ssize_t count = usable.len;
+    if (check_length(&points, 3 * count, sizeof(double), "points") < 0 ||
+        check_length(&keypoints_uv, 2 * count, sizeof(double), "keypoints_uv") < 0 ||
+        check_length(&measured, count, sizeof(double), "measured") < 0 ||
+        check_length(&depth_scale, count, sizeof(double), "depth_scale") < 0 ||
+        check_length(&weights, count, sizeof(double), "weights") < 0 ||
+        check_length(&pose, 16, sizeof(double), "cam_from_world") < 0 ||
+        check_length(&hessian, 36, sizeof(double), "hessian") < 0 ||
+        check_length(&meat, 36, sizeof(double), "meat") < 0) {
+        goto done;
+    }
+    problem.points = points.buf;
+    problem.pose = pose.buf;
+    problem.keypoints_uv = keypoints_uv.buf;
+    problem.measured = measured.buf;
+    problem.depth_scale = depth_scale.buf;
+    problem.weights = weights.buf;
+    problem.usable = usable.buf;
+    problem.count = count;
+    problem.vector = 0;
+    Py_ssize_t front;
+    Py_BEGIN_ALLOW_THREADS;
+    front = covariance_sums(&problem, hessian.buf, meat.buf);
+    Py_END_ALLOW_THREADS;
+    result = PyLong_FromSsize_t(front);
+done:
+    PyBuffer_Release(&points);
+    PyBuffer_Release(&keypoints_uv);
+    PyBuffer_Release(&measured);
+    PyBuffer_Release(&depth_scale);
+    PyBuffer_Release(&weights);
+    PyBuffer_Release(&usable);
+    PyBuffer_Release(&pose);
+    PyBuffer_Release(&hessian);
+    PyBuffer_Release(&meat);
+    return result;
+}
+
 static PyMethodDef methods[] = {
+    {"rgbd_covariance_sums", rgbd_covariance_sums, METH_VARARGS,
+     "rgbd_covariance_sums(points, keypoints_uv, measured, depth_scale, weights, usable,\n"
+     "                     fx, fy, cx, cy, pixel_sigma, huber, cam_from_world, hessian,\n"
+     "                     meat) -> int\n--\n\n"
+     "pose_covariance's Huber Hessian and sum of gradient outer products into (6, 6)\n"
+     "float64 buffers; returns the correspondences in front of the camera."},
     {"register_depth", register_depth, METH_VARARGS,
      "register_depth(depth, direction_x, direction_y, direction_z, translation_xyz,\n"
      "               intrinsics_fxfycxcy, width, height, out)\n--\n\n"

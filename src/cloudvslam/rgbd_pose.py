@@ -575,25 +575,95 @@ def pose_covariance(
     depth_scale = np.where(has_depth, depth_weight / depth_sigma_m(measured_or_zero), 0.0)
     row_weights = np.ones(len(points_world)) if weights is None else np.asarray(weights, float)
     pose = np.asarray(cam_from_world, dtype=np.float64)
-    terms = _weighted_rows(
-        points_world[usable],
-        np.asarray(keypoints_uv, dtype=np.float64)[usable],
-        measured_or_zero[usable],
-        depth_scale[usable],
-        row_weights[usable],
+    prior_information = np.zeros((6, 6)) if prior is None else _prior_terms(pose, prior)[0]
+    sums = (_native_sums if _pose_kernels is not None else _numpy_sums)(
+        points_world,
+        np.asarray(keypoints_uv, dtype=np.float64),
+        measured_or_zero,
+        depth_scale,
+        row_weights,
+        usable,
         camera,
         pixel_sigma,
         huber,
         pose,
     )
-    if terms is None or len(terms[2]) < 7:
+    if sums is None or sums[2] < 7:
+        return None
+    hessian, gradient_products, count = sums
+    solver = _sandwich_covariance(hessian, gradient_products, count, prior_information)
+    return None if solver is None else world_covariance_from_solver(pose, solver)
+
+
+# The covariance's sums: (Huber Hessian, sum of gradient outer products, correspondences in
+# front), or None where too few are in front; in C (``rgbd_covariance_sums``) where it is
+# built, else from ``_weighted_rows`` in numpy. The arguments are ``pose_covariance``'s, all
+# rows (``usable``: those with a finite point).
+def _native_sums(
+    points_world: np.ndarray,
+    keypoints_uv: np.ndarray,
+    measured_or_zero: np.ndarray,
+    depth_scale: np.ndarray,
+    weights: np.ndarray,
+    usable: np.ndarray,
+    camera: Camera,
+    pixel_sigma: float,
+    huber: float,
+    pose: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, int] | None:
+    assert _pose_kernels is not None
+    hessian, gradient_products = np.empty((6, 6)), np.empty((6, 6))
+    front = _pose_kernels.rgbd_covariance_sums(
+        np.ascontiguousarray(points_world, dtype=np.float64),
+        np.ascontiguousarray(keypoints_uv, dtype=np.float64),
+        np.ascontiguousarray(measured_or_zero, dtype=np.float64),
+        np.ascontiguousarray(depth_scale, dtype=np.float64),
+        np.ascontiguousarray(weights, dtype=np.float64),
+        np.ascontiguousarray(usable, dtype=np.bool_),
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        float(pixel_sigma),
+        float(huber),
+        np.ascontiguousarray(pose, dtype=np.float64),
+        hessian,
+        gradient_products,
+    )
+    return hessian, gradient_products, int(front)
+
+
+def _numpy_sums(
+    points_world: np.ndarray,
+    keypoints_uv: np.ndarray,
+    measured_or_zero: np.ndarray,
+    depth_scale: np.ndarray,
+    weights: np.ndarray,
+    usable: np.ndarray,
+    camera: Camera,
+    pixel_sigma: float,
+    huber: float,
+    pose: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, int] | None:
+    terms = _weighted_rows(
+        points_world[usable],
+        keypoints_uv[usable],
+        measured_or_zero[usable],
+        depth_scale[usable],
+        weights[usable],
+        camera,
+        pixel_sigma,
+        huber,
+        pose,
+    )
+    if terms is None:
         return None
     rows, weight, residual = terms
     front = (points_world[usable] @ pose[:3, :3].T + pose[:3, 3])[:, 2] > 1e-3
-    bread = _huber_hessian(rows, weight, residual, depth_scale[usable][front], pixel_sigma, huber)
-    prior_information = np.zeros((6, 6)) if prior is None else _prior_terms(pose, prior)[0]
-    solver = _sandwich_covariance(rows, weight, residual, bread, prior_information)
-    return None if solver is None else world_covariance_from_solver(pose, solver)
+    hessian = _huber_hessian(rows, weight, residual, depth_scale[usable][front], pixel_sigma, huber)
+    jacobian = rows.reshape(-1, 3, 6)
+    gradients = (jacobian * (weight * residual)[:, :, None]).sum(axis=1)  # (M, 6)
+    return hessian, gradients.T @ gradients, len(jacobian)
 
 
 def _huber_hessian(
@@ -624,19 +694,16 @@ def _huber_hessian(
 
 
 def _sandwich_covariance(
-    rows: np.ndarray,
-    weight: np.ndarray,
-    residual: np.ndarray,
-    bread: np.ndarray,
+    hessian: np.ndarray,
+    gradient_products: np.ndarray,
+    count: int,
     prior_information: np.ndarray,
 ) -> np.ndarray | None:
-    """(6, 6) covariance of the left perturbation ``(omega, t)`` of ``cam_from_world`` (see
-    ``pose_covariance``); None if the information is singular."""
-    jacobian = rows.reshape(-1, 3, 6)
-    count = len(jacobian)
-    bread = bread + prior_information
-    gradients = (jacobian * (weight * residual)[:, :, None]).sum(axis=1)  # (M, 6)
-    meat = gradients.T @ gradients * (count / (count - 6)) + prior_information
+    """(6, 6) covariance of the left perturbation ``(omega, t)`` of ``cam_from_world`` from
+    the sums of ``count`` correspondences (see ``pose_covariance``); None if the information
+    is singular."""
+    bread = hessian + prior_information
+    meat = gradient_products * (count / (count - 6)) + prior_information
     if not np.all(np.isfinite(bread)) or np.linalg.cond(bread) > 1e12:
         return None
     inverse = np.linalg.inv(bread)
