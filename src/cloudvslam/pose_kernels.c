@@ -1371,15 +1371,53 @@ static Py_ssize_t accumulate_normal(const NormalProblem *p, double normal[36],
     return front;
 }
 
+/* The buffers of one correspondence problem, as the wrappers below parse them. */
+typedef struct {
+    Py_buffer points, pose, keypoints_uv, measured, depth_scale, weights, usable;
+} ProblemBuffers;
+
+/* Checks the buffers' lengths against usable's and points the problem at them; -1 with the
+ * exception set if one does not fit. */
+static int problem_from(NormalProblem *problem, const ProblemBuffers *b) {
+    const Py_ssize_t count = b->usable.len;
+    if (check_length(&b->points, 3 * count, sizeof(double), "points") < 0 ||
+        check_length(&b->pose, 16, sizeof(double), "cam_from_world") < 0 ||
+        check_length(&b->keypoints_uv, 2 * count, sizeof(double), "keypoints_uv") < 0 ||
+        check_length(&b->measured, count, sizeof(double), "measured") < 0 ||
+        check_length(&b->depth_scale, count, sizeof(double), "depth_scale") < 0 ||
+        check_length(&b->weights, count, sizeof(double), "weights") < 0) {
+        return -1;
+    }
+    problem->points = b->points.buf;
+    problem->pose = b->pose.buf;
+    problem->keypoints_uv = b->keypoints_uv.buf;
+    problem->measured = b->measured.buf;
+    problem->depth_scale = b->depth_scale.buf;
+    problem->weights = b->weights.buf;
+    problem->usable = b->usable.buf;
+    problem->count = count;
+    return 0;
+}
+
+static void release_problem(ProblemBuffers *b) {
+    PyBuffer_Release(&b->points);
+    PyBuffer_Release(&b->pose);
+    PyBuffer_Release(&b->keypoints_uv);
+    PyBuffer_Release(&b->measured);
+    PyBuffer_Release(&b->depth_scale);
+    PyBuffer_Release(&b->weights);
+    PyBuffer_Release(&b->usable);
+}
+
 static PyObject *rgbd_normal_equations(PyObject *self, PyObject *args) {
     (void)self;
-    Py_buffer points, pose, keypoints_uv, measured, depth_scale, weights, usable, normal,
-        gradient;
+    ProblemBuffers b;
+    Py_buffer normal, gradient;
     NormalProblem problem;
     const char *path_name = "auto";
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*ddddddw*w*|s:rgbd_normal_equations", &points,
-                          &pose, &keypoints_uv, &measured, &depth_scale, &weights, &usable,
-                          &problem.fx, &problem.fy, &problem.cx, &problem.cy,
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*ddddddw*w*|s:rgbd_normal_equations", &b.points,
+                          &b.pose, &b.keypoints_uv, &b.measured, &b.depth_scale, &b.weights,
+                          &b.usable, &problem.fx, &problem.fy, &problem.cx, &problem.cy,
                           &problem.pixel_sigma, &problem.huber, &normal, &gradient,
                           &path_name)) {
         return NULL;
@@ -1388,38 +1426,18 @@ static PyObject *rgbd_normal_equations(PyObject *self, PyObject *args) {
     const int path = path_of(path_name);
     if (path == 0) goto done;
     problem.vector = path == SEARCH_AVX2;
-    const Py_ssize_t count = usable.len;
-    if (check_length(&points, 3 * count, sizeof(double), "points") < 0 ||
-        check_length(&pose, 16, sizeof(double), "cam_from_world") < 0 ||
-        check_length(&keypoints_uv, 2 * count, sizeof(double), "keypoints_uv") < 0 ||
-        check_length(&measured, count, sizeof(double), "measured") < 0 ||
-        check_length(&depth_scale, count, sizeof(double), "depth_scale") < 0 ||
-        check_length(&weights, count, sizeof(double), "weights") < 0 ||
+    if (problem_from(&problem, &b) < 0 ||
         check_length(&normal, 36, sizeof(double), "normal") < 0 ||
         check_length(&gradient, 6, sizeof(double), "gradient") < 0) {
         goto done;
     }
-    problem.points = points.buf;
-    problem.pose = pose.buf;
-    problem.keypoints_uv = keypoints_uv.buf;
-    problem.measured = measured.buf;
-    problem.depth_scale = depth_scale.buf;
-    problem.weights = weights.buf;
-    problem.usable = usable.buf;
-    problem.count = count;
     Py_ssize_t front;
     Py_BEGIN_ALLOW_THREADS;
     front = accumulate_normal(&problem, normal.buf, gradient.buf);
     Py_END_ALLOW_THREADS;
     result = PyLong_FromSsize_t(front);
 done:
-    PyBuffer_Release(&points);
-    PyBuffer_Release(&pose);
-    PyBuffer_Release(&keypoints_uv);
-    PyBuffer_Release(&measured);
-    PyBuffer_Release(&depth_scale);
-    PyBuffer_Release(&weights);
-    PyBuffer_Release(&usable);
+    release_problem(&b);
     PyBuffer_Release(&normal);
     PyBuffer_Release(&gradient);
     return result;
@@ -1508,50 +1526,30 @@ static int refine_iterations(const NormalProblem *problem, double pose[16], int 
 
 static PyObject *rgbd_refine(PyObject *self, PyObject *args) {
     (void)self;
-    Py_buffer points, keypoints_uv, measured, depth_scale, weights, usable, pose;
+    ProblemBuffers b;
     NormalProblem problem;
     int iterations;
     double tolerance;
     const char *path_name = "auto";
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*ddddddidw*|s:rgbd_refine", &points, &keypoints_uv,
-                          &measured, &depth_scale, &weights, &usable, &problem.fx, &problem.fy,
-                          &problem.cx, &problem.cy, &problem.pixel_sigma, &problem.huber,
-                          &iterations, &tolerance, &pose, &path_name)) {
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*ddddddidw*|s:rgbd_refine", &b.points,
+                          &b.keypoints_uv, &b.measured, &b.depth_scale, &b.weights, &b.usable,
+                          &problem.fx, &problem.fy, &problem.cx, &problem.cy,
+                          &problem.pixel_sigma, &problem.huber, &iterations, &tolerance,
+                          &b.pose, &path_name)) {
         return NULL;
     }
     PyObject *result = NULL;
     const int path = path_of(path_name);
     if (path == 0) goto done;
     problem.vector = path == SEARCH_AVX2;
-    const Py_ssize_t count = usable.len;
-    if (check_length(&points, 3 * count, sizeof(double), "points") < 0 ||
-        check_length(&keypoints_uv, 2 * count, sizeof(double), "keypoints_uv") < 0 ||
-        check_length(&measured, count, sizeof(double), "measured") < 0 ||
-        check_length(&depth_scale, count, sizeof(double), "depth_scale") < 0 ||
-        check_length(&weights, count, sizeof(double), "weights") < 0 ||
-        check_length(&pose, 16, sizeof(double), "cam_from_world") < 0) {
-        goto done;
-    }
-    problem.points = points.buf;
-    problem.keypoints_uv = keypoints_uv.buf;
-    problem.measured = measured.buf;
-    problem.depth_scale = depth_scale.buf;
-    problem.weights = weights.buf;
-    problem.usable = usable.buf;
-    problem.count = count;
+    if (problem_from(&problem, &b) < 0) goto done;
     int steps;
     Py_BEGIN_ALLOW_THREADS;
-    steps = refine_iterations(&problem, pose.buf, iterations, tolerance);
+    steps = refine_iterations(&problem, b.pose.buf, iterations, tolerance);
     Py_END_ALLOW_THREADS;
     result = PyLong_FromLong(steps);
 done:
-    PyBuffer_Release(&points);
-    PyBuffer_Release(&keypoints_uv);
-    PyBuffer_Release(&measured);
-    PyBuffer_Release(&depth_scale);
-    PyBuffer_Release(&weights);
-    PyBuffer_Release(&usable);
-    PyBuffer_Release(&pose);
+    release_problem(&b);
     return result;
 }
 
@@ -1613,48 +1611,29 @@ static Py_ssize_t covariance_sums(const NormalProblem *p, double hessian[36], do
 
 static PyObject *rgbd_covariance_sums(PyObject *self, PyObject *args) {
     (void)self;
-    Py_buffer points, keypoints_uv, measured, depth_scale, weights, usable, pose, hessian, meat;
+    ProblemBuffers b;
+    Py_buffer hessian, meat;
     NormalProblem problem;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*ddddddy*w*w*:rgbd_covariance_sums", &points,
-                          &keypoints_uv, &measured, &depth_scale, &weights, &usable, &problem.fx,
-                          &problem.fy, &problem.cx, &problem.cy, &problem.pixel_sigma,
-                          &problem.huber, &pose, &hessian, &meat)) {
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*ddddddw*w*:rgbd_covariance_sums", &b.points,
+                          &b.pose, &b.keypoints_uv, &b.measured, &b.depth_scale, &b.weights,
+                          &b.usable, &problem.fx, &problem.fy, &problem.cx, &problem.cy,
+                          &problem.pixel_sigma, &problem.huber, &hessian, &meat)) {
         return NULL;
     }
     PyObject *result = NULL;
-    const Py_ssize_t count = usable.len;
-    if (check_length(&points, 3 * count, sizeof(double), "points") < 0 ||
-        check_length(&keypoints_uv, 2 * count, sizeof(double), "keypoints_uv") < 0 ||
-        check_length(&measured, count, sizeof(double), "measured") < 0 ||
-        check_length(&depth_scale, count, sizeof(double), "depth_scale") < 0 ||
-        check_length(&weights, count, sizeof(double), "weights") < 0 ||
-        check_length(&pose, 16, sizeof(double), "cam_from_world") < 0 ||
+    problem.vector = 0;
+    if (problem_from(&problem, &b) < 0 ||
         check_length(&hessian, 36, sizeof(double), "hessian") < 0 ||
         check_length(&meat, 36, sizeof(double), "meat") < 0) {
         goto done;
     }
-    problem.points = points.buf;
-    problem.pose = pose.buf;
-    problem.keypoints_uv = keypoints_uv.buf;
-    problem.measured = measured.buf;
-    problem.depth_scale = depth_scale.buf;
-    problem.weights = weights.buf;
-    problem.usable = usable.buf;
-    problem.count = count;
-    problem.vector = 0;
     Py_ssize_t front;
     Py_BEGIN_ALLOW_THREADS;
     front = covariance_sums(&problem, hessian.buf, meat.buf);
     Py_END_ALLOW_THREADS;
     result = PyLong_FromSsize_t(front);
 done:
-    PyBuffer_Release(&points);
-    PyBuffer_Release(&keypoints_uv);
-    PyBuffer_Release(&measured);
-    PyBuffer_Release(&depth_scale);
-    PyBuffer_Release(&weights);
-    PyBuffer_Release(&usable);
-    PyBuffer_Release(&pose);
+    release_problem(&b);
     PyBuffer_Release(&hessian);
     PyBuffer_Release(&meat);
     return result;
@@ -1662,8 +1641,8 @@ done:
 
 static PyMethodDef methods[] = {
     {"rgbd_covariance_sums", rgbd_covariance_sums, METH_VARARGS,
-     "rgbd_covariance_sums(points, keypoints_uv, measured, depth_scale, weights, usable,\n"
-     "                     fx, fy, cx, cy, pixel_sigma, huber, cam_from_world, hessian,\n"
+     "rgbd_covariance_sums(points, cam_from_world, keypoints_uv, measured, depth_scale,\n"
+     "                     weights, usable, fx, fy, cx, cy, pixel_sigma, huber, hessian,\n"
      "                     meat) -> int\n--\n\n"
      "pose_covariance's Huber Hessian and sum of gradient outer products into (6, 6)\n"
      "float64 buffers; returns the correspondences in front of the camera."},

@@ -576,18 +576,16 @@ def pose_covariance(
     row_weights = np.ones(len(points_world)) if weights is None else np.asarray(weights, float)
     pose = np.asarray(cam_from_world, dtype=np.float64)
     prior_information = np.zeros((6, 6)) if prior is None else _prior_terms(pose, prior)[0]
-    sums = (_native_sums if _pose_kernels is not None else _numpy_sums)(
+    rows = _Correspondences(
         points_world,
         np.asarray(keypoints_uv, dtype=np.float64),
         measured_or_zero,
         depth_scale,
         row_weights,
         usable,
-        camera,
-        pixel_sigma,
-        huber,
-        pose,
     )
+    sums_of = _native_sums if _pose_kernels is not None else _numpy_sums
+    sums = sums_of(rows, camera, pixel_sigma, huber, pose)
     if sums is None or sums[2] < 7:
         return None
     hessian, gradient_products, count = sums
@@ -595,38 +593,42 @@ def pose_covariance(
     return None if solver is None else world_covariance_from_solver(pose, solver)
 
 
-# The covariance's sums: (Huber Hessian, sum of gradient outer products, correspondences in
-# front), or None where too few are in front; in C (``rgbd_covariance_sums``) where it is
-# built, else from ``_weighted_rows`` in numpy. The arguments are ``pose_covariance``'s, all
-# rows (``usable``: those with a finite point).
+@dataclass(frozen=True)
+class _Correspondences:
+    """``pose_covariance``'s correspondences, all rows: map points (N, 3), keypoints (N, 2),
+    measured depth (0 where none), the depth rows' scale, the rows' weights, and which rows
+    have a finite point (``usable``)."""
+
+    points_world: np.ndarray
+    keypoints_uv: np.ndarray
+    measured_or_zero: np.ndarray
+    depth_scale: np.ndarray
+    weights: np.ndarray
+    usable: np.ndarray
+
+
+# The covariance's sums at ``pose``: (Huber Hessian, sum of the gradients' outer products,
+# correspondences in front), or None where too few are in front; in C
+# (``rgbd_covariance_sums``) where it is built, else from ``_weighted_rows`` in numpy.
 def _native_sums(
-    points_world: np.ndarray,
-    keypoints_uv: np.ndarray,
-    measured_or_zero: np.ndarray,
-    depth_scale: np.ndarray,
-    weights: np.ndarray,
-    usable: np.ndarray,
-    camera: Camera,
-    pixel_sigma: float,
-    huber: float,
-    pose: np.ndarray,
+    rows: _Correspondences, camera: Camera, pixel_sigma: float, huber: float, pose: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, int] | None:
     assert _pose_kernels is not None
     hessian, gradient_products = np.empty((6, 6)), np.empty((6, 6))
     front = _pose_kernels.rgbd_covariance_sums(
-        np.ascontiguousarray(points_world, dtype=np.float64),
-        np.ascontiguousarray(keypoints_uv, dtype=np.float64),
-        np.ascontiguousarray(measured_or_zero, dtype=np.float64),
-        np.ascontiguousarray(depth_scale, dtype=np.float64),
-        np.ascontiguousarray(weights, dtype=np.float64),
-        np.ascontiguousarray(usable, dtype=np.bool_),
+        np.ascontiguousarray(rows.points_world, dtype=np.float64),
+        np.ascontiguousarray(pose, dtype=np.float64),
+        np.ascontiguousarray(rows.keypoints_uv, dtype=np.float64),
+        np.ascontiguousarray(rows.measured_or_zero, dtype=np.float64),
+        np.ascontiguousarray(rows.depth_scale, dtype=np.float64),
+        np.ascontiguousarray(rows.weights, dtype=np.float64),
+        np.ascontiguousarray(rows.usable, dtype=np.bool_),
         camera.fx,
         camera.fy,
         camera.cx,
         camera.cy,
         float(pixel_sigma),
         float(huber),
-        np.ascontiguousarray(pose, dtype=np.float64),
         hessian,
         gradient_products,
     )
@@ -634,23 +636,16 @@ def _native_sums(
 
 
 def _numpy_sums(
-    points_world: np.ndarray,
-    keypoints_uv: np.ndarray,
-    measured_or_zero: np.ndarray,
-    depth_scale: np.ndarray,
-    weights: np.ndarray,
-    usable: np.ndarray,
-    camera: Camera,
-    pixel_sigma: float,
-    huber: float,
-    pose: np.ndarray,
+    rows: _Correspondences, camera: Camera, pixel_sigma: float, huber: float, pose: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, int] | None:
+    usable = rows.usable
+    points_world = rows.points_world[usable]
     terms = _weighted_rows(
-        points_world[usable],
-        keypoints_uv[usable],
-        measured_or_zero[usable],
-        depth_scale[usable],
-        weights[usable],
+        points_world,
+        rows.keypoints_uv[usable],
+        rows.measured_or_zero[usable],
+        rows.depth_scale[usable],
+        rows.weights[usable],
         camera,
         pixel_sigma,
         huber,
@@ -658,10 +653,11 @@ def _numpy_sums(
     )
     if terms is None:
         return None
-    rows, weight, residual = terms
-    front = (points_world[usable] @ pose[:3, :3].T + pose[:3, 3])[:, 2] > 1e-3
-    hessian = _huber_hessian(rows, weight, residual, depth_scale[usable][front], pixel_sigma, huber)
-    jacobian = rows.reshape(-1, 3, 6)
+    jacobian_rows, weight, residual = terms
+    front = (points_world @ pose[:3, :3].T + pose[:3, 3])[:, 2] > 1e-3
+    depth_scale = rows.depth_scale[usable][front]
+    hessian = _huber_hessian(jacobian_rows, weight, residual, depth_scale, pixel_sigma, huber)
+    jacobian = jacobian_rows.reshape(-1, 3, 6)
     gradients = (jacobian * (weight * residual)[:, :, None]).sum(axis=1)  # (M, 6)
     return hessian, gradients.T @ gradients, len(jacobian)
 
