@@ -32,11 +32,13 @@ ICP this replaces 2.27 cm; small_gicp point-to-plane in one pass 4.84 cm, in thr
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 import small_gicp
 
+from cloudvslam.errors import ConfigError
 from cloudvslam.geometry import rotation_angle_deg
 from cloudvslam.mapping.settings import DepthAlignmentSettings
 from cloudvslam.types import Camera
@@ -107,24 +109,91 @@ def camera_points(depth: DepthMap, settings: DepthAlignmentSettings) -> np.ndarr
 
 
 @dataclass(frozen=True)
-class _Surface:
-    """A cloud ready for GICP: thinned points with the normals and covariances of their
-    neighbourhoods, and their k-d tree (on the reference side, the one that pairs)."""
+class SurfaceKey:
+    """The settings a prepared surface depends on: two alignments whose settings agree on
+    these can share it (the rest, pairing, iterations and acceptance, act on the pair)."""
 
+    min_depth_m: float
+    max_depth_m: float
+    voxel_m: float
+
+    @classmethod
+    def of(cls, settings: DepthAlignmentSettings) -> SurfaceKey:
+        return cls(settings.min_depth_m, settings.max_depth_m, settings.voxel_m)
+
+
+@dataclass(frozen=True)
+class DepthSurface:
+    """One depth image ready for GICP, on either side of a pair: its points thinned on the
+    voxel grid, with the normals and covariances of their neighbourhoods and their k-d tree
+    (the reference side pairs through it). A keyframe's depth never changes, so its
+    surface serves every pair it takes part in (``SurfaceCache``).
+
+    Attributes:
+        key: The settings it was prepared with.
+        valid_points: Pixels with a depth in range, before thinning.
+        median_depth_m: Their median depth, metres (NaN without any).
+        cloud: The thinned points, normals and covariances (a 7-Scenes image at every 2nd
+            pixel on the 3 cm grid: 4,900 to 10,000 points, 1.7 MB with the tree).
+        tree: The k-d tree over ``cloud``.
+    """
+
+    key: SurfaceKey
+    valid_points: int
+    median_depth_m: float
     cloud: small_gicp.PointCloud
     tree: small_gicp.KdTree
 
 
-def _surface(points: np.ndarray, settings: DepthAlignmentSettings) -> _Surface:
+def prepare_surface(depth: DepthMap, settings: DepthAlignmentSettings) -> DepthSurface:
+    """The surface of a depth image for ``align_surfaces``, with the given settings."""
+    points = camera_points(depth, settings)
     cloud = small_gicp.voxelgrid_sampling(points, settings.voxel_m)
     tree = small_gicp.KdTree(cloud)
     small_gicp.estimate_normals_covariances(cloud, tree, num_neighbors=_NEIGHBOURS)
-    return _Surface(cloud, tree)
+    median_depth_m = float(np.median(points[:, 2])) if len(points) else float("nan")
+    return DepthSurface(SurfaceKey.of(settings), len(points), median_depth_m, cloud, tree)
+
+
+class SurfaceCache:
+    """The prepared surfaces of the depth images aligned most recently, so that a keyframe's
+    is built once for all its edges while memory stays bounded: at most ``capacity``, the
+    least recently used dropped first.
+
+    Args:
+        capacity: Surfaces kept (``DepthAlignmentSettings.cached_surfaces``); 0 keeps none.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.prepared = 0  # surfaces built (a test counts them)
+        # id(depth) -> (depth, surface): the depth is held so that its id is not reused.
+        self._entries: OrderedDict[tuple[int, SurfaceKey], tuple[DepthMap, DepthSurface]] = (
+            OrderedDict()
+        )
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def surface(self, depth: DepthMap, settings: DepthAlignmentSettings) -> DepthSurface:
+        """``depth`` prepared with ``settings``: kept from an earlier call, or built now."""
+        key = (id(depth), SurfaceKey.of(settings))
+        entry = self._entries.get(key)
+        if entry is not None and entry[0] is depth:
+            self._entries.move_to_end(key)
+            return entry[1]
+        surface = prepare_surface(depth, settings)
+        self.prepared += 1
+        if self.capacity > 0:
+            self._entries[key] = (depth, surface)
+            while len(self._entries) > self.capacity:
+                self._entries.popitem(last=False)
+        return surface
 
 
 def _register(
-    reference: _Surface,
-    query: _Surface,
+    reference: DepthSurface,
+    query: DepthSurface,
     start: np.ndarray,
     kind: str,
     distance_m: float,
@@ -151,6 +220,9 @@ def align_depth(
 ) -> DepthFit:
     """Refine ``reference_from_query`` (the query camera in the reference camera) on depth.
 
+    Prepares both surfaces for this one pair; ``align_surfaces`` takes surfaces prepared
+    once, for images that take part in several pairs.
+
     Args:
         reference: The reference keyframe's depth.
         query: The query image's depth.
@@ -160,17 +232,39 @@ def align_depth(
     Returns:
         The refined pose and its information, or a refusal with its reason.
     """
-    query_points = camera_points(query, settings)
-    if len(query_points) < settings.min_correspondences:
-        return DepthFit(None, None, 0, 0.0, f"{len(query_points)} valid query points")
-    target = _surface(camera_points(reference, settings), settings)
-    source = _surface(query_points, settings)
+    return align_surfaces(
+        prepare_surface(reference, settings),
+        prepare_surface(query, settings),
+        reference_from_query,
+        settings,
+    )
+
+
+def align_surfaces(
+    reference: DepthSurface,
+    query: DepthSurface,
+    reference_from_query: np.ndarray,
+    settings: DepthAlignmentSettings,
+) -> DepthFit:
+    """``align_depth`` on surfaces already prepared (``prepare_surface``) with ``settings``.
+
+    Raises:
+        ConfigError: If a surface was prepared with other sampling settings.
+    """
+    for side, surface in (("reference", reference), ("query", query)):
+        if surface.key != SurfaceKey.of(settings):
+            raise ConfigError(
+                f"depth alignment: the {side} surface was prepared with {surface.key}, "
+                f"not with the alignment's {SurfaceKey.of(settings)}"
+            )
+    if query.valid_points < settings.min_correspondences:
+        return DepthFit(None, None, 0, 0.0, f"{query.valid_points} valid query points")
     pose = np.asarray(reference_from_query, dtype=np.float64)
     for distance_m in (settings.max_distance_m, settings.fine_distance_m):
-        fitted = _register(target, source, pose, "GICP", distance_m, settings.iterations)
+        fitted = _register(reference, query, pose, "GICP", distance_m, settings.iterations)
         pose = np.array(fitted.T_target_source, dtype=np.float64)
     # One linearisation at the pose (its step is not taken): the point-to-plane Hessian there.
-    plane = _register(target, source, pose, "PLANE_ICP", settings.max_distance_m, 1)
+    plane = _register(reference, query, pose, "PLANE_ICP", settings.max_distance_m, 1)
     count = int(plane.num_inliers)
     if count < settings.min_correspondences:
         return DepthFit(None, None, count, 0.0, "too few correspondences")
@@ -185,7 +279,7 @@ def align_depth(
             None, None, count, rms, f"moved the PnP pose {moved * 100:.1f} cm, {turned:.1f} deg"
         )
     information = _capped_information(np.asarray(plane.H), variance, count, settings)
-    weakest = _weakest_constraint(information, float(np.median(query_points[:, 2])))
+    weakest = _weakest_constraint(information, query.median_depth_m)
     if weakest < settings.min_constraint:
         return DepthFit(
             None, None, count, rms, f"weakly constrained (weakest direction {weakest:.2g})"
@@ -202,7 +296,7 @@ def alignment_residuals(
     """The point-to-plane distances (metres) that a given pose leaves between two depth
     images, with the alignment's own sampling and pairing: how well that pose explains both
     images."""
-    surface = _surface(camera_points(reference, settings), settings)
+    surface = prepare_surface(reference, settings)
     source = small_gicp.voxelgrid_sampling(camera_points(query, settings), settings.voxel_m)
     pose = np.asarray(reference_from_query, dtype=np.float64)
     moved = source.points()[:, :3] @ pose[:3, :3].T + pose[:3, 3]

@@ -18,6 +18,7 @@ import numpy as np
 
 from cloudvslam.config import VocabularySettings
 from cloudvslam.kernels import HammingKernel
+from cloudvslam.mapping.depth_alignment import SurfaceCache
 from cloudvslam.mapping.graph import Edge, EdgeKind, Keyframe, edge_from_pose
 from cloudvslam.mapping.relative import (
     RelativePose,
@@ -145,6 +146,7 @@ def detect_loops(
     loops: LoopSettings,
     pose_graph: PoseGraphSettings,
     depth: DepthAlignmentSettings,
+    surfaces: SurfaceCache,
     progress: LoopProgress | None = None,
 ) -> tuple[list[Edge], int]:
     """Loop edges of each keyframe of the new session against older or earlier-session ones.
@@ -155,6 +157,7 @@ def detect_loops(
         existing: Edges already in the graph (pairs they join are not candidates).
         index: Ranks candidates.
         relative, loops, pose_graph, depth: Settings.
+        surfaces: The keyframes' prepared depth surfaces (those the odometry kept, say).
         progress: Called as (keyframes done, total).
 
     Returns:
@@ -179,7 +182,7 @@ def detect_loops(
             pose = verify_loop(candidate, query, index.kernel, relative, loops)
             if pose is None:
                 continue
-            pose = refine_by_depth(candidate.observation, query.observation, pose, depth)
+            pose = refine_by_depth(candidate.observation, query.observation, pose, depth, surfaces)
             accepted.append(edge_from_pose(EdgeKind.LOOP, candidate.id, query.id, pose, pose_graph))
             joined |= {(candidate.id, query.id), (query.id, candidate.id)}
         if progress:

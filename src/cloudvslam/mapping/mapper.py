@@ -212,6 +212,7 @@ def map_sequence(
             settings.loops,
             settings.pose_graph,
             settings.depth,
+            tracker.surfaces,
             progress=(lambda done, total: progress("loop detection", done, total))
             if progress
             else None,

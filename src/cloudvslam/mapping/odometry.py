@@ -23,7 +23,7 @@ import numpy as np
 from cloudvslam.features import FeatureExtractor, points_from_depth
 from cloudvslam.geometry import rotation_angle_deg
 from cloudvslam.kernels import HammingKernel
-from cloudvslam.mapping.depth_alignment import subsample_depth
+from cloudvslam.mapping.depth_alignment import SurfaceCache, subsample_depth
 from cloudvslam.mapping.graph import Edge, EdgeKind, Keyframe, edge_from_pose
 from cloudvslam.mapping.loops import KeyframeIndex
 from cloudvslam.mapping.relative import (
@@ -120,6 +120,8 @@ class Tracker:
         self._last_tracked: _Tracked | None = None
         self._lost_in_a_row = 0
         self._previous_frame: Frame | None = None
+        # The keyframes' depth surfaces, for their edges here and then the loops'.
+        self.surfaces = SurfaceCache(settings.depth.cached_surfaces)
 
     @property
     def session_keyframes(self) -> list[Keyframe]:
@@ -311,7 +313,9 @@ class Tracker:
         keyframe = Keyframe(len(self.keyframes), observation, world_from_cam)
         if reference is not None and pose is not None:
             # The keyframe is placed by its edge: the PnP pose, refined on depth if it can be.
-            pose = refine_by_depth(reference.observation, observation, pose, self.settings.depth)
+            pose = refine_by_depth(
+                reference.observation, observation, pose, self.settings.depth, self.surfaces
+            )
             keyframe.world_from_cam = reference.world_from_cam @ pose.reference_from_query
             self.edges.append(
                 edge_from_pose(kind, reference.id, keyframe.id, pose, self.settings.pose_graph)
@@ -355,7 +359,11 @@ class Tracker:
             if self._accepted(pose):
                 assert pose is not None
                 pose = refine_by_depth(
-                    older.observation, keyframe.observation, pose, self.settings.depth
+                    older.observation,
+                    keyframe.observation,
+                    pose,
+                    self.settings.depth,
+                    self.surfaces,
                 )
                 self.edges.append(
                     edge_from_pose(

@@ -17,7 +17,7 @@ import numpy as np
 
 from cloudvslam.geometry import invert_pose
 from cloudvslam.kernels import HammingKernel
-from cloudvslam.mapping.depth_alignment import DepthMap, align_depth
+from cloudvslam.mapping.depth_alignment import DepthMap, SurfaceCache, align_surfaces
 from cloudvslam.mapping.settings import DepthAlignmentSettings, RelativePoseSettings
 from cloudvslam.matching import Matches, covered_cells, ratio_test, verify_pnp
 from cloudvslam.types import Camera, Features
@@ -217,12 +217,19 @@ def refine_by_depth(
     query: Observation,
     pose: RelativePose,
     settings: DepthAlignmentSettings,
+    surfaces: SurfaceCache,
 ) -> RelativePose:
     """The PnP pose refined by point-to-plane ICP on both depth images, when they are kept
-    and the alignment is accepted (``depth_alignment.align_depth``); else ``pose`` itself."""
+    and the alignment is accepted (``depth_alignment.align_surfaces``); else ``pose`` itself.
+    The images' surfaces come from ``surfaces`` (a keyframe's serves all its edges)."""
     if not settings.enabled or reference.depth is None or query.depth is None:
         return pose
-    fit = align_depth(reference.depth, query.depth, pose.reference_from_query, settings)
+    fit = align_surfaces(
+        surfaces.surface(reference.depth, settings),
+        surfaces.surface(query.depth, settings),
+        pose.reference_from_query,
+        settings,
+    )
     if fit.reference_from_query is None or fit.information is None:
         logger.debug(
             "frame %d against %d: depth alignment refused (%s); PnP pose kept",

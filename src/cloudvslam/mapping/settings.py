@@ -106,6 +106,14 @@ class DepthAlignmentSettings(Settings):
     # numpy ICP small_gicp replaced: PnP edges 3.46 cm; ICP at every 4th pixel 3.14 cm, at
     # every 2nd 2.79 cm.
     enabled: bool = Field(True, description="refine edges on depth at all")
+    # A 7-Scenes keyframe's surface is 1.7 MB: 64 hold about 110 MB (33 keyframes map 500
+    # frames; a longer build keeps the most recently aligned ones).
+    cached_surfaces: int = Field(
+        64,
+        ge=0,
+        le=100_000,
+        description="keyframe depth surfaces kept prepared for their next edges (0: none)",
+    )
     step: int = Field(2, ge=1, le=16, description="use every step-th pixel of the depth image")
     iterations: int = Field(30, gt=0, le=1000, description="ICP iterations per pass (at most)")
     min_depth_m: float = Field(0.2, ge=0.0, le=100.0, description="nearer depth is not aligned")
