@@ -18,6 +18,11 @@ cd "$(dirname "$script")/.."
 distro=${1:-kilted}
 case "$distro" in
   kilted | jazzy) ;;
+  -h | --help)
+    echo "usage: scripts/build_ros2_messages.sh [kilted|jazzy]"
+    echo "  builds the ROS 2 message packages that have no wheel (tf2_msgs) into .venv, for"
+    echo "  the distribution scripts/setup_ros2.sh installed there (it calls this)"
+    exit 0 ;;
   *) echo "usage: scripts/build_ros2_messages.sh [kilted|jazzy]" >&2; exit 2 ;;
 esac
 python=.venv/bin/python

@@ -10,6 +10,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 case "${1:-kilted}" in
+  -h | --help)
+    echo "usage: scripts/lock.sh [kilted|jazzy]"
+    echo "  refreshes constraints.txt (or constraints-jazzy.txt) with the newest versions"
+    echo "  pyproject.toml allows, resolved in a scratch venv; run it on purpose, then the tests"
+    exit 0 ;;
   kilted) extras="test,bench"; out=constraints.txt ;;
   jazzy) extras="test-tools,bench,ros2-jazzy,viz"; out=constraints-jazzy.txt ;;
   *) echo "usage: scripts/lock.sh [kilted|jazzy]" >&2; exit 2 ;;

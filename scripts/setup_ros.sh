@@ -10,6 +10,17 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+case "${1:-}" in
+  "") ;;
+  -h | --help)
+    echo "usage: scripts/setup_ros.sh"
+    echo "  installs ROS 1 from Debian packages when missing (root or sudo), then makes it"
+    echo "  importable from .venv; without root or sudo it says what to install and exits 0"
+    exit 0 ;;
+  *) echo "scripts/setup_ros.sh: unknown option $1; nothing was installed (see --help)." >&2
+    exit 2 ;;
+esac
+
 packages=(ros-core python3-rospy python3-sensor-msgs python3-geometry-msgs python3-nav-msgs
   python3-std-msgs python3-tf2-msgs)
 python=.venv/bin/python

@@ -14,6 +14,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+case "${1:-}" in
+  -h | --help)
+    echo "usage: scripts/setup_ros2.sh [kilted|jazzy]"
+    echo "  installs ROS 2's wheels (Kilted, the default, or Jazzy) into .venv and builds the"
+    echo "  message packages that have no wheel (scripts/build_ros2_messages.sh)"
+    exit 0 ;;
+esac
 python=.venv/bin/python
 if [ ! -x "$python" ]; then
   echo "no $python; run scripts/setup.sh first" >&2
