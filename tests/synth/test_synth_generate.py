@@ -1,5 +1,6 @@
 """synthesize: determinism, the written TUM sequence, ground-truth consistency, bad settings."""
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import replace
@@ -8,7 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import typer.main
 
+from cloudvslam.cli import app
 from cloudvslam.datasets import open_dataset
 from cloudvslam.errors import ConfigError
 from cloudvslam.synth import (
@@ -216,3 +219,14 @@ def test_the_command_keeps_the_field_of_view_at_another_image_size(tmp_path):
     camera = open_dataset(out).camera
     assert (camera.width, camera.height) == (320, 240)
     assert (camera.fx, camera.fy, camera.cx, camera.cy) == (262.5, 262.5, 159.5, 119.5)
+
+
+def test_the_synth_command_takes_its_defaults_from_synth_settings():
+    """One home for each default: every option of ``cloudvslam synth`` named like a
+    ``SynthSettings`` field defaults to that field's default (its --help shows them)."""
+    command = typer.main.get_command(app).commands["synth"]  # type: ignore[attr-defined]
+    options = {parameter.name: parameter.default for parameter in command.params}
+    fields = {field.name: field.default for field in dataclasses.fields(SynthSettings)}
+    shared = set(options) & set(fields)
+    assert {"scene", "seed", "laps", "width", "height", "fps", "size", "color_format"} <= shared
+    assert {name: options[name] for name in shared} == {name: fields[name] for name in shared}

@@ -27,6 +27,7 @@ from cloudvslam.flags import (
     parse_intrinsics,
     parse_selection,
 )
+from cloudvslam.synth import SynthSettings
 
 if TYPE_CHECKING:
     from cloudvslam.mapping.mapper import MapResult
@@ -42,27 +43,33 @@ def _map_plot_help(beside: str) -> str:
     )
 
 
+_SYNTH = SynthSettings()  # the one home of synth's defaults, shown by its --help
+
+
 def synth(
     out: Annotated[Path, typer.Argument(help="Folder to write the sequence to (TUM layout).")],
-    scene: Annotated[str, typer.Option(help="room, corridor or building.")] = "room",
-    seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same files.")] = 0,
-    laps: Annotated[int, typer.Option(help="Times the path passes the same places.")] = 2,
-    width: Annotated[int, typer.Option(help="Image width in pixels.")] = 640,
-    height: Annotated[int, typer.Option(help="Image height in pixels.")] = 480,
-    fps: Annotated[float, typer.Option(help="Frames per second.")] = 30.0,
+    scene: Annotated[str, typer.Option(help="room, corridor or building.")] = _SYNTH.scene,
+    seed: Annotated[
+        int, typer.Option(help="Random seed; the same seed gives the same files.")
+    ] = _SYNTH.seed,
+    laps: Annotated[int, typer.Option(help="Times the path passes the same places.")] = _SYNTH.laps,
+    width: Annotated[int, typer.Option(help="Image width in pixels.")] = _SYNTH.width,
+    height: Annotated[int, typer.Option(help="Image height in pixels.")] = _SYNTH.height,
+    fps: Annotated[float, typer.Option(help="Frames per second.")] = _SYNTH.fps,
     lap_seconds: Annotated[
         float | None, typer.Option(help="Duration of one lap (scene default if unset).")
-    ] = None,
-    size: Annotated[int, typer.Option(help="Scale of the building scene (segments).")] = 1,
+    ] = _SYNTH.lap_seconds,
+    size: Annotated[
+        int, typer.Option(help="Scale of the building scene (segments).")
+    ] = _SYNTH.size,
     color_format: Annotated[
-        str | None,
-        typer.Option(help="Colour files: jpg (JPEG at quality 95; the default) or png (lossless)."),
-    ] = None,
+        str, typer.Option(help="Colour files: jpg (JPEG at quality 95) or png (lossless).")
+    ] = _SYNTH.color_format,
     force: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
 ) -> None:
     """Render a synthetic indoor RGB-D sequence with ground truth (TUM layout)."""
     from cloudvslam.outputs import SYNTHETIC_SCENE, check_output, output_folder
-    from cloudvslam.synth import SynthSettings, synthesize
+    from cloudvslam.synth import synthesize
 
     check_output(out, force, SYNTHETIC_SCENE)  # before the settings are worked out
 
@@ -75,7 +82,7 @@ def synth(
         fps=fps,
         lap_seconds=lap_seconds,
         size=size,
-        **({} if color_format is None else {"color_format": color_format}),
+        color_format=color_format,
     )
     with (
         output_folder(out, force, SYNTHETIC_SCENE) as staging,
