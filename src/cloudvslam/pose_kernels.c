@@ -1409,6 +1409,31 @@ static void release_problem(ProblemBuffers *b) {
     PyBuffer_Release(&b->usable);
 }
 
+typedef Py_ssize_t (*ProblemSums)(const NormalProblem *, double *, double *);
+
+/* `sums` of a parsed problem into two float64 output buffers of `first_length` and
+ * `second_length` values, without the GIL: the correspondences in front, or NULL with the
+ * error set. Every buffer is released. */
+static PyObject *sums_into(NormalProblem *problem, ProblemBuffers *b, ProblemSums sums,
+                           Py_buffer *first, Py_ssize_t first_length, const char *first_name,
+                           Py_buffer *second, Py_ssize_t second_length,
+                           const char *second_name) {
+    PyObject *result = NULL;
+    if (problem_from(problem, b) == 0 &&
+        check_length(first, first_length, sizeof(double), first_name) == 0 &&
+        check_length(second, second_length, sizeof(double), second_name) == 0) {
+        Py_ssize_t front;
+        Py_BEGIN_ALLOW_THREADS;
+        front = sums(problem, first->buf, second->buf);
+        Py_END_ALLOW_THREADS;
+        result = PyLong_FromSsize_t(front);
+    }
+    release_problem(b);
+    PyBuffer_Release(first);
+    PyBuffer_Release(second);
+    return result;
+}
+
 static PyObject *rgbd_normal_equations(PyObject *self, PyObject *args) {
     (void)self;
     ProblemBuffers b;
@@ -1422,25 +1447,16 @@ static PyObject *rgbd_normal_equations(PyObject *self, PyObject *args) {
                           &path_name)) {
         return NULL;
     }
-    PyObject *result = NULL;
     const int path = path_of(path_name);
-    if (path == 0) goto done;
-    problem.vector = path == SEARCH_AVX2;
-    if (problem_from(&problem, &b) < 0 ||
-        check_length(&normal, 36, sizeof(double), "normal") < 0 ||
-        check_length(&gradient, 6, sizeof(double), "gradient") < 0) {
-        goto done;
+    if (path == 0) {
+        release_problem(&b);
+        PyBuffer_Release(&normal);
+        PyBuffer_Release(&gradient);
+        return NULL;
     }
-    Py_ssize_t front;
-    Py_BEGIN_ALLOW_THREADS;
-    front = accumulate_normal(&problem, normal.buf, gradient.buf);
-    Py_END_ALLOW_THREADS;
-    result = PyLong_FromSsize_t(front);
-done:
-    release_problem(&b);
-    PyBuffer_Release(&normal);
-    PyBuffer_Release(&gradient);
-    return result;
+    problem.vector = path == SEARCH_AVX2;
+    return sums_into(&problem, &b, accumulate_normal, &normal, 36, "normal", &gradient, 6,
+                     "gradient");
 }
 
 /* x = A^-1 b for a 6 x 6 A by LU with partial pivoting (LAPACK's dgesv, which
@@ -1620,23 +1636,8 @@ static PyObject *rgbd_covariance_sums(PyObject *self, PyObject *args) {
                           &problem.pixel_sigma, &problem.huber, &hessian, &meat)) {
         return NULL;
     }
-    PyObject *result = NULL;
     problem.vector = 0;
-    if (problem_from(&problem, &b) < 0 ||
-        check_length(&hessian, 36, sizeof(double), "hessian") < 0 ||
-        check_length(&meat, 36, sizeof(double), "meat") < 0) {
-        goto done;
-    }
-    Py_ssize_t front;
-    Py_BEGIN_ALLOW_THREADS;
-    front = covariance_sums(&problem, hessian.buf, meat.buf);
-    Py_END_ALLOW_THREADS;
-    result = PyLong_FromSsize_t(front);
-done:
-    release_problem(&b);
-    PyBuffer_Release(&hessian);
-    PyBuffer_Release(&meat);
-    return result;
+    return sums_into(&problem, &b, covariance_sums, &hessian, 36, "hessian", &meat, 36, "meat");
 }
 
 static PyMethodDef methods[] = {
