@@ -27,13 +27,14 @@ CAMERA = Camera(64, 48, 50.0, 50.0, 31.5, 23.5)
 # SQLite's page cache into the file, so that killing it leaves a hot journal), writes the
 # marker file, then waits inside the transaction to be killed.
 WRITER_SCRIPT = """
-import sys, time
+import faulthandler, signal, sys, time
 import numpy as np
 from cloudvslam.config import FeatureSettings, KeyframeSettings
 from cloudvslam.database import DatabaseAppender, DatabaseWriter
 from cloudvslam.types import Camera, Features, Landmark
 
 kind, path, marker, count = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+faulthandler.register(signal.SIGUSR1, all_threads=True)  # where it is, if it never ends
 rng = np.random.default_rng(1)
 camera = Camera(64, 48, 50.0, 50.0, 31.5, 23.5)
 
@@ -103,6 +104,26 @@ def start_writer(tmp_path: Path, kind: str, path: Path, count: int) -> subproces
             raise AssertionError(f"writer did not start: {process.communicate()}")
         time.sleep(0.02)
     return process
+
+
+def stopped_by(process: subprocess.Popen, signum: int) -> str:
+    """Send ``signum`` and wait for the writer to end; its stderr. A writer still running a
+    minute later fails the test with what it was doing: its kernel wait channel and every
+    thread's Python stack (faulthandler, on SIGUSR1)."""
+    process.send_signal(signum)
+    try:
+        return process.communicate(timeout=60)[1]
+    except subprocess.TimeoutExpired:
+        state = Path(f"/proc/{process.pid}/status").read_text().splitlines()[2]
+        wchan = Path(f"/proc/{process.pid}/wchan").read_text()
+        process.send_signal(signal.SIGUSR1)
+        time.sleep(2)
+        process.kill()
+        stderr = process.communicate()[1]
+        raise AssertionError(
+            f"writer still running 60 s after {signal.Signals(signum).name}: {state}, "
+            f"wchan {wchan}\n{stderr}"
+        ) from None
 
 
 def test_two_builds_racing_to_one_path_exactly_one_wins(tmp_path):
@@ -178,8 +199,7 @@ def test_sigterm_during_db_add_rolls_back(tmp_path):
     path = tmp_path / "map.db"
     write(path, 3)
     process = start_writer(tmp_path, "add", path, 120)
-    process.send_signal(signal.SIGTERM)
-    _, stderr = process.communicate(timeout=60)
+    stderr = stopped_by(process, signal.SIGTERM)
     assert process.returncode != -signal.SIGTERM and "KeyboardInterrupt" in stderr
     assert not (tmp_path / "map.db-journal").exists()  # rolled back by the appender itself
     assert len(LandmarkDatabase(path)) == 3
@@ -190,8 +210,7 @@ def test_sigterm_during_a_build_leaves_no_file(tmp_path):
     path.parent.mkdir()
     process = start_writer(tmp_path, "build", path, 5)
     assert any(entry.name.endswith(".partial") for entry in path.parent.iterdir())
-    process.send_signal(signal.SIGTERM)
-    _, stderr = process.communicate(timeout=60)
+    stderr = stopped_by(process, signal.SIGTERM)
     assert "KeyboardInterrupt" in stderr
     assert list(path.parent.iterdir()) == []
 
