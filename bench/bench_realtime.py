@@ -161,70 +161,130 @@ def building_rows(args, path: str, work: Path, console: Console) -> dict:
     }
 
 
-def print_tables(console: Console, cpu: str, rows: list[dict], buildings: list[dict]) -> None:
-    table = Table(title=f"7-Scenes split, 500 queries, default (RGB-D) pose; {cpu}")
-    for column in (
-        "native path",
-        "frame p50 / p95 ms, one at a time",
-        "pipelined: frame p50 / p95, ms per frame",
-        "within 5 / 10 cm",
-        "pairs/frame",
-        "30 Hz dropped inline / process",
-        "30 Hz within 10 cm inline / process",
-        "60 Hz answered process / inline",
-    ):
+PATH_COLUMNS = (
+    "native path",
+    "frame p50 / p95, one at a time (ms)",
+    "pipelined: frame p50 / p95, wall per frame (ms)",
+    "within 5 / 10 cm (offline)",
+    "pairs per frame",
+    "30 Hz dropped, inline / process",
+    "30 Hz within 10 cm, inline / process",
+    "60 Hz answered, process / inline",
+)
+BUILDING_COLUMNS = (
+    "native path",
+    "queries",
+    "per-frame p50, vocabulary-guided / brute force (ms)",
+    "pairs per frame",
+    "same best landmark as brute force",
+)
+STAGE_LABELS = (("offline_one_at_a_time", "one at a time"), ("offline", "pipelined"))
+
+
+def path_cells(row: dict) -> list[str]:
+    """One native path's 7-Scenes figures, a cell per ``PATH_COLUMNS``."""
+    offline, single = row["offline"], row["offline_one_at_a_time"]
+    return [
+        row["path"],
+        f"{single['total_ms']['p50']:.1f} / {single['total_ms']['p95']:.1f}",
+        f"{offline['total_ms']['p50']:.1f} / {offline['total_ms']['p95']:.1f}, "
+        f"{offline['wall_ms_per_frame']:.1f}",
+        f"{offline['within_5cm_5deg']:.1%} / {offline['within_10cm_10deg']:.1%}",
+        f"{offline['pairs_per_frame']:.3g}",
+        f"{median_of(row['inline-1'], 'dropped_share'):.1%} / "
+        f"{median_of(row['process-1'], 'dropped_share'):.1%}",
+        f"{median_of(row['inline-1'], 'within_10cm_10deg'):.1%} / "
+        f"{median_of(row['process-1'], 'within_10cm_10deg'):.1%}",
+        f"{row['process_over_inline_at_60_hz']['median']:.2f}x",
+    ]
+
+
+def building_cells(row: dict) -> list[str]:
+    """One native path's building figures, a cell per ``BUILDING_COLUMNS``."""
+    vocabulary, brute = row["vocabulary"], row["brute_force"]
+    return [
+        row["path"],
+        str(len(vocabulary["best_landmarks"])),
+        f"{vocabulary['total_ms']['p50']:.0f} / {brute['total_ms']['p50']:.0f}",
+        f"{vocabulary['pairs_per_frame']:.3g} / {brute['pairs_per_frame']:.3g}",
+        "yes, every query" if row["same_best_landmark"] else "NO",
+    ]
+
+
+def stage_names(rows: list[dict]) -> list[str]:
+    return list(rows[0]["offline"]["stage_ms_p50"])
+
+
+def stage_rows(rows: list[dict]) -> list[list[str]]:
+    """Per native path, one frame at a time and pipelined: the offline stage p50s (ms)."""
+    names = stage_names(rows)
+    return [
+        [f"{row['path']}, {label}", *(f"{row[key]['stage_ms_p50'][name]:.1f}" for name in names)]
+        for row in rows
+        for key, label in STAGE_LABELS
+    ]
+
+
+def matching_work(row: dict) -> str:
+    """The default matcher's work and accuracy against brute force, in one run (auto path)."""
+    brute, default = row["offline_brute_force"], row["offline"]
+    share = default["pairs_per_frame"] / brute["pairs_per_frame"]
+    return (
+        f"matching work, {row['path']} path: vocabulary-guided "
+        f"{default['pairs_per_frame']:.3g} pairs/frame against brute force "
+        f"{brute['pairs_per_frame']:.3g} ({share:.1%}); "
+        f"within 5 cm {default['within_5cm_5deg']:.1%} against {brute['within_5cm_5deg']:.1%}, "
+        f"within 10 cm {default['within_10cm_10deg']:.1%} against "
+        f"{brute['within_10cm_10deg']:.1%}"
+    )
+
+
+def markdown(columns: list[str] | tuple[str, ...], rows: list[list[str]]) -> list[str]:
+    lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
+    return lines + ["| " + " | ".join(cells) + " |" for cells in rows]
+
+
+def markdown_table(data: dict) -> list[str]:
+    """The docs' per-path table of a run's JSON, and its matching-work line (bench/doc_figures.py
+    renders docs/results.md's from it)."""
+    rows = data["paths"]
+    lines = markdown(PATH_COLUMNS, [path_cells(row) for row in rows])
+    if "offline_brute_force" in rows[0]:
+        lines += ["", matching_work(rows[0]) + "."]
+    return lines
+
+
+def stage_table(data: dict) -> list[str]:
+    """The docs' table of offline stage p50s of a run's JSON."""
+    rows = data["paths"]
+    return markdown(["", *stage_names(rows)], stage_rows(rows))
+
+
+def building_table(data: dict) -> list[str]:
+    """The docs' building table of a run's JSON."""
+    return markdown(BUILDING_COLUMNS, [building_cells(row) for row in data["building"]])
+
+
+def rich_table(title: str, columns, rows: list[list[str]]) -> Table:
+    table = Table(title=title)
+    for column in columns:
         table.add_column(column, justify="right")
-    for row in rows:
-        offline, single = row["offline"], row["offline_one_at_a_time"]
-        table.add_row(
-            row["path"],
-            f"{single['total_ms']['p50']:.1f} / {single['total_ms']['p95']:.1f}",
-            f"{offline['total_ms']['p50']:.1f} / {offline['total_ms']['p95']:.1f}, "
-            f"{offline['wall_ms_per_frame']:.1f}",
-            f"{offline['within_5cm_5deg']:.1%} / {offline['within_10cm_10deg']:.1%}",
-            f"{offline['pairs_per_frame']:.3g}",
-            f"{median_of(row['inline-1'], 'dropped_share'):.1%} / "
-            f"{median_of(row['process-1'], 'dropped_share'):.1%}",
-            f"{median_of(row['inline-1'], 'within_10cm_10deg'):.1%} / "
-            f"{median_of(row['process-1'], 'within_10cm_10deg'):.1%}",
-            f"{row['process_over_inline_at_60_hz']['median']:.2f}x",
-        )
-    console.print(table)
-    first = rows[0]
-    if "offline_brute_force" in first:
-        brute, default = first["offline_brute_force"], first["offline"]
-        share = default["pairs_per_frame"] / brute["pairs_per_frame"]
-        console.print(
-            f"matching work, {first['path']} path: vocabulary-guided "
-            f"{default['pairs_per_frame']:.3g} pairs/frame against brute force "
-            f"{brute['pairs_per_frame']:.3g} ({share:.1%}); "
-            f"within 5 cm {default['within_5cm_5deg']:.1%} against {brute['within_5cm_5deg']:.1%}, "
-            f"within 10 cm {default['within_10cm_10deg']:.1%} against "
-            f"{brute['within_10cm_10deg']:.1%}"
-        )
-    stages = Table(title="offline stage p50 (ms); matching and verification summed over tasks")
-    stages.add_column("native path")
-    names = list(first["offline"]["stage_ms_p50"])
-    for name in names:
-        stages.add_column(name, justify="right")
-    for row in rows:
-        for key, label in (("offline_one_at_a_time", "one at a time"), ("offline", "pipelined")):
-            values = row[key]["stage_ms_p50"]
-            stages.add_row(f"{row['path']}, {label}", *(f"{values[name]:.1f}" for name in names))
-    console.print(stages)
+    for cells in rows:
+        table.add_row(*cells)
+    return table
+
+
+def print_tables(console: Console, cpu: str, rows: list[dict], buildings: list[dict]) -> None:
+    title = f"7-Scenes split, 500 queries, default (RGB-D) pose; {cpu}"
+    console.print(rich_table(title, PATH_COLUMNS, [path_cells(row) for row in rows]))
+    if "offline_brute_force" in rows[0]:
+        console.print(matching_work(rows[0]))
+    title = "offline stage p50 (ms); matching and verification summed over tasks"
+    console.print(rich_table(title, ["native path", *stage_names(rows)], stage_rows(rows)))
     if buildings:
-        building = Table(title="building, ~20,000 landmarks, whole-database search per frame")
-        for column in ("native path", "p50 ms vocabulary / brute", "pairs/frame", "same best"):
-            building.add_column(column, justify="right")
-        for row in buildings:
-            vocabulary, brute = row["vocabulary"], row["brute_force"]
-            building.add_row(
-                row["path"],
-                f"{vocabulary['total_ms']['p50']:.0f} / {brute['total_ms']['p50']:.0f}",
-                f"{vocabulary['pairs_per_frame']:.3g} / {brute['pairs_per_frame']:.3g}",
-                "yes" if row["same_best_landmark"] else "NO",
-            )
-        console.print(building)
+        title = "building, ~20,000 landmarks, whole-database search per frame"
+        cells = [building_cells(row) for row in buildings]
+        console.print(rich_table(title, BUILDING_COLUMNS, cells))
 
 
 def main() -> None:
@@ -259,7 +319,6 @@ def main() -> None:
         if args.no_building
         else [building_rows(args, path, work, console) for path in args.paths]
     )
-    print_tables(console, cpu, rows, buildings)
     write_json(
         args.out,
         {
@@ -273,6 +332,7 @@ def main() -> None:
             "building": buildings,
         },
     )
+    print_tables(console, cpu, rows, buildings)
     console.print(f"JSON written to {args.out}")
 
 
