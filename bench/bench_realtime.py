@@ -105,15 +105,15 @@ def path_rows(args, path: str, database: Path, work: Path, console: Console) -> 
     """Every 7-Scenes figure of one native path (the path forced for the whole row)."""
     os.environ[PATH_ENVIRONMENT_VARIABLE] = path
     folder = work / path
-    console.print(f"[{path}] offline, inline, one frame at a time ...")
+    console.print(f"{path}: offline, inline, one frame at a time ...")
     single = run(
         args.dataset, database, folder / "single", {"playback": {"pipeline": False}}, QUERIES
     )
-    console.print(f"[{path}] offline, inline ...")
+    console.print(f"{path}: offline, inline ...")
     offline = run(args.dataset, database, folder / "offline", {}, QUERIES)
     rows: dict = {"path": path, "offline_one_at_a_time": single, "offline": offline}
     if path == args.paths[0]:
-        console.print(f"[{path}] offline, inline, brute force ...")
+        console.print(f"{path}: offline, inline, brute force ...")
         rows["offline_brute_force"] = run(
             args.dataset,
             database,
@@ -128,7 +128,7 @@ def path_rows(args, path: str, database: Path, work: Path, console: Console) -> 
         for attempt in range(args.runs):  # inline and process alternated, run by run
             for backend in ({"name": "inline"}, PROCESS):
                 name = f"{backend['name']}-{rate:g}"
-                console.print(f"[{path}] real time {rate:g}x, {backend['name']}, run {attempt + 1}")
+                console.print(f"{path}: real time {rate:g}x, {backend['name']}, run {attempt + 1}")
                 settings = {"backend": backend, "playback": {"realtime": True, "rate": rate}}
                 out = folder / f"{name}-{attempt}"
                 rows[name].append(run(args.dataset, database, out, settings, QUERIES))
@@ -147,7 +147,7 @@ def building_rows(args, path: str, work: Path, console: Console) -> dict:
     selection = FrameSelection(0, args.building_queries)
     found = {}
     for strategy in ("vocabulary", "brute_force"):
-        console.print(f"[{path}] building, whole database, {strategy} ...")
+        console.print(f"{path}: building, whole database, {strategy} ...")
         settings = {"retrieval": {"mode": "never"}, "match": {"strategy": strategy}}
         found[strategy] = run(
             queries, building, work / path / f"building-{strategy}", settings, selection, False
