@@ -102,13 +102,17 @@ def run_configuration(
     frames: str,
     env: dict,
     work: Path,
+    attempt: int = 0,
 ) -> dict:
+    """One run of a configuration (run ``attempt``: its logs and summary are files of its own);
+    the monitor's summary, with the count the player published."""
     front, backend, worker_nodes, *play = configuration
     backend = [argument.replace("{work}", str(work)) for argument in backend]
     play_arguments, step = play if play else ([], 1)
     ros = CLIS[front]
     processes = []
     slug = "".join(character if character.isalnum() else "_" for character in name)
+    slug = f"{slug}_run{attempt}"
     try:
         for worker in range(worker_nodes):
             processes.append(
@@ -156,7 +160,9 @@ def run_configuration(
         )
         if player.returncode != 0:
             raise RuntimeError(f"ros play failed: {player.stderr[-2000:]}")
-        monitor.wait(timeout=120)
+        if monitor.wait(timeout=120) != 0:
+            log = work / f"{slug}_monitor.log"
+            raise RuntimeError(f"ros monitor failed: {log.read_text()[-2000:]}")
         summary = json.loads(summary_file.read_text())
         summary["played"] = int(player.stderr.split("published ")[1].split()[0])
         return summary
@@ -319,7 +325,7 @@ def main() -> None:
                 console.print(f"running {name} ({run + 1} of {args.runs}) ...")
                 runs.append(
                     run_configuration(
-                        name, configuration, database, args.dataset, args.frames, env, work
+                        name, configuration, database, args.dataset, args.frames, env, work, run
                     )
                 )
             results[name] = median_run(runs)
