@@ -65,6 +65,20 @@ def synth(
     color_format: Annotated[
         str, typer.Option(help="Colour files: jpg (JPEG at quality 95) or png (lossless).")
     ] = _SYNTH.color_format,
+    query_lateral_m: Annotated[
+        float,
+        typer.Option(
+            help="How far the second lap (the queries) runs beside the first, metres, "
+            "positive to the left; later laps alternate sides."
+        ),
+    ] = _SYNTH.query_lateral_m,
+    query_yaw_deg: Annotated[
+        float,
+        typer.Option(
+            help="How far the second lap is turned from the first, degrees, positive to the "
+            "left; later laps alternate."
+        ),
+    ] = _SYNTH.query_yaw_deg,
     force: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
 ) -> None:
     """Render a synthetic indoor RGB-D sequence with ground truth (TUM layout)."""
@@ -83,6 +97,8 @@ def synth(
         lap_seconds=lap_seconds,
         size=size,
         color_format=color_format,
+        query_lateral_m=query_lateral_m,
+        query_yaw_deg=query_yaw_deg,
     )
     with (
         output_folder(out, force, SYNTHETIC_SCENE) as staging,

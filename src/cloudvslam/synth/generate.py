@@ -29,7 +29,7 @@ from cloudvslam.datasets.tum import COLOR_FORMATS, write_tum_sequence
 from cloudvslam.errors import ConfigError, DatasetError
 from cloudvslam.synth.render import render
 from cloudvslam.synth.scene import SCENE_BUILDERS, Scene
-from cloudvslam.synth.trajectory import Trajectory, walk
+from cloudvslam.synth.trajectory import LAP_OFFSET, Trajectory, walk
 from cloudvslam.types import Camera, Frame
 
 logger = logging.getLogger(__name__)
@@ -47,6 +47,10 @@ SOURCE = "cloudvslam synth"
 _LIST_FILES = ("rgb.txt", "depth.txt", "groundtruth.txt")
 # Everything synthesize writes into its folder: such a folder may be replaced.
 _OUTPUTS = {"rgb", "depth", *_LIST_FILES, CAMERA_FILE, INFO_FILE, PARTS_FOLDER}
+# Largest query-lap offsets accepted, either sign: sane ranges for scenes a few metres across
+# (the room is 4 m deep) and for views that still overlap the mapping lap's.
+MAX_QUERY_LATERAL_M = 1.5
+MAX_QUERY_YAW_DEG = 60.0
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,15 @@ class SynthSettings:
         color_format: The colour images' files: "jpg" (JPEG at quality 95, as 7-Scenes'
             colour: several times faster to decode than a PNG of these textures, which a
             real-time replay feels) or "png" (lossless, as TUM's).
+        query_lateral_m: How far the second lap (the queries) runs beside the first, metres,
+            positive to the left of the walking direction (at most 1.5 either way); the third
+            lap as far the other way, and so on. The walls stay where they are: the room's
+            loop is 1.4 m across (beyond 0.7 m to the left a lap crosses its middle; 0.5 m to
+            the right passes 0.3 m from its furniture), the corridors' walls are 1 m from
+            the route.
+        query_yaw_deg: How far the second lap is turned from the first, degrees, positive to
+            the left (at most 60 either way); later laps alternate as for
+            ``query_lateral_m``.
     """
 
     scene: str = "room"
@@ -87,6 +100,8 @@ class SynthSettings:
     pixels_per_metre: float = 200.0
     start_timestamp_ns: int = 0
     color_format: str = "jpg"
+    query_lateral_m: float = LAP_OFFSET[0]
+    query_yaw_deg: float = LAP_OFFSET[2]
 
     def __post_init__(self) -> None:
         if self.scene not in SCENE_BUILDERS:
@@ -111,6 +126,8 @@ class SynthSettings:
             value = getattr(self, name)
             if not _is_number(value) or not math.isfinite(value):
                 raise ConfigError(f"synth setting {name}={value!r} must be a finite number")
+        _require_within(self, "query_lateral_m", MAX_QUERY_LATERAL_M, "m")
+        _require_within(self, "query_yaw_deg", MAX_QUERY_YAW_DEG, "degrees")
 
     @property
     def camera(self) -> Camera:
@@ -167,6 +184,8 @@ def make_trajectory(settings: SynthSettings, scene: Scene) -> Trajectory:
         fps=settings.fps,
         lap_seconds=lap_seconds,
         start_ns=settings.start_timestamp_ns,
+        lateral_m=settings.query_lateral_m,
+        yaw_deg=settings.query_yaw_deg,
     )
 
 
@@ -459,6 +478,14 @@ def _require_int(settings: SynthSettings, name: str, minimum: int) -> None:
     value = getattr(settings, name)
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
         raise ConfigError(f"synth setting {name}={value!r} must be an integer >= {minimum}")
+
+
+def _require_within(settings: SynthSettings, name: str, limit: float, unit: str) -> None:
+    value = getattr(settings, name)
+    if not _is_number(value) or not math.isfinite(value) or abs(value) > limit:
+        raise ConfigError(
+            f"synth setting {name}={value!r} must be a number from -{limit:g} to {limit:g} {unit}"
+        )
 
 
 def _is_number(value: object) -> bool:

@@ -3,9 +3,11 @@
 The route's corners are rounded, the camera walks it at constant speed at about head height,
 looking along the walking direction (the heading of a chord 0.8 m long, so it turns early and
 smoothly) with a gentle seeded wobble in yaw, pitch, roll and height. The second lap (and the
-fourth, ...) runs 0.15 m to the left, 3 cm higher and turned 3 degrees, the third (fifth, ...)
-as much the other way, so that query frames never repeat a database frame exactly. Offsets
-blend in over the first 15 % of a lap, so the path stays smooth.
+fourth, ...) runs 0.15 m to the left, 3 cm higher and turned 3 degrees to the left, the third
+(fifth, ...) as much the other way, so that query frames never repeat a database frame exactly.
+The sideways offset and the turn can be set (``walk(lateral_m=..., yaw_deg=...)``: a query lap
+far from the mapping lap, for viewpoint-change benchmarks). Offsets blend in over the first 15 %
+of a lap, so the path stays smooth.
 
 World axes as in ``scene.py`` (z up); camera axes OpenCV (x right, y down, z forward).
 """
@@ -22,6 +24,8 @@ CAMERA_HEIGHT_M = 1.35
 PITCH_DEG = -6.0  # looking slightly down, as a hand-held or robot camera does
 HEADING_CHORD_M = 0.4  # half length of the chord that gives the heading
 # (lateral m, height m, yaw degrees) of the second lap; the third uses the negative, and so on.
+# Lateral and yaw are the defaults of ``walk``'s ``lateral_m`` and ``yaw_deg`` (positive: to the
+# left, turned to the left); the height offset is fixed.
 LAP_OFFSET = (0.15, 0.03, 3.0)
 OFFSET_BLEND = 0.15  # fraction of a lap over which the offset changes
 ROUTE_SPACING_M = 0.02
@@ -94,6 +98,8 @@ def walk(
     fps: float = 30.0,
     lap_seconds: float | None = None,
     start_ns: int = 0,
+    lateral_m: float = LAP_OFFSET[0],
+    yaw_deg: float = LAP_OFFSET[2],
 ) -> Trajectory:
     """Poses of a camera walking ``laps`` times around a closed route.
 
@@ -105,6 +111,10 @@ def walk(
         fps: Frame rate.
         lap_seconds: Duration of a lap; None walks at 0.5 m/s.
         start_ns: Timestamp of the first frame.
+        lateral_m: Sideways offset of the second lap from the first, metres (positive: to the
+            left of the walking direction); later laps alternate its sign.
+        yaw_deg: Turn of the second lap, degrees (positive: to the left); later laps
+            alternate its sign.
     """
     points = round_route(route_xy, corner_radius_m)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
@@ -125,7 +135,8 @@ def walk(
     tangent = chord / np.linalg.norm(chord, axis=1, keepdims=True)
     left = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
 
-    lateral, height, yaw_offset = _lap_offsets(times / lap_seconds, lap)
+    offsets = (lateral_m, LAP_OFFSET[1], yaw_deg)
+    lateral, height, yaw_offset = _lap_offsets(times / lap_seconds, lap, offsets)
     rng = np.random.default_rng([seed, TRAJECTORY_STREAM])
     xy = centre + lateral[:, None] * left
     z = CAMERA_HEIGHT_M + height + _wobble(rng, times, (0.01,), (1.6, 1.9))
@@ -145,15 +156,17 @@ def walk(
 
 
 def _lap_offsets(
-    laps_done: np.ndarray, lap: np.ndarray
+    laps_done: np.ndarray, lap: np.ndarray, offsets: tuple[float, float, float]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(lateral m, height m, yaw degrees) per frame, blended in at the start of each lap."""
+    """(lateral m, height m, yaw degrees) per frame: ``offsets`` times the lap's sign,
+    blended in at the start of each lap."""
     sign = np.where(lap == 0, 0.0, np.where(lap % 2 == 1, 1.0, -1.0))
     previous_sign = np.where(lap <= 1, 0.0, np.where(lap % 2 == 1, -1.0, 1.0))
     blend = np.clip((laps_done - lap) / OFFSET_BLEND, 0.0, 1.0)
     blend = blend * blend * (3 - 2 * blend)  # smoothstep: no jerk at either end
     factor = previous_sign + (sign - previous_sign) * blend
-    return tuple(value * factor for value in LAP_OFFSET)
+    lateral, height, yaw = (value * factor for value in offsets)
+    return lateral, height, yaw
 
 
 def _wobble(
