@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from testing.requirements import skip_or_fail
 
+from cloudvslam.errors import ConfigError
 from cloudvslam.kernels import Knn2Result, available_kernels, make_kernel
 from cloudvslam.kernels.probed import (
     NO_NODE,
@@ -189,18 +190,41 @@ STRESS = {
     "large": (11, 300, [500, 700, 0, 3, 1200], 50, 8, False),
     "ties everywhere": (12, 64, [64, 64, 64], 2, 2, True),
     "a block per query": (13, 7, [33, 8, 9], 7, 7, True),
+    # One node: each segment is one bucket, of 1 to 5 rows, with duplicated rows tying; the
+    # AVX-512 scan takes a node's blocks in pairs, so 1, 2 and 3 blocks (8, 16 and 21
+    # queries) end on a pair or on a block alone, full or partial.
+    "buckets of 1 to 5 rows": (14, 21, [1, 2, 3, 4, 5, 1, 3, 2, 1], 1, 1, True),
+    "one full block": (17, 8, [3, 1, 2, 5], 1, 1, True),
+    "two full blocks": (18, 16, [2, 3, 1, 4], 1, 1, True),
+    "two blocks, one partial": (19, 13, [5, 2, 1, 3], 1, 1, True),
+    "short buckets": (15, 45, [2, 3, 5, 7, 6, 4, 1], 3, 2, True),
+    "long buckets": (16, 24, [2500, 1, 2049, 2], 2, 1, True),
 }
 
 
-@pytest.mark.parametrize("scan", ["auto", "popcnt"])
-@pytest.mark.parametrize("case", {**CASES, **STRESS})
-def test_each_compiled_scan_equals_the_definition(case, scan, monkeypatch):
-    """The AVX2 scan (where the CPU has it) and the scalar one (with the native path forced
-    to popcnt, as CLOUDVSLAM_NATIVE_PATH does for the whole matching)."""
+def require_compiled():
     from cloudvslam.kernels import probed
 
     if probed._probed is None:
         skip_or_fail("the vocabulary-guided kernel (cloudvslam.kernels._probed) is not built")
+    return probed._probed
+
+
+def require_scan(path: str) -> None:
+    """Skip unless this CPU runs the compiled scan a native path asks for (a CPU without
+    AVX-512 is no missing part of the system: CI on it skips, as for the native kernel)."""
+    compiled = require_compiled()
+    level = {"avx512": compiled.SCAN_AVX512, "avx2": compiled.SCAN_AVX2}.get(path)
+    if level is not None and not compiled.scan_available(level):
+        pytest.skip(f"this CPU has no {path} scan of the vocabulary-guided kernel")
+
+
+@pytest.mark.parametrize("scan", ["auto", "avx512", "avx2", "popcnt"])
+@pytest.mark.parametrize("case", {**CASES, **STRESS})
+def test_each_compiled_scan_equals_the_definition(case, scan, monkeypatch):
+    """Each scan, forced as CLOUDVSLAM_NATIVE_PATH does for the whole matching: AVX-512 and
+    AVX2 (where the CPU has them), the scalar one (popcnt), and the best (auto)."""
+    require_scan(scan)
     if scan != "auto":
         monkeypatch.setenv("CLOUDVSLAM_NATIVE_PATH", scan)
     parameters = {**CASES, **STRESS}[case]
@@ -210,3 +234,74 @@ def test_each_compiled_scan_equals_the_definition(case, scan, monkeypatch):
     result = knn2_probed(make_kernel("numpy"), prepared, train, offsets, train_nodes)
     for name in ("best_index", "best_distance", "second_distance"):
         np.testing.assert_array_equal(getattr(result, name), getattr(expected, name), name)
+
+
+@pytest.mark.parametrize("path", ["avx512", "avx2", "popcnt", "scalar", "neon"])
+def test_a_forced_native_path_picks_its_scan(path, monkeypatch):
+    from cloudvslam.kernels import probed
+
+    require_scan(path)
+    scalar = probed.scan_name("scalar")
+    assert scalar in ("popcnt", "scalar")
+    monkeypatch.setenv("CLOUDVSLAM_NATIVE_PATH", path)
+    assert probed.scan_name() == (path if path in ("avx512", "avx2") else scalar)
+
+
+def test_auto_picks_the_best_scan_this_cpu_runs():
+    from cloudvslam.kernels import probed
+
+    compiled = require_compiled()
+    best = next(
+        (
+            name
+            for name, level in (("avx512", compiled.SCAN_AVX512), ("avx2", compiled.SCAN_AVX2))
+            if compiled.scan_available(level)
+        ),
+        probed.scan_name("scalar"),
+    )
+    assert probed.scan_name("auto") == best
+
+
+def test_an_unknown_path_is_a_config_error(monkeypatch):
+    from cloudvslam.kernels import probed
+
+    require_compiled()
+    monkeypatch.setenv("CLOUDVSLAM_NATIVE_PATH", "sse9")
+    with pytest.raises(ConfigError, match=r"'sse9' \(from CLOUDVSLAM_NATIVE_PATH\) does not exist"):
+        probed.scan_level()
+    query, query_nodes, train, offsets, train_nodes = problem(*CASES["plain"])
+    prepared = ProbedQuery.build(query, query_nodes, CASES["plain"][3])
+    with pytest.raises(ConfigError, match="sse9"):
+        knn2_probed(make_kernel("numpy"), prepared, train, offsets, train_nodes)
+
+
+def test_the_binding_takes_a_scan_level_or_the_former_vector_flag():
+    compiled = require_compiled()
+    parameters = CASES["ties"]
+    query, query_nodes, train, offsets, train_nodes = problem(*parameters)
+    expected = reference_knn2_probed(query, query_nodes, train, offsets, train_nodes)
+    prepared = ProbedQuery.build(query, query_nodes, parameters[3])
+
+    def run(scan):
+        result = Knn2Result.empty(len(offsets) - 1, len(query))
+        compiled.knn2(
+            *(prepared.descriptors, prepared.node_blocks, prepared.lane_query, prepared.words),
+            prepared.node_count,
+            *(train, offsets, train_nodes),
+            *(result.best_index, result.best_distance, result.second_distance),
+            1,
+            scan,
+        )
+        return result
+
+    for scan in (True, False, compiled.SCAN_SCALAR, compiled.SCAN_AUTO):
+        result = run(scan)
+        for name in ("best_index", "best_distance", "second_distance"):
+            np.testing.assert_array_equal(getattr(result, name), getattr(expected, name), name)
+    for level in (-1, 4, 99):
+        with pytest.raises(ValueError, match=f"unknown scan level {level}"):
+            run(level)
+    for level, name in ((compiled.SCAN_AVX2, "avx2"), (compiled.SCAN_AVX512, "avx512")):
+        if not compiled.scan_available(level):
+            with pytest.raises(ValueError, match=f"the {name} scan is not available"):
+                run(level)

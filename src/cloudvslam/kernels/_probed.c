@@ -2,12 +2,18 @@
  * Python binding of vocabulary-guided matching (probed_core.c).
  *
  *   knn2(descriptors, node_blocks, lane_query, words, node_count, train, offsets,
- *        train_nodes, best_index, best_distance, second_distance, threads)
+ *        train_nodes, best_index, best_distance, second_distance, threads, scan=SCAN_AUTO)
  *       a prepared query (probed.ProbedQuery: descriptors Q*32 bytes, node_blocks
  *       (node_count+1) int64, lane_query B*8 int32, words B*64 uint32), train (T*32 bytes),
  *       offsets (S+1 int64), train_nodes (T int32) are read through the buffer protocol; the
  *       three (S, Q) int32 outputs are written in place. The GIL is released while computing.
- *       vector=False keeps to the scalar scan.
+ *       `scan` is a level of probed_core.h, also module constants: SCAN_SCALAR (0), SCAN_AUTO
+ *       (1, the best vector scan this CPU runs), SCAN_AVX2 (2), SCAN_AVX512 (3); True and
+ *       False, as the former `vector` flag, are 1 and 0. ValueError for an unknown level or
+ *       one this CPU lacks.
+ *   scan_available(scan) -> bool: whether this CPU runs that scan level.
+ *   scan_name(scan) -> the scan that level runs here ("avx512", "avx2", "popcnt", "scalar"),
+ *       None if it is unknown or not available.
  *   prepare(descriptors, nodes, probes, node_count) -> (node_blocks, lane_query, words)
  *       a ProbedQuery's arrays, as bytearrays (int64, int32, uint32).
  *   descend(descriptors, centroids, children, branching, levels, out)
@@ -109,6 +115,22 @@ static int check_knn2(const Knn2Buffers *b, int node_count, int threads, const i
     return 0;
 }
 
+/* 0 if this CPU runs the scan level, else -1 with a ValueError that says why. */
+static int check_scan(int scan) {
+    if (scan < PROBED_SCAN_SCALAR || scan > PROBED_SCAN_AVX512) {
+        PyErr_Format(PyExc_ValueError,
+                     "unknown scan level %d (%d scalar, %d auto, %d avx2, %d avx512)", scan,
+                     PROBED_SCAN_SCALAR, PROBED_SCAN_AUTO, PROBED_SCAN_AVX2, PROBED_SCAN_AVX512);
+        return -1;
+    }
+    if (!probed_scan_available(scan)) {
+        PyErr_Format(PyExc_ValueError, "the %s scan is not available on this CPU",
+                     scan == PROBED_SCAN_AVX2 ? "avx2" : "avx512");
+        return -1;
+    }
+    return 0;
+}
+
 static void *copy_of(const Py_buffer *buffer) {
     void *copy = malloc(buffer->len > 0 ? (size_t)buffer->len : 1);
     if (copy != NULL) memcpy(copy, buffer->buf, (size_t)buffer->len);
@@ -118,10 +140,14 @@ static void *copy_of(const Py_buffer *buffer) {
 static PyObject *knn2(PyObject *self, PyObject *args) {
     (void)self;
     Knn2Buffers b;
-    int node_count, threads, vector = 1;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*iy*y*y*w*w*w*i|p:knn2", &b.descriptors, &b.node_blocks,
+    int node_count, threads, scan = PROBED_SCAN_AUTO;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*iy*y*y*w*w*w*i|i:knn2", &b.descriptors, &b.node_blocks,
                           &b.lane_query, &b.words, &node_count, &b.train, &b.offsets,
-                          &b.train_nodes, &b.best, &b.distance, &b.second, &threads, &vector)) {
+                          &b.train_nodes, &b.best, &b.distance, &b.second, &threads, &scan)) {
+        return NULL;
+    }
+    if (check_scan(scan) < 0) {
+        release_all(&b);
         return NULL;
     }
     /* Private copies of what indexes memory: another Python thread must not change it while
@@ -141,9 +167,11 @@ static PyObject *knn2(PyObject *self, PyObject *args) {
         int status;
         Py_BEGIN_ALLOW_THREADS;
         status = probed_knn2(&query, b.train.buf, offsets, segment_count, train_nodes, b.best.buf,
-                             b.distance.buf, b.second.buf, threads, vector);
+                             b.distance.buf, b.second.buf, threads, scan);
         Py_END_ALLOW_THREADS;
-        if (status < 0) {
+        if (status == PROBED_ERROR_SCAN) { /* checked above: kept for a direct caller's sake */
+            PyErr_SetString(PyExc_ValueError, "scan level not available on this CPU");
+        } else if (status < 0) {
             PyErr_NoMemory();
         } else {
             result = Py_NewRef(Py_None);
@@ -157,6 +185,21 @@ static PyObject *knn2(PyObject *self, PyObject *args) {
     free(train_nodes);
     release_all(&b);
     return result;
+}
+
+static PyObject *scan_available(PyObject *self, PyObject *args) {
+    (void)self;
+    int scan;
+    if (!PyArg_ParseTuple(args, "i:scan_available", &scan)) return NULL;
+    return PyBool_FromLong(probed_scan_available(scan));
+}
+
+static PyObject *scan_name(PyObject *self, PyObject *args) {
+    (void)self;
+    int scan;
+    if (!PyArg_ParseTuple(args, "i:scan_name", &scan)) return NULL;
+    const char *name = probed_scan_name(scan);
+    return name == NULL ? Py_NewRef(Py_None) : PyUnicode_FromString(name);
 }
 
 static PyObject *nearest(PyObject *self, PyObject *args) {
@@ -270,9 +313,15 @@ static PyMethodDef methods[] = {
      "The vocabulary-tree node each descriptor reaches after `levels` steps, into out."},
     {"knn2", knn2, METH_VARARGS,
      "knn2(descriptors, node_blocks, lane_query, words, node_count, train, offsets,\n"
-     "     train_nodes, best_index, best_distance, second_distance, threads, vector=True)\n"
+     "     train_nodes, best_index, best_distance, second_distance, threads, scan=SCAN_AUTO)\n"
      "--\n\n"
-     "Per-segment 2-NN among the rows in each query's nodes, into (S, Q) int32 buffers."},
+     "Per-segment 2-NN among the rows in each query's nodes, into (S, Q) int32 buffers;\n"
+     "scan is SCAN_SCALAR, SCAN_AUTO (the best this CPU runs), SCAN_AVX2 or SCAN_AVX512."},
+    {"scan_available", scan_available, METH_VARARGS,
+     "scan_available(scan)\n--\n\nWhether this CPU runs that scan level."},
+    {"scan_name", scan_name, METH_VARARGS,
+     "scan_name(scan)\n--\n\n"
+     "The scan a level runs here (avx512, avx2, popcnt, scalar); None if not available."},
     {"nearest", nearest, METH_VARARGS,
      "nearest(query, centroids, count, out)\n--\n\n"
      "The count nearest centroids of each query (distance, then index) into out."},
@@ -284,4 +333,15 @@ static struct PyModuleDef module = {
     "Vocabulary-guided exact Hamming 2-NN of 256-bit descriptors (see probed.py).", -1, methods,
 };
 
-PyMODINIT_FUNC PyInit__probed(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__probed(void) {
+    PyObject *created = PyModule_Create(&module);
+    if (created == NULL) return NULL;
+    if (PyModule_AddIntConstant(created, "SCAN_SCALAR", PROBED_SCAN_SCALAR) < 0 ||
+        PyModule_AddIntConstant(created, "SCAN_AUTO", PROBED_SCAN_AUTO) < 0 ||
+        PyModule_AddIntConstant(created, "SCAN_AVX2", PROBED_SCAN_AVX2) < 0 ||
+        PyModule_AddIntConstant(created, "SCAN_AVX512", PROBED_SCAN_AVX512) < 0) {
+        Py_DECREF(created);
+        return NULL;
+    }
+    return created;
+}

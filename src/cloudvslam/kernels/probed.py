@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cloudvslam.errors import ConfigError
 from cloudvslam.kernels.base import (
     NO_DISTANCE,
     NO_INDEX,
@@ -29,7 +30,7 @@ from cloudvslam.kernels.base import (
     Knn2Result,
     check_knn2_inputs,
 )
-from cloudvslam.kernels.native import PATH_ENVIRONMENT_VARIABLE
+from cloudvslam.kernels.native import PATH_ENVIRONMENT_VARIABLE, NativeKernel
 
 try:
     from cloudvslam.kernels import _probed  # type: ignore[attr-defined]  # C extension, no stub
@@ -38,6 +39,19 @@ except ImportError:  # built with optional=True: absent where it could not be co
 
 NO_NODE = -1
 MAX_PROBES = 64
+
+SCAN_OF_PATH = {
+    "auto": "auto",
+    "avx512": "avx512",
+    "avx2": "avx2",
+    "neon": "scalar",
+    "popcnt": "scalar",
+    "scalar": "scalar",
+}
+"""The scan of the compiled kernel that each native kernel path (``CLOUDVSLAM_NATIVE_PATH``)
+runs, so that one setting holds for all of the matching: "auto" the best this CPU runs
+(AVX-512, AVX2, scalar), "avx512" and "avx2" that vector scan, the others the scalar scan (the
+kernel has no NEON scan, so on ARM the scalar one is also its best)."""
 
 
 def nearest_nodes(descriptors: np.ndarray, centroids: np.ndarray, count: int) -> np.ndarray:
@@ -147,6 +161,9 @@ def knn2_probed(
     with ``kernel``.
 
     Args:
+        kernel: The node-by-node fallback's kernel; a ``NativeKernel``'s path also picks the
+            compiled scan (``scan_level``), any other kernel leaves that to
+            ``CLOUDVSLAM_NATIVE_PATH``.
         query: The prepared query (``ProbedQuery.build``).
         train: (T, 32) uint8.
         offsets: (S + 1,) int64 segment boundaries in ``train``.
@@ -154,6 +171,7 @@ def knn2_probed(
 
     Raises:
         ValueError: If a shape or dtype is not as above.
+        ConfigError: If the path asks for a scan that does not exist or this CPU lacks.
     """
     _, train, offsets = check_knn2_inputs(query.descriptors, train, offsets)
     train_nodes = np.ascontiguousarray(train_nodes, dtype=np.int32)
@@ -177,16 +195,55 @@ def knn2_probed(
         result.best_distance,
         result.second_distance,
         1,
-        vector_scan(),
+        scan_level(kernel.path if isinstance(kernel, NativeKernel) else None),
     )
     return result
 
 
-def vector_scan() -> bool:
-    """Whether the compiled kernel may use its AVX2 scan: not where ``CLOUDVSLAM_NATIVE_PATH``
-    forces the native kernel onto a scalar path (popcnt, scalar), so that one setting measures
-    and tests all of the matching on a scalar path."""
-    return os.environ.get(PATH_ENVIRONMENT_VARIABLE, "auto") in ("auto", "avx2", "avx512")
+def scan_level(path: str | None = None) -> int:
+    """The compiled kernel's scan level (``_probed.SCAN_*``) for a native kernel path.
+
+    Args:
+        path: A key of ``SCAN_OF_PATH``, or None for the environment variable
+            CLOUDVSLAM_NATIVE_PATH, defaulting to "auto".
+
+    Raises:
+        ConfigError: If the extension is not built, or the path is unknown or asks for a
+            vector scan this CPU lacks; the message names the path and the known ones.
+    """
+    if _probed is None:
+        raise ConfigError("the vocabulary-guided kernel (cloudvslam.kernels._probed) is not built")
+    from_environment = path is None
+    if path is None:
+        path = os.environ.get(PATH_ENVIRONMENT_VARIABLE, "auto")
+    source = f" (from {PATH_ENVIRONMENT_VARIABLE})" if from_environment else ""
+    if path not in SCAN_OF_PATH:
+        raise ConfigError(
+            f"native kernel path {path!r}{source} does not exist; known: {', '.join(SCAN_OF_PATH)}"
+        )
+    levels = {
+        "auto": _probed.SCAN_AUTO,
+        "avx512": _probed.SCAN_AVX512,
+        "avx2": _probed.SCAN_AVX2,
+        "scalar": _probed.SCAN_SCALAR,
+    }
+    level = levels[SCAN_OF_PATH[path]]
+    if not _probed.scan_available(level):
+        raise ConfigError(
+            f"native kernel path {path!r}{source}: the vocabulary-guided kernel's "
+            f"{SCAN_OF_PATH[path]} scan is not available on this CPU"
+        )
+    return level
+
+
+def scan_name(path: str | None = None) -> str:
+    """The scan the compiled kernel runs here for ``path`` (as ``scan_level``): "avx512",
+    "avx2", "popcnt" or "scalar"; segments of 2**23 rows or more always take the scalar one.
+
+    Raises:
+        ConfigError: As ``scan_level``.
+    """
+    return _probed.scan_name(scan_level(path))
 
 
 def knn2_probed_by_node(

@@ -9,7 +9,14 @@
  * smaller key is the nearer row, then the lower row, which is the tie rule of every kernel; a
  * query's nodes are distinct and a row lies in one node, so no row is counted twice.
  *
- * Two scans of a bucket, chosen at run time (the module is built without -march):
+ * Three scans of a bucket, chosen at run time (the module is built without -march; the
+ * PROBED_SCAN_* levels of probed_core.h):
+ * - AVX-512 (F and VPOPCNTDQ): two blocks of the node per zmm register (lanes 0-7 and 8-15),
+ *   each row word broadcast to all 16 lanes, popcounts by VPOPCNTD, the lane keys of the
+ *   AVX2 scan; at the end of the bucket each block's lane keys join its queries' keys in
+ *   vector registers (gathered, min / max, scattered back where they changed), which on a
+ *   bucket of a few rows is most of the work. (Two rows per register against one block,
+ *   folded at the end, measured slower: a permute per word and half-empty single rows.)
  * - AVX2: the 8 queries of a block in the lanes of ymm registers (one register per 32-bit
  *   word), each row broadcast; popcounts by 4-bit table lookups (VPSHUFB), summed per lane;
  *   per lane a 32-bit key distance << 23 | row offset in the segment, whose min() orders by
@@ -32,9 +39,9 @@
 #define NO_DISTANCE 257
 #define NO_KEY UINT64_MAX
 #define MAX_THREADS 256
-/* The AVX2 lane keys hold a row offset of 23 bits: longer segments take the scalar scan. */
+/* The vector scans' lane keys hold a row offset of 23 bits: longer segments take the scalar
+ * scan (PROBED_MAX_LANE_ROWS). */
 #define LANE_ROW_BITS 23
-#define MAX_LANE_ROWS ((int64_t)1 << LANE_ROW_BITS)
 
 static inline uint64_t load_word(const uint8_t *bytes) {
     uint64_t word;
@@ -61,7 +68,7 @@ typedef struct {
     const int64_t *offsets;
     const int32_t *train_nodes;
     int32_t *best_index, *best_distance, *second_distance;
-    int vector;
+    int scan; /* a PROBED_SCAN_* level */
 } Problem;
 
 /* One node's bucket of one segment: its rows (contiguous copies) and their row ids. */
@@ -114,14 +121,11 @@ __attribute__((target("popcnt"))) static void scan_popcnt(const ProbedQuery *que
     scan_scalar_body(query, first, end, bucket, keys);
 }
 
-#define AVX2_TARGET __attribute__((target("avx2,popcnt")))
-
-AVX2_TARGET static inline void merge_lanes(const ProbedQuery *query, int64_t block,
-                                           __m256i best, __m256i second, const Bucket *bucket,
-                                           KeyPair *keys) {
-    uint32_t best_keys[PROBED_LANES], second_keys[PROBED_LANES];
-    _mm256_storeu_si256((__m256i *)best_keys, best);
-    _mm256_storeu_si256((__m256i *)second_keys, second);
+/* Join a block's lane keys (distance << LANE_ROW_BITS | row offset, UINT32_MAX for none; the
+ * best and second of each lane) into the keys of the lanes' queries. */
+static inline void merge_lane_keys(const ProbedQuery *query, int64_t block,
+                                   const uint32_t *best_keys, const uint32_t *second_keys,
+                                   const Bucket *bucket, KeyPair *keys) {
     const uint32_t row_mask = (1u << LANE_ROW_BITS) - 1;
     for (int lane = 0; lane < PROBED_LANES; lane++) {
         const int32_t q = query->lane_query[block * PROBED_LANES + lane];
@@ -133,6 +137,17 @@ AVX2_TARGET static inline void merge_lanes(const ProbedQuery *query, int64_t blo
             push_key(&keys[q], distance << 32 | row);
         }
     }
+}
+
+#define AVX2_TARGET __attribute__((target("avx2,popcnt")))
+
+AVX2_TARGET static inline void merge_lanes(const ProbedQuery *query, int64_t block,
+                                           __m256i best, __m256i second, const Bucket *bucket,
+                                           KeyPair *keys) {
+    uint32_t best_keys[PROBED_LANES], second_keys[PROBED_LANES];
+    _mm256_storeu_si256((__m256i *)best_keys, best);
+    _mm256_storeu_si256((__m256i *)second_keys, second);
+    merge_lane_keys(query, block, best_keys, second_keys, bucket, keys);
 }
 
 AVX2_TARGET static void scan_avx2(const ProbedQuery *query, int64_t first, int64_t end,
@@ -174,18 +189,158 @@ AVX2_TARGET static void scan_avx2(const ProbedQuery *query, int64_t first, int64
         merge_lanes(query, block, best, second, bucket, keys);
     }
 }
+
+#define AVX512_TARGET __attribute__((target("avx512f,avx512vpopcntdq,avx2,popcnt")))
+
+/* Lane keys (distance << LANE_ROW_BITS | row offset, UINT32_MAX for none) as the keys of
+ * KeyPair (distance << 32 | row, NO_KEY for none). */
+AVX512_TARGET static inline __attribute__((always_inline)) __m512i wide_keys(__m256i lane_keys,
+                                                                             __m512i begin) {
+    const __m512i keys = _mm512_cvtepu32_epi64(lane_keys);
+    const __m512i row = _mm512_add_epi64(
+        _mm512_and_si512(keys, _mm512_set1_epi64((1 << LANE_ROW_BITS) - 1)), begin);
+    const __m512i wide =
+        _mm512_or_si512(_mm512_slli_epi64(_mm512_srli_epi64(keys, LANE_ROW_BITS), 32), row);
+    return _mm512_mask_mov_epi64(wide, _mm512_cmpeq_epi64_mask(keys, _mm512_set1_epi64(UINT32_MAX)),
+                                 _mm512_set1_epi64(-1));
+}
+
+/* merge_lane_keys in vector registers: the 8 queries' keys gathered, their new top 2 (the
+ * bucket's rows are not among those they have seen) scattered back where it changed; the
+ * queries of a block are distinct, so the scatter has no conflicts. */
+AVX512_TARGET static inline __attribute__((always_inline)) void merge_lanes_avx512(
+    const ProbedQuery *query, int64_t block, __m256i best_lanes, __m256i second_lanes,
+    const Bucket *bucket, KeyPair *keys) {
+    const __m512i none = _mm512_set1_epi64(-1), one = _mm512_set1_epi64(1);
+    const __m512i index = _mm512_slli_epi64(
+        _mm512_cvtepi32_epi64(
+            _mm256_loadu_si256((const __m256i *)(query->lane_query + block * PROBED_LANES))),
+        1); /* KeyPair q's best is uint64 2q of the array, its second 2q + 1 */
+    const __mmask8 used = _mm512_cmpge_epi64_mask(index, _mm512_setzero_si512());
+    const __m512i begin = _mm512_set1_epi64(bucket->segment_begin);
+    const __m512i best = wide_keys(best_lanes, begin);
+    const __m512i old_second =
+        _mm512_mask_i64gather_epi64(none, used, _mm512_add_epi64(index, one), keys, 8);
+    const __mmask8 changed = _mm512_mask_cmplt_epu64_mask(used, best, old_second);
+    if (!changed) return;
+    const __m512i old_best = _mm512_mask_i64gather_epi64(none, changed, index, keys, 8);
+    const __m512i second = _mm512_min_epu64(
+        _mm512_min_epu64(old_second, wide_keys(second_lanes, begin)),
+        _mm512_max_epu64(old_best, best));
+    _mm512_mask_i64scatter_epi64(keys, changed, index, _mm512_min_epu64(old_best, best), 8);
+    _mm512_mask_i64scatter_epi64(keys, changed, _mm512_add_epi64(index, one), second, 8);
+}
+
+/* Two blocks of the node per zmm register: lanes 0-7 block b's queries, lanes 8-15 block
+ * b + 1's (a node's last block alone where it has an odd count: the high half is then
+ * computed but never merged), each row word broadcast to all 16 lanes. */
+AVX512_TARGET static void scan_avx512(const ProbedQuery *query, int64_t first, int64_t end,
+                                      const Bucket *bucket, KeyPair *keys) {
+    const __m512i none = _mm512_set1_epi32(-1);
+    const uint8_t *rows = bucket->rows;
+    const int64_t count = bucket->count, begin = bucket->segment_begin;
+    for (int64_t block = first; block < end; block += 2) {
+        const int both = block + 1 < end;
+        const uint32_t *words = query->words + block * PROBED_WORDS * PROBED_LANES;
+        __m512i lanes[PROBED_WORDS];
+        for (int w = 0; w < PROBED_WORDS; w++) {
+            const uint32_t *low = words + w * PROBED_LANES;
+            lanes[w] = _mm512_zextsi256_si512(_mm256_loadu_si256((const __m256i *)low));
+            if (both) {
+                const __m256i *high = (const __m256i *)(low + PROBED_WORDS * PROBED_LANES);
+                lanes[w] = _mm512_inserti64x4(lanes[w], _mm256_loadu_si256(high), 1);
+            }
+        }
+        __m512i best = none, second = none;
+        for (int64_t r = 0; r < count; r++) {
+            const uint8_t *row = rows + r * DESCRIPTOR_BYTES;
+            __m512i even = _mm512_setzero_si512(), odd = _mm512_setzero_si512();
+            for (int w = 0; w < PROBED_WORDS; w += 2) { /* two sums: shorter add chains */
+                uint32_t a, b;
+                memcpy(&a, row + 4 * w, sizeof a);
+                memcpy(&b, row + 4 * w + 4, sizeof b);
+                const __m512i bits = _mm512_xor_si512(lanes[w], _mm512_set1_epi32((int)a));
+                const __m512i more = _mm512_xor_si512(lanes[w + 1], _mm512_set1_epi32((int)b));
+                even = _mm512_add_epi32(even, _mm512_popcnt_epi32(bits));
+                odd = _mm512_add_epi32(odd, _mm512_popcnt_epi32(more));
+            }
+            const __m512i key =
+                _mm512_or_si512(_mm512_slli_epi32(_mm512_add_epi32(even, odd), LANE_ROW_BITS),
+                                _mm512_set1_epi32((int32_t)(bucket->row_ids[r] - begin)));
+            second = _mm512_min_epu32(second, _mm512_max_epu32(best, key));
+            best = _mm512_min_epu32(best, key);
+        }
+        merge_lanes_avx512(query, block, _mm512_castsi512_si256(best),
+                           _mm512_castsi512_si256(second), bucket, keys);
+        if (both) {
+            merge_lanes_avx512(query, block + 1, _mm512_extracti64x4_epi64(best, 1),
+                               _mm512_extracti64x4_epi64(second, 1), bucket, keys);
+        }
+    }
+}
+
+static int has_avx2(void) {
+    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("popcnt");
+}
+
+static int has_avx512(void) {
+    return has_avx2() && __builtin_cpu_supports("avx512f") &&
+           __builtin_cpu_supports("avx512vpopcntdq");
+}
 #endif
 
-static ScanFn scan_function(int64_t longest_segment, int vector) {
+/* The scan level that `scan` runs on this CPU (AUTO resolved), or -1 if it is unknown or the
+ * CPU lacks it. */
+static int resolve_scan(int scan) {
+    switch (scan) {
+        case PROBED_SCAN_SCALAR:
+            return PROBED_SCAN_SCALAR;
+        case PROBED_SCAN_AUTO:
 #ifdef PROBED_X86
-    if (vector && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("popcnt") &&
-        longest_segment < MAX_LANE_ROWS) {
-        return scan_avx2;
+            if (has_avx512()) return PROBED_SCAN_AVX512;
+            if (has_avx2()) return PROBED_SCAN_AVX2;
+#endif
+            return PROBED_SCAN_SCALAR;
+#ifdef PROBED_X86
+        case PROBED_SCAN_AVX2:
+            return has_avx2() ? PROBED_SCAN_AVX2 : -1;
+        case PROBED_SCAN_AVX512:
+            return has_avx512() ? PROBED_SCAN_AVX512 : -1;
+#endif
+        default:
+            return -1;
     }
+}
+
+int probed_scan_available(int scan) { return resolve_scan(scan) >= 0; }
+
+const char *probed_scan_name(int scan) {
+    switch (resolve_scan(scan)) {
+        case PROBED_SCAN_AVX512:
+            return "avx512";
+        case PROBED_SCAN_AVX2:
+            return "avx2";
+        case PROBED_SCAN_SCALAR:
+#ifdef PROBED_X86
+            if (__builtin_cpu_supports("popcnt")) return "popcnt";
+#endif
+            return "scalar";
+        default:
+            return NULL;
+    }
+}
+
+/* The scan of a bucket for a work item whose longest segment has `longest_segment` rows;
+ * `scan` was checked by probed_knn2. */
+static ScanFn scan_function(int64_t longest_segment, int scan) {
+    const int resolved =
+        longest_segment < PROBED_MAX_LANE_ROWS ? resolve_scan(scan) : PROBED_SCAN_SCALAR;
+#ifdef PROBED_X86
+    if (resolved == PROBED_SCAN_AVX512) return scan_avx512;
+    if (resolved == PROBED_SCAN_AVX2) return scan_avx2;
     if (__builtin_cpu_supports("popcnt")) return scan_popcnt;
 #endif
-    (void)longest_segment;
-    (void)vector;
+    (void)resolved;
     return scan_plain;
 }
 
@@ -286,7 +441,7 @@ static void run_item(WorkItem *item) {
         item->failed = 1;
         return;
     }
-    const ScanFn scan = scan_function(max_rows, problem->vector);
+    const ScanFn scan = scan_function(max_rows, problem->scan);
     for (int64_t s = item->segment_begin; s < item->segment_end; s++) {
         run_segment(problem, s, &scratch, scan);
     }
@@ -320,9 +475,10 @@ static int split_segments(const Problem *problem, int64_t segment_count, int thr
 
 int probed_knn2(const ProbedQuery *query, const uint8_t *train, const int64_t *offsets,
                 int64_t segment_count, const int32_t *train_nodes, int32_t *best_index,
-                int32_t *best_distance, int32_t *second_distance, int threads, int vector) {
+                int32_t *best_distance, int32_t *second_distance, int threads, int scan) {
+    if (!probed_scan_available(scan)) return PROBED_ERROR_SCAN;
     const Problem problem = {query,      train,         offsets,         train_nodes,
-                             best_index, best_distance, second_distance, vector};
+                             best_index, best_distance, second_distance, scan};
     WorkItem items[MAX_THREADS];
     pthread_t handles[MAX_THREADS];
     int started[MAX_THREADS];
@@ -340,7 +496,7 @@ int probed_knn2(const ProbedQuery *query, const uint8_t *train, const int64_t *o
         }
         failed |= items[i].failed;
     }
-    return failed ? -1 : 0;
+    return failed ? PROBED_ERROR_MEMORY : 0;
 }
 
 /* ---- nearest centroids ------------------------------------------------------------------ */

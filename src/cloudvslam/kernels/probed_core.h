@@ -43,16 +43,41 @@ int probed_fill_blocks(const uint8_t *descriptors, int64_t query_count, const in
 void probed_nearest_centroids(const uint8_t *query, int64_t query_count, const uint8_t *centroids,
                               int64_t centroid_count, int count, int32_t *out);
 
+/* The scans of a bucket that probed_knn2 chooses from (its `scan` argument). The module is
+ * built without -march: each is checked against the CPU at run time.
+ * - PROBED_SCAN_SCALAR: one query at a time, POPCNT where the CPU has it (the native kernel's
+ *   path forced to popcnt or scalar keeps all of the matching scalar);
+ * - PROBED_SCAN_AUTO: the best this CPU runs, AVX-512, then AVX2, then scalar (1, as the
+ *   former `vector` flag's "true");
+ * - PROBED_SCAN_AVX2 / PROBED_SCAN_AVX512: that scan only, so that one machine measures both.
+ * Segments of PROBED_MAX_LANE_ROWS rows or more take the scalar scan whatever is asked: the
+ * vector scans' lane keys hold a row offset of 23 bits. */
+#define PROBED_SCAN_SCALAR 0
+#define PROBED_SCAN_AUTO 1
+#define PROBED_SCAN_AVX2 2
+#define PROBED_SCAN_AVX512 3
+#define PROBED_MAX_LANE_ROWS ((int64_t)1 << 23)
+#define PROBED_ERROR_MEMORY (-1)
+#define PROBED_ERROR_SCAN (-2)
+
+/* 1 if `scan` is a scan level above that this CPU runs, else 0 (so also for an unknown one). */
+int probed_scan_available(int scan);
+
+/* The name ("avx512", "avx2", "popcnt", "scalar") of the scan that `scan` runs here for
+ * segments shorter than PROBED_MAX_LANE_ROWS; NULL if it is unknown or not available. */
+const char *probed_scan_name(int scan);
+
 /* Per segment s (train rows offsets[s] .. offsets[s + 1]) and query q: the nearest row (the
  * lowest on a tie) and the two smallest distances among the segment's rows whose node
  * (train_nodes; rows of nodes outside 0 .. node_count - 1 are never compared) is one the query
  * probes (each query's nodes distinct). Outputs are (S, Q) int32: -1 / 257 / 257 where fewer
- * than one / two rows qualify. Work is split by segments over `threads` threads. `vector` 0
- * keeps to the scalar scan (as when the native kernel's path is forced to popcnt or scalar).
- * Returns 0, or -1 if memory ran out. */
+ * than one / two rows qualify. Work is split by segments over `threads` threads; `scan` is a
+ * PROBED_SCAN_* level. Returns 0; PROBED_ERROR_SCAN (nothing written) if `scan` is unknown
+ * or not available on this CPU (probed_scan_available); PROBED_ERROR_MEMORY if memory ran
+ * out. */
 int probed_knn2(const ProbedQuery *query, const uint8_t *train, const int64_t *offsets,
                 int64_t segment_count, const int32_t *train_nodes, int32_t *best_index,
-                int32_t *best_distance, int32_t *second_distance, int threads, int vector);
+                int32_t *best_distance, int32_t *second_distance, int threads, int scan);
 
 /* Descend a vocabulary tree: from the root (node 0), `levels` times to the nearest child (the
  * first of the node's children on a tie; children[node * branching + k], -1 after the last),
