@@ -59,6 +59,7 @@ from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.datasets.base import Dataset
 from cloudvslam.errors import ConfigError
 from cloudvslam.evaluation import pose_errors_of, threshold_name
+from cloudvslam.kernels.report import describe_kernels
 from cloudvslam.pipeline import LocalizationRun, localize_dataset
 from cloudvslam.types import LocalizationResult, Status
 
@@ -512,12 +513,43 @@ def print_summary(console: Console, rows: Sequence[dict], verdicts: Sequence[dic
         )
     console.print(table)
     for verdict in verdicts:
-        state = {True: "met", False: "missed", None: "not run"}[verdict["met"]]
-        state = "not measured" if verdict["invalid"] else state
-        figures = ", ".join(f"{name} {share:.1%}" for name, share in verdict["figures"].items())
-        note = f" ({verdict['note']})" if verdict["note"] else ""
-        line = f"target {state}: {verdict['target']} [{verdict['variant']}] {figures}{note}"
-        console.print(line, markup=False)
+        console.print(verdict_line(verdict), markup=False)
+
+
+def verdict_line(verdict: dict) -> str:
+    """``target met: ...`` (or missed, not run, not measured) with the figures."""
+    state = {True: "met", False: "missed", None: "not run"}[verdict["met"]]
+    state = "not measured" if verdict["invalid"] else state
+    figures = ", ".join(f"{name} {share:.1%}" for name, share in verdict["figures"].items())
+    note = f" ({verdict['note']})" if verdict["note"] else ""
+    return f"target {state}: {verdict['target']} [{verdict['variant']}] {figures}{note}"
+
+
+def markdown_table(data: dict) -> list[str]:
+    """The docs' table of a run's JSON (bench/doc_figures.py renders it): per sequence and
+    variant, the median gap, the recall over all queries and per angle bin (within 10 cm,
+    10 deg); then the targets."""
+    angle_bins = [entry["bin"] for entry in data["sequences"][0]["by_angle"]]
+    lines = [
+        "| sequence | keyframes | median gap | within 10 cm, 10 deg / 5 cm, 5 deg | "
+        + " | ".join(f"10 cm at {label}" for label in angle_bins)
+        + " |",
+        "|" + " --- |" * (4 + len(angle_bins)),
+    ]
+    for row in data["sequences"]:
+        overall = row["overall"]
+        by_angle = [
+            "-" if entry[PLOTTED] is None else f"{entry[PLOTTED]:.1%} ({entry['queries']})"
+            for entry in row["by_angle"]
+        ]
+        lines.append(
+            f"| {row['sequence']} | {row['landmarks']} | {row['distance_median_m']:.2f} m, "
+            f"{row['angle_median_deg']:.1f} deg | {overall[PLOTTED]:.1%} / "
+            f"{overall[THRESHOLD_NAMES[1]]:.1%} ({overall['queries']}) | "
+            + " | ".join(by_angle)
+            + " |"
+        )
+    return [*lines, "", *(f"- {verdict_line(verdict)}" for verdict in data["targets"])]
 
 
 def plot_recall(path: Path, rows: Sequence[dict]) -> Path:
@@ -672,8 +704,10 @@ def main() -> None:
     verdicts = [verdict for label, _ in args.variants for verdict in judge_targets(rows, label)]
     print_summary(console, rows, verdicts)
     plot = plot_recall(args.plot or args.out.with_suffix(".png"), rows)
+    kernels = describe_kernels()
     report = {
         **provenance("matplotlib"),
+        "cpu": {"model": kernels.cpu_model, "simd_flags": kernels.simd_flags},
         "bins": {"distance_edges_m": DISTANCE_EDGES_M, "angle_edges_deg": ANGLE_EDGES_DEG},
         "variants": args.variants,
         "sequences": rows,
