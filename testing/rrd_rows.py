@@ -91,3 +91,22 @@ def cleared(rows: Rows, entity: str, frame: int) -> bool:
     return any(
         values.get("Clear:is_recursive") is not None for values in at_frame(rows, entity, frame)
     )
+
+
+def assert_node_recording(out: Path) -> int:
+    """A ROS node's ``--out OUT --viz rrd`` recording against its results folder: every frame
+    of ``OUT/frames.csv`` that was not dropped is logged with its search rounds and its image,
+    the map is there, and no staging file is left beside ``OUT``. Returns those frames' count.
+    """
+    from cloudvslam.results import read_frame_log
+    from cloudvslam.types import Status
+    from cloudvslam.viz.recording import MAP_LANDMARKS, EntityLayout
+
+    logged = [row for row in read_frame_log(out / "frames.csv") if row.status is not Status.DROPPED]
+    rows = read_rows(out / "recording.rrd")
+    robot = EntityLayout("robot")
+    assert frames_and_rounds(rows, robot) == [(row.frame_index, row.rounds) for row in logged]
+    assert [at for at, _ in rows[f"/{robot.image}"]] == [row.frame_index for row in logged]
+    assert f"/{MAP_LANDMARKS}" in rows
+    assert not [path for path in out.parent.iterdir() if ".viz-" in path.name]
+    return len(logged)

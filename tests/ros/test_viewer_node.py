@@ -8,11 +8,7 @@ import json
 
 import pytest
 from ros_helpers import Collector, wait_for_subscribers
-from testing.rrd_rows import frames_and_rounds, read_rows
-
-from cloudvslam.results import read_frame_log
-from cloudvslam.types import Status
-from cloudvslam.viz.recording import MAP_LANDMARKS, EntityLayout
+from testing.rrd_rows import assert_node_recording
 
 pytestmark = pytest.mark.filterwarnings("ignore:notifyAll:DeprecationWarning")
 
@@ -44,11 +40,5 @@ def test_the_ros1_viewer_records_every_frame_the_node_localized(
     assert localizer.wait(timeout=60) == 0, nodes.log(localizer)
     assert f"recording in {out / 'recording.rrd'}" in nodes.log(localizer)
     sent = [json.loads(message.data) for message in statuses.messages]
-    logged = [row for row in read_frame_log(out / "frames.csv") if row.status is not Status.DROPPED]
-    assert len(logged) == sum(status["status"] != "dropped" for status in sent) >= 10
-    rows = read_rows(out / "recording.rrd")
-    robot = EntityLayout("robot")
-    assert frames_and_rounds(rows, robot) == [(row.frame_index, row.rounds) for row in logged]
-    assert [at for at, _ in rows[f"/{robot.image}"]] == [row.frame_index for row in logged]
-    assert f"/{MAP_LANDMARKS}" in rows
-    assert not [path for path in tmp_path.iterdir() if ".viz-" in path.name]
+    localized = assert_node_recording(out)
+    assert localized == sum(status["status"] != "dropped" for status in sent) >= 10

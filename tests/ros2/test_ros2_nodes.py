@@ -155,10 +155,7 @@ def test_the_viewer_records_every_frame_the_node_localized(
 ):
     """``--viz rrd``: the node's recording (read back with the Rerun SDK) holds the map and
     every frame of its results folder, with its search rounds and its image as received."""
-    from testing.rrd_rows import frames_and_rounds, read_rows
-
-    from cloudvslam.results import read_frame_log
-    from cloudvslam.viz.recording import MAP_LANDMARKS, EntityLayout
+    from testing.rrd_rows import assert_node_recording
 
     out = tmp_path / "run"
     records_path, localizer = start_listened_localizer(
@@ -175,14 +172,8 @@ def test_the_viewer_records_every_frame_the_node_localized(
     nodes.stop(localizer)
     assert localizer.returncode == 0, nodes.log(localizer)
     assert f"recording in {out / 'recording.rrd'}" in nodes.log(localizer)
-    logged = [row for row in read_frame_log(out / "frames.csv") if row.status is not Status.DROPPED]
-    assert len(logged) >= 10  # 15 played, at half speed: one may come while one is busy
-    rows = read_rows(out / "recording.rrd")
-    robot = EntityLayout("robot")
-    assert frames_and_rounds(rows, robot) == [(row.frame_index, row.rounds) for row in logged]
-    assert [at for at, _ in rows[f"/{robot.image}"]] == [row.frame_index for row in logged]
-    assert f"/{MAP_LANDMARKS}" in rows
-    assert not [path for path in tmp_path.iterdir() if ".viz-" in path.name]
+    # 15 played, at half speed: one may come while one is busy.
+    assert assert_node_recording(out) >= 10
 
 
 def start_workers(nodes, database, count=3):
