@@ -41,7 +41,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from bench.common import DEFAULT_WORK, building_inputs, provenance, write_json
+from bench.common import DEFAULT_WORK, building_inputs, markdown, provenance, write_json
 from cloudvslam.building import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.kernels import make_kernel, supported_paths
@@ -237,11 +237,6 @@ def matching_work(row: dict) -> str:
         f"within 10 cm {default['within_10cm_10deg']:.1%} against "
         f"{brute['within_10cm_10deg']:.1%}"
     )
-
-
-def markdown(columns: list[str] | tuple[str, ...], rows: list[list[str]]) -> list[str]:
-    lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
-    return lines + ["| " + " | ".join(cells) + " |" for cells in rows]
 
 
 def markdown_table(data: dict) -> list[str]:

@@ -41,7 +41,7 @@ from rich.console import Console
 from rich.table import Table
 from testing.processes import free_port, start_logged, stop_group
 
-from bench.common import provenance, write_json
+from bench.common import markdown, provenance, write_json
 from cloudvslam.building import build_database
 from cloudvslam.datasets import FrameSelection, open_dataset
 from cloudvslam.kernels.report import describe_kernels
@@ -251,23 +251,30 @@ def markdown_table(data: dict) -> list[str]:
     results, offline_ms = data["results"], data["offline_processing_ms"]
     played = {summary["played"] for summary in results.values()}
     played_text = str(played.pop()) if len(played) == 1 else "played"
-    lines = [
-        f"| front-end, backend | answered of {played_text} (the {data['runs']} runs) | dropped "
-        "while busy / lost before the node | stamp -> answer p50 / p95 (ms) | in the node p50 / "
-        "p95 (ms) | processing p50, x localize |",
-        "| --- | --- | --- | --- | --- | --- |",
+    columns = [
+        "front-end, backend",
+        f"answered of {played_text} (the {data['runs']} runs)",
+        "dropped while busy / lost before the node",
+        "stamp -> answer p50 / p95 (ms)",
+        "in the node p50 / p95 (ms)",
+        "processing p50, x localize",
     ]
+    rows = []
     for name, summary in results.items():
         done, latency = answered(summary), summary["stamp_to_answer_ms"]
         node, processing = summary["node_latency_ms"], summary["node_processing_ms"]["p50"]
         runs = ", ".join(map(str, summary["answered_runs"]))
-        lines.append(
-            f"| {name} | {done}, {100 * done / summary['played']:.1f} % ({runs}) | "
-            f"{summary['dropped']} / {summary['lost']} | "
-            f"{latency['p50']:.1f} / {latency['p95']:.1f} | "
-            f"{node['p50']:.1f} / {node['p95']:.1f} | "
-            f"{processing:.1f} ms, {processing / offline_ms:.2f}x |"
+        rows.append(
+            [
+                name,
+                f"{done}, {100 * done / summary['played']:.1f} % ({runs})",
+                f"{summary['dropped']} / {summary['lost']}",
+                f"{latency['p50']:.1f} / {latency['p95']:.1f}",
+                f"{node['p50']:.1f} / {node['p95']:.1f}",
+                f"{processing:.1f} ms, {processing / offline_ms:.2f}x",
+            ]
         )
+    lines = markdown(columns, rows)
     return lines
 
 

@@ -51,7 +51,7 @@ from rich.table import Table
 from rich.text import Text
 
 from bench.bench_map_density import DEFAULT_DATASET
-from bench.common import cell, provenance, write_json
+from bench.common import cell, markdown, provenance, write_json
 from cloudvslam.building import build_database
 from cloudvslam.config import BuildConfig, LocalizationConfig, make_settings, merge
 from cloudvslam.database import LandmarkDatabase
@@ -530,25 +530,30 @@ def markdown_table(data: dict) -> list[str]:
     variant, the median gap, the recall over all queries and per angle bin (within 10 cm,
     10 deg); then the targets."""
     angle_bins = [entry["bin"] for entry in data["sequences"][0]["by_angle"]]
-    lines = [
-        "| sequence | keyframes | median gap | within 10 cm, 10 deg / 5 cm, 5 deg | "
-        + " | ".join(f"10 cm at {label}" for label in angle_bins)
-        + " |",
-        "|" + " --- |" * (4 + len(angle_bins)),
+    columns = [
+        "sequence",
+        "keyframes",
+        "median gap",
+        "within 10 cm, 10 deg / 5 cm, 5 deg",
+        *(f"10 cm at {label}" for label in angle_bins),
     ]
+    rows = []
     for row in data["sequences"]:
         overall = row["overall"]
-        by_angle = [
-            "-" if entry[PLOTTED] is None else f"{entry[PLOTTED]:.1%} ({entry['queries']})"
-            for entry in row["by_angle"]
-        ]
-        lines.append(
-            f"| {row['sequence']} | {row['landmarks']} | {row['distance_median_m']:.2f} m, "
-            f"{row['angle_median_deg']:.1f} deg | {overall[PLOTTED]:.1%} / "
-            f"{overall[THRESHOLD_NAMES[1]]:.1%} ({overall['queries']}) | "
-            + " | ".join(by_angle)
-            + " |"
+        rows.append(
+            [
+                row["sequence"],
+                str(row["landmarks"]),
+                f"{row['distance_median_m']:.2f} m, {row['angle_median_deg']:.1f} deg",
+                f"{overall[PLOTTED]:.1%} / {overall[THRESHOLD_NAMES[1]]:.1%} "
+                f"({overall['queries']})",
+                *(
+                    "-" if entry[PLOTTED] is None else f"{entry[PLOTTED]:.1%} ({entry['queries']})"
+                    for entry in row["by_angle"]
+                ),
+            ]
         )
+    lines = markdown(columns, rows)
     return [*lines, "", *(f"- {verdict_line(verdict)}" for verdict in data["targets"])]
 
 

@@ -67,6 +67,12 @@ def provenance(*packages: str) -> dict:
     return {"machine": machine(), "versions": versions(*packages), "git": commit()}
 
 
+def markdown(columns, rows) -> list[str]:
+    """A Markdown table: its header of ``columns``, then one line per row of cells."""
+    lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
+    return lines + ["| " + " | ".join(cells) + " |" for cells in rows]
+
+
 def cell(value, spec: str) -> str:
     """A table cell: ``value`` formatted by ``spec``, ``-`` for None."""
     return "-" if value is None else format(value, spec)

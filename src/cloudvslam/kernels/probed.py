@@ -53,6 +53,18 @@ runs, so that one setting holds for all of the matching: "auto" the best this CP
 (AVX-512, AVX2, scalar), "avx512" and "avx2" that vector scan, the others the scalar scan (the
 kernel has no NEON scan, so on ARM the scalar one is also its best)."""
 
+# The compiled scan level of each scan name of SCAN_OF_PATH (none without the extension).
+_SCAN_LEVELS = (
+    {}
+    if _probed is None
+    else {
+        "auto": _probed.SCAN_AUTO,
+        "avx512": _probed.SCAN_AVX512,
+        "avx2": _probed.SCAN_AVX2,
+        "scalar": _probed.SCAN_SCALAR,
+    }
+)
+
 
 def nearest_nodes(descriptors: np.ndarray, centroids: np.ndarray, count: int) -> np.ndarray:
     """The ``count`` nearest centroids of each descriptor, nearest first (the lower index on
@@ -221,13 +233,7 @@ def scan_level(path: str | None = None) -> int:
         raise ConfigError(
             f"native kernel path {path!r}{source} does not exist; known: {', '.join(SCAN_OF_PATH)}"
         )
-    levels = {
-        "auto": _probed.SCAN_AUTO,
-        "avx512": _probed.SCAN_AVX512,
-        "avx2": _probed.SCAN_AVX2,
-        "scalar": _probed.SCAN_SCALAR,
-    }
-    level = levels[SCAN_OF_PATH[path]]
+    level = _SCAN_LEVELS[SCAN_OF_PATH[path]]
     if not _probed.scan_available(level):
         raise ConfigError(
             f"native kernel path {path!r}{source}: the vocabulary-guided kernel's "
