@@ -42,7 +42,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from bench.common import commit, machine, versions
+from bench.common import cell, commit, machine, markdown, versions
 from cloudvslam.kernels import (
     FaissKernel,
     NativeKernel,
@@ -62,12 +62,15 @@ PATH_SEGMENTS = {"avx512": 1000, "avx2": 1000, "neon": 1000, "popcnt": 500, "sca
 
 CALIBRATION_C = r"""
 #include <stdint.h>
-/* Each loop: n iterations of 24 independent instructions (8 destinations, so that no
- * latency limits them), then a decrement and a branch. */
+/* Each loop: n iterations of 24 independent instructions, then a decrement and a branch.
+ * Registers: 8 destinations (GPR) and 12 (vector), so that no latency limits them. Vector
+ * adds on Zen 5 need 12: 8 chains of VPADDB or VPADDD ran 2.9 a cycle there, 12 ran 4.0 (the
+ * same 4.0 as 8 on Zen 3). */
 #define LOOP(body, ...) \
     __asm__ volatile("1:\n\t" body "\n\t" DECREMENT : "+r"(n) : "r"(buffer) : "cc", "memory", \
                      __VA_ARGS__)
 #define X3(block) block block block
+#define X2(block) block block
 
 #if defined(__x86_64__)
 #define DECREMENT "dec %0\n\tjnz 1b"
@@ -82,8 +85,9 @@ void add_chain(int64_t n) {
 }
 #define GPR8(op) op(8) op(9) op(10) op(11) op(12) op(13) op(14) op(15)
 #define GPRS "rax", "r8", "r9", "r10", "r11", "r12", "r13", "r14", "r15"
-#define VEC8(op) op(0) op(1) op(2) op(3) op(4) op(5) op(6) op(7)
-#define VECS "xmm0", "xmm1", "xmm2", "xmm3", "xmm4", "xmm5", "xmm6", "xmm7"
+#define VEC12(op) op(0) op(1) op(2) op(3) op(4) op(5) op(6) op(7) op(8) op(9) op(10) op(11)
+#define VECS "xmm0", "xmm1", "xmm2", "xmm3", "xmm4", "xmm5", "xmm6", "xmm7", "xmm8", "xmm9", \
+             "xmm10", "xmm11"
 #define ADD(r) "add %%rax, %%r" #r "\n\t"
 #define POPCNT(r) "popcnt %%rax, %%r" #r "\n\t"
 #define LOAD(r) "mov (%1), %%r" #r "\n\t"
@@ -98,20 +102,20 @@ __attribute__((target("popcnt"))) void popcounts(int64_t n, const void *buffer) 
 }
 void loads(int64_t n, const void *buffer) { LOOP(X3(GPR8(LOAD)), GPRS); }
 __attribute__((target("avx2"))) void vector_ops(int64_t n, const void *buffer) {
-    LOOP(X3(VEC8(VPADDB)), VECS);
+    LOOP(X2(VEC12(VPADDB)), VECS);
 }
 __attribute__((target("avx2"))) void shuffles(int64_t n, const void *buffer) {
-    LOOP(X3(VEC8(VPSHUFB)), VECS);
+    LOOP(X2(VEC12(VPSHUFB)), VECS);
 }
 __attribute__((target("avx2"))) void vector_loads(int64_t n, const void *buffer) {
-    LOOP(X3(VEC8(VLOAD)), VECS);
+    LOOP(X2(VEC12(VLOAD)), VECS);
 }
 __attribute__((target("avx512f"))) void zmm_ops(int64_t n, const void *buffer) {
-    LOOP(X3(VEC8(VPADDD)), VECS);
+    LOOP(X2(VEC12(VPADDD)), VECS);
 }
 __attribute__((target("avx512f,avx512vpopcntdq"))) void zmm_popcounts(int64_t n,
                                                                       const void *buffer) {
-    LOOP(X3(VEC8(VPOPCNTD)), VECS);
+    LOOP(X2(VEC12(VPOPCNTD)), VECS);
 }
 #elif defined(__aarch64__)
 #define DECREMENT "subs %0, %0, #1\n\tb.ne 1b"
@@ -126,8 +130,8 @@ void add_chain(int64_t n) {
 }
 #define GPR8(op) op(8) op(9) op(10) op(11) op(12) op(13) op(14) op(15)
 #define GPRS "x8", "x9", "x10", "x11", "x12", "x13", "x14", "x15"
-#define VEC8(op) op(0) op(1) op(2) op(3) op(4) op(5) op(6) op(7)
-#define VECS "v0", "v1", "v2", "v3", "v4", "v5", "v6", "v7"
+#define VEC12(op) op(0) op(1) op(2) op(3) op(4) op(5) op(6) op(7) op(8) op(9) op(10) op(11)
+#define VECS "v0", "v1", "v2", "v3", "v4", "v5", "v6", "v7", "v8", "v9", "v10", "v11"
 #define ADD(r) "add x" #r ", x" #r ", %0\n\t"
 #define LOAD(r) "ldr x" #r ", [%1]\n\t"
 #define VADD(r) "add v" #r ".16b, v" #r ".16b, v31.16b\n\t"
@@ -135,9 +139,9 @@ void add_chain(int64_t n) {
 #define VLOAD(r) "ldr q" #r ", [%1]\n\t"
 void integer_ops(int64_t n, const void *buffer) { LOOP(X3(GPR8(ADD)), GPRS); }
 void loads(int64_t n, const void *buffer) { LOOP(X3(GPR8(LOAD)), GPRS); }
-void vector_ops(int64_t n, const void *buffer) { LOOP(X3(VEC8(VADD)), VECS); }
-void counts(int64_t n, const void *buffer) { LOOP(X3(VEC8(CNT)), VECS); }
-void vector_loads(int64_t n, const void *buffer) { LOOP(X3(VEC8(VLOAD)), VECS); }
+void vector_ops(int64_t n, const void *buffer) { LOOP(X2(VEC12(VADD)), VECS); }
+void counts(int64_t n, const void *buffer) { LOOP(X2(VEC12(CNT)), VECS); }
+void vector_loads(int64_t n, const void *buffer) { LOOP(X2(VEC12(VLOAD)), VECS); }
 #endif
 """
 CALIBRATION_OPS_PER_ITERATION = 24
@@ -310,6 +314,7 @@ def main() -> None:
         "repeats": args.repeats,
         "statistic": "median",
         "machine": machine_info(),
+        "cpu": {"model": machine()["cpu"], "simd_flags": describe_kernels().simd_flags},
         "git": commit(),
         "versions": compiler_and_versions(),
         "hardware": hardware,
@@ -811,6 +816,72 @@ def print_bounds(console: Console, hardware: dict) -> None:
 
 def _number(value: float | None, spec: str) -> str:
     return "-" if value is None else format(value, spec)
+
+
+# ---- the docs' table -----------------------------------------------------------------------
+
+# Issue 19's targets on an AVX2-only CPU: (path, least pairs/cycle/core, least share of bound).
+TARGETS = (("avx2", 0.4, 0.7), ("popcnt", 0.25, None))
+DOC_COLUMNS = ("option", "threads", "pairs/s", "pairs/cycle/core", "% of its own bound", "binds")
+
+
+def markdown_table(data: dict) -> list[str]:
+    """The docs' table of a run's JSON (bench/doc_figures.py renders it): every option that
+    ran, fastest first; then each native path's bound and the targets."""
+    ran = [row for row in data["results"] if row["pairs_per_s"] is not None]
+    rows = [
+        [
+            row["description"],
+            str(row["threads"]),
+            f"{row['pairs_per_s']:.3g}",
+            cell(row["pairs_per_cycle_per_core"], ".3f"),
+            cell(row["fraction_of_bound"] and 100 * row["fraction_of_bound"], ".1f"),
+            row["bound_resource"] or "",
+        ]
+        for row in sorted(ran, key=lambda row: -row["pairs_per_s"])
+    ]
+    clocks = ", ".join(
+        f"{rates['clock_hz'] / 1e9:.2f} GHz on {key}"
+        for key, rates in data["hardware"]["measured"].items()
+    )
+    return [
+        *markdown(DOC_COLUMNS, rows),
+        "",
+        f"Clock (an add chain): {clocks}. Each path's bound, from the 1-thread calibration:",
+        "",
+        *(f"- {line}" for line in bound_lines(data["hardware"])),
+        *(f"- {line}" for line in target_lines(ran)),
+    ]
+
+
+def bound_lines(hardware: dict) -> list[str]:
+    """Per native path: the binding resource, its ops per pair and measured ops per cycle."""
+    lines = []
+    for path, bound in hardware["paths"].items():
+        resource = bound["binding_resource"]
+        lines.append(
+            f"{path}: {bound['ops_per_pair'][resource]:.3g} {resource} a pair at "
+            f"{hardware['measured']['1t'][resource]:.2f} a cycle: "
+            f"{bound['bound_pairs_per_cycle_per_core']:.3f} pairs a cycle a core"
+        )
+    return lines
+
+
+def target_lines(ran: list[dict]) -> list[str]:
+    """Issue 19's kernel targets against the native rows of this run, per thread count."""
+    lines = []
+    for path, least_rate, least_share in TARGETS:
+        for row in (row for row in ran if row["native_path"] == path):
+            rate, share = row["pairs_per_cycle_per_core"], row["fraction_of_bound"]
+            met = rate >= least_rate and (least_share is None or share >= least_share)
+            wanted = f">= {least_rate} pairs/cycle/core" + (
+                f" and >= {least_share:.0%} of its bound" if least_share else ""
+            )
+            lines.append(
+                f"target (set for an AVX2-only CPU) {path} {wanted}, {row['threads']} "
+                f"thread(s): {rate:.3f}, {share:.1%} of its bound: {'met' if met else 'missed'}"
+            )
+    return lines
 
 
 if __name__ == "__main__":
