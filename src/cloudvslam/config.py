@@ -191,6 +191,33 @@ class SearchSettings(Settings):
     )
 
 
+class TrackingSettings(Settings):
+    """Tracking against the local map when the search finds no candidate
+    (``cloudvslam.tracking``): the keyframes around the frame's last pose, pooled."""
+
+    enabled: bool = Field(True, description="track a frame the search could not place")
+    # Chosen on the tuning split (7-Scenes map 0:250, queries 250:500; never the reported
+    # 500:1000). Map at 0.5 Hz: 104 frames lost without tracking; with 8 keyframes and 20 px
+    # (40 and 80 px placed no more) and 20 inliers, 28 placed, 26 within 10 cm, 10 deg, one
+    # 2.7 m off with 25 inliers; with 30 inliers 26 placed, 25 within 10 cm, none beyond
+    # 50 cm. Map at 2 Hz: 107 lost; 35 placed, 29 within 10 cm, none beyond 50 cm.
+    keyframes: int = Field(
+        8, ge=1, le=1000, description="landmarks nearest the last pose whose points are pooled"
+    )
+    radius_px: float = Field(
+        20.0, gt=0.0, le=500.0, description="search radius around each projected map point"
+    )
+    min_inliers: int = Field(
+        30,
+        ge=6,
+        le=10_000,
+        description="pooled RANSAC PnP inliers needed (matches by projection have no ratio test)",
+    )
+    max_gap_s: float = Field(
+        1.0, gt=0.0, le=3600.0, description="the last pose must be at most this old"
+    )
+
+
 class RetrievalSettings(Settings):
     """Bag-of-words retrieval in front of brute-force matching, for large searches."""
 
@@ -445,6 +472,7 @@ class LocalizationConfig(Settings):
     verify: VerifySettings = Field(default_factory=VerifySettings)
     search: SearchSettings = Field(default_factory=SearchSettings)
     retrieval: RetrievalSettings = Field(default_factory=RetrievalSettings)
+    tracking: TrackingSettings = Field(default_factory=TrackingSettings)
     pose: PoseSettings = Field(default_factory=PoseSettings)
     backend: BackendSettings = Field(default_factory=BackendSettings)
     playback: PlaybackSettings = Field(default_factory=PlaybackSettings)

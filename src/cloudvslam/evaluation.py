@@ -340,7 +340,7 @@ def _add_run_statistics(
     stage_counts = Counter(result.stage.value for result in localized)
     evaluation.stages_of_localized = {
         stage.value: stage_counts.get(stage.value, 0) / len(localized) if localized else None
-        for stage in (Stage.NEIGHBOURHOOD, Stage.EXPANDED, Stage.FULL)
+        for stage in (Stage.NEIGHBOURHOOD, Stage.EXPANDED, Stage.FULL, Stage.LOCAL_MAP)
     }
     evaluation.pose_sources = dict(Counter(result.pose_source.value for result in localized))
     evaluation.latency_ms = percentile_summary(

@@ -2,7 +2,8 @@
 
 For each frame: extract ORB, run the paper's search around the previous location
 (``search.frame_search``), reject ambiguous places, and turn the best candidates into a pose
-(``pose``). The last good location is the next frame's prior.
+(``pose``). The last good location is the next frame's prior. A frame the search cannot place
+is tracked against the local map around its last pose (``tracking``), when that is recent.
 """
 
 from __future__ import annotations
@@ -31,13 +32,16 @@ from cloudvslam.search.plane import GroundPlane
 from cloudvslam.search.planner import SearchPlanner
 from cloudvslam.search.ranking import AmbiguityTest
 from cloudvslam.search.shortlist import Shortlist
+from cloudvslam.tracking import LocalMapTracker
 from cloudvslam.types import (
     Camera,
+    Candidate,
     Features,
     Frame,
     LocalizationResult,
     PoseSource,
     QueryFeatures,
+    Stage,
     Status,
 )
 
@@ -74,6 +78,8 @@ class Localizer:
         min_matches: Fewer query features than this cannot be localized.
         reprojection_px: Inlier threshold of the pose refinement.
         retriever: Bag-of-words retrieval over the map (None: rounds are never shortlisted).
+        tracker: Tracks a frame the search could not place against the local map around its
+            last pose (None: such a frame is lost).
     """
 
     def __init__(
@@ -87,8 +93,10 @@ class Localizer:
         min_matches: int,
         reprojection_px: float,
         retriever: Retriever | None = None,
+        tracker: LocalMapTracker | None = None,
     ) -> None:
         self.map = landmark_map
+        self.tracker = tracker
         self.extractor = extractor
         self.min_matches = min_matches
         plane = GroundPlane.from_positions(landmark_map.positions_xyz, search.plane)
@@ -102,6 +110,8 @@ class Localizer:
             landmark_map, resolve_pose_mode(pose.mode, landmark_map), pose, reprojection_px
         )
         self.prior_xyz: np.ndarray | None = None
+        # The last frame placed: (timestamp_ns, world_from_cam), where tracking starts from.
+        self.last_pose: tuple[int, np.ndarray] | None = None
         # Whether a pose's covariance is wanted (about 1.5 ms a frame): always offline; a ROS
         # node asks for it only while its covariance topic has a subscriber.
         self.covariance_wanted: Callable[[], bool] = lambda: True
@@ -126,6 +136,9 @@ class Localizer:
             config.verify.min_matches,
             config.verify.reprojection_px,
             retriever,
+            LocalMapTracker(landmark_map, config.tracking, config.verify, config.match.max_distance)
+            if config.tracking.enabled
+            else None,
         )
 
     @property
@@ -196,20 +209,25 @@ class Localizer:
         deadline = None if deadline_s is None else started + deadline_s
         outcome = self.search.run(query, self.prior_xyz if use_prior else None, deadline)
         _record_search(result, outcome)
+        ranked = outcome.ranked
         if outcome.best is None:
-            result.message = _why_lost(outcome, self.search.settings.min_inliers)
-            return result
-        rival = self.ambiguity.rival(outcome.ranked, self.pose.candidate_pose)
-        if rival is not None:
-            best = outcome.best
-            result.message = (
-                f"ambiguous: landmark {rival.landmark_id} ({rival.inliers} inliers) disagrees "
-                f"with landmark {best.landmark_id} ({best.inliers})"
-            )
-            return result
+            ranked = self._track(query, outcome, deadline, result) if use_prior else []
+            if not ranked:
+                result.message = _why_lost(outcome, self.search.settings.min_inliers)
+                return result
+            _record_tracking(result, ranked)
+        else:
+            rival = self.ambiguity.rival(ranked, self.pose.candidate_pose)
+            if rival is not None:
+                best = outcome.best
+                result.message = (
+                    f"ambiguous: landmark {rival.landmark_id} ({rival.inliers} inliers) "
+                    f"disagrees with landmark {best.landmark_id} ({best.inliers})"
+                )
+                return result
         pose_started = time.perf_counter()
         estimated = self.pose.estimate(
-            query, outcome.ranked, use_motion=use_prior, with_covariance=self.covariance_wanted()
+            query, ranked, use_motion=use_prior, with_covariance=self.covariance_wanted()
         )
         world_from_cam, pose_source = estimated.world_from_cam, estimated.source
         result.timings_ms["pose"] = (time.perf_counter() - pose_started) * 1e3
@@ -220,7 +238,30 @@ class Localizer:
         result.world_covariance = estimated.world_covariance
         result.status = Status.OK
         self.prior_xyz = result.world_from_cam[:3, 3].copy()
+        self.last_pose = (query.timestamp_ns, result.world_from_cam.copy())
         return result
+
+    def _track(
+        self,
+        query: QueryFeatures,
+        outcome: SearchOutcome,
+        deadline: float | None,
+        result: LocalizationResult,
+    ) -> list[Candidate]:
+        """The tracker's candidates for a frame the search could not place: none without a
+        tracker, a recent last pose, or time left. Its time counts in the result's search
+        time."""
+        if self.tracker is None or self.last_pose is None or outcome.out_of_time:
+            return []
+        if outcome.partial or (deadline is not None and time.perf_counter() > deadline):
+            return []
+        timestamp_ns, world_from_cam = self.last_pose
+        if not 0 <= query.timestamp_ns - timestamp_ns <= self.tracker.settings.max_gap_s * 1e9:
+            return []
+        started = time.perf_counter()
+        candidates = self.tracker.track(query, world_from_cam)
+        result.timings_ms["search"] += (time.perf_counter() - started) * 1e3
+        return candidates
 
 
 def _record_search(result: LocalizationResult, outcome: SearchOutcome) -> None:
@@ -241,6 +282,15 @@ def _record_search(result: LocalizationResult, outcome: SearchOutcome) -> None:
             top.inliers,
             top.matches,
         )
+
+
+def _record_tracking(result: LocalizationResult, tracked: list[Candidate]) -> None:
+    """What tracking found, in the frame's result: the best keyframe and the pooled inliers."""
+    inliers = sum(candidate.inliers for candidate in tracked)
+    result.stage = Stage.LOCAL_MAP
+    result.best_landmark_id = tracked[0].landmark_id
+    result.inliers = result.matches = inliers
+    result.message = f"tracked on the local map: {inliers} inliers over {len(tracked)} keyframes"
 
 
 def _why_lost(outcome: SearchOutcome, min_inliers: int) -> str:

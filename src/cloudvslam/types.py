@@ -412,6 +412,7 @@ class Stage(StrEnum):
     NEIGHBOURHOOD = "neighbourhood"
     EXPANDED = "expanded"
     FULL = "full"
+    LOCAL_MAP = "local_map"  # no round placed it; tracked against the local map after them
     NONE = "none"
 
 

@@ -225,7 +225,7 @@ def print_evaluation(evaluation: Evaluation, title: str = "") -> None:
     if evaluation.statuses:
         add("statuses", ", ".join(f"{k} {v}" for k, v in sorted(evaluation.statuses.items())))
         add(
-            "resolved in neighbourhood / expanded / full",
+            "resolved in neighbourhood / expanded / full / local map",
             " / ".join(value_text(v, "{:.1%}") for v in evaluation.stages_of_localized.values()),
         )
         add("pose source", ", ".join(f"{k} {v}" for k, v in evaluation.pose_sources.items()))

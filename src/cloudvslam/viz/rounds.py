@@ -30,6 +30,7 @@ _STAGE_COLOURS = {
     Stage.NEIGHBOURHOOD: (255, 255, 255),
     Stage.EXPANDED: (255, 190, 60),
     Stage.FULL: (255, 90, 200),
+    Stage.LOCAL_MAP: (120, 220, 140),
     Stage.NONE: (200, 200, 200),
 }
 

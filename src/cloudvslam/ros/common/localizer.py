@@ -440,6 +440,8 @@ class LocalizerNode:
             self._new_prior, self._relocalize = None, False
         if prior is not None:
             self.localizer.prior_xyz = prior
+        if prior is not None or relocalize:  # the robot is elsewhere: nothing to track from
+            self.localizer.last_pose = None
         return self.options.use_prior and not relocalize
 
     def on_lost(self, count: int) -> None:
