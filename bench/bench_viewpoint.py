@@ -22,9 +22,11 @@ Sequences (inline backend, offline, default localization settings, maps from gro
   corridor's walls are 1 m from its route. The 1.0 m lap is kept inwards, clear of every
   surface by 1.2 m.
 
-Each sequence is localized with each of ``LOCALIZATION_VARIANTS``: today only single-keyframe
-matching with the default settings; ``--setting SECTION.KEY=VALUE`` (repeatable) adds one
-more variant with those settings, so a later matcher is compared row by row. The issue's
+Each sequence is localized with each of ``LOCALIZATION_VARIANTS``: single-keyframe matching
+(the search alone, ``tracking.enabled = false``) and the default settings (a frame the search
+loses is tracked against the local map, ``cloudvslam.tracking``); ``--setting
+SECTION.KEY=VALUE`` (repeatable) adds one more variant with those settings, so a later
+matcher is compared row by row. The issue's
 targets are printed as met or missed, per variant, with the figures; the plot (``--plot``,
 default beside the JSON) draws the recall within (10 cm, 10 deg) against the distance and
 against the angle, one line per sequence and variant.
@@ -77,9 +79,11 @@ SEVEN_SCENES_QUERIES = (500, 1000)  # start, stop
 SEVEN_SCENES_RATES_HZ = (2.0, 1.0, 0.5)
 # (sideways m, turn deg) of the synthetic query lap; the first is the default walk's.
 SYNTHETIC_OFFSETS = ((0.15, 3.0), (0.25, 10.0), (0.5, 20.0), (1.0, 30.0))
-# Localization settings compared (LocalizationConfig overrides): a later local-map matcher
-# is one more entry, e.g. ("local map", {"match": {...}}).
-LOCALIZATION_VARIANTS: list[tuple[str, dict]] = [("single keyframe (today)", {})]
+# Localization settings compared (LocalizationConfig overrides).
+LOCALIZATION_VARIANTS: list[tuple[str, dict]] = [
+    ("single keyframe", {"tracking": {"enabled": False}}),
+    ("local map (default)", {}),
+]
 
 
 @dataclass(frozen=True)
@@ -532,6 +536,7 @@ def markdown_table(data: dict) -> list[str]:
     angle_bins = [entry["bin"] for entry in data["sequences"][0]["by_angle"]]
     columns = [
         "sequence",
+        "variant",
         "keyframes",
         "median gap",
         "within 10 cm, 10 deg / 5 cm, 5 deg",
@@ -543,6 +548,7 @@ def markdown_table(data: dict) -> list[str]:
         rows.append(
             [
                 row["sequence"],
+                row["variant"],
                 str(row["landmarks"]),
                 f"{row['distance_median_m']:.2f} m, {row['angle_median_deg']:.1f} deg",
                 f"{overall[PLOTTED]:.1%} / {overall[THRESHOLD_NAMES[1]]:.1%} "

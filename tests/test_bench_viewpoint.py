@@ -186,10 +186,14 @@ def test_the_overall_shares_are_checked_against_the_evaluations():
 
 
 def test_settings_add_one_variant_beside_todays_matching():
-    assert viewpoint.variants_of([]) == [("single keyframe (today)", {})]
+    single, local = (
+        ("single keyframe", {"tracking": {"enabled": False}}),
+        ("local map (default)", {}),
+    )
+    assert viewpoint.variants_of([]) == [single, local]
     variants = viewpoint.variants_of(["match.ratio=0.9", "search.radius_m=1", "pose.mode=pnp"])
-    assert variants[0] == ("single keyframe (today)", {})
-    assert variants[1] == (
+    assert variants[:2] == [single, local]
+    assert variants[2] == (
         "match.ratio=0.9 search.radius_m=1 pose.mode=pnp",
         {"match": {"ratio": 0.9}, "search": {"radius_m": 1}, "pose": {"mode": "pnp"}},
     )
