@@ -3,7 +3,8 @@
 Workload: 1000 query descriptors against segments of 1000 train descriptors each (up to
 1000 segments, 1e9 pairs); slow options run on the first few segments only, since pairs per
 second do not depend on the segment count. Each option gets one warm-up call, then
-``--repeats`` timed calls; the median counts.
+``--repeats`` timed calls, in passes that run every option once in turn (so that a slow spell
+of a shared VM falls on all of them alike); the median counts.
 
 Every native code path this CPU runs gets two rows (1 and 2 threads; ``--path`` keeps one
 path) and its own bound: the instructions per descriptor pair of its inner loop (PATH_COSTS,
@@ -292,7 +293,7 @@ def main() -> None:
     calibration = Calibration.build()
     before = calibration.measure() if calibration else {}
     options = make_options(query, train, offsets, paths)
-    measurements = [time_option(option, args.repeats) for option in options]
+    measurements = time_options(options, args.repeats)
     after = calibration.measure() if calibration else {}
     hardware = summarize_hardware(before, after, paths)
 
@@ -537,26 +538,34 @@ def native_options(paths: list[str], kernel_run, show_missing: bool) -> list[Opt
     return options
 
 
-def time_option(option: Option, repeats: int) -> Measurement:
-    measurement = Measurement(
-        option.name,
-        option.description,
-        option.computes,
-        option.threads,
-        option.status,
-        option.native_path,
-    )
-    if option.run is None:
-        return measurement
-    option.run(option.segments)  # warm-up
+def time_options(options: list[Option], repeats: int) -> list[Measurement]:
+    """Each option's median time over ``repeats`` passes, each pass running every option once
+    in turn (after one warm-up call each): a slow spell of a shared VM falls on all options
+    alike rather than on whichever ran then."""
+    measurements = [
+        Measurement(
+            option.name,
+            option.description,
+            option.computes,
+            option.threads,
+            option.status,
+            option.native_path,
+        )
+        for option in options
+    ]
+    timed = [(option, m) for option, m in zip(options, measurements, strict=True) if option.run]
+    for option, _ in timed:
+        option.run(option.segments)  # warm-up
     for _ in range(repeats):
-        start = time.perf_counter()
-        option.run(option.segments)
-        measurement.times_s.append(time.perf_counter() - start)
-    measurement.pairs = QUERY_COUNT * SEGMENT_ROWS * option.segments
-    measurement.median_s = statistics.median(measurement.times_s)
-    measurement.pairs_per_s = measurement.pairs / measurement.median_s
-    return measurement
+        for option, measurement in timed:
+            start = time.perf_counter()
+            option.run(option.segments)
+            measurement.times_s.append(time.perf_counter() - start)
+    for option, measurement in timed:
+        measurement.pairs = QUERY_COUNT * SEGMENT_ROWS * option.segments
+        measurement.median_s = statistics.median(measurement.times_s)
+        measurement.pairs_per_s = measurement.pairs / measurement.median_s
+    return measurements
 
 
 def check_agreement(options, measurements, query, train, offsets) -> None:
