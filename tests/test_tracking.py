@@ -28,8 +28,9 @@ def sparse_map(seven_scenes, tmp_path_factory):
     return path
 
 
-def run(seven_scenes, sparse_map, out, **tracking):
-    config = make_settings(LocalizationConfig, {"tracking": tracking} if tracking else {})
+def run(seven_scenes, sparse_map, out, backend=None, **tracking):
+    settings = {"tracking": tracking} if tracking else {}
+    config = make_settings(LocalizationConfig, {**settings, "backend": backend or {}})
     return localize_dataset(seven_scenes, sparse_map, out, config, QUERIES).record.results
 
 
@@ -93,3 +94,16 @@ def test_the_local_map_pools_the_nearest_keyframes_points(sparse_map):
         for row in local.rows
     )
     assert len(local.points_world) == with_depth
+
+
+def test_worker_processes_track_the_same_poses(seven_scenes, sparse_map, tmp_path):
+    inline = run(seven_scenes, sparse_map, tmp_path / "inline")
+    process = run(
+        seven_scenes, sparse_map, tmp_path / "process", backend={"name": "process", "workers": 2}
+    )
+    assert any(result.stage is Stage.LOCAL_MAP for result in inline)
+    assert [r.stage for r in inline] == [r.stage for r in process]
+    for a, b in zip(inline, process, strict=True):
+        assert a.status is b.status
+        if a.status is Status.OK:
+            assert np.array_equal(a.world_from_cam, b.world_from_cam)

@@ -118,9 +118,9 @@ class LocalMapTracker:
         point_rows, query_rows = matcher.match(
             invert_pose(world_from_cam), self.settings.radius_px, self.max_distance
         )
-        verify = self.verify
         if len(point_rows) < self.settings.min_inliers:
             return []
+        verify = self.verify
         matches = Matches(
             query_indices=query_rows.astype(np.int32),
             landmark_indices=point_rows.astype(np.int32),
