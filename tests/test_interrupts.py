@@ -294,3 +294,32 @@ def test_an_interrupted_fleet_keeps_what_each_robot_finished(scene, tmp_path, mo
         partial = metrics["run"]["partial"]
         assert 0 < len(log) == partial["frames"] < partial["of"] == 24, name
         assert len(stamps) <= len(log)
+
+
+def test_ctrl_c_waits_for_every_robot_to_write_its_results():
+    """The fleet's wait on Ctrl-C returns only once each robot has finished, even when the
+    signal lands while the robot is still running (Python 3.11's interrupted Thread.join
+    marks a live thread stopped, so a join-based wait returned early: a flaky fleet test)."""
+    from cloudvslam.fleet import _wait_or_stop
+
+    stop, finished, written = threading.Event(), threading.Event(), []
+
+    def robot() -> None:
+        stop.wait(GIVE_UP_S)
+        time.sleep(0.3)  # writing its results after the stop
+        written.append(True)
+        finished.set()
+
+    worker = threading.Thread(target=robot, daemon=True)
+    worker.start()
+    timer = threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGINT))
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        timer.start()
+        interrupt = _wait_or_stop([finished], stop)
+    finally:
+        timer.cancel()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    assert isinstance(interrupt, KeyboardInterrupt) and stop.is_set()
+    assert written == [True]

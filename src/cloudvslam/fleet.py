@@ -198,6 +198,7 @@ def run_fleet(
         output_folder(out, force, FLEET, inputs) as staging,
         started_backend(config, database_path, loaded) as backend,
     ):
+        finished = {robot.name: threading.Event() for robot in robots}
 
         def drive(robot: RobotSpec) -> None:
             try:
@@ -230,6 +231,8 @@ def run_fleet(
                 )
             except BaseException as error:  # reported after every robot has stopped
                 failures.append(error)
+            finally:
+                finished[robot.name].set()
 
         threads = [
             threading.Thread(target=drive, args=(robot,), name=f"robot-{robot.name}")
@@ -237,7 +240,9 @@ def run_fleet(
         ]
         for thread in threads:
             thread.start()
-        interrupted = _join_or_stop(threads, stop)
+        interrupted = _wait_or_stop(list(finished.values()), stop)
+        for thread in threads:
+            thread.join()
         if failures:
             raise failures[0]
         if interrupted is not None:
@@ -290,18 +295,24 @@ def _finished_robot(
     return RobotRun(robot, record, evaluation)
 
 
-def _join_or_stop(
-    threads: list[threading.Thread], stop: threading.Event
+def _wait_or_stop(
+    finished: list[threading.Event], stop: threading.Event
 ) -> KeyboardInterrupt | None:
-    """Wait for every robot; on Ctrl-C (or SIGTERM) tell them to stop and wait again."""
+    """Wait until every robot has finished (its results written); on Ctrl-C (or SIGTERM) tell
+    them to stop and wait again.
+
+    It waits on events, not on ``Thread.join``: Python 3.11's join, interrupted by Ctrl-C
+    while the thread runs, marks that thread stopped (threading's bpo-45274 handling releases
+    the lock the live thread holds), so a second join returns at once, before the robot has
+    written its results."""
     try:
-        for thread in threads:
-            thread.join()
+        for event in finished:
+            event.wait()
         return None
     except KeyboardInterrupt as interrupt:
         stop.set()
-        for thread in threads:
-            thread.join()
+        for event in finished:
+            event.wait()
         return interrupt
 
 

@@ -226,7 +226,12 @@ class PublishingLinks:
         return self.subscribers(topic)
 
     def depth_subscribers(self) -> int | None:
-        topics = [topic for topic in (self.depth, self.depth_info) if topic is not None]
+        """The fewest subscribers of any depth topic: the images, their CameraInfo and, for
+        the depth camera's own images, the extrinsic on /tf_static (a frame that comes before
+        it has no depth: ``no_extrinsic``); None without depth."""
+        topics = [
+            topic for topic in (self.depth, self.depth_info, self.tf_static) if topic is not None
+        ]
         return min((self.subscribers(topic) for topic in topics), default=None)
 
     def publishers(self) -> list[Any]:
