@@ -788,10 +788,10 @@ def print_table(console: Console, measurements: list[Measurement], hardware: dic
             f"{m.pairs:.0e}",
             f"{m.median_s * 1e3:.1f}",
             f"{m.pairs_per_s:.3g}",
-            _number(m.pairs_per_cycle_per_core, ".3f"),
-            _number(m.bound_pairs_per_s, ".3g"),
+            cell(m.pairs_per_cycle_per_core, ".3f"),
+            cell(m.bound_pairs_per_s, ".3g"),
             m.bound_resource or "-",
-            _number(m.fraction_of_bound and 100 * m.fraction_of_bound, ".1f"),
+            cell(m.fraction_of_bound and 100 * m.fraction_of_bound, ".1f"),
             {None: "", True: "yes", False: "NO"}[m.matches_native],
         )
     console.print(table)
@@ -809,8 +809,8 @@ def print_bounds(console: Console, hardware: dict) -> None:
     per_cycle = hardware["measured"]
     for path, bound in hardware["paths"].items():
         for resource, ops in bound["ops_per_pair"].items():
-            measured = " / ".join(_number(per_cycle[key].get(resource), ".2f") for key in keys)
-            allows = _number(bound["pairs_per_cycle_per_core_by_resource"].get(resource), ".3f")
+            measured = " / ".join(cell(per_cycle[key].get(resource), ".2f") for key in keys)
+            allows = cell(bound["pairs_per_cycle_per_core_by_resource"].get(resource), ".3f")
             if resource == bound["binding_resource"]:
                 allows += " (binds)"
             table.add_row(path, resource, f"{ops:.3g}", measured, allows)
@@ -821,10 +821,6 @@ def print_bounds(console: Console, hardware: dict) -> None:
     )
     for path, bound in hardware["paths"].items():
         console.print(f"  {path}: {bound['counted']}")
-
-
-def _number(value: float | None, spec: str) -> str:
-    return "-" if value is None else format(value, spec)
 
 
 # ---- the docs' table -----------------------------------------------------------------------

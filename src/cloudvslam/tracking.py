@@ -38,6 +38,7 @@ from cloudvslam.config import TrackingSettings, VerifySettings
 from cloudvslam.database.landmark_map import LandmarkMap
 from cloudvslam.geometry import invert_pose
 from cloudvslam.matching import GuidedMatcher, Matches, covered_cells, verify_pnp
+from cloudvslam.search.ranking import rank
 from cloudvslam.types import Candidate, QueryFeatures
 
 MIN_KEYFRAME_INLIERS = 6
@@ -173,4 +174,4 @@ class LocalMapTracker:
                     cam_from_world=cam_from_world,
                 )
             )
-        return sorted(candidates, key=Candidate.rank_key)
+        return rank(candidates)
